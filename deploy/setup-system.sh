@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# System packages the test suite needs, from Debian's archive. Idempotent: a
+# package already installed is not fetched again. Skipped where apt is absent.
+set -euo pipefail
+need=()
+for pkg in ${PIEZOWATCH_DEBIAN_PACKAGES:-}; do
+  dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
+done
+if ((${#need[@]})) && command -v apt-get >/dev/null; then
+  export DEBIAN_FRONTEND=noninteractive
+  apt-get update -qq
+  apt-get install -y -qq --no-install-recommends "${need[@]}"
+fi

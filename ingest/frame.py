@@ -1,0 +1,147 @@
+"""PZIV v1 frame codec (CONTRACT section 2).
+
+A frame is one block of consecutive samples from one actuator: a 40-byte
+little-endian header followed by float32 channels, channel-major, in
+mask-bit order. :func:`decode` accepts a frame whole or rejects it whole with
+a :class:`FrameError` whose ``reason`` is one of :data:`REASONS`. It checks
+the length against the header *before* touching the payload, so a forged
+``n`` never makes it allocate.
+
+>>> import numpy as np
+>>> f = Frame(seq=7, t0_ns=1_000, sample_rate_hz=10_000.0,
+...           channels={"voltage": np.zeros(4, np.float32), "current": np.ones(4, np.float32)})
+>>> buf = encode(f)
+>>> len(buf), decode(buf).seq, decode(buf).n
+(72, 7, 4)
+>>> decode(buf[:-1])
+Traceback (most recent call last):
+...
+piezowatch.ingest.frame.FrameError: length: frame is 71 bytes, header says 72
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass, field
+
+import numpy as np
+
+MAGIC = b"PZIV"
+VERSION = 1
+HEADER = struct.Struct("<4sBBHQqdII")
+HEADER_BYTES = HEADER.size  # 40
+
+# Channel bits in mask-bit order (the payload order). Names are those of the
+# contract's test vectors; units: V, A, m, degC, N.
+CHANNEL_BITS: dict[int, str] = {
+    1: "voltage",
+    2: "current",
+    4: "displacement",
+    8: "temperature",
+    16: "force",
+}
+CHANNEL_OF_NAME = {name: bit for bit, name in CHANNEL_BITS.items()}
+REQUIRED_MASK = 1 | 2
+KNOWN_MASK = sum(CHANNEL_BITS)
+
+REASONS = ("magic", "version", "length", "n", "sample_rate", "channels", "non_finite")
+
+
+class FrameError(ValueError):
+    """A frame rejected whole. ``reason`` is one of :data:`REASONS`."""
+
+    def __init__(self, reason: str, detail: str):
+        assert reason in REASONS, reason
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One decoded frame. ``channels`` maps a channel name to float32 samples."""
+
+    seq: int
+    t0_ns: int
+    sample_rate_hz: float
+    channels: dict[str, np.ndarray] = field(repr=False)
+
+    @property
+    def n(self) -> int:
+        return int(len(self.channels["voltage"]))
+
+    @property
+    def voltage_v(self) -> np.ndarray:
+        return self.channels["voltage"]
+
+    @property
+    def current_a(self) -> np.ndarray:
+        return self.channels["current"]
+
+    @property
+    def mask(self) -> int:
+        return sum(CHANNEL_OF_NAME[name] for name in self.channels)
+
+    @property
+    def duration_ns(self) -> int:
+        return int(round(self.n * 1e9 / self.sample_rate_hz))
+
+    @property
+    def end_ns(self) -> int:
+        """Event time just after the last sample (t0 of a gap-free successor)."""
+        return self.t0_ns + self.duration_ns
+
+    def t_ns(self) -> np.ndarray:
+        """Event time of every sample, int64 ns."""
+        return self.t0_ns + np.round(np.arange(self.n) * (1e9 / self.sample_rate_hz)).astype(np.int64)
+
+
+def decode(buf: bytes | bytearray | memoryview) -> Frame:
+    """Decode one PZIV v1 frame or raise :class:`FrameError`."""
+    size = len(buf)
+    if size < HEADER_BYTES:
+        raise FrameError("length", f"frame is {size} bytes, shorter than the {HEADER_BYTES}-byte header")
+    magic, version, _r0, mask, seq, t0_ns, rate, n, _r1 = HEADER.unpack_from(buf, 0)
+    if magic != MAGIC:
+        raise FrameError("magic", f"magic is {bytes(magic)!r}, not {MAGIC!r}")
+    if version != VERSION:
+        raise FrameError("version", f"version {version} is not {VERSION}")
+    if mask & ~KNOWN_MASK:
+        raise FrameError("channels", f"channel mask 0x{mask:04x} has bits v1 does not define")
+    if mask & REQUIRED_MASK != REQUIRED_MASK:
+        raise FrameError("channels", f"channel mask 0x{mask:04x} lacks voltage or current")
+    if not (math.isfinite(rate) and rate > 0):
+        raise FrameError("sample_rate", f"sample rate {rate!r} is not a finite positive number")
+    if n == 0:
+        raise FrameError("n", "frame has no samples (n = 0)")
+    names = [name for bit, name in CHANNEL_BITS.items() if mask & bit]
+    expected = HEADER_BYTES + 4 * n * len(names)
+    if size != expected:
+        raise FrameError("length", f"frame is {size} bytes, header says {expected}")
+    data = np.frombuffer(buf, dtype="<f4", count=n * len(names), offset=HEADER_BYTES)
+    if not np.isfinite(data).all():
+        bad = int(np.count_nonzero(~np.isfinite(data)))
+        raise FrameError("non_finite", f"{bad} NaN or Inf samples")
+    block = data.astype(np.float32).reshape(len(names), n)  # native-endian copy, detached from buf
+    return Frame(seq=int(seq), t0_ns=int(t0_ns), sample_rate_hz=float(rate),
+                 channels={name: block[k] for k, name in enumerate(names)})
+
+
+def encode(frame: Frame) -> bytes:
+    """Encode a frame; channels are written in mask-bit order whatever the dict order."""
+    unknown = set(frame.channels) - set(CHANNEL_OF_NAME)
+    if unknown:
+        raise ValueError(f"unknown channels {sorted(unknown)}")
+    names = [name for name in CHANNEL_BITS.values() if name in frame.channels]
+    n = frame.n
+    header = HEADER.pack(MAGIC, VERSION, 0, frame.mask, frame.seq, frame.t0_ns,
+                         float(frame.sample_rate_hz), n, 0)
+    payload = np.stack([np.asarray(frame.channels[name], dtype="<f4").reshape(n) for name in names])
+    return header + payload.tobytes()
+
+
+def make_frame(seq: int, t0_ns: int, sample_rate_hz: float, **channels: np.ndarray) -> Frame:
+    """Build a frame from named arrays, e.g. ``make_frame(0, t0, fs, voltage=v, current=i)``."""
+    return Frame(seq=seq, t0_ns=t0_ns, sample_rate_hz=sample_rate_hz,
+                 channels={k: np.asarray(v, dtype=np.float32) for k, v in channels.items()})

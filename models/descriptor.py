@@ -1,0 +1,69 @@
+"""Actuator descriptor (CONTRACT section 4): what the monitor knows of an actuator.
+
+Configuration supplies defaults per actuator, the driver's ``meta`` message
+overrides them; unknown fields are kept and ignored.
+
+>>> d = Descriptor.merge({"site": "s", "actuator": "a", "max_temp_c": 80}, {"actuator": "a", "curie_c": 320, "colour": "red"})
+>>> d.max_temp_c, d.curie_c, d.ambient_c, d.ipp_temp_coeff_per_c, d.extra
+(80.0, 320.0, 25.0, 0.0049, {'colour': 'red'})
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+FLOAT_FIELDS = ("capacitance_f", "rated_voltage_v", "curie_c", "max_temp_c", "ambient_c",
+                "ipp_temp_coeff_per_c", "disp_temp_coeff_per_c", "thermal_tau_s", "d_eff_m_per_v",
+                "d_eff_c_per_n")
+
+
+@dataclass(frozen=True)
+class Descriptor:
+    site: str = ""
+    actuator: str = ""
+    kind: str = "stack"
+    capacitance_f: float | None = None
+    rated_voltage_v: float | None = None
+    curie_c: float | None = None
+    max_temp_c: float | None = None
+    ambient_c: float = 25.0
+    ipp_temp_coeff_per_c: float = 0.0049
+    disp_temp_coeff_per_c: float | None = None
+    thermal_tau_s: float | None = None
+    d_eff_m_per_v: float | None = None  # stroke per volt, for stroke-based wear and the displacement model
+    d_eff_c_per_n: float | None = None  # direct-effect charge per newton, for impact force
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def merge(cls, *layers: dict[str, Any] | None) -> "Descriptor":
+        """Later layers override earlier ones; a field set to None does not override."""
+        known = {f.name for f in dataclasses.fields(cls)} - {"extra"}
+        values: dict[str, Any] = {}
+        extra: dict[str, Any] = {}
+        for layer in layers:
+            for k, v in (layer or {}).items():
+                if v is None:
+                    continue
+                if k in known:
+                    values[k] = _coerce(k, v)
+                else:
+                    extra[k] = v
+        return cls(**values, extra=extra)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d.update(d.pop("extra"))
+        return d
+
+
+def _coerce(name: str, value: Any) -> Any:
+    if name in FLOAT_FIELDS:
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"descriptor field {name!r} must be a number, got {value!r}") from None
+    if not isinstance(value, str):
+        raise ValueError(f"descriptor field {name!r} must be a string, got {value!r}")
+    return value

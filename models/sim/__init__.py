@@ -1,0 +1,1 @@
+"""models.sim: the physical actuator simulator that is the project's test bench (DOMAIN.md)."""

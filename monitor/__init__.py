@@ -1,0 +1,1 @@
+"""monitor: the per-actuator pipeline, forensics, the live service and its CLI."""
