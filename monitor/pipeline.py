@@ -1,0 +1,214 @@
+"""The per-actuator pipeline, the same object live and offline.
+
+frame bytes -> :func:`~piezowatch.ingest.frame.decode` (rejected whole, counted
+by reason) -> :func:`~piezowatch.ingest.stream.check_frame` (duplicates,
+gaps, restarts counted; out-of-order frames dropped) -> event-time windows
+(:mod:`piezowatch.models.window`) -> stages (features, estimators,
+diagnostics, rules; :mod:`piezowatch.monitor.stages`) -> one record per
+window, events and alert transitions.
+
+Everything is driven by event time, so the live monitor and forensics give the
+same records and alerts for the same frames, and the whole fleet state
+round-trips through JSON (:meth:`Fleet.checkpoint`, :meth:`Fleet.restore`).
+
+>>> import numpy as np
+>>> from piezowatch.ingest.frame import encode, make_frame
+>>> fleet = Fleet(stage_names=[])
+>>> fs, n = 10_000.0, 1000
+>>> t = np.arange(4 * n) / fs
+>>> v = 100 * np.sin(2 * np.pi * 50 * t); i = 1e-6 * np.gradient(v, 1 / fs)
+>>> outs = []
+>>> for k in range(4):
+...     frame = make_frame(k, k * 100_000_000, fs, voltage=v[k*n:(k+1)*n], current=i[k*n:(k+1)*n])
+...     outs += fleet.on_iv("s", "a", encode(frame))
+>>> outs += fleet.on_iv("s", "a", b"PZIV broken")
+>>> outs += fleet.finish()
+>>> [o.record["n_samples"] for o in outs], fleet.actuators["s/a"].counters()["bad_by_reason"]
+([4000], {'length': 1})
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+from piezowatch.ingest import stream
+from piezowatch.ingest.frame import Frame, FrameError, decode
+from piezowatch.ingest.keys import actuator_id
+from piezowatch.models import window as windowing
+from piezowatch.models.descriptor import Descriptor
+from piezowatch.monitor.stages import ActuatorContext, Stage
+from piezowatch.rules.alert import AlertEvent
+
+# Stage order: each reads what the ones before it wrote (monitor/stages.py).
+STAGE_REGISTRY: dict[str, str] = {}
+DEFAULT_STAGES: list[str] = list(STAGE_REGISTRY)
+
+
+def build_stage(name: str, ctx: ActuatorContext) -> Stage:
+    module, _, attr = STAGE_REGISTRY[name].partition(":")
+    return getattr(importlib.import_module(module), attr)(ctx)
+
+
+@dataclass
+class Output:
+    """What one window produced for one actuator."""
+
+    site: str
+    actuator: str
+    record: dict[str, Any]
+    events: list[dict[str, Any]] = field(default_factory=list)
+    alerts: list[AlertEvent] = field(default_factory=list)
+
+    @property
+    def actuator_id(self) -> str:
+        return actuator_id(self.site, self.actuator)
+
+
+class ActuatorPipeline:
+    """One actuator: stream checks, windows, stages; state is JSON-serialisable."""
+
+    def __init__(self, site: str, actuator: str, descriptor: Descriptor, window_s: float = 0.5,
+                 stage_names: list[str] | None = None, config: dict[str, Any] | None = None):
+        self.site, self.actuator = site, actuator
+        self.ctx = ActuatorContext(site=site, actuator=actuator, descriptor=descriptor, config=config or {})
+        self.stage_names = list(DEFAULT_STAGES if stage_names is None else stage_names)
+        self.stages = [build_stage(name, self.ctx) for name in self.stage_names]
+        self.stream = stream.StreamState()
+        self.windower = windowing.WindowerState(window_s=window_s)
+        self.frames = 0
+        self.bad_by_reason: Counter[str] = Counter()
+        self.samples = 0
+        self.latest: dict[str, Any] | None = None
+
+    @property
+    def descriptor(self) -> Descriptor:
+        return self.ctx.descriptor
+
+    @descriptor.setter
+    def descriptor(self, value: Descriptor) -> None:
+        self.ctx.descriptor = value
+
+    def counters(self) -> dict[str, Any]:
+        return {"frames": self.frames, "bad_frames": sum(self.bad_by_reason.values()),
+                "bad_by_reason": dict(self.bad_by_reason), "samples": self.samples,
+                "stream": self.stream.to_dict()}
+
+    def reject(self, reason: str) -> None:
+        self.bad_by_reason[reason] += 1
+
+    def on_bytes(self, payload: bytes) -> list[Output]:
+        try:
+            frame = decode(payload)
+        except FrameError as err:
+            self.reject(err.reason)
+            return []
+        return self.on_frame(frame)
+
+    def on_frame(self, frame: Frame) -> list[Output]:
+        self.stream, verdict = stream.check_frame(self.stream, frame)
+        if not verdict.accept:
+            return []
+        self.frames += 1
+        self.samples += frame.n
+        self.windower, windows = windowing.push(self.windower, frame, discontinuity=verdict.discontinuity)
+        return [self._run_stages(w) for w in windows]
+
+    def finish(self) -> list[Output]:
+        self.windower, windows = windowing.flush(self.windower)
+        return [self._run_stages(w) for w in windows]
+
+    def _run_stages(self, w: windowing.Window) -> Output:
+        record: dict[str, Any] = {"t_ns": w.mid_ns, "t0_ns": w.t0_ns, "end_ns": w.end_ns,
+                                  "n_samples": w.n, "sample_rate_hz": w.sample_rate_hz,
+                                  "complete": w.complete, "after_discontinuity": w.after_discontinuity}
+        for stage in self.stages:
+            stage.process(w, record, self.ctx)
+        out = Output(self.site, self.actuator, record, self.ctx.events, self.ctx.alerts)
+        self.ctx.events, self.ctx.alerts = [], []
+        self.latest = record
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"site": self.site, "actuator": self.actuator, "descriptor": self.descriptor.to_dict(),
+                "stage_names": self.stage_names, "config": self.ctx.config,
+                "stream": self.stream.to_dict(), "windower": self.windower.to_dict(),
+                "frames": self.frames, "samples": self.samples, "bad_by_reason": dict(self.bad_by_reason),
+                "latest": self.latest, "stages": {s.name: s.to_dict() for s in self.stages}}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ActuatorPipeline":
+        p = cls(d["site"], d["actuator"], Descriptor.merge(d["descriptor"]), d["windower"]["window_s"],
+                d["stage_names"], d["config"])
+        p.stream = stream.StreamState.from_dict(d["stream"])
+        p.windower = windowing.WindowerState.from_dict(d["windower"])
+        p.frames, p.samples, p.latest = d["frames"], d["samples"], d["latest"]
+        p.bad_by_reason = Counter(d["bad_by_reason"])
+        for s in p.stages:
+            if s.name in d["stages"]:
+                s.load(d["stages"][s.name])
+        return p
+
+
+class Fleet:
+    """Every actuator seen, created on first frame or meta."""
+
+    def __init__(self, actuator_defaults: dict[str, dict] | None = None, models_config: dict | None = None,
+                 rules_config: dict | None = None, window_s: float = 0.5, stage_names: list[str] | None = None):
+        self.actuator_defaults = actuator_defaults or {}
+        self.config = {"models": models_config or {}, "rules": rules_config or {}}
+        self.window_s = window_s
+        self.stage_names = stage_names
+        self.actuators: dict[str, ActuatorPipeline] = {}
+        self.meta: dict[str, dict] = {}
+        self.bad_meta = 0
+
+    def pipeline(self, site: str, actuator: str) -> ActuatorPipeline:
+        aid = actuator_id(site, actuator)
+        p = self.actuators.get(aid)
+        if p is None:
+            p = ActuatorPipeline(site, actuator, self._descriptor(site, actuator), self.window_s,
+                                 self.stage_names, self.config)
+            self.actuators[aid] = p
+        return p
+
+    def _descriptor(self, site: str, actuator: str) -> Descriptor:
+        aid = actuator_id(site, actuator)
+        return Descriptor.merge({"site": site, "actuator": actuator}, self.actuator_defaults.get(aid),
+                                self.meta.get(aid), {"site": site, "actuator": actuator})
+
+    def on_meta(self, site: str, actuator: str, meta: Any) -> bool:
+        """Update the descriptor from a meta message; False (and counted) when it is unusable."""
+        aid = actuator_id(site, actuator)
+        try:
+            if not isinstance(meta, dict):
+                raise ValueError("meta is not a JSON object")
+            Descriptor.merge(meta)  # validate before keeping it
+        except ValueError:
+            self.bad_meta += 1
+            return False
+        self.meta[aid] = meta
+        self.pipeline(site, actuator).descriptor = self._descriptor(site, actuator)
+        return True
+
+    def on_iv(self, site: str, actuator: str, payload: bytes) -> list[Output]:
+        return self.pipeline(site, actuator).on_bytes(payload)
+
+    def finish(self) -> list[Output]:
+        return [o for p in self.actuators.values() for o in p.finish()]
+
+    def checkpoint(self) -> dict[str, Any]:
+        return {"version": 1, "window_s": self.window_s, "meta": self.meta, "bad_meta": self.bad_meta,
+                "actuators": {aid: p.to_dict() for aid, p in self.actuators.items()}}
+
+    @classmethod
+    def restore(cls, d: dict[str, Any], actuator_defaults: dict[str, dict] | None = None,
+                models_config: dict | None = None, rules_config: dict | None = None,
+                stage_names: list[str] | None = None) -> "Fleet":
+        fleet = cls(actuator_defaults, models_config, rules_config, d["window_s"], stage_names)
+        fleet.meta, fleet.bad_meta = d["meta"], d["bad_meta"]
+        for aid, pd in d["actuators"].items():
+            fleet.actuators[aid] = ActuatorPipeline.from_dict(pd)
+        return fleet

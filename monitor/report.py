@@ -1,0 +1,74 @@
+"""Collect the pipeline's outputs into the forensics report (CONTRACT section 6).
+
+The series are kept columnar (one list per key), one point per window, so a
+report of hours of data stays a few MB. Alert transitions are folded into one
+entry per alert instance: it starts when it fired and ends when it resolved
+(``ends_at_ns`` null while it was still firing at the end of the data).
+
+>>> from piezowatch.rules.alert import AlertEvent
+>>> r = ActuatorReport()
+>>> r.add_record({"t_ns": 1, "ipp_a": 0.2}); r.add_record({"t_ns": 2, "ipp_a": 0.21, "temp_rise_c": 1.0})
+>>> r.series()["ipp_a"], r.series()["temp_rise_c"]
+([0.2, 0.21], [None, 1.0])
+>>> lab = {"alertname": "overheating", "site": "s", "actuator": "a"}
+>>> r.add_alert(AlertEvent("overheating", "critical", "firing", 5, 3, labels=lab))
+>>> r.add_alert(AlertEvent("overheating", "critical", "resolved", 9, 3, 9, labels=lab))
+>>> [(a["rule"], a["starts_at_ns"], a["ends_at_ns"]) for a in r.alerts]
+[('overheating', 3, 9)]
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from piezowatch.rules.alert import AlertEvent
+
+SERIES_FIRST = ("t_ns", "temp_rise_c", "ipp_a", "vpp_v", "drive_hz")
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None  # JSON has no NaN; a missing estimate is null
+    if hasattr(v, "item"):  # numpy scalar
+        return _jsonable(v.item())
+    return v
+
+
+class ActuatorReport:
+    def __init__(self) -> None:
+        self._columns: dict[str, list[Any]] = {k: [] for k in SERIES_FIRST}
+        self._points = 0
+        self.events: list[dict[str, Any]] = []
+        self.alerts: list[dict[str, Any]] = []
+        self._open: dict[str, dict[str, Any]] = {}  # fingerprint -> alert entry still firing
+
+    def add_record(self, record: dict[str, Any]) -> None:
+        for key, value in record.items():
+            if isinstance(value, (dict, list, tuple)):
+                continue  # series hold scalars; structured values go to the state topic only
+            col = self._columns.get(key)
+            if col is None:
+                col = self._columns[key] = [None] * self._points
+            col.append(_jsonable(value))
+        self._points += 1
+        for col in self._columns.values():
+            if len(col) < self._points:
+                col.append(None)
+
+    def add_event(self, event: dict[str, Any]) -> None:
+        self.events.append({k: _jsonable(v) for k, v in event.items()})
+
+    def add_alert(self, event: AlertEvent) -> None:
+        fp = event.fingerprint
+        if event.status == "firing" and fp not in self._open:
+            entry = {"rule": event.rule, "severity": event.severity, "starts_at_ns": event.starts_at_ns,
+                     "ends_at_ns": None, "fired_at_ns": event.t_ns, "labels": dict(event.labels),
+                     "annotations": dict(event.annotations), "value": _jsonable(event.value)}
+            self.alerts.append(entry)
+            self._open[fp] = entry
+        elif event.status == "resolved" and fp in self._open:
+            self._open.pop(fp)["ends_at_ns"] = event.ends_at_ns if event.ends_at_ns is not None else event.t_ns
+
+    def series(self) -> dict[str, list[Any]]:
+        return {k: v for k, v in self._columns.items() if k in SERIES_FIRST or any(x is not None for x in v)}
