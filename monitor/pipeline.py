@@ -61,6 +61,7 @@ class Output:
     record: dict[str, Any]
     events: list[dict[str, Any]] = field(default_factory=list)
     alerts: list[AlertEvent] = field(default_factory=list)
+    commands: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def actuator_id(self) -> str:
@@ -126,8 +127,8 @@ class ActuatorPipeline:
                                   "complete": w.complete, "after_discontinuity": w.after_discontinuity}
         for stage in self.stages:
             stage.process(w, record, self.ctx)
-        out = Output(self.site, self.actuator, record, self.ctx.events, self.ctx.alerts)
-        self.ctx.events, self.ctx.alerts = [], []
+        out = Output(self.site, self.actuator, record, self.ctx.events, self.ctx.alerts, self.ctx.commands)
+        self.ctx.events, self.ctx.alerts, self.ctx.commands = [], [], []
         self.latest = record
         return out
 

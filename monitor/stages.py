@@ -32,6 +32,7 @@ class ActuatorContext:
     descriptor: Descriptor
     events: list[dict[str, Any]] = field(default_factory=list)   # impacts etc., drained by the pipeline
     alerts: list[AlertEvent] = field(default_factory=list)       # transitions, drained by the pipeline
+    commands: list[dict[str, Any]] = field(default_factory=list)  # cmd messages for the driver (CONTRACT section 3)
     config: dict[str, Any] = field(default_factory=dict)         # the [models]/[rules] config sections
 
     @property
