@@ -9,6 +9,9 @@ control: the default DROP loses frames silently under load.
 from __future__ import annotations
 
 import json
+import queue
+import threading
+import time
 from collections.abc import Sequence
 
 import zenoh
@@ -50,3 +53,64 @@ def data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     """Publisher for data that must not be dropped (IV frames, commands, alerts)."""
     return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
                                      reliability=zenoh.Reliability.RELIABLE)
+
+
+class Subscriber:
+    """Subscribe to ``<prefix>/**``; the zenoh callback only enqueues.
+
+    Each sample becomes ``(key_expr: str, payload: bytes, recv_wall_ns: int)``
+    in a bounded :class:`queue.Queue`. The put blocks when the queue is full,
+    which stalls zenoh's receive path and, through BLOCK congestion control at
+    the publisher, pushes back on the sender instead of losing frames.
+    ``recv_wall_ns`` is only for MCAP ``publish_time`` and latency metrics;
+    estimates use the event time inside the frame (CONTRACT section 1).
+
+    A processing thread drains the queue with :meth:`get` (or :meth:`drain`).
+    :meth:`close` undeclares the subscriber first, so no callback is left
+    blocked on a queue nobody reads.
+
+    >>> s = open_session("peer", listen=[], connect=[])
+    >>> sub = Subscriber(s, "piezo", maxsize=8)
+    >>> s.put("piezo/s/a/meta", b'{"actuator": "a"}')
+    >>> key, payload, _ = sub.get(timeout=5.0)
+    >>> key, payload
+    ('piezo/s/a/meta', b'{"actuator": "a"}')
+    >>> sub.close(); s.close()
+    """
+
+    def __init__(self, session: zenoh.Session, prefix: str = "piezo", maxsize: int = 4096):
+        self.key_expr = prefix.rstrip("/") + "/**"
+        self.queue: queue.Queue[tuple[str, bytes, int]] = queue.Queue(maxsize=maxsize)
+        self._closed = threading.Event()
+        self._sub = session.declare_subscriber(self.key_expr, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Only copy out and enqueue; decoding and the pipeline run elsewhere.
+        item = (str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+        while not self._closed.is_set():
+            try:
+                self.queue.put(item, timeout=0.2)  # block = backpressure; wake up to notice close()
+                return
+            except queue.Full:
+                continue
+
+    def get(self, timeout: float | None = None) -> tuple[str, bytes, int]:
+        """Next sample; raises :class:`queue.Empty` after ``timeout`` seconds."""
+        return self.queue.get(timeout=timeout)
+
+    def drain(self, max_items: int = 1 << 30) -> list[tuple[str, bytes, int]]:
+        """Everything queued now (without waiting), at most ``max_items``."""
+        out = []
+        while len(out) < max_items:
+            try:
+                out.append(self.queue.get_nowait())
+            except queue.Empty:
+                break
+        return out
+
+    def close(self) -> None:
+        self._closed.set()
+        try:
+            self._sub.undeclare()
+        except zenoh.ZError:
+            pass  # session already closed

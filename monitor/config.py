@@ -1,0 +1,268 @@
+"""The monitor's TOML configuration (CONTRACT section 8), validated at start-up.
+
+Every section is a pydantic model with ``extra="forbid"`` and strict types, so
+an unknown key or a wrong type is caught before anything starts. A problem is
+reported as :class:`ConfigError`, whose text is one line naming the file and
+the key path (``zenoh.listen[0]``, ``actuators."s/a".max_temp_c``). Defaults
+are the contract's: a router on ``tcp/127.0.0.1:7447``, prefix ``piezo``,
+state in ``./piezowatch-state``, HTTP on ``127.0.0.1:8321``.
+
+>>> cfg = load_config(None)
+>>> cfg.zenoh.mode, cfg.zenoh.listen, cfg.zenoh.prefix, cfg.state.dir, cfg.http.listen
+('router', ['tcp/127.0.0.1:7447'], 'piezo', './piezowatch-state', '127.0.0.1:8321')
+>>> try:
+...     load_config(None, listen=["tcp/localhost"])
+... except ConfigError as err:
+...     print(err)
+<command line>: zenoh.listen[0]: 'tcp/localhost' is not an endpoint (proto/host:port)
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tomllib
+from collections.abc import Sequence
+from typing import Annotated, Any, Literal
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from piezowatch.ingest.keys import valid_name
+
+# Link protocols zenoh 1.x speaks; "unixsock-stream" takes a path, the rest host:port.
+HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+_HOST_PORT = re.compile(r"(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})\Z")
+_PREFIX = re.compile(r"[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*\Z")
+
+
+class ConfigError(ValueError):
+    """A configuration problem; ``str()`` is one line: ``FILE: KEY: what is wrong``."""
+
+    def __init__(self, source: str, key: str, message: str):
+        self.source, self.key, self.message = source, key, message
+        super().__init__(f"{source}: {key}: {message}" if key else f"{source}: {message}")
+
+
+def check_endpoint(ep: str) -> str:
+    """A zenoh locator ``proto/host:port`` (optionally ``?metadata`` / ``#config``).
+
+    >>> check_endpoint("tcp/[::1]:7447"), check_endpoint("unixsock-stream//tmp/z.sock")
+    ('tcp/[::1]:7447', 'unixsock-stream//tmp/z.sock')
+    """
+    proto, sep, rest = ep.partition("/")
+    address = re.split(r"[?#]", rest, maxsplit=1)[0]
+    if sep and proto == "unixsock-stream" and address:
+        return ep
+    if proto not in HOST_PORT_PROTOCOLS and sep:
+        raise ValueError(f"{ep!r} has unknown protocol {proto!r} "
+                         f"(one of {', '.join(HOST_PORT_PROTOCOLS + ('unixsock-stream',))})")
+    m = _HOST_PORT.match(address) if sep else None
+    if not m or not 0 < int(m.group(2)) < 65536:
+        raise ValueError(f"{ep!r} is not an endpoint (proto/host:port)")
+    return ep
+
+
+def check_host_port(value: str) -> str:
+    """``host:port`` for the HTTP API, or ``""`` to turn it off."""
+    m = _HOST_PORT.match(value)
+    if value and (not m or not 0 <= int(m.group(2)) < 65536):
+        raise ValueError(f"{value!r} is not host:port (or \"\" to turn the API off)")
+    return value
+
+
+def check_prefix(value: str) -> str:
+    if not _PREFIX.match(value):
+        raise ValueError(f"{value!r} is not a key-expression prefix (chunks of [A-Za-z0-9_.-] joined by '/', no wildcards)")
+    return value
+
+
+def check_actuator_id(value: str) -> str:
+    site, sep, actuator = value.partition("/")
+    if not (sep and valid_name(site) and valid_name(actuator)):
+        raise ValueError(f"{value!r} is not \"<site>/<actuator>\" with names of [A-Za-z0-9_.-]{{1,64}}")
+    return value
+
+
+def check_url(value: str) -> str:
+    if not re.match(r"https?://[^/\s]+", value):
+        raise ValueError(f"{value!r} is not an http:// or https:// URL")
+    return value
+
+
+Endpoint = Annotated[str, AfterValidator(check_endpoint)]
+Url = Annotated[str, AfterValidator(check_url)]
+ActuatorId = Annotated[str, AfterValidator(check_actuator_id)]
+PositiveFloat = Annotated[float, Field(gt=0)]
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+class ZenohConfig(Section):
+    mode: Literal["router", "peer", "client"] = "router"
+    listen: list[Endpoint] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    connect: list[Endpoint] = Field(default_factory=list)
+    prefix: Annotated[str, AfterValidator(check_prefix)] = "piezo"
+    queue_frames: Annotated[int, Field(ge=1)] = 4096    # receive queue; full = backpressure, not loss
+    state_max_hz: PositiveFloat = 2.0                   # rate limit of each actuator's state topic
+
+    @model_validator(mode="after")
+    def _client_connects(self):
+        if self.mode == "client" and not self.connect:
+            raise ValueError("connect: a client needs at least one endpoint to connect to (scouting is off)")
+        return self
+
+
+class StateConfig(Section):
+    dir: str = "./piezowatch-state"
+    checkpoint_s: PositiveFloat = 30.0   # wall-clock period of fleet checkpoints (also written on stop)
+
+
+class HttpConfig(Section):
+    listen: Annotated[str, AfterValidator(check_host_port)] = "127.0.0.1:8321"
+    token: str | None = None             # bearer token of mutating calls; none = mutating calls refused
+
+
+class WebhookConfig(Section):
+    url: Url
+    name: str | None = None
+    secret: str | None = None
+    secret_file: str | None = None
+
+    @model_validator(mode="after")
+    def _one_secret(self):
+        if self.secret is not None and self.secret_file is not None:
+            raise ValueError("secret_file: give secret or secret_file, not both")
+        return self
+
+
+class AlertmanagerConfig(Section):
+    url: Url
+
+
+class CompensationConfig(Section):
+    enabled: bool = False
+    mode: Literal["ipp", "model"] = "ipp"
+
+
+class ActuatorConfig(Section):
+    """Per-actuator defaults: the descriptor fields of CONTRACT section 4."""
+
+    site: str | None = None
+    actuator: str | None = None
+    kind: str | None = None
+    capacitance_f: PositiveFloat | None = None
+    rated_voltage_v: PositiveFloat | None = None
+    curie_c: float | None = None
+    max_temp_c: float | None = None
+    ambient_c: float | None = None
+    ipp_temp_coeff_per_c: float | None = None
+    disp_temp_coeff_per_c: float | None = None
+    thermal_tau_s: PositiveFloat | None = None
+    d_eff_m_per_v: float | None = None
+    d_eff_c_per_n: float | None = None
+
+
+class Config(Section):
+    zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
+    state: StateConfig = Field(default_factory=StateConfig)
+    http: HttpConfig = Field(default_factory=HttpConfig)
+    webhook: list[WebhookConfig] = Field(default_factory=list)
+    alertmanager: list[AlertmanagerConfig] = Field(default_factory=list)
+    compensation: CompensationConfig = Field(default_factory=CompensationConfig)
+    actuators: dict[ActuatorId, ActuatorConfig] = Field(default_factory=dict)
+    models: dict[str, Any] = Field(default_factory=dict)
+    rules: dict[str, Any] = Field(default_factory=dict)
+    source: str = Field(default="<defaults>", exclude=True)  # file it came from, for messages
+
+    def actuator_defaults(self) -> dict[str, dict[str, Any]]:
+        """``{"site/actuator": {descriptor fields set in the config}}`` for the pipeline."""
+        out = {}
+        for aid, a in self.actuators.items():
+            site, actuator = aid.split("/", 1)
+            out[aid] = {"site": site, "actuator": actuator, **a.model_dump(exclude_none=True)}
+        return out
+
+
+def _key_path(loc: Sequence[Any]) -> str:
+    path = ""
+    for i, part in enumerate(loc):
+        if i == 1 and loc[0] == "actuators":
+            path += '."' + str(part) + '"'  # always quoted: the table names in TOML are
+        elif isinstance(part, int):
+            path += f"[{part}]"
+        elif part == "[key]":
+            continue  # a dict key's own error: the path already ends with the key
+        elif re.fullmatch(r"[A-Za-z0-9_-]+", str(part)):
+            path += ("." if path else "") + str(part)
+        else:
+            path += ("." if path else "") + '"' + str(part) + '"'
+    return path
+
+
+def _message(err: dict[str, Any]) -> str:
+    kind, value = err["type"], err.get("input")
+    if kind == "extra_forbidden":
+        return "unknown key"
+    if kind == "missing":
+        return "required key is missing"
+    if kind == "value_error":
+        msg = str(err["ctx"]["error"]) if "ctx" in err else err["msg"]
+        return msg
+    msg = err["msg"][0].lower() + err["msg"][1:]
+    return f"{msg}, got {value!r} ({type(value).__name__})"
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_config(path: str | os.PathLike | None = None, listen: Sequence[str] | None = None,
+                connect: Sequence[str] | None = None,
+                overrides: dict[str, Any] | None = None) -> Config:
+    """Read and validate the configuration; raise :class:`ConfigError` (one line).
+
+    ``path`` None means the contract's defaults. ``listen``/``connect`` (the
+    command line's ``--listen``/``--connect``), when given, replace the file's
+    ``zenoh.listen``/``zenoh.connect``; ``overrides`` is a nested dict merged
+    over the file (tests and the demo use it). A value that came from the
+    command line is named ``<command line>`` in the message.
+    """
+    source = os.fspath(path) if path is not None else "<defaults>"
+    data: dict[str, Any] = {}
+    if path is not None:
+        try:
+            with open(path, "rb") as fh:
+                data = tomllib.load(fh)
+        except OSError as err:
+            raise ConfigError(source, "", f"cannot read: {err.strerror or err}") from None
+        except tomllib.TOMLDecodeError as err:
+            raise ConfigError(source, "", f"TOML syntax error: {err}") from None
+        except UnicodeDecodeError as err:
+            raise ConfigError(source, "", f"not UTF-8 text: {err}") from None
+    cli: dict[str, Any] = {}
+    if listen:
+        cli.setdefault("zenoh", {})["listen"] = list(listen)
+    if connect:
+        cli.setdefault("zenoh", {})["connect"] = list(connect)
+    merged = _merge(_merge(data, overrides or {}), cli)
+    try:
+        cfg = Config.model_validate(merged)
+    except ValidationError as err:
+        first = err.errors()[0]
+        loc = first["loc"]
+        where = source
+        if cli and loc[:1] == ("zenoh",) and len(loc) > 1 and loc[1] in cli.get("zenoh", {}):
+            where = "<command line>"
+        key = _key_path(loc)
+        if first["type"] == "value_error" and str(first.get("ctx", {}).get("error", "")).startswith(("connect:", "secret_file:")):
+            # model-level checks name their own key
+            sub, _, msg = str(first["ctx"]["error"]).partition(": ")
+            key, first = f"{key}.{sub}" if key else sub, {"type": "value_error", "msg": msg, "ctx": {"error": msg}}
+        more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
+        raise ConfigError(where, key, _message(first) + more) from None
+    return cfg.model_copy(update={"source": source})

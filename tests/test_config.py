@@ -1,0 +1,172 @@
+"""Configuration: contract defaults, and one-line errors naming key and file (CONTRACT section 8)."""
+
+import pytest
+
+from piezowatch.monitor.config import ConfigError, load_config
+
+
+def write(tmp_path, text, name="piezowatch.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def error_of(path, **kw) -> str:
+    with pytest.raises(ConfigError) as info:
+        load_config(path, **kw)
+    text = str(info.value)
+    assert "\n" not in text
+    return text
+
+
+def test_defaults_are_the_contracts():
+    cfg = load_config(None)
+    assert cfg.zenoh.mode == "router"
+    assert cfg.zenoh.listen == ["tcp/127.0.0.1:7447"]
+    assert cfg.zenoh.connect == []
+    assert cfg.zenoh.prefix == "piezo"
+    assert cfg.state.dir == "./piezowatch-state"
+    assert cfg.http.listen == "127.0.0.1:8321"
+    assert cfg.http.token is None
+    assert cfg.compensation.enabled is False and cfg.compensation.mode == "ipp"
+    assert cfg.webhook == [] and cfg.alertmanager == [] and cfg.actuators == {}
+
+
+def test_full_contract_example_loads(tmp_path):
+    p = write(tmp_path, """
+[zenoh]
+mode = "peer"
+listen = ["tcp/127.0.0.1:7500", "tcp/[::1]:7501"]
+connect = ["tcp/10.0.0.2:7447"]
+prefix = "plant/piezo"
+
+[state]
+dir = "/var/lib/piezowatch"
+
+[http]
+listen = ""
+token = "t0ken"
+
+[[webhook]]
+url = "http://127.0.0.1:9000/hook"
+secret = "whsec_MfKQ9r8GKYqrTwjUPD8ILPZIo2LaLaSw"
+
+[[webhook]]
+url = "https://ops.example/hook"
+secret_file = "/etc/piezowatch/secret"
+name = "ops"
+
+[[alertmanager]]
+url = "http://127.0.0.1:9093"
+
+[compensation]
+enabled = true
+mode = "model"
+
+[actuators."plant-1/stack.3"]
+kind = "stack"
+capacitance_f = 2.2e-6
+max_temp_c = 80
+curie_c = 320
+
+[models.temperature]
+anything = [1, 2]
+
+[rules.overheating]
+for_s = 2.0
+""")
+    cfg = load_config(p)
+    assert cfg.source == str(p)
+    assert cfg.zenoh.listen[1] == "tcp/[::1]:7501" and cfg.zenoh.prefix == "plant/piezo"
+    assert cfg.http.listen == "" and cfg.http.token == "t0ken"
+    assert [w.name for w in cfg.webhook] == [None, "ops"]
+    assert cfg.compensation.mode == "model"
+    # integers are accepted where the contract has numbers
+    assert cfg.actuator_defaults() == {"plant-1/stack.3": {
+        "site": "plant-1", "actuator": "stack.3", "kind": "stack", "capacitance_f": 2.2e-6,
+        "max_temp_c": 80.0, "curie_c": 320.0}}
+    assert cfg.models == {"temperature": {"anything": [1, 2]}}
+    assert cfg.rules["overheating"]["for_s"] == 2.0
+
+
+def test_command_line_endpoints_replace_the_files(tmp_path):
+    p = write(tmp_path, '[zenoh]\nlisten = ["tcp/127.0.0.1:7500"]\nconnect = ["tcp/127.0.0.1:7600"]\n')
+    cfg = load_config(p, listen=["tcp/127.0.0.1:7501"])
+    assert cfg.zenoh.listen == ["tcp/127.0.0.1:7501"] and cfg.zenoh.connect == ["tcp/127.0.0.1:7600"]
+
+
+def test_unknown_key(tmp_path):
+    p = write(tmp_path, '[zenoh]\nlisten = ["tcp/127.0.0.1:7447"]\nlisen = []\n')
+    assert error_of(p) == f"{p}: zenoh.lisen: unknown key"
+
+
+def test_unknown_section_and_actuator_field(tmp_path):
+    p = write(tmp_path, "[zenho]\nmode = 'router'\n")
+    assert error_of(p) == f"{p}: zenho: unknown key"
+    p = write(tmp_path, '[actuators."s/a"]\nmax_temp_c = 80\ncolor = "red"\n')
+    assert error_of(p) == f'{p}: actuators."s/a".color: unknown key'
+
+
+def test_wrong_types(tmp_path):
+    p = write(tmp_path, "[state]\ndir = 3\n")
+    assert error_of(p) == f"{p}: state.dir: input should be a valid string, got 3 (int)"
+    p = write(tmp_path, '[actuators."s/a"]\nmax_temp_c = "80"\n')
+    msg = error_of(p)
+    assert msg.startswith(f'{p}: actuators."s/a".max_temp_c: ') and "'80'" in msg
+    p = write(tmp_path, '[compensation]\nenabled = "yes"\n')
+    assert error_of(p).startswith(f"{p}: compensation.enabled: input should be a valid boolean")
+    p = write(tmp_path, '[zenoh]\nlisten = "tcp/127.0.0.1:7447"\n')
+    assert error_of(p).startswith(f"{p}: zenoh.listen: input should be a valid list")
+    p = write(tmp_path, '[zenoh]\nmode = "bridge"\n')
+    assert error_of(p).startswith(f"{p}: zenoh.mode: input should be 'router', 'peer' or 'client'")
+    p = write(tmp_path, '[actuators."s/a"]\ncapacitance_f = -1e-6\n')
+    assert "capacitance_f" in error_of(p)
+
+
+@pytest.mark.parametrize("ep, why", [
+    ("tcp/127.0.0.1", "is not an endpoint (proto/host:port)"),
+    ("tcp/localhost", "is not an endpoint (proto/host:port)"),
+    ("tcp/127.0.0.1:70000", "is not an endpoint (proto/host:port)"),
+    ("127.0.0.1:7447", "is not an endpoint (proto/host:port)"),
+    ("tpc/127.0.0.1:7447", "has unknown protocol 'tpc'"),
+])
+def test_bad_endpoints(tmp_path, ep, why):
+    p = write(tmp_path, f'[zenoh]\nconnect = ["tcp/127.0.0.1:7447", "{ep}"]\n')
+    assert error_of(p) == f"{p}: zenoh.connect[1]: {ep!r} {why}" + (
+        " (one of tcp, udp, tls, quic, ws, unixsock-stream)" if "protocol" in why else "")
+
+
+def test_bad_endpoint_on_the_command_line_is_named_so(tmp_path):
+    assert error_of(None, listen=["tcp/localhost"]) == \
+        "<command line>: zenoh.listen[0]: 'tcp/localhost' is not an endpoint (proto/host:port)"
+
+
+@pytest.mark.parametrize("name", ["bad site/a", "s", "s/a/b", "s/" + "x" * 65, "/a"])
+def test_bad_actuator_names(tmp_path, name):
+    p = write(tmp_path, f'[actuators."{name}"]\nmax_temp_c = 80\n')
+    assert error_of(p).startswith(f'{p}: actuators."{name}": ')
+
+
+def test_cross_field_checks_name_their_key(tmp_path):
+    p = write(tmp_path, '[zenoh]\nmode = "client"\n')
+    assert error_of(p).startswith(f"{p}: zenoh.connect: a client needs")
+    p = write(tmp_path, '[[webhook]]\nurl = "http://127.0.0.1:9/h"\nsecret = "a"\nsecret_file = "b"\n')
+    assert error_of(p) == f"{p}: webhook[0].secret_file: give secret or secret_file, not both"
+    p = write(tmp_path, '[[webhook]]\nsecret = "a"\n')
+    assert error_of(p) == f"{p}: webhook[0].url: required key is missing"
+    p = write(tmp_path, '[[alertmanager]]\nurl = "ftp://x"\n')
+    assert error_of(p).startswith(f"{p}: alertmanager[0].url: 'ftp://x' is not an http")
+
+
+def test_bad_http_listen_and_prefix(tmp_path):
+    p = write(tmp_path, '[http]\nlisten = "8321"\n')
+    assert error_of(p).startswith(f"{p}: http.listen: '8321' is not host:port")
+    p = write(tmp_path, '[zenoh]\nprefix = "piezo/**"\n')
+    assert error_of(p).startswith(f"{p}: zenoh.prefix: 'piezo/**' is not a key-expression prefix")
+
+
+def test_unreadable_and_malformed_files(tmp_path):
+    missing = tmp_path / "nope.toml"
+    assert error_of(missing) == f"{missing}: cannot read: No such file or directory"
+    p = write(tmp_path, "[zenoh\nmode = 1\n")
+    assert error_of(p).startswith(f"{p}: TOML syntax error: ")
