@@ -1,0 +1,109 @@
+"""`piezowatch forensics` on recordings made by an independent MCAP writer (the mcap library's own),
+frames packed by hand with struct, and the contract's malformed vectors mixed in."""
+
+import json
+import os
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.writer import Writer
+
+from piezowatch.monitor.forensics import run_forensics
+
+VECTORS = Path(__file__).resolve().parents[1].parent / "shared" / "spec" / "vectors" / "frames.jsonl"
+FS = 10_000.0
+T0 = 1_760_000_000_000_000_000
+
+
+def pack_frame(seq, t0_ns, v, i):
+    """PZIV v1 by hand, straight from CONTRACT section 2 (not piezowatch's encoder)."""
+    n = len(v)
+    return struct.pack("<4sBBHQqdII", b"PZIV", 1, 0, 3, seq, t0_ns, FS, n, 0) + \
+        struct.pack(f"<{n}f", *v) + struct.pack(f"<{n}f", *i)
+
+
+def independent_recording(path, actuators=("a1", "a2"), frames=40, n=500, bad=()):
+    t = np.arange(frames * n) / FS
+    v = 50 + 50 * np.sin(2 * np.pi * 100 * t)
+    i = 1e-6 * np.gradient(v, 1 / FS)
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="independent")
+        chans = {}
+        for a in actuators:
+            chans[a] = w.register_channel(topic=f"/piezo/plant/{a}/iv", message_encoding="pziv1", schema_id=0)
+            meta = w.register_channel(topic=f"/piezo/plant/{a}/meta", message_encoding="json", schema_id=0)
+            w.add_message(meta, log_time=T0, publish_time=T0, data=json.dumps({"actuator": a, "max_temp_c": 90}).encode())
+        for k in range(frames):
+            t0 = T0 + k * n * 100_000
+            for a in actuators:
+                w.add_message(chans[a], log_time=t0, publish_time=t0 + 1000,
+                              data=pack_frame(k, t0, v[k * n:(k + 1) * n], i[k * n:(k + 1) * n]))
+        for buf in bad:
+            w.add_message(chans[actuators[0]], log_time=T0 + frames * n * 100_000, publish_time=0, data=buf)
+        w.finish()
+
+
+def bad_vectors():
+    rows = [json.loads(line) for line in VECTORS.read_text().splitlines() if line.strip()]
+    return [(bytes.fromhex(r["hex"]), r["expect"]["reason"]) for r in rows if not r["expect"]["valid"]]
+
+
+def test_every_frame_reported_and_every_bad_one_counted_by_reason(tmp_path):
+    bad = bad_vectors()
+    independent_recording(tmp_path / "rec.mcap", bad=[b for b, _ in bad])
+    status, report = run_forensics([str(tmp_path / "rec.mcap")], tmp_path / "out")
+    assert status == 0
+    a1, a2 = report["actuators"]["plant/a1"], report["actuators"]["plant/a2"]
+    assert a1["frames"] == a2["frames"] == 40
+    expected = {}
+    for _, reason in bad:
+        expected[reason] = expected.get(reason, 0) + 1
+    assert a1["bad_by_reason"] == expected and a1["bad_frames"] == len(bad)
+    assert a2["bad_frames"] == 0
+    assert a1["descriptor"]["max_temp_c"] == 90.0
+    assert sum(a1["series"]["n_samples"]) == 40 * 500
+    on_disk = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert on_disk["actuators"]["plant/a1"]["frames"] == 40
+    html = (tmp_path / "out" / "report.html").read_text()
+    assert "plant/a1" in html and "non_finite: 2" in html
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "piezowatch.monitor.cli", "forensics", *args],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_exit_statuses(tmp_path):
+    good = tmp_path / "good.mcap"
+    independent_recording(good)
+    assert run_cli(str(good), "--out", str(tmp_path / "o1")).returncode == 0
+
+    cut = tmp_path / "cut.mcap"
+    data = good.read_bytes()
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    res = run_cli(str(good), str(cut), "--out", str(tmp_path / "o2"))
+    assert res.returncode == 3, res.stderr
+    rep = json.loads((tmp_path / "o2" / "report.json").read_text())
+    cut_in = [i for i in rep["inputs"] if i["path"].endswith("cut.mcap")][0]
+    assert cut_in["cut_short"] and cut_in["messages"] > 0
+
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(os.urandom(5000))
+    res = run_cli(str(junk), str(tmp_path / "missing-*.mcap"), "--out", str(tmp_path / "o3"))
+    assert res.returncode == 2, res.stderr
+    assert (tmp_path / "o3" / "report.json").exists()
+
+
+def test_folders_and_globs_and_several_files_merge_per_actuator(tmp_path):
+    (tmp_path / "d").mkdir()
+    independent_recording(tmp_path / "d" / "r1.mcap", actuators=("x",), frames=10)
+    independent_recording(tmp_path / "d" / "r2.mcap", actuators=("y",), frames=12)
+    status, report = run_forensics([str(tmp_path / "d")], tmp_path / "o")
+    assert status == 0 and {k: v["frames"] for k, v in report["actuators"].items()} == {"plant/x": 10, "plant/y": 12}
+    status, report = run_forensics([str(tmp_path / "d" / "r*.mcap")], tmp_path / "o")
+    assert len(report["inputs"]) == 2
