@@ -1,0 +1,250 @@
+"""The live monitor over real zenoh sessions on loopback (CONTRACT sections 3 and 8)."""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from piezowatch.ingest import zenoh_io
+from piezowatch.ingest.frame import encode, make_frame
+from piezowatch.monitor.config import load_config
+from piezowatch.monitor.service import CHECKPOINT_FILE, MemoryAlertSink, Monitor
+
+pytestmark = pytest.mark.zenoh
+
+FS_HZ = 10_000.0
+N = 1000                      # 0.1 s frames
+T0_NS = 1_700_000_000_000_000_000  # on the 0.5 s window grid
+C_F = 1.0e-6                  # capacitor: i = C dv/dt
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def frame_bytes(seq: int, n: int = N, t0_ns: int = T0_NS) -> bytes:
+    """A 100 V, 50 Hz sine on a 1 µF capacitor: Ipp = 2·C·ω·V = 62.8 mA."""
+    t = (seq * n + np.arange(n)) / FS_HZ
+    v = 100.0 * np.sin(2 * np.pi * 50.0 * t)
+    i = C_F * 100.0 * 2 * np.pi * 50.0 * np.cos(2 * np.pi * 50.0 * t)
+    return encode(make_frame(seq, t0_ns + int(round(seq * n * 1e9 / FS_HZ)), FS_HZ, voltage=v, current=i))
+
+
+def wait_for(predicate, timeout_s: float = 30.0, what: str = "condition"):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def make_monitor(tmp_path, port, stage_names=None, **zenoh_over) -> Monitor:
+    cfg = load_config(None, listen=[f"tcp/127.0.0.1:{port}"], overrides={
+        "zenoh": zenoh_over, "state": {"dir": str(tmp_path / "state")}, "http": {"listen": ""},
+        "actuators": {"s1/a1": {"max_temp_c": 70.0, "capacitance_f": C_F}}})
+    return Monitor(cfg, alert_sink=MemoryAlertSink(), stage_names=stage_names)
+
+
+@pytest.fixture
+def port():
+    return free_port()
+
+
+def client_session(port):
+    return zenoh_io.open_session("peer", listen=[], connect=[f"tcp/127.0.0.1:{port}"])
+
+
+def test_good_and_bad_input_counted_state_published(tmp_path, port):
+    monitor = make_monitor(tmp_path, port)
+    monitor.start()
+    states: queue.Queue = queue.Queue()
+    pub_session = client_session(port)
+    try:
+        watcher = pub_session.declare_subscriber("piezowatch/**",
+                                                 lambda s: states.put((str(s.key_expr), s.payload.to_bytes())))
+        iv = zenoh_io.data_publisher(pub_session, "piezo/s1/a1/iv")
+        meta = zenoh_io.data_publisher(pub_session, "piezo/s1/a1/meta")
+        wait_for(lambda: monitor.session.info.peers_zid(), what="the publisher to connect")
+        time.sleep(0.3)  # let the subscriber declarations propagate both ways
+        meta.put(json.dumps({"actuator": "a1", "curie_c": 320, "max_temp_c": 80}).encode())
+        meta.put(b"{not json")
+        meta.put(b"[1, 2]")                       # JSON, but not an object
+        meta.put(b'{"actuator": "a1", "max_temp_c": "hot"}')
+        good = frame_bytes(0)
+        iv.put(good[:-4])                          # cut short
+        iv.put(b"XXXX" + good[4:])                 # bad magic
+        nan = bytearray(good)
+        nan[40:44] = np.float32(np.nan).tobytes()  # one NaN voltage sample
+        iv.put(bytes(nan))
+        for seq in range(21):                      # 2.1 s of good data
+            iv.put(frame_bytes(seq))
+        iv.put(frame_bytes(5))                     # a duplicate: counted by the stream checks
+        pub_session.put("piezo/s1/a1/status", b"not ours")  # unknown kind: ignored, counted
+        c = wait_for(lambda: (lambda c: c if c["actuators"]["s1/a1"]["frames"] >= 21 and c["iv_messages"] >= 25
+                              else None)(monitor.counters()), what="all frames")
+        a = c["actuators"]["s1/a1"]
+        assert a["frames"] == 21
+        assert a["bad_by_reason"] == {"length": 1, "magic": 1, "non_finite": 1}
+        assert a["bad_frames"] == 3
+        assert a["samples"] == 21 * N
+        assert a["stream"]["duplicates"] == 1
+        assert c["bad_meta"] == 3 and a["bad_meta"] == 3
+        assert c["ignored_keys"] == 1
+        assert c.get("processing_errors", 0) == 0
+        with monitor.lock:
+            d = monitor.fleet.actuators["s1/a1"].descriptor
+        assert (d.max_temp_c, d.curie_c, d.capacitance_f) == (80.0, 320.0, C_F)  # meta over config
+
+        # the state topic: 2.1 s of data close 4 windows of 0.5 s; the newest one arrives
+        def newest_state():
+            last = None
+            while True:
+                try:
+                    key, body = states.get(timeout=0.5)
+                except queue.Empty:
+                    return last
+                if key == "piezowatch/s1/a1/state":
+                    last = json.loads(body)
+                    if last["record"]["t_ns"] == T0_NS + 1_750_000_000:
+                        return last
+        state = newest_state()
+        assert state is not None, "no state message received"
+        assert state["site"] == "s1" and state["actuator"] == "a1"
+        assert state["record"]["t_ns"] == T0_NS + 1_750_000_000  # mid of [1.5 s, 2.0 s)
+        assert state["record"]["n_samples"] == 5000
+        assert state["counters"]["bad_by_reason"] == {"length": 1, "magic": 1, "non_finite": 1}
+        assert state["descriptor"]["max_temp_c"] == 80.0
+        watcher.undeclare()
+    finally:
+        pub_session.close()
+        monitor.stop()
+
+
+def test_nothing_is_lost_under_backpressure(tmp_path, port):
+    """5,000 frames as fast as BLOCK lets them through a 32-deep queue: every one is counted."""
+    monitor = make_monitor(tmp_path, port, stage_names=[], queue_frames=32)
+    monitor.start()
+    pub_session = client_session(port)
+    try:
+        iv = zenoh_io.data_publisher(pub_session, "piezo/s1/fast/iv")
+        wait_for(lambda: monitor.session.info.peers_zid(), what="the publisher to connect")
+        time.sleep(0.3)
+        total = 5000
+        for seq in range(total):
+            iv.put(frame_bytes(seq, n=50))
+        c = wait_for(lambda: (lambda c: c if c["actuators"].get("s1/fast", {}).get("frames", 0) >= total
+                              else None)(monitor.counters()), timeout_s=120, what=f"{total} frames")
+        a = c["actuators"]["s1/fast"]
+        assert a["frames"] == total and a["bad_frames"] == 0
+        assert a["samples"] == total * 50
+        assert a["stream"]["missing_frames"] == 0
+    finally:
+        pub_session.close()
+        monitor.stop()
+
+
+def test_checkpoint_on_stop_and_resume(tmp_path, port):
+    monitor = make_monitor(tmp_path, port, stage_names=[])
+    monitor.start()
+    for seq in range(7):
+        monitor.handle("piezo/s1/a1/iv", frame_bytes(seq), time.time_ns())
+    monitor.stop()
+    saved = json.loads((tmp_path / "state" / CHECKPOINT_FILE).read_text())
+    assert saved["actuators"]["s1/a1"]["frames"] == 7
+    assert not list((tmp_path / "state").glob("*.tmp"))
+
+    again = make_monitor(tmp_path, free_port(), stage_names=[])
+    again.start()
+    try:
+        assert again.counters()["actuators"]["s1/a1"]["frames"] == 7
+        for seq in range(7, 12):   # the driver goes on where it was: no restart, no gap
+            again.handle("piezo/s1/a1/iv", frame_bytes(seq), time.time_ns())
+        a = again.counters()["actuators"]["s1/a1"]
+        assert a["frames"] == 12 and a["samples"] == 12 * N
+        assert a["stream"]["missing_frames"] == 0
+        assert a["stream"].get("restarts", 0) == 0
+    finally:
+        again.stop()
+
+
+def test_unreadable_checkpoint_is_moved_aside(tmp_path, port):
+    (tmp_path / "state").mkdir()
+    (tmp_path / "state" / CHECKPOINT_FILE).write_text("{truncated")
+    monitor = make_monitor(tmp_path, port, stage_names=[])
+    monitor.start()
+    try:
+        assert monitor.counters()["actuators"] == {}
+        assert len(list((tmp_path / "state").glob(CHECKPOINT_FILE + ".unreadable-*"))) == 1
+    finally:
+        monitor.stop()
+
+
+def run_cli(*args, cwd):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen([sys.executable, "-m", "piezowatch.monitor.cli", "run", *args], cwd=cwd, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_run_with_bad_config_exits_with_one_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[zenoh]\nlisten = ["tcp/127.0.0.1"]\n')
+    proc = run_cli("--config", str(bad), cwd=tmp_path)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert f"{bad}: zenoh.listen[0]: 'tcp/127.0.0.1' is not an endpoint" in lines[0]
+    assert not (tmp_path / "piezowatch-state").exists()  # nothing started half-configured
+
+
+def test_run_defaults_router_on_listen_stops_on_sigterm(tmp_path):
+    port = free_port()
+    # defaults but the HTTP port, which other tests and the demo may hold
+    (tmp_path / "c.toml").write_text(f'[http]\nlisten = "127.0.0.1:{free_port()}"\n')
+    proc = run_cli("--config", "c.toml", "--listen", f"tcp/127.0.0.1:{port}", cwd=tmp_path)
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(x) for x in proc.stderr], daemon=True).start()
+    try:
+        started = wait_for(lambda: next((x for x in iter_queue(lines) if "monitor started" in x), None),
+                           timeout_s=60, what="the start line")
+        assert f"zenoh router listen=['tcp/127.0.0.1:{port}']" in started
+        sess = client_session(port)
+        got: queue.Queue = queue.Queue()
+        sess.declare_subscriber("piezowatch/s9/a9/state", lambda s: got.put(json.loads(s.payload.to_bytes())))
+        iv = zenoh_io.data_publisher(sess, "piezo/s9/a9/iv")
+        time.sleep(0.5)
+        for seq in range(6):
+            iv.put(frame_bytes(seq))
+        state = got.get(timeout=30)
+        assert state["actuator"] == "a9" and state["record"]["n_samples"] == 5000
+        sess.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 0
+        saved = json.loads((tmp_path / "piezowatch-state" / CHECKPOINT_FILE).read_text())
+        assert saved["actuators"]["s9/a9"]["frames"] == 6
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def iter_queue(q: queue.Queue):
+    while True:
+        try:
+            yield q.get_nowait()
+        except queue.Empty:
+            return
