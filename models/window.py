@@ -27,6 +27,7 @@ series point, the fault rules want <= 1 s detection delay).
 from __future__ import annotations
 
 import base64
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -76,33 +77,42 @@ class WindowerState:
     window_s: float = 0.5
     t0_ns: int | None = None            # event time of the first pending sample
     sample_rate_hz: float | None = None
-    pending: dict[str, np.ndarray] = field(default_factory=dict)
+    pieces: list[dict[str, np.ndarray]] = field(default_factory=list)  # pending samples, joined on emit
     after_discontinuity: bool = True
 
     @property
     def window_ns(self) -> int:
         return int(round(self.window_s * 1e9))
 
+    def pending(self) -> dict[str, np.ndarray]:
+        if not self.pieces:
+            return {}
+        common = set(self.pieces[0]).intersection(*self.pieces[1:])
+        if len(self.pieces) == 1:
+            return {k: self.pieces[0][k] for k in common}
+        return {k: np.concatenate([p[k] for p in self.pieces]) for k in common}
+
     def to_dict(self) -> dict:
         return {"window_s": self.window_s, "t0_ns": self.t0_ns, "sample_rate_hz": self.sample_rate_hz,
                 "after_discontinuity": self.after_discontinuity,
-                "pending": {k: base64.b64encode(v.astype("<f8").tobytes()).decode() for k, v in self.pending.items()}}
+                "pending": {k: base64.b64encode(v.astype("<f4").tobytes()).decode() for k, v in self.pending().items()}}
 
     @classmethod
     def from_dict(cls, d: dict) -> "WindowerState":
-        pending = {k: np.frombuffer(base64.b64decode(v), "<f8").copy() for k, v in d["pending"].items()}
+        pending = {k: np.frombuffer(base64.b64decode(v), "<f4").copy() for k, v in d["pending"].items()}
         return cls(window_s=d["window_s"], t0_ns=d["t0_ns"], sample_rate_hz=d["sample_rate_hz"],
-                   pending=pending, after_discontinuity=d["after_discontinuity"])
+                   pieces=[pending] if pending else [], after_discontinuity=d["after_discontinuity"])
 
 
 def _emit(state: WindowerState, complete: bool) -> Window | None:
-    if not state.pending or state.pending["voltage"].size == 0:
+    if not state.pieces:
         return None
+    channels = {k: v.astype(np.float64) for k, v in state.pending().items()}
     grid = (state.t0_ns // state.window_ns) * state.window_ns
-    w = Window(t0_ns=state.t0_ns, sample_rate_hz=state.sample_rate_hz, channels=state.pending,
+    w = Window(t0_ns=state.t0_ns, sample_rate_hz=state.sample_rate_hz, channels=channels,
                grid_start_ns=grid, window_s=state.window_s, complete=complete,
                after_discontinuity=state.after_discontinuity)
-    state.pending = {}
+    state.pieces = []
     state.t0_ns = None
     state.after_discontinuity = False
     return w
@@ -114,43 +124,47 @@ def flush(state: WindowerState) -> tuple[WindowerState, list[Window]]:
     return state, [w] if w is not None else []
 
 
+def _sample_ns(t0_ns: int, k: int, fs: float) -> int:
+    """Event time of sample k; the same rounding as :meth:`Frame.t_ns` (half to even)."""
+    return t0_ns + round(k * (1e9 / fs))
+
+
 def push(state: WindowerState, frame: Frame, discontinuity: bool) -> tuple[WindowerState, list[Window]]:
     """Append an accepted frame; return the windows it completes.
 
-    Channels present in only some frames are dropped from a window that
-    mixes them (a window carries the channels all its frames had).
+    A window carries the channels all its frames had (a channel present in
+    only some of them is dropped from that window).
     """
     out: list[Window] = []
-    if discontinuity or (state.sample_rate_hz is not None and frame.sample_rate_hz != state.sample_rate_hz):
+    fs = frame.sample_rate_hz
+    if discontinuity or (state.sample_rate_hz is not None and fs != state.sample_rate_hz):
         state, out = flush(state)
         state.after_discontinuity = True
-    fs = frame.sample_rate_hz
     wn = state.window_ns
-    t = frame.t0_ns + np.round(np.arange(frame.n) * (1e9 / fs)).astype(np.int64)
-    cell = t // wn
-    # Split points where the grid cell changes inside the frame.
-    cuts = np.flatnonzero(np.diff(cell)) + 1
-    starts = np.concatenate(([0], cuts))
-    ends = np.concatenate((cuts, [frame.n]))
-    data = {k: v.astype(np.float64) for k, v in frame.channels.items()}
-    for a, b in zip(starts, ends):
-        if state.t0_ns is not None and state.t0_ns // wn != cell[a]:
-            w = _emit(state, complete=True)
-            if w is not None:
-                out.append(w)
-        piece = {k: v[a:b] for k, v in data.items()}
+    n = frame.n
+    first_cell = frame.t0_ns // wn
+    last_cell = _sample_ns(frame.t0_ns, n - 1, fs) // wn
+    # Index of the first sample of every grid cell that starts inside the frame.
+    bounds = [0]
+    for cell in range(first_cell + 1, last_cell + 1):
+        k = math.ceil((cell * wn - frame.t0_ns) * fs / 1e9)
+        while k > 0 and _sample_ns(frame.t0_ns, k - 1, fs) >= cell * wn:  # rounding of the sample grid
+            k -= 1
+        while _sample_ns(frame.t0_ns, k, fs) < cell * wn:
+            k += 1
+        bounds.append(k)
+    bounds.append(n)
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if b <= a:
+            continue
+        t_a = _sample_ns(frame.t0_ns, a, fs)
+        if state.t0_ns is not None and state.t0_ns // wn != t_a // wn:
+            out.append(_emit(state, complete=True))
         if state.t0_ns is None:
-            state.t0_ns = int(t[a])
-            state.sample_rate_hz = fs
-            state.pending = piece
-        else:
-            common = state.pending.keys() & piece.keys()
-            state.pending = {k: np.concatenate((state.pending[k], piece[k])) for k in common}
+            state.t0_ns, state.sample_rate_hz = t_a, fs
+        state.pieces.append({name: v[a:b] for name, v in frame.channels.items()})
     # A window whose last sample is the last of its grid cell is complete now.
-    if state.t0_ns is not None:
-        next_t = frame.t0_ns + int(round(frame.n * 1e9 / fs))
-        if next_t // wn != state.t0_ns // wn and (next_t % wn) < int(1e9 / fs) + 1:
-            w = _emit(state, complete=True)
-            if w is not None:
-                out.append(w)
+    next_t = _sample_ns(frame.t0_ns, n, fs)
+    if state.t0_ns is not None and next_t // wn != state.t0_ns // wn:
+        out.append(_emit(state, complete=True))
     return state, out

@@ -1,0 +1,112 @@
+"""Forensics throughput and memory, as ratios against a floor measured in the same run.
+
+floor    = read the MCAP and decode every frame, nothing else;
+pipeline = `piezowatch forensics` on the same recording (every stage).
+
+Each measurement runs in its own process so peak RSS is its own. Memory is
+compared between a recording and one 4x as long: streaming means the peak
+does not grow with the length (the report's series grow by a few bytes per
+window and are the only thing that may).
+
+    python bench/run.py [--actuators 6] [--seconds 60]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+T0 = 1_760_000_000_000_000_000
+
+
+def make_recording(path: Path, actuators: int, seconds: float, fs: float = 20_000.0, frame_n: int = 1000) -> int:
+    """A fleet recording; the simulator when present, else a noisy triangle-driven capacitor."""
+    from piezowatch.ingest.frame import encode, make_frame
+    from piezowatch.ingest.mcap_io import RecordingWriter
+    try:
+        from piezowatch.models.sim import bench_fleet  # type: ignore[attr-defined]
+    except ImportError:
+        bench_fleet = None
+    frames = int(seconds * fs / frame_n)
+    with RecordingWriter(path) as w:
+        if bench_fleet is not None:
+            return bench_fleet(w, actuators, seconds, fs, frame_n)
+        rng = np.random.default_rng(1)
+        t = np.arange(frame_n) / fs
+        for a in range(actuators):
+            w.write_json(f"piezo/bench/a{a}/meta", {"actuator": f"a{a}", "max_temp_c": 90}, T0, T0)
+        for k in range(frames):
+            t0 = T0 + int(k * frame_n * 1e9 / fs)
+            tt = t + k * frame_n / fs
+            v = 100 + 100 * (2 / np.pi) * np.arcsin(np.sin(2 * np.pi * 200 * tt))
+            for a in range(actuators):
+                i = 1e-6 * (1 + 0.1 * a) * np.gradient(v, 1 / fs) + rng.normal(0, 1e-3, frame_n)
+                w.write_iv(f"piezo/bench/a{a}/iv", encode(make_frame(k, t0, fs, voltage=v, current=i)), t0, t0)
+    return frames * actuators * frame_n
+
+
+def measure(kind: str, path: str) -> dict:
+    from piezowatch.ingest import mcap_io
+    from piezowatch.ingest.frame import FrameError, decode
+    from piezowatch.monitor.forensics import run_forensics
+    start = time.perf_counter()
+    samples = 0
+    if kind == "floor":
+        for m in mcap_io.read_messages(path):
+            if m.encoding == "pziv1":
+                try:
+                    samples += decode(m.data).n
+                except FrameError:
+                    pass
+    else:
+        with tempfile.TemporaryDirectory() as out:
+            _, report = run_forensics([path], out)
+        samples = sum(a["samples"] for a in report["actuators"].values())
+    seconds = time.perf_counter() - start
+    return {"samples": samples, "seconds": seconds,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def run_child(kind: str, path: Path) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--child", kind, str(path)], check=True,
+                         capture_output=True, text=True)
+    return json.loads(out.stdout)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--actuators", type=int, default=6)
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        print(json.dumps(measure(*args.child)))
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        short, long_ = Path(tmp) / "short.mcap", Path(tmp) / "long.mcap"
+        make_recording(short, args.actuators, args.seconds)
+        make_recording(long_, args.actuators, 4 * args.seconds)
+        floor = run_child("floor", short)
+        pipe = run_child("pipeline", short)
+        pipe_long = run_child("pipeline", long_)
+    rate_floor = floor["samples"] / floor["seconds"]
+    rate_pipe = pipe["samples"] / pipe["seconds"]
+    print(f"recording: {args.actuators} actuators x {args.seconds:g} s at 20 kHz, {floor['samples']:,} samples per channel")
+    print(f"floor (read MCAP + decode):  {rate_floor / 1e6:8.2f} M samples/s")
+    print(f"forensics pipeline:          {rate_pipe / 1e6:8.2f} M samples/s")
+    print(f"slowdown vs floor:           {rate_floor / rate_pipe:8.2f} x   (budget 3x)")
+    print(f"peak RSS {args.seconds:g} s / {4 * args.seconds:g} s recording: {pipe['peak_rss_mb']:.0f} / "
+          f"{pipe_long['peak_rss_mb']:.0f} MB, ratio {pipe_long['peak_rss_mb'] / pipe['peak_rss_mb']:.2f} "
+          f"(4x the data)")
+
+
+if __name__ == "__main__":
+    main()
