@@ -125,20 +125,39 @@ class HttpConfig(Section):
 
 
 class WebhookConfig(Section):
+    """One ``[[webhook]]``; the delivery keys are those of ``monitor.alerts.WebhookConfig``."""
+
     url: Url
     name: str | None = None
-    secret: str | None = None
+    secret: str | None = None           # Standard Webhooks secret, whsec_<base64>
     secret_file: str | None = None
+    receiver: str | None = None
+    group_by: list[str] | None = None
+    timeout_s: PositiveFloat | None = None
+    initial_backoff_s: PositiveFloat | None = None
+    max_backoff_s: PositiveFloat | None = None
+    jitter: Annotated[float, Field(ge=0, le=1)] | None = None
+    max_attempts: Annotated[int, Field(ge=1)] | None = None
+    retry_after_max_s: PositiveFloat | None = None
+    headers: dict[str, str] | None = None
 
     @model_validator(mode="after")
     def _one_secret(self):
         if self.secret is not None and self.secret_file is not None:
             raise ValueError("secret_file: give secret or secret_file, not both")
+        if self.secret is None and self.secret_file is None:
+            raise ValueError("secret: a secret or secret_file is required (Standard Webhooks signing)")
         return self
 
 
 class AlertmanagerConfig(Section):
     url: Url
+    name: str | None = None
+    timeout_s: PositiveFloat | None = None
+    resend_interval_s: PositiveFloat | None = None
+    initial_backoff_s: PositiveFloat | None = None
+    max_backoff_s: PositiveFloat | None = None
+    jitter: Annotated[float, Field(ge=0, le=1)] | None = None
 
 
 class CompensationConfig(Section):
@@ -259,10 +278,37 @@ def load_config(path: str | os.PathLike | None = None, listen: Sequence[str] | N
         if cli and loc[:1] == ("zenoh",) and len(loc) > 1 and loc[1] in cli.get("zenoh", {}):
             where = "<command line>"
         key = _key_path(loc)
-        if first["type"] == "value_error" and str(first.get("ctx", {}).get("error", "")).startswith(("connect:", "secret_file:")):
+        if first["type"] == "value_error" and str(first.get("ctx", {}).get("error", "")).startswith(("connect:", "secret_file:", "secret:")):
             # model-level checks name their own key
             sub, _, msg = str(first["ctx"]["error"]).partition(": ")
             key, first = f"{key}.{sub}" if key else sub, {"type": "value_error", "msg": msg, "ctx": {"error": msg}}
         more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
         raise ConfigError(where, key, _message(first) + more) from None
+    _check_delivery(cfg, source)
     return cfg.model_copy(update={"source": source})
+
+
+def _check_delivery(cfg: Config, source: str) -> None:
+    """What only the alert service can judge (a secret that does not decode, a secret
+    file that cannot be read, duplicate endpoint names) is checked now, not at the first alert."""
+    from piezowatch.monitor.alerts import AlertmanagerConfig as AmConf, WebhookConfig as HookConf
+
+    names: dict[str, str] = {}
+    for section, items, conf in (("webhook", cfg.webhook, HookConf), ("alertmanager", cfg.alertmanager, AmConf)):
+        for i, item in enumerate(items):
+            key = f"{section}[{i}]"
+            try:
+                built = conf.from_dict(item.model_dump(exclude_none=True))
+            except OSError as err:
+                raise ConfigError(source, f"{key}.secret_file", f"cannot read {err.filename!r}: {err.strerror}") from None
+            except ValueError as err:
+                raise ConfigError(source, key, str(err)) from None
+            if built.name in names:
+                raise ConfigError(source, f"{key}.name", f"endpoint name {built.name!r} is already used by {names[built.name]}")
+            names[built.name] = key
+
+
+def delivery_kwargs(cfg: Config) -> dict[str, Any]:
+    """``webhooks=``/``alertmanagers=`` arguments of ``monitor.alerts.AlertService``."""
+    return {"webhooks": [w.model_dump(exclude_none=True) for w in cfg.webhook],
+            "alertmanagers": [a.model_dump(exclude_none=True) for a in cfg.alertmanager]}

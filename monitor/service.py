@@ -104,13 +104,11 @@ class MemoryAlertSink:
 
 
 def default_alert_sink(config: Config) -> AlertSink:
-    """The alert service of ``piezowatch.monitor.alerts`` when it is there, else the memory seam."""
-    try:
-        from piezowatch.monitor.alerts.service import AlertService  # type: ignore[import-not-found]
-    except ImportError:
-        log.warning("alert service (piezowatch.monitor.alerts.service) not available: alerts kept in memory only")
-        return MemoryAlertSink()
-    return AlertService.from_config(config)  # pragma: no cover - wired when the alert service lands
+    """The alert service (``piezowatch.monitor.alerts``): SQLite in ``state.dir``, outbox, deliveries."""
+    from piezowatch.monitor.alerts import AlertService
+    from piezowatch.monitor.config import delivery_kwargs
+
+    return AlertService(config.state.dir, **delivery_kwargs(config))
 
 
 def _json_default(obj: Any) -> Any:
@@ -175,6 +173,7 @@ class Monitor:
         self.prefix = config.zenoh.prefix
         self.stage_names = stage_names
         self.window_s = window_s
+        self._own_alerts = alert_sink is None
         self.alerts: AlertSink = alert_sink if alert_sink is not None else default_alert_sink(config)
         self.state_dir = Path(config.state.dir)
         self.fleet = None
@@ -205,6 +204,8 @@ class Monitor:
             self.alerts.start()
         except BaseException:
             self.session.close()
+            if self._own_alerts and hasattr(self.alerts, "close"):
+                self.alerts.close()
             raise
         self.subscriber = zenoh_io.Subscriber(self.session, self.prefix, maxsize=z.queue_frames)
         self._stop.clear()
@@ -240,7 +241,10 @@ class Monitor:
         with self.lock:
             self._flush_states(force=True)
             self.checkpoint()
-        self.alerts.stop()
+        if self._own_alerts and hasattr(self.alerts, "close"):
+            self.alerts.close()
+        else:
+            self.alerts.stop()
         for pub in self._publishers.values():
             try:
                 pub.undeclare()
@@ -447,10 +451,10 @@ def run_cmd(config_path: str | None, listen: tuple[str, ...], connect: tuple[str
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    monitor = Monitor(config)
     try:
+        monitor = Monitor(config)
         monitor.start()
-    except (ValueError, OSError) as err:
+    except (ValueError, OSError, RuntimeError) as err:
         click.echo(f"piezowatch run: {config.source}: cannot start: {err}", err=True)
         raise SystemExit(1)
     try:

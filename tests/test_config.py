@@ -32,8 +32,12 @@ def test_defaults_are_the_contracts():
     assert cfg.webhook == [] and cfg.alertmanager == [] and cfg.actuators == {}
 
 
+SECRET = "whsec_MfKQ9r8GKYqrTwjUPD8ILPZIo2LaLaSw"
+
+
 def test_full_contract_example_loads(tmp_path):
-    p = write(tmp_path, """
+    (tmp_path / "secret").write_text(SECRET + "\n")
+    p = write(tmp_path, f"""
 [zenoh]
 mode = "peer"
 listen = ["tcp/127.0.0.1:7500", "tcp/[::1]:7501"]
@@ -49,12 +53,14 @@ token = "t0ken"
 
 [[webhook]]
 url = "http://127.0.0.1:9000/hook"
-secret = "whsec_MfKQ9r8GKYqrTwjUPD8ILPZIo2LaLaSw"
+secret = "{SECRET}"
 
 [[webhook]]
 url = "https://ops.example/hook"
-secret_file = "/etc/piezowatch/secret"
+secret_file = "{tmp_path / 'secret'}"
 name = "ops"
+group_by = ["site"]
+max_attempts = 5
 
 [[alertmanager]]
 url = "http://127.0.0.1:9093"
@@ -154,6 +160,8 @@ def test_cross_field_checks_name_their_key(tmp_path):
     assert error_of(p) == f"{p}: webhook[0].secret_file: give secret or secret_file, not both"
     p = write(tmp_path, '[[webhook]]\nsecret = "a"\n')
     assert error_of(p) == f"{p}: webhook[0].url: required key is missing"
+    p = write(tmp_path, '[[webhook]]\nurl = "http://127.0.0.1:9/h"\n')
+    assert error_of(p).startswith(f"{p}: webhook[0].secret: a secret or secret_file is required")
     p = write(tmp_path, '[[alertmanager]]\nurl = "ftp://x"\n')
     assert error_of(p).startswith(f"{p}: alertmanager[0].url: 'ftp://x' is not an http")
 
@@ -170,3 +178,16 @@ def test_unreadable_and_malformed_files(tmp_path):
     assert error_of(missing) == f"{missing}: cannot read: No such file or directory"
     p = write(tmp_path, "[zenoh\nmode = 1\n")
     assert error_of(p).startswith(f"{p}: TOML syntax error: ")
+
+
+def test_delivery_settings_checked_at_start_up(tmp_path):
+    missing = tmp_path / "no-secret"
+    p = write(tmp_path, f'[[webhook]]\nurl = "http://127.0.0.1:9/h"\nsecret_file = "{missing}"\n')
+    assert error_of(p) == f"{p}: webhook[0].secret_file: cannot read '{missing}': No such file or directory"
+    p = write(tmp_path, '[[webhook]]\nurl = "http://127.0.0.1:9/h"\nsecret = "whsec_%%%"\n')
+    assert error_of(p).startswith(f"{p}: webhook[0]: ")
+    p = write(tmp_path, f'[[webhook]]\nurl = "http://127.0.0.1:9/h"\nsecret = "{SECRET}"\n'
+                        f'[[webhook]]\nurl = "http://127.0.0.1:9/h"\nsecret = "{SECRET}"\n')
+    assert error_of(p).startswith(f"{p}: webhook[1].name: endpoint name 'http://127.0.0.1:9/h' is already used by webhook[0]")
+    p = write(tmp_path, '[[webhook]]\nurl = "http://127.0.0.1:9/h"\nsecret = "x"\ngroup_by = "site"\n')
+    assert error_of(p).startswith(f"{p}: webhook[0].group_by: input should be a valid list")
