@@ -140,9 +140,9 @@ class ActuatorPipeline:
                 "latest": self.latest, "stages": {s.name: s.to_dict() for s in self.stages}}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "ActuatorPipeline":
+    def from_dict(cls, d: dict[str, Any], config: dict[str, Any] | None = None) -> "ActuatorPipeline":
         p = cls(d["site"], d["actuator"], Descriptor.merge(d["descriptor"]), d["windower"]["window_s"],
-                d["stage_names"], d["config"])
+                d["stage_names"], d["config"] if config is None else config)
         p.stream = stream.StreamState.from_dict(d["stream"])
         p.windower = windowing.WindowerState.from_dict(d["windower"])
         p.frames, p.samples, p.latest = d["frames"], d["samples"], d["latest"]
@@ -157,9 +157,12 @@ class Fleet:
     """Every actuator seen, created on first frame or meta."""
 
     def __init__(self, actuator_defaults: dict[str, dict] | None = None, models_config: dict | None = None,
-                 rules_config: dict | None = None, window_s: float = 0.5, stage_names: list[str] | None = None):
+                 rules_config: dict | None = None, window_s: float = 0.5, stage_names: list[str] | None = None,
+                 compensation_config: dict | None = None):
         self.actuator_defaults = actuator_defaults or {}
-        self.config = {"models": models_config or {}, "rules": rules_config or {}}
+        # One dict shared by every actuator's context: stages read their own section.
+        self.config = {"models": models_config or {}, "rules": rules_config or {},
+                       "compensation": compensation_config or {}}
         self.window_s = window_s
         self.stage_names = stage_names
         self.actuators: dict[str, ActuatorPipeline] = {}
@@ -207,9 +210,12 @@ class Fleet:
     @classmethod
     def restore(cls, d: dict[str, Any], actuator_defaults: dict[str, dict] | None = None,
                 models_config: dict | None = None, rules_config: dict | None = None,
-                stage_names: list[str] | None = None) -> "Fleet":
-        fleet = cls(actuator_defaults, models_config, rules_config, d["window_s"], stage_names)
+                stage_names: list[str] | None = None, compensation_config: dict | None = None) -> "Fleet":
+        """Resume from :meth:`checkpoint`; the configuration given now wins over the saved one."""
+        fleet = cls(actuator_defaults, models_config, rules_config, d["window_s"], stage_names, compensation_config)
         fleet.meta, fleet.bad_meta = d["meta"], d["bad_meta"]
         for aid, pd in d["actuators"].items():
-            fleet.actuators[aid] = ActuatorPipeline.from_dict(pd)
+            p = ActuatorPipeline.from_dict(pd, config=fleet.config)
+            p.descriptor = fleet._descriptor(p.site, p.actuator)
+            fleet.actuators[aid] = p
         return fleet
