@@ -1,0 +1,80 @@
+"""``piezowatch simulate``: simulated actuators to MCAP or live over zenoh (DOMAIN.md).
+
+Offline: ``piezowatch simulate --actuators 4 --duration 60 --faults broken_wire,breakdown
+--out run.mcap`` writes ``run.mcap`` (IV frames and a meta message per actuator, CONTRACT
+4-5) and ``run.mcap.truth.json`` (temperature, displacement amplitude, fault onsets,
+impacts). Live: ``--zenoh-connect tcp/127.0.0.1:7447`` publishes at real-time pace
+(``--speed`` for faster) and honours ``amplitude_scale`` commands.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+
+import click
+
+from piezowatch.models.sim.physics import FAULT_KINDS, Drive, Segment
+
+
+def _faults(ctx, param, value):
+    kinds = [k.strip() for k in (value or "").split(",") if k.strip()]
+    bad = [k for k in kinds if k not in FAULT_KINDS]
+    if bad:
+        raise click.BadParameter(f"unknown fault(s) {', '.join(bad)}; known: {', '.join(FAULT_KINDS)}")
+    return kinds
+
+
+@click.command("simulate")
+@click.option("--actuators", "-n", default=1, show_default=True, type=click.IntRange(1, 10_000), help="Fleet size.")
+@click.option("--duration", default=60.0, show_default=True, type=click.FloatRange(min=0.001), help="Seconds of event time.")
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--preset", default="piezo1", show_default=True, type=click.Choice(["piezo1", "piezo3", "bender"]))
+@click.option("--faults", default="", callback=_faults, help=f"Comma-separated, one per actuator from the first: {', '.join(FAULT_KINDS)}.")
+@click.option("--site", default="sim", show_default=True)
+@click.option("--waveform", default="triangle", show_default=True, type=click.Choice(["triangle", "sine", "trapezoid"]))
+@click.option("--vpp", type=float, default=None, help="Drive peak-to-peak voltage (default: rated).")
+@click.option("--freq", type=float, default=None, help="Drive frequency, Hz (default: the preset's).")
+@click.option("--sample-rate", type=float, default=None, help="Hz (default: the preset's, 20 kHz for stacks).")
+@click.option("--frame-samples", default=1000, show_default=True, type=click.IntRange(1, 1_000_000))
+@click.option("--impacts-per-s", default=0.0, show_default=True, type=float, help="Random impact rate.")
+@click.option("--restart-at", type=float, default=None, help="Restart the last actuator's driver at this time (s).")
+@click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write an MCAP recording (and OUT.truth.json).")
+@click.option("--zenoh-connect", multiple=True, help="Publish live, connecting to this zenoh endpoint.")
+@click.option("--zenoh-listen", multiple=True, help="Listen endpoint for the live session.")
+@click.option("--zenoh-mode", default="peer", show_default=True, type=click.Choice(["peer", "client", "router"]))
+@click.option("--prefix", default="piezo", show_default=True)
+@click.option("--speed", default=1.0, show_default=True, type=float, help="Live: event time / wall time; 0 = as fast as possible.")
+@click.option("--cmd-latency", default=0.0, show_default=True, type=float, help="Live: seconds before a command takes effect.")
+@click.option("--truth", "truth_path", type=click.Path(dir_okay=False), default=None, help="Live: write the ground truth here at the end.")
+def simulate_cmd(actuators, duration, seed, preset, faults, site, waveform, vpp, freq, sample_rate,
+                 frame_samples, impacts_per_s, restart_at, out, zenoh_connect, zenoh_listen, zenoh_mode,
+                 prefix, speed, cmd_latency, truth_path):
+    """Simulate actuators (physics per DOMAIN.md) to MCAP or live over zenoh."""
+    from piezowatch.models.sim.fleet import Fleet, LiveFleet, write_json_atomic
+    from piezowatch.models.sim.physics import ActuatorParams
+
+    if not out and not zenoh_connect and not zenoh_listen:
+        raise click.UsageError("give --out FILE.mcap or --zenoh-connect/--zenoh-listen ENDPOINT")
+    base = ActuatorParams.preset(preset)
+    drive = Drive([Segment(waveform, base.rated_voltage_v if vpp is None else vpp,
+                           base.default_drive_hz if freq is None else freq)])
+    fleet = Fleet(actuators, seed=seed, preset=preset, faults=faults, duration_s=duration, site=site,
+                  drive=drive, sample_rate_hz=sample_rate, frame_samples=frame_samples,
+                  impact_rate_hz=impacts_per_s, restart_at_s=restart_at)
+    if out:
+        truth = fleet.write_mcap(out, duration, prefix=prefix)
+        click.echo(f"wrote {out} ({actuators} actuators, {duration:g} s) and {truth}")
+        return
+    live = LiveFleet(fleet, connect=zenoh_connect, listen=zenoh_listen, mode=zenoh_mode, prefix=prefix,
+                     speed=math.inf if speed <= 0 else speed, cmd_latency_s=cmd_latency)
+    try:
+        live.run(duration)
+    except ValueError as err:
+        click.echo(f"piezowatch simulate: {err}", err=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        pass
+    click.echo(f"published {live.frames_sent} frames, {len(live.commands)} commands received")
+    if truth_path:
+        write_json_atomic(truth_path, live.truth())

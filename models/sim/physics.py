@@ -1,0 +1,838 @@
+"""Physical simulator of one piezoelectric actuator and its driver (DOMAIN.md; seed 000).
+
+The actuator is a lossy capacitor (thesis 3.1-3.3, eq. 3.10: i = f(V, T, F, d)):
+
+- capacitive current ``i_c = C(T, Vpp) * dV/dt``, computed per sample as the charge
+  moved during the sample interval (so summing current times dt gives the charge
+  back), with ``C = C_small * (1 + beta * Vpp / V_rated) * (1 + alpha_c * (T - 25))``
+  (large-signal amplitude dependence, thesis 1.3; permittivity rise with temperature,
+  thesis 6.1: Ipp rises ~0.49 %/degC at constant drive);
+- dielectric loss as a conductance in phase with the AC part of the voltage,
+  ``G_loss = tan_delta * 2*pi*f_drive * C``, which dissipates
+  ``P = (pi/4) tan_delta f C Vpp^2`` for a sine and ``(pi/6) tan_delta f C Vpp^2`` for a
+  triangle (thesis 1.5 and the self-heating paper at the end of seed 000);
+- leakage ``V / R_leak(T)``, R_leak halving every ``leak_halving_c`` degC;
+- first-order thermal model ``dT/dt = (P R_th - (T - T_amb)) / tau`` integrated exactly
+  (exponential) per frame, the heat being the mean loss power of the frame;
+  presets reproduce the thesis' Table 1 heating (section 6.1);
+- displacement ``d = a(T) * Q + L * k_exp * (T - T_amb) - F / k`` with a stroke per
+  charge whose temperature coefficient makes the stroke amplitude rise
+  ``disp_temp_coeff_per_c`` (+8 % for +25 degC, section 6.2) and thermal expansion
+  of 0.03 % of the length for the heat-up;
+- impacts: a half-sine force pulse whose direct-effect charge ``q = d_eff * F`` flows
+  through the voltage driver as a current pulse (thesis 7.2);
+- ADC: Gaussian noise, quantisation, clipping, 50 Hz mains pickup on the current.
+
+Faults (thesis ch. 7): ``broken_wire``, ``intermittent_wire``, ``insulation_decay``,
+``breakdown``, ``depolarisation``, ``wear``. The driver measures the voltage at its
+output, so a broken wire leaves the voltage channel unchanged and the current at noise.
+
+Everything is vectorised within a frame; the state between frames is a JSON-serialisable
+:class:`SimState` (RNG streams included), so a restored simulator continues bit for bit.
+
+>>> sim = Simulator(ActuatorParams.preset("piezo1", noiseless=True),
+...                 Drive.constant("triangle", 200.0, 100.0), seed=1)
+>>> f = sim.next_frame()
+>>> f.n, round(float(f.voltage_v.max() - f.voltage_v.min())), round(float(np.ptp(f.current_a)), 3)
+(1000, 200, 0.205)
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from piezowatch.ingest.frame import Frame
+
+WAVEFORMS = {"off": 0, "triangle": 1, "sine": 2, "trapezoid": 3, "dc": 4}
+# mean square of the unit-pp shape (AC part), for the fast thermal path
+_SHAPE_MS = {0: 0.0, 1: 1.0 / 12.0, 2: 1.0 / 8.0, 4: 0.0}
+FAULT_KINDS = ("broken_wire", "intermittent_wire", "insulation_decay", "breakdown",
+               "depolarisation", "wear")
+T_REF_C = 25.0
+
+
+# --------------------------------------------------------------------------- params
+
+@dataclass
+class ActuatorParams:
+    """Physical parameters of one actuator plus its driver's ADC.
+
+    Capacitances are the large-signal effective value ``C_small (1 + beta Vpp/V_rated)``
+    at 25 degC; :attr:`capacitance_f` is the value at rated amplitude (what the meta
+    message announces). Presets (thesis ch. 2 and 6, Table 1):
+
+    - ``piezo1``: stack, Ipp 205 mA at 200 V / 100 Hz triangle, 25 degC (C ~2.48 uF
+      effective), heats +16/+19/+29 degC at 100/120/180 Hz, stroke 19 um at 200 V;
+    - ``piezo3``: stack, C 0.5 uF, +27/+43 degC at 500/700 Hz;
+    - ``bender``: C 120 nF (thesis ch. 4), slow drive, uA currents, 2 kHz sampling.
+
+    >>> p = ActuatorParams.preset("piezo1")
+    >>> round(p.capacitance_f * 1e6, 3), p.kind, round(p.ipp_temp_coeff_per_c, 4)
+    (2.485, 'stack', 0.0049)
+    """
+
+    kind: str = "stack"
+    capacitance_small_f: float = 1.988e-6   # small-signal C at 25 degC
+    beta_amp: float = 0.25                  # relative C rise at rated Vpp (domain-wall motion)
+    rated_voltage_v: float = 200.0
+    alpha_c_per_c: float = 0.0049           # relative C rise per degC (-> Ipp 0.49 %/degC)
+    tan_delta: float = 0.02
+    r_leak_25_ohm: float = 1e9
+    leak_halving_c: float = 10.0
+    r_th_k_per_w: float = 139.3
+    thermal_tau_s: float = 900.0
+    ambient_c: float = 25.0
+    curie_c: float = 320.0
+    max_temp_c: float = 80.0
+    stroke_per_charge_m_per_c: float = 0.03823   # a at 25 degC: 19.0 um / (2.485 uF * 200 V)
+    disp_temp_coeff_per_c: float = 0.0032        # stroke amplitude +8 % for +25 degC
+    length_m: float = 0.018
+    thermal_expansion_per_c: float = 1.2e-5      # 0.03 % of length for +25 degC
+    stiffness_n_per_m: float = 7.9e7             # 1500 N blocking / 19 um
+    d_eff_c_per_n: float = 9.5e-8                # direct effect, = stroke per volt (reciprocity)
+    breakdown_r_ohm: float = 195.0               # ~10x the nominal peak current at rated V
+    noise_v: float = 0.05
+    noise_a: float = 2e-4
+    noise_m: float = 2e-9
+    adc_bits: int = 16
+    v_full_scale_v: float = 250.0
+    i_full_scale_a: float = 2.0
+    mains_a: float = 5e-4
+    mains_hz: float = 50.0
+    default_sample_rate_hz: float = 20_000.0
+    default_drive_hz: float = 100.0
+
+    @property
+    def capacitance_f(self) -> float:
+        return self.capacitance_small_f * (1.0 + self.beta_amp)
+
+    @property
+    def ipp_temp_coeff_per_c(self) -> float:
+        return self.alpha_c_per_c
+
+    @property
+    def d_eff_m_per_v(self) -> float:
+        return self.stroke_per_charge_m_per_c * self.capacitance_f
+
+    @classmethod
+    def preset(cls, name: str, noiseless: bool = False, **overrides: Any) -> "ActuatorParams":
+        """A named preset (``piezo1``, ``piezo3``, ``bender``); ``noiseless`` zeroes the ADC
+        noise, mains and quantisation (for exact physics checks)."""
+        if name == "piezo1":
+            p = cls()
+        elif name == "piezo3":
+            p = cls(capacitance_small_f=0.4e-6, alpha_c_per_c=0.0047, r_th_k_per_w=240.6,
+                    thermal_tau_s=600.0, stroke_per_charge_m_per_c=0.15, stiffness_n_per_m=3e7,
+                    d_eff_c_per_n=7.5e-8, breakdown_r_ohm=70.0, default_drive_hz=500.0)
+        elif name == "bender":
+            p = cls(kind="bender", capacitance_small_f=109e-9, beta_amp=0.1, rated_voltage_v=100.0,
+                    r_leak_25_ohm=21e9, r_th_k_per_w=200.0, thermal_tau_s=60.0,
+                    stroke_per_charge_m_per_c=16.0, disp_temp_coeff_per_c=0.0032, length_m=0.023,
+                    thermal_expansion_per_c=0.0, stiffness_n_per_m=2600.0, d_eff_c_per_n=1.9e-6,
+                    breakdown_r_ohm=2e5, noise_v=0.02, noise_a=5e-8, noise_m=5e-8,
+                    v_full_scale_v=125.0, i_full_scale_a=1e-3, mains_a=2e-8,
+                    default_sample_rate_hz=2_000.0, default_drive_hz=1.0)
+        else:
+            raise ValueError(f"unknown preset {name!r}; presets: piezo1, piezo3, bender")
+        if noiseless:
+            p = dataclasses.replace(p, noise_v=0.0, noise_a=0.0, noise_m=0.0, mains_a=0.0, adc_bits=0)
+        return dataclasses.replace(p, **overrides)
+
+    @classmethod
+    def randomised(cls, rng: np.random.Generator, preset: str = "piezo1", **overrides: Any) -> "ActuatorParams":
+        """Per-actuator scatter around a preset: C +-5 %, alpha_c std 0.03 %/degC (thesis
+        6.1), tan delta +-10 %, R_th and tau +-8 %, stroke +-5 %."""
+        p = cls.preset(preset, **overrides)
+        g = lambda rel: float(1.0 + rel * rng.standard_normal())  # noqa: E731
+        return dataclasses.replace(
+            p, capacitance_small_f=p.capacitance_small_f * g(0.05),
+            alpha_c_per_c=p.alpha_c_per_c + 0.0003 * float(rng.standard_normal()),
+            tan_delta=p.tan_delta * g(0.10), r_th_k_per_w=p.r_th_k_per_w * g(0.08),
+            thermal_tau_s=p.thermal_tau_s * g(0.08),
+            stroke_per_charge_m_per_c=p.stroke_per_charge_m_per_c * g(0.05),
+            r_leak_25_ohm=p.r_leak_25_ohm * float(np.exp(0.5 * rng.standard_normal())))
+
+    def meta(self, site: str, actuator: str) -> dict[str, Any]:
+        """The CONTRACT section 4 descriptor this actuator's driver publishes."""
+        return {"site": site, "actuator": actuator, "kind": self.kind,
+                "capacitance_f": self.capacitance_f, "rated_voltage_v": self.rated_voltage_v,
+                "curie_c": self.curie_c, "max_temp_c": self.max_temp_c, "ambient_c": self.ambient_c,
+                "ipp_temp_coeff_per_c": self.ipp_temp_coeff_per_c,
+                "disp_temp_coeff_per_c": self.disp_temp_coeff_per_c,
+                "thermal_tau_s": self.thermal_tau_s, "d_eff_m_per_v": self.d_eff_m_per_v,
+                "d_eff_c_per_n": self.d_eff_c_per_n}
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ActuatorParams":
+        return cls(**d)
+
+    def capacitance_at(self, temp_c, vpp_v, factor=1.0):
+        """Large-signal capacitance [F] at temperature and drive amplitude (arrays welcome)."""
+        return (self.capacitance_small_f * (1.0 + self.beta_amp * np.asarray(vpp_v) / self.rated_voltage_v)
+                * (1.0 + self.alpha_c_per_c * (np.asarray(temp_c) - T_REF_C)) * factor)
+
+    def stroke_per_charge_at(self, temp_c):
+        """a(T) [m/C] such that stroke at constant Vpp rises by disp_temp_coeff_per_c."""
+        dt = np.asarray(temp_c) - T_REF_C
+        return self.stroke_per_charge_m_per_c * (1.0 + self.disp_temp_coeff_per_c * dt) / (1.0 + self.alpha_c_per_c * dt)
+
+    def g_leak_at(self, temp_c):
+        return (1.0 / self.r_leak_25_ohm) * np.exp2((np.asarray(temp_c) - T_REF_C) / self.leak_halving_c)
+
+
+# --------------------------------------------------------------------------- drive
+
+@dataclass
+class Segment:
+    """One drive segment. ``waveform`` is off | triangle | sine | trapezoid | dc.
+
+    ``vpp_v``/``drive_hz``/``offset_v`` may ramp linearly to the ``*_end`` values over
+    ``duration_s``. ``offset_v=None`` means a unipolar drive 0..Vpp (offset Vpp/2, scaled
+    with the amplitude). Waveforms start at their minimum (phase 0 at segment start), so
+    a unipolar segment starts at 0 V. ``off`` is a pause: V = 0, the actuator cools.
+    """
+
+    waveform: str = "triangle"
+    vpp_v: float = 200.0
+    drive_hz: float = 100.0
+    duration_s: float = math.inf
+    offset_v: float | None = None
+    vpp_end_v: float | None = None
+    drive_hz_end: float | None = None
+    offset_end_v: float | None = None
+    rise_frac: float = 0.1   # trapezoid: edge time as a fraction of the period
+
+    def __post_init__(self):
+        if self.waveform not in WAVEFORMS:
+            raise ValueError(f"waveform {self.waveform!r} is not one of {sorted(WAVEFORMS)}")
+        if not self.duration_s > 0:
+            raise ValueError("segment duration_s must be > 0")
+
+
+@dataclass
+class Drive:
+    """A schedule of segments; after the last finite segment the drive is off unless
+    ``repeat`` (then the schedule loops).
+
+    >>> d = Drive([Segment("sine", 100, 10, 1.0), Segment("off", duration_s=1.0)], repeat=True)
+    >>> v, *_ = d.evaluate(np.array([0.0, 0.025, 0.05, 1.5, 2.05]))
+    >>> np.round(v, 6).tolist()
+    [0.0, 50.0, 100.0, 0.0, 100.0]
+    """
+
+    segments: list[Segment] = field(default_factory=list)
+    repeat: bool = False
+
+    @classmethod
+    def constant(cls, waveform: str = "triangle", vpp_v: float = 200.0, drive_hz: float = 100.0,
+                 offset_v: float | None = None) -> "Drive":
+        return cls([Segment(waveform, vpp_v, drive_hz, math.inf, offset_v)])
+
+    def __post_init__(self):
+        if not self.segments:
+            self.segments = [Segment("off")]
+        durs = np.array([s.duration_s for s in self.segments], float)
+        if self.repeat and not np.isfinite(durs).all():
+            raise ValueError("a repeating drive needs finite segment durations")
+        self._ends = np.cumsum(durs)
+        self._starts = np.concatenate([[0.0], self._ends[:-1]])
+        self._period = float(self._ends[-1]) if self.repeat else math.inf
+        seg = self.segments
+        self._code = np.array([WAVEFORMS[s.waveform] for s in seg] + [0])
+        self._vpp0 = np.array([s.vpp_v for s in seg] + [0.0])
+        self._vpp1 = np.array([s.vpp_v if s.vpp_end_v is None else s.vpp_end_v for s in seg] + [0.0])
+        self._f0 = np.array([s.drive_hz for s in seg] + [0.0])
+        self._f1 = np.array([s.drive_hz if s.drive_hz_end is None else s.drive_hz_end for s in seg] + [0.0])
+        self._tied = np.array([s.offset_v is None for s in seg] + [False])
+        self._off0 = np.array([0.0 if s.offset_v is None else s.offset_v for s in seg] + [0.0])
+        self._off1 = np.array([(0.0 if s.offset_v is None else s.offset_v) if s.offset_end_v is None
+                               else s.offset_end_v for s in seg] + [0.0])
+        self._rise = np.array([s.rise_frac for s in seg] + [0.1])
+        self._dur = np.append(durs, math.inf)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"segments": [dataclasses.asdict(s) for s in self.segments], "repeat": self.repeat}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Drive":
+        return cls([Segment(**s) for s in d["segments"]], d.get("repeat", False))
+
+    def locate(self, t_s: np.ndarray):
+        """Segment index (len(segments) = past the end: off) and local time of each t."""
+        t = np.asarray(t_s, float)
+        if self.repeat:
+            t = np.mod(t, self._period)
+        idx = np.searchsorted(self._ends, t, side="right")
+        local = t - np.append(self._starts, self._ends[-1])[idx]
+        return idx, local
+
+    def evaluate(self, t_s: np.ndarray, scale=1.0):
+        """Drive voltage at times ``t_s`` (s since start) with amplitude ``scale``.
+
+        Returns ``(v, v_dc, vpp, drive_hz, phase_cycles_local, code)``; v_dc is the
+        offset (the part that does not cause dielectric loss).
+        """
+        idx, tau = self.locate(t_s)
+        if idx.size and idx[0] == idx[-1] and (idx == idx[0]).all():
+            idx = int(idx[0])   # one segment (the usual case): scalar parameters, cheaper
+        code = self._code[idx]
+        dur = self._dur[idx]
+        fin = np.isfinite(dur)
+        frac = np.where(fin, tau / np.where(fin, dur, 1.0), 0.0)
+        vpp = (self._vpp0[idx] + (self._vpp1[idx] - self._vpp0[idx]) * frac) * scale
+        f0, f1 = self._f0[idx], self._f1[idx]
+        f = f0 + (f1 - f0) * frac
+        # phase = integral of a linearly ramping frequency, restarted at each segment
+        phase = f0 * tau + 0.5 * (f1 - f0) * frac * tau
+        p = phase - np.floor(phase)
+        if np.ndim(code) == 0:
+            if code == 1:
+                shape = 0.5 - np.abs(2.0 * p - 1.0)
+            elif code == 2:
+                shape = -0.5 * np.cos(2.0 * np.pi * p)
+            elif code == 3:
+                shape = np.clip((0.5 - np.abs(2.0 * p - 1.0)) / (2.0 * self._rise[idx]), -0.5, 0.5)
+            else:
+                shape = np.zeros_like(p)
+        else:
+            tri = 0.5 - np.abs(2.0 * p - 1.0)
+            shape = np.where(code == 1, tri,
+                    np.where(code == 2, -0.5 * np.cos(2.0 * np.pi * p),
+                    np.where(code == 3, np.clip(tri / (2.0 * self._rise[idx]), -0.5, 0.5), 0.0)))
+        off = np.where(self._tied[idx], 0.5 * vpp, self._off0[idx] + (self._off1[idx] - self._off0[idx]) * frac)
+        ac = (code >= 1) & (code <= 3)
+        vpp = np.where(ac, vpp, 0.0) * np.ones_like(p)
+        f = np.where(ac, f, 0.0) * np.ones_like(p)
+        v_dc = np.where(code == 0, 0.0, off) * np.ones_like(p)
+        v = v_dc + vpp * shape
+        code = np.broadcast_to(code, p.shape)
+        return v, v_dc, vpp, f, phase, code
+
+
+# --------------------------------------------------------------------------- faults, impacts
+
+@dataclass
+class Fault:
+    """A fault with an onset [s since simulation start].
+
+    kinds and options: ``broken_wire`` (no current from onset, voltage unchanged);
+    ``intermittent_wire`` (dropouts of ``min_ms..max_ms`` at ``rate_hz``); ``insulation_decay``
+    (extra leakage conductance ``g_start_s * 10**((t-onset)/decade_s)``, capped at ``g_max_s``);
+    ``breakdown`` (resistive path ``r_ohm``, default the preset's); ``depolarisation`` (stroke
+    per charge falls to ``floor`` with time constant ``tau_s``, C falls by ``c_drop``);
+    ``wear`` (C and stroke per volt fall ``wear_frac`` per ``wear_cycles`` drive cycles).
+    ``duration_s`` ends a fault (e.g. an intermittent episode); None = permanent.
+    """
+
+    kind: str
+    onset_s: float
+    duration_s: float | None = None
+    rate_hz: float = 2.0
+    min_ms: float = 10.0
+    max_ms: float = 50.0
+    g_start_s: float = 1e-8
+    decade_s: float = 10.0
+    g_max_s: float = 1e-4
+    r_ohm: float | None = None
+    tau_s: float = 3.0
+    floor: float = 0.05
+    c_drop: float = 0.03
+    wear_cycles: float = 20_000.0
+    wear_frac: float = 0.05
+
+    def __post_init__(self):
+        if self.kind not in FAULT_KINDS:
+            raise ValueError(f"fault kind {self.kind!r} is not one of {FAULT_KINDS}")
+
+    def active(self, t_s):
+        t = np.asarray(t_s, float)
+        end = math.inf if self.duration_s is None else self.onset_s + self.duration_s
+        return (t >= self.onset_s) & (t < end)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class Impact:
+    """A half-sine force pulse at ``t_s`` [s since start], peak ``force_n``, ``duration_s``."""
+
+    t_s: float
+    force_n: float
+    duration_s: float = 1e-3
+
+
+@dataclass
+class Restart:
+    """Driver restart at ``at_s``: output off for ``down_s``, then seq restarts at 0."""
+
+    at_s: float
+    down_s: float = 1.0
+
+
+def force_at(impacts: list[tuple[float, float, float]], t_s: np.ndarray) -> np.ndarray:
+    """Sum of half-sine pulses (t_start_s, force_n, duration_s) at times t_s."""
+    out = np.zeros_like(t_s)
+    for t0, f, d in impacts:
+        x = (t_s - t0) / d
+        m = (x > 0) & (x < 1)
+        if m.any():
+            out[m] += f * np.sin(np.pi * x[m])
+    return out
+
+
+# --------------------------------------------------------------------------- state
+
+@dataclass
+class SimState:
+    """Everything that evolves: JSON-serialisable (``to_dict``/``from_dict``)."""
+
+    frame: int = 0                 # frames advanced since start (drives event time)
+    seq: int = 0
+    temp_c: float = 25.0
+    scale: float = 1.0             # applied amplitude scale (slews towards scale_target)
+    scale_target: float = 1.0
+    v_act_end_v: float = 0.0       # actuator voltage at the last frame edge (held when disconnected)
+    cycles: float = 0.0            # drive cycles seen by the actuator
+    wear_cycles: float = 0.0       # cycles while a wear fault is active
+    impacts: list = field(default_factory=list)     # active/pending [t_s, force_n, duration_s]
+    dropouts: list = field(default_factory=list)    # pending [start_s, end_s]
+    restarts_done: int = 0
+    faults_reported: list = field(default_factory=list)
+    window: dict = field(default_factory=dict)      # partial truth window accumulator
+    rng: dict = field(default_factory=dict)         # name -> bit generator state
+
+    def to_dict(self) -> dict[str, Any]:
+        return copy.deepcopy(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "SimState":
+        return cls(**copy.deepcopy(d))
+
+
+def _json_rng_state(state: dict) -> dict:
+    return {k: (_json_rng_state(v) if isinstance(v, dict) else int(v) if isinstance(v, (int, np.integer)) else v)
+            for k, v in state.items()}
+
+
+# --------------------------------------------------------------------------- simulator
+
+class Simulator:
+    """Streaming simulation of one actuator; :meth:`next_frame` returns one
+    :class:`~piezowatch.ingest.frame.Frame` (voltage, current, optionally displacement).
+
+    Parameters: ``params`` (:class:`ActuatorParams`), ``drive`` (:class:`Drive`),
+    ``faults`` (list of :class:`Fault`), ``seed`` (RNG for noise, impacts and dropouts),
+    ``t0_ns`` (event time of sample 0), ``sample_rate_hz`` (default the preset's),
+    ``frame_samples``, ``impacts`` (explicit :class:`Impact` list), ``impact_rate_hz``
+    (random impacts, Poisson), ``impact_force_n`` (range of random peak forces),
+    ``restarts`` (list of :class:`Restart`), ``displacement`` (emit the channel),
+    ``scale_slew_per_s`` (how fast the driver moves to a new amplitude scale),
+    ``truth_window_s`` (ground-truth window), ``cycles0`` (wear history of earlier sessions),
+    ``temp0_c`` (initial temperature, default ambient).
+
+    Ground truth accumulates in :attr:`truth` (see :meth:`truth_dict`).
+    """
+
+    def __init__(self, params: ActuatorParams, drive: Drive | None = None, faults=(), seed: int = 0,
+                 t0_ns: int = 1_700_000_000_000_000_000, sample_rate_hz: float | None = None,
+                 frame_samples: int = 1000, impacts=(), impact_rate_hz: float = 0.0,
+                 impact_force_n: tuple[float, float] = (20.0, 200.0), restarts=(),
+                 displacement: bool = True, scale_slew_per_s: float = 2.0,
+                 truth_window_s: float = 0.5, cycles0: float = 0.0, temp0_c: float | None = None):
+        self.params = params
+        self.drive = drive if drive is not None else Drive.constant("triangle", params.rated_voltage_v,
+                                                                   params.default_drive_hz)
+        self.faults = list(faults)
+        self.t0_ns = int(t0_ns)
+        self.fs = float(sample_rate_hz or params.default_sample_rate_hz)
+        self.n = int(frame_samples)
+        self.dt = 1.0 / self.fs
+        self.explicit_impacts = sorted(impacts, key=lambda i: i.t_s)
+        self.impact_rate_hz = float(impact_rate_hz)
+        self.impact_force_n = tuple(impact_force_n)
+        self.restarts = sorted(restarts, key=lambda r: r.at_s)
+        self.displacement = displacement
+        self.scale_slew_per_s = float(scale_slew_per_s)
+        self.window_ns = int(round(truth_window_s * 1e9))
+        ss = np.random.SeedSequence(seed)
+        gens = {name: np.random.Generator(np.random.PCG64(s))
+                for name, s in zip(("noise", "impacts", "dropouts"), ss.spawn(3))}
+        self._rng = gens
+        self.truth: dict[str, Any] = {"windows": {k: [] for k in _WINDOW_KEYS}, "faults": [],
+                                      "impacts": [], "dropouts": [], "restarts": []}
+        self._state = SimState(temp_c=params.ambient_c if temp0_c is None else float(temp0_c),
+                               cycles=float(cycles0))
+        self._state.impacts = [[i.t_s, i.force_n, i.duration_s] for i in self.explicit_impacts]
+
+    # -- state ---------------------------------------------------------------
+    @property
+    def state(self) -> SimState:
+        st = self._state
+        st.rng = {k: _json_rng_state(g.bit_generator.state) for k, g in self._rng.items()}
+        return st
+
+    @state.setter
+    def state(self, st: SimState | dict) -> None:
+        st = SimState.from_dict(st) if isinstance(st, dict) else SimState.from_dict(st.to_dict())
+        for k, s in st.rng.items():
+            self._rng[k].bit_generator.state = s
+        self._state = st
+
+    @property
+    def frame_s(self) -> float:
+        return self.n / self.fs
+
+    @property
+    def t_s(self) -> float:
+        """Simulation time [s since start] of the next frame's first sample."""
+        return self._state.frame * self.n / self.fs
+
+    def frame_t0_ns(self, frame: int) -> int:
+        return self.t0_ns + int(round(frame * self.n * 1e9 / self.fs))
+
+    # -- helpers -------------------------------------------------------------
+    def _fault_factors(self, t: np.ndarray, temp_c: np.ndarray):
+        """Per-time connection mask, extra conductance (heating, non-heating), C and a factors."""
+        conn = np.ones(t.shape, bool)
+        g_heat = np.zeros(t.shape)
+        g_bd = np.zeros(t.shape)
+        c_fac = np.ones(t.shape)
+        a_fac = np.ones(t.shape)
+        for f in self.faults:
+            act = f.active(t)
+            if not act.any():
+                continue
+            if f.kind == "broken_wire":
+                conn &= ~act
+            elif f.kind == "insulation_decay":
+                g = np.minimum(f.g_start_s * np.power(10.0, (t - f.onset_s) / f.decade_s), f.g_max_s)
+                g_heat += np.where(act, g, 0.0)
+            elif f.kind == "breakdown":
+                # a local puncture path; its heat is local to the defect, not in the bulk model
+                g_bd += np.where(act, 1.0 / (f.r_ohm or self.params.breakdown_r_ohm), 0.0)
+            elif f.kind == "depolarisation":
+                x = np.where(act, 1.0 - np.exp(-(t - f.onset_s) / f.tau_s), 0.0)
+                a_fac *= 1.0 - (1.0 - f.floor) * x
+                c_fac *= 1.0 - f.c_drop * x
+        return conn, g_heat, g_bd, c_fac, a_fac
+
+    def _wear_factor(self, cycles: float | None = None) -> float:
+        """C and stroke-per-volt factor after the cycles driven since the wear onset."""
+        w = 1.0
+        for f in self.faults:
+            if f.kind == "wear":
+                w *= max(1.0 - f.wear_frac * self._state.wear_cycles / f.wear_cycles, 0.2)
+        return w
+
+    def _wear_active(self, t_s: float) -> bool:
+        return any(f.kind == "wear" and bool(f.active(t_s)) for f in self.faults)
+
+    def _dropouts_for(self, t_start: float, t_end: float) -> None:
+        """Draw intermittent-wire dropouts starting in [t_start, t_end) (Poisson)."""
+        st = self._state
+        rng = self._rng["dropouts"]
+        for f in self.faults:
+            if f.kind != "intermittent_wire":
+                continue
+            k = int(rng.poisson(f.rate_hz * (t_end - t_start)))
+            starts = np.sort(rng.uniform(t_start, t_end, k))
+            lens = rng.uniform(f.min_ms, f.max_ms, k) * 1e-3
+            for s, d in zip(starts, lens):
+                if f.active(s):
+                    st.dropouts.append([float(s), float(s + d)])
+                    self.truth["dropouts"].append({"t_ns": self._ns(s), "duration_s": float(d)})
+
+    def _impacts_for(self, t_start: float, t_end: float) -> None:
+        if self.impact_rate_hz <= 0:
+            return
+        rng = self._rng["impacts"]
+        k = int(rng.poisson(self.impact_rate_hz * (t_end - t_start)))
+        ts = np.sort(rng.uniform(t_start, t_end, k))
+        fs = rng.uniform(*self.impact_force_n, k)
+        ds = rng.uniform(0.5e-3, 3e-3, k)
+        for t, fn, d in zip(ts, fs, ds):
+            self._state.impacts.append([float(t), float(fn), float(d)])
+
+    def _ns(self, t_s: float) -> int:
+        return self.t0_ns + int(round(t_s * 1e9))
+
+    def _report_faults(self, t_end: float) -> None:
+        st = self._state
+        for k, f in enumerate(self.faults):
+            if k not in st.faults_reported and f.onset_s < t_end:
+                st.faults_reported.append(k)
+                self.truth["faults"].append({"kind": f.kind, "onset_ns": self._ns(f.onset_s), **f.to_dict()})
+
+    def _scale_profile(self, t_rel: np.ndarray) -> np.ndarray:
+        st = self._state
+        d = st.scale_target - st.scale
+        if d == 0.0:
+            return np.full(t_rel.shape, st.scale)
+        step = np.minimum(t_rel * self.scale_slew_per_s, abs(d))
+        return st.scale + math.copysign(1.0, d) * step
+
+    # -- one frame -----------------------------------------------------------
+    def next_frame(self, amplitude_scale: float | None = None) -> Frame:
+        """Advance the physics by one frame; ``amplitude_scale`` sets the driver's scale
+        (the driver slews to it at ``scale_slew_per_s``); None keeps the last one."""
+        st = self._state
+        if amplitude_scale is not None:
+            st.scale_target = float(amplitude_scale)
+        while st.restarts_done < len(self.restarts) and self.t_s >= self.restarts[st.restarts_done].at_s:
+            r = self.restarts[st.restarts_done]
+            st.restarts_done += 1
+            self.truth["restarts"].append({"t_ns": self.frame_t0_ns(st.frame), "down_s": r.down_s})
+            self.fast_forward(r.down_s, drive_off=True)
+            st.seq = 0
+        p, n, dt = self.params, self.n, self.dt
+        ts = self.t_s
+        te = ts + n * dt
+        self._report_faults(te)
+        self._dropouts_for(ts, te)
+        self._impacts_for(ts, te)
+
+        k = np.arange(n + 1, dtype=float)
+        t_h = ts + (k - 0.5) * dt           # half-sample edges: cell k is [t_h[k], t_h[k+1])
+        t_s = ts + k[:-1] * dt
+        scale_h = self._scale_profile(t_h - ts)
+        scale_s = self._scale_profile(t_s - ts)
+        v_all, vdc_all, vpp_all, f_all, _, _ = self.drive.evaluate(np.concatenate([t_h, t_s]),
+                                                                   np.concatenate([scale_h, scale_s]))
+        v_h = v_all[:n + 1]
+        v_s, vdc_s, vpp_s, f_s = v_all[n + 1:], vdc_all[n + 1:], vpp_all[n + 1:], f_all[n + 1:]
+        conn_h, g_heat, g_bd, c_fac, a_fac = self._fault_factors(t_h, None)
+        if st.dropouts:
+            for a, b in st.dropouts:
+                conn_h &= ~((t_h >= a) & (t_h < b))
+            st.dropouts = [d for d in st.dropouts if d[1] > te]
+        # actuator voltage: follows the driver while connected, holds its charge otherwise
+        src = conn_h.copy()
+        src[0] = True                       # edge 0 is the last frame's end value
+        v_src = v_h.copy()
+        v_src[0] = st.v_act_end_v
+        idx = np.maximum.accumulate(np.where(src, np.arange(n + 1), 0))
+        v_act_h = v_src[idx]
+        conn_s = conn_h[1:]
+        # at the sample instant: the driver's voltage when connected, the held one otherwise
+        v_act_s = np.where(conn_s, v_s, 0.5 * (v_act_h[:-1] + v_act_h[1:]))
+        g_heat_s, g_bd_s = g_heat[1:], g_bd[1:]
+        c_fac_s = 0.5 * (c_fac[:-1] + c_fac[1:]) * self._wear_factor(st.cycles)
+        a_fac_s = 0.5 * (a_fac[:-1] + a_fac[1:])
+        v_ac_s = np.where(conn_s, v_act_s - vdc_s, 0.0)
+
+        # heat: mean loss power of the frame, C at the frame's starting temperature
+        c0 = p.capacitance_at(st.temp_c, vpp_s, c_fac_s)
+        g_loss0 = p.tan_delta * 2.0 * np.pi * f_s * c0
+        p_w = float(np.mean(conn_s * (g_loss0 * v_ac_s ** 2 + (p.g_leak_at(st.temp_c) + g_heat_s) * v_act_s ** 2)))
+        t_ss = p.ambient_c + p_w * p.r_th_k_per_w
+        decay = np.exp(-(t_s - ts) / p.thermal_tau_s)
+        temp_s = t_ss + (st.temp_c - t_ss) * decay
+        temp_end = t_ss + (st.temp_c - t_ss) * math.exp(-n * dt / p.thermal_tau_s)
+
+        c_s = p.capacitance_at(temp_s, vpp_s, c_fac_s)
+        g_loss = p.tan_delta * 2.0 * np.pi * f_s * c_s
+        i_cap = c_s * np.diff(v_act_h) / dt
+        i_res = np.where(conn_s, g_loss * v_ac_s + (p.g_leak_at(temp_s) + g_heat_s + g_bd_s) * v_act_s, 0.0)
+        i_drive = i_cap + i_res
+        # impacts: direct-effect charge d_eff * F, as current through the voltage driver
+        if st.impacts:
+            f_h = force_at(st.impacts, t_h)
+            i_imp = np.where(conn_s, p.d_eff_c_per_n * a_fac_s * np.diff(f_h) / dt, 0.0)
+            f_s_n = 0.5 * (f_h[:-1] + f_h[1:])
+            for t0, fn, d in st.impacts:
+                if ts <= t0 < te:
+                    self.truth["impacts"].append({
+                        "t_ns": self._ns(t0), "force_n": fn, "duration_s": d,
+                        "charge_c": p.d_eff_c_per_n * fn * float(np.interp(t0, t_s, a_fac_s)),
+                        "peak_a": p.d_eff_c_per_n * fn * math.pi / d * float(np.interp(t0, t_s, a_fac_s))})
+            st.impacts = [i for i in st.impacts if i[0] + i[2] > te]
+        else:
+            i_imp = 0.0
+            f_s_n = None
+        i_true = i_drive + i_imp
+
+        chans = {}
+        # ADC: voltage is the driver's output (measured even with a broken wire)
+        chans["voltage"] = self._adc(v_s, p.noise_v, p.v_full_scale_v)
+        mains = 0.0
+        if p.mains_a:
+            frame_ns = self.frame_t0_ns(st.frame)
+            per_ns = int(round(1e9 / p.mains_hz))
+            ph0 = (frame_ns % per_ns) / per_ns          # integer maths: no float loss at 1e18 ns
+            mains = p.mains_a * np.sin(2 * np.pi * (ph0 + (t_s - ts) * p.mains_hz))
+        chans["current"] = self._adc(i_true + mains, p.noise_a, p.i_full_scale_a)
+        stroke = p.stroke_per_charge_at(temp_s) * a_fac_s * c_s * v_act_s
+        disp = stroke + p.length_m * p.thermal_expansion_per_c * (temp_s - p.ambient_c)
+        if f_s_n is not None:
+            disp = disp - f_s_n / p.stiffness_n_per_m
+        if self.displacement:
+            noise = self._rng["noise"].standard_normal(n) * p.noise_m if p.noise_m else 0.0
+            chans["displacement"] = (disp + noise).astype(np.float32)
+
+        # bookkeeping
+        cyc = float(np.sum(f_s * conn_s)) * dt
+        st.cycles += cyc
+        if self._wear_active(ts):
+            st.wear_cycles += cyc
+        self._accumulate(t_s, temp_s, c_s, v_s, stroke, i_drive, f_s, scale_s)
+        frame = Frame(seq=st.seq, t0_ns=self.frame_t0_ns(st.frame), sample_rate_hz=self.fs, channels=chans)
+        st.temp_c = float(temp_end)
+        st.scale = float(scale_h[-1])
+        st.v_act_end_v = float(v_act_h[-1])
+        st.frame += 1
+        st.seq += 1
+        return frame
+
+    def _adc(self, x: np.ndarray, noise: float, full_scale: float) -> np.ndarray:
+        if noise:
+            x = x + self._rng["noise"].standard_normal(x.shape) * noise
+        if self.params.adc_bits:
+            q = 2.0 * full_scale / 2 ** self.params.adc_bits
+            x = np.clip(np.round(x / q) * q, -full_scale, full_scale - q)
+        return x.astype(np.float32)
+
+    # -- ground truth windows ------------------------------------------------
+    def _accumulate(self, t_s, temp, cap, v, stroke, i, f, scale, weight=None):
+        """Fold samples (or fast-path chunks, with ``weight``) into grid-aligned truth windows."""
+        st = self._state
+        t_ns = self.t0_ns + np.round(np.asarray(t_s) * 1e9).astype(np.int64)
+        wid = (t_ns - self.t0_ns) // self.window_ns
+        w = np.ones(len(t_ns)) if weight is None else np.asarray(weight, float)
+        vmin, vmax = (v, v) if not isinstance(v, tuple) else v
+        smin, smax = (stroke, stroke) if not isinstance(stroke, tuple) else stroke
+        imin, imax = (i, i) if not isinstance(i, tuple) else i
+        cuts = np.flatnonzero(np.diff(wid)) + 1
+        bounds = np.concatenate([[0], cuts, [len(wid)]])
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            win = int(wid[a])
+            acc = st.window
+            if acc and acc["id"] != win:
+                self._emit_window()
+                acc = st.window
+            if not acc:
+                acc.update(id=win, w=0.0, temp=0.0, cap=0.0, f=0.0, scale=0.0,
+                           vmin=math.inf, vmax=-math.inf, smin=math.inf, smax=-math.inf,
+                           imin=math.inf, imax=-math.inf)
+            ww = w[a:b]
+            acc["w"] += float(ww.sum())
+            acc["temp"] += float(np.dot(ww, temp[a:b]))
+            acc["cap"] += float(np.dot(ww, cap[a:b]))
+            acc["f"] += float(np.dot(ww, f[a:b]))
+            acc["scale"] += float(np.dot(ww, scale[a:b]))
+            acc["vmin"] = min(acc["vmin"], float(np.min(vmin[a:b])))
+            acc["vmax"] = max(acc["vmax"], float(np.max(vmax[a:b])))
+            acc["smin"] = min(acc["smin"], float(np.min(smin[a:b])))
+            acc["smax"] = max(acc["smax"], float(np.max(smax[a:b])))
+            acc["imin"] = min(acc["imin"], float(np.min(imin[a:b])))
+            acc["imax"] = max(acc["imax"], float(np.max(imax[a:b])))
+
+    def _emit_window(self) -> None:
+        acc = self._state.window
+        if not acc or acc["w"] <= 0:
+            self._state.window = {}
+            return
+        w = acc["w"]
+        tw = self.truth["windows"]
+        temp = acc["temp"] / w
+        tw["t_ns"].append(self.t0_ns + acc["id"] * self.window_ns)
+        tw["temp_c"].append(temp)
+        tw["temp_rise_c"].append(temp - self.params.ambient_c)
+        tw["disp_amplitude_m"].append(acc["smax"] - acc["smin"])
+        tw["capacitance_f"].append(acc["cap"] / w)
+        tw["vpp_v"].append(acc["vmax"] - acc["vmin"])
+        tw["ipp_a"].append(acc["imax"] - acc["imin"])
+        tw["drive_hz"].append(acc["f"] / w)
+        tw["amplitude_scale"].append(acc["scale"] / w)
+        self._state.window = {}
+
+    def flush(self) -> None:
+        """Close the partial truth window (call at the end of a run)."""
+        self._emit_window()
+
+    def truth_dict(self) -> dict[str, Any]:
+        """Ground truth so far (windows as column lists), JSON-serialisable."""
+        d = copy.deepcopy(self.truth)
+        d["params"] = self.params.to_dict()
+        d["drive"] = self.drive.to_dict()
+        d["cycles"] = self._state.cycles
+        return d
+
+    # -- fast path -----------------------------------------------------------
+    def fast_forward(self, duration_s: float, drive_off: bool = False, step_s: float | None = None) -> None:
+        """Advance whole frames without generating samples: thermal model, wear cycles,
+        faults and truth windows only (no noise, no impacts, no dropouts). Used to reach
+        thermal steady state (tens of minutes) quickly; seq advances by the frames skipped.
+        The loss power uses the waveform's analytic mean square (triangle Vpp^2/12,
+        sine Vpp^2/8), so it matches the sample-level path to well under 1 %.
+        """
+        st, p = self._state, self.params
+        frames = int(round(duration_s / self.frame_s))
+        if frames <= 0:
+            return
+        step = step_s or max(self.window_ns / 1e9, min(2.0, p.thermal_tau_s / 100.0))
+        per = max(1, int(round(step / self.frame_s)))
+        done = 0
+        while done < frames:
+            k = min(per, frames - done)
+            ts = self.t_s
+            h = k * self.frame_s
+            tm = np.array([ts + 0.5 * h])
+            self._report_faults(ts + h)
+            if drive_off:
+                vdc = np.zeros(1)
+                vpp = np.zeros(1)
+                f = np.zeros(1)
+                code = np.zeros(1, int)
+                scale = np.array([st.scale_target])
+            else:
+                scale = np.array([st.scale_target])
+                _, vdc, vpp, f, _, code = self.drive.evaluate(tm, scale)
+            conn, g_heat, g_bd, c_fac, a_fac = self._fault_factors(tm, None)
+            conn = conn & (not drive_off)
+            c_fac = c_fac * self._wear_factor(st.cycles)
+            ms_ac = np.array([_SHAPE_MS.get(int(code[0]), 1.0 / 10.0)]) * vpp ** 2
+            temp0 = st.temp_c
+            c = p.capacitance_at(temp0, vpp, c_fac)
+            g_loss = p.tan_delta * 2 * np.pi * f * c
+            v_ms = ms_ac + vdc ** 2
+            p_w = float((conn * (g_loss * ms_ac + (p.g_leak_at(temp0) + g_heat) * v_ms))[0])
+            t_ss = p.ambient_c + p_w * p.r_th_k_per_w
+            temp1 = t_ss + (temp0 - t_ss) * math.exp(-h / p.thermal_tau_s)
+            tmid = t_ss + (temp0 - t_ss) * math.exp(-0.5 * h / p.thermal_tau_s)
+            c_mid = p.capacitance_at(tmid, vpp, c_fac)
+            stroke_pp = p.stroke_per_charge_at(tmid) * a_fac * c_mid * vpp * conn
+            ipp = np.where(code == 2, np.hypot(2 * np.pi * f * c_mid * vpp, p.tan_delta * 2 * np.pi * f * c_mid * vpp),
+                           4 * c_mid * vpp * f * (1 + 0.5 * np.pi * p.tan_delta)) * conn
+            vmid = (vdc if not drive_off else np.zeros(1))
+            self._accumulate(tm, np.array([tmid]), c_mid, (vmid - 0.5 * vpp, vmid + 0.5 * vpp),
+                             (np.zeros(1), stroke_pp), (-0.5 * ipp, 0.5 * ipp), f, scale,
+                             weight=np.array([k * self.n]))
+            st.cycles += float(f[0] * conn[0]) * h
+            if self._wear_active(ts):
+                st.wear_cycles += float(f[0] * conn[0]) * h
+            st.temp_c = float(temp1)
+            st.scale = st.scale_target
+            if drive_off or not conn[0]:
+                pass  # actuator holds its charge (no path but leakage; neglected)
+            else:
+                v_end, *_ = self.drive.evaluate(np.array([ts + h - 0.5 * self.dt]), st.scale)
+                st.v_act_end_v = float(v_end[0])
+            st.frame += k
+            st.seq += k
+            done += k
+        if drive_off:
+            st.v_act_end_v = 0.0  # the driver's output stage discharges the actuator when off
+
+
+_WINDOW_KEYS = ("t_ns", "temp_c", "temp_rise_c", "disp_amplitude_m", "capacitance_f", "vpp_v",
+                "ipp_a", "drive_hz", "amplitude_scale")
