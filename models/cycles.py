@@ -1,0 +1,113 @@
+"""Drive-cycle segmentation from the voltage, for any periodic drive.
+
+The self-heating estimators (thesis ch. 6, "Influence of self-heating on the
+current", Table 1) compare the current cycle by cycle, so a window is cut
+into complete drive cycles first. A cycle starts at each rising crossing of
+the voltage's mid level (half-way between its robust low and high levels);
+hysteresis of ``hysteresis_frac`` of the half-amplitude keeps noise from
+making false crossings, and a 3-sample median filter removes isolated
+spikes before the thresholds are applied. Crossing times are interpolated to
+a fraction of a sample, so the frequency is exact to ~1e-5 over a 0.5 s
+window. Works for triangle, sine, square, trapezoid, unipolar or bipolar
+drives: any waveform crossing its mid level once upwards per period.
+
+Parameters: ``hysteresis_frac`` (0.1), ``min_vpp_v`` (below it there is no
+drive, 1 V).
+
+>>> import numpy as np
+>>> fs = 20_000.0
+>>> t = np.arange(10_000) / fs
+>>> v = 100 + 100 * np.sin(2 * np.pi * 123.0 * t)     # unipolar 0..200 V sine
+>>> seg = segment_cycles(v, fs)
+>>> seg.n_cycles, round(seg.drive_hz, 3)
+(60, 123.0)
+>>> segment_cycles(np.full(1000, 50.0), fs).n_cycles     # DC: no drive cycles
+0
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import median_filter
+
+
+@dataclass(frozen=True)
+class Cycles:
+    """Complete drive cycles of one window.
+
+    ``bounds`` are sample indices; cycle k spans ``[bounds[k], bounds[k+1])``.
+    ``crossings_s`` are the interpolated rising mid-level crossings (seconds
+    from the window's first sample), one more than there are cycles.
+    """
+
+    bounds: np.ndarray        # int64, n_cycles + 1 (empty when no cycle)
+    crossings_s: np.ndarray   # float64, same length
+    mid_v: float
+    half_amp_v: float
+
+    @property
+    def n_cycles(self) -> int:
+        return max(int(self.bounds.size) - 1, 0)
+
+    @property
+    def periods_s(self) -> np.ndarray:
+        return np.diff(self.crossings_s)
+
+    @property
+    def drive_hz(self) -> float | None:
+        if self.n_cycles < 1:
+            return None
+        return float(self.n_cycles / (self.crossings_s[-1] - self.crossings_s[0]))
+
+
+_EMPTY = np.zeros(0, dtype=np.int64)
+
+
+def segment_cycles(voltage_v: np.ndarray, sample_rate_hz: float, hysteresis_frac: float = 0.1,
+                   min_vpp_v: float = 1.0) -> Cycles:
+    """Cut ``voltage_v`` into complete cycles at its rising mid-level crossings (vectorised)."""
+    v = np.asarray(voltage_v, dtype=np.float64)
+    if v.size < 8 or not np.all(np.isfinite(v)):
+        return Cycles(_EMPTY, np.zeros(0), float("nan"), 0.0)
+    vf = median_filter(v, size=3, mode="nearest")   # isolated spikes cannot cross both thresholds
+    lo, hi = np.percentile(vf, [0.5, 99.5])
+    if hi - lo < min_vpp_v:
+        return Cycles(_EMPTY, np.zeros(0), float((hi + lo) / 2), float((hi - lo) / 2))
+    mid, half = (hi + lo) / 2, (hi - lo) / 2
+    x = vf - mid
+    h = hysteresis_frac * half
+    idx = np.arange(x.size)
+    decisive = np.where((x > h) | (x < -h), idx, -1)
+    last = np.maximum.accumulate(decisive)       # index of the last sample beyond a threshold
+    valid = last >= 0
+    high = np.zeros(x.size, dtype=bool)
+    high[valid] = x[last[valid]] > h             # hysteresis state: True above, False below
+    known = valid[:-1] & valid[1:]
+    edges = np.flatnonzero(known & ~high[:-1] & high[1:]) + 1   # first sample above +h after being low
+    # Before the first decisive sample the state is unknown: a rise there is no crossing.
+    if edges.size < 2:
+        return Cycles(_EMPTY, np.zeros(0), float(mid), float(half))
+    below = np.maximum.accumulate(np.where(x <= 0, idx, -1))
+    j = below[edges]                             # last sample at or below mid before the edge
+    j = np.clip(j, 0, x.size - 2)
+    x0, x1 = x[j], x[j + 1]
+    frac = np.where(x1 != x0, -x0 / np.where(x1 != x0, x1 - x0, 1.0), 0.0)
+    cross = (j + np.clip(frac, 0.0, 1.0)) / sample_rate_hz
+    bounds = j + 1                               # the cycle starts at the first sample above mid
+    keep = np.concatenate(([True], np.diff(bounds) > 1))
+    return Cycles(bounds[keep].astype(np.int64), cross[keep], float(mid), float(half))
+
+
+def per_cycle_range(x: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """Peak-to-peak of ``x`` in each cycle ``[bounds[k], bounds[k+1])`` (vectorised reduceat).
+
+    >>> per_cycle_range(np.array([0., 2., 1., 5., 3., 4.]), np.array([0, 3, 6]))
+    array([2., 2.])
+    """
+    if bounds.size < 2:
+        return np.zeros(0)
+    seg = x[bounds[0]:bounds[-1]]
+    starts = bounds[:-1] - bounds[0]
+    return np.maximum.reduceat(seg, starts) - np.minimum.reduceat(seg, starts)
