@@ -206,17 +206,24 @@ def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[flo
             "mains_a": float(np.sqrt(2 * np.mean(mw * mw))), "fit_residual_rel": fit["fit_residual_rel"]}
 
 
+def _section(ctx: Any, name: str) -> dict[str, Any]:
+    """``ctx.config["models"][name]`` (the fleet's layout), or ``ctx.config[name]``."""
+    conf = (getattr(ctx, "config", None) or {}) if ctx is not None else {}
+    models = conf.get("models") if isinstance(conf.get("models"), dict) else conf
+    return dict(models.get(name) or {})
+
+
 class FeatureStage:
     """Pipeline stage ``features``: writes :data:`FEATURE_KEYS` (module docstring) into the record.
 
-    Config (``ctx.config["features"]``): ``mains_hz`` (list, default [50, 60]),
+    Config (``ctx.config["models"]["features"]``): ``mains_hz`` (list, default [50, 60]),
     ``min_vpp_v`` (1.0), ``steady_tol`` (0.01). Stateless.
     """
 
     name = "features"
 
     def __init__(self, ctx: Any = None):
-        cfg = ((getattr(ctx, "config", None) or {}).get("features") or {}) if ctx is not None else {}
+        cfg = _section(ctx, "features")
         self.mains_hz = tuple(float(x) for x in cfg.get("mains_hz", (50.0, 60.0)))
         self.min_vpp_v = float(cfg.get("min_vpp_v", 1.0))
         self.steady_tol = float(cfg.get("steady_tol", 0.01))

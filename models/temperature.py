@@ -53,7 +53,7 @@ Record keys written: ``temp_c`` (ambient + rise), ``temp_rise_c``,
 the record: the feature keys (``drive_on``, ``drive_steady``, ``drive_hz``,
 ``vpp_v``, ``shape_factor``, ``ipp_a``, ``capacitance_f``, ``loss_power_w``).
 
-Config (``ctx.config["temperature"]``): ``mode`` ("capacitance" | "thesis"),
+Config (``ctx.config["models"]["temperature"]``): ``mode`` ("capacitance" | "thesis"),
 ``cap_temp_coeff_per_c``, ``cold_rise_c`` (0.5), ``overheat_horizon_s`` (600),
 ``thermal_block_s`` (10).
 
@@ -83,6 +83,7 @@ from typing import Any
 
 from piezowatch.models import thermal
 from piezowatch.models.descriptor import Descriptor
+from piezowatch.models.features import _section
 from piezowatch.models.window import Window
 
 MODES = ("capacitance", "thesis")
@@ -334,7 +335,7 @@ class TemperatureStage:
 
     def __init__(self, ctx: Any = None):
         self.state = TempState()
-        self._cfg = ((getattr(ctx, "config", None) or {}).get("temperature") or {}) if ctx is not None else {}
+        self._cfg = _section(ctx, "temperature")
 
     def process(self, window: Window, record: dict[str, Any], ctx: Any) -> None:
         p = Params.from_descriptor(ctx.descriptor, self._cfg)
