@@ -1,0 +1,444 @@
+"""Physics of the simulator (DOMAIN.md; thesis ch. 3, 6 and 7) and its outputs."""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from piezowatch.ingest.frame import decode, encode
+from piezowatch.models.sim.fleet import Fleet, LiveFleet
+from piezowatch.models.sim.physics import (ActuatorParams, Drive, Fault, Impact, Restart, Segment,
+                                           SimState, Simulator)
+
+FS = 20_000.0
+
+
+def run(sim: Simulator, frames: int, scale=None):
+    fr = [sim.next_frame(scale) for _ in range(frames)]
+    return fr, {k: np.concatenate([f.channels[k] for f in fr]).astype(float) for k in fr[0].channels}
+
+
+def quiet(name="piezo1", **kw):
+    return ActuatorParams.preset(name, noiseless=True, **kw)
+
+
+# ----------------------------------------------------------------- electrical model
+
+def test_triangle_ipp_is_4_c_vpp_f():
+    # lossless: Ipp = 4 C Vpp f exactly (i = C dV/dt, dV/dt = +-2 Vpp f)
+    p = quiet(tan_delta=0.0)
+    for vpp, hz in ((200.0, 100.0), (100.0, 250.0)):
+        sim = Simulator(p, Drive.constant("triangle", vpp, hz), seed=1)
+        _, ch = run(sim, 4)
+        c = p.capacitance_at(25.0, vpp)
+        assert np.ptp(ch["current"]) == pytest.approx(4 * c * vpp * hz, rel=0.005)
+        assert np.ptp(ch["voltage"]) == pytest.approx(vpp, abs=0.01)
+    # large-signal C: half amplitude gives beta/2 less capacitance
+    assert p.capacitance_at(25, 100) / p.capacitance_at(25, 200) == pytest.approx((1 + 0.125) / 1.25)
+    # with dielectric loss the in-phase current adds pi/2 tan(delta); thesis Piezo 1: 205 mA at 200 V/100 Hz
+    p = quiet()
+    _, ch = run(Simulator(p, Drive.constant("triangle", 200.0, 100.0), seed=1), 4)
+    ipp = np.ptp(ch["current"])
+    assert ipp == pytest.approx(4 * p.capacitance_f * 200 * 100 * (1 + math.pi / 2 * p.tan_delta), rel=0.005)
+    assert ipp == pytest.approx(0.205, rel=0.01)
+    assert ipp == pytest.approx(4 * p.capacitance_f * 200 * 100, rel=0.035)
+
+
+def test_sine_ipp_and_loss_power():
+    p = quiet()
+    vpp, hz = 200.0, 100.0
+    sim = Simulator(p, Drive.constant("sine", vpp, hz), seed=1)
+    _, ch = run(sim, 20)                      # 1 s = 100 whole cycles
+    c = p.capacitance_f
+    w = 2 * math.pi * hz
+    assert np.ptp(ch["current"]) == pytest.approx(w * c * vpp * math.hypot(1, p.tan_delta), rel=0.005)
+    # mean electrical power into the actuator over whole cycles: (pi/4) tan(delta) f C Vpp^2
+    p_w = float(np.mean(ch["current"] * ch["voltage"]))
+    assert p_w == pytest.approx(math.pi / 4 * p.tan_delta * hz * c * vpp ** 2, rel=0.01)
+    assert 0.14 < p_w < 0.17                   # ~0.156 W heats Piezo 1 by ~25 degC (thesis 6.2)
+    # the loss current is in phase with the AC voltage: G = tan(delta) * 2 pi f C
+    v_ac = ch["voltage"] - vpp / 2
+    g = float(np.dot(ch["current"], v_ac) / np.dot(v_ac, v_ac))
+    assert g == pytest.approx(p.tan_delta * w * c, rel=0.01)
+
+
+def test_bender_preset_currents_are_microamps():
+    p = quiet("bender")
+    sim = Simulator(p, seed=1)
+    assert sim.fs == 2_000.0
+    _, ch = run(sim, 4)                        # 2 s of a 1 Hz, 100 V triangle
+    ipp = np.ptp(ch["current"])
+    assert ipp == pytest.approx(4 * p.capacitance_f * 100 * 1.0 * (1 + math.pi / 2 * p.tan_delta), rel=0.01)
+    assert 40e-6 < ipp < 60e-6
+    assert np.ptp(ch["displacement"]) == pytest.approx(16.0 * p.capacitance_f * 100, rel=0.01)
+
+
+def test_drive_schedule_ramps_pauses_offsets():
+    p = quiet()
+    d = Drive([Segment("triangle", 200, 100, 0.5), Segment("off", duration_s=0.5),
+               Segment("sine", 100, 200, 0.5, offset_v=60.0), Segment("triangle", 50, 100, 0.5, vpp_end_v=150),
+               Segment("dc", 0, 0, 0.5, offset_v=0.0, offset_end_v=100.0)])
+    sim = Simulator(p, d, seed=1)
+    _, ch = run(sim, 50)
+    v, i = ch["voltage"], ch["current"]
+    seg = lambda a, b: slice(int(a * FS), int(b * FS))  # noqa: E731
+    assert np.ptp(v[seg(0.6, 0.95)]) == 0 and np.abs(i[seg(0.6, 0.95)]).max() == 0   # pause: no current
+    assert v[seg(1.0, 1.5)].mean() == pytest.approx(60.0, abs=0.5)
+    assert np.ptp(v[seg(1.0, 1.5)]) == pytest.approx(100.0, abs=0.1)
+    assert np.ptp(v[seg(1.55, 1.65)]) == pytest.approx(50 + 100 * 0.29, rel=0.01)   # ramp; last peak at 1.645 s
+    assert np.ptp(v[seg(1.9, 2.0)]) == pytest.approx(150, rel=0.04)
+    ramp = seg(2.1, 2.4)                         # DC ramp 200 V/s: i = C dV/dt
+    assert np.median(i[ramp]) == pytest.approx(p.capacitance_small_f * 200.0, rel=0.01)
+
+
+def test_adc_noise_quantisation_and_mains():
+    p = ActuatorParams.preset("piezo1", noise_a=0.0, noise_v=0.0)
+    sim = Simulator(p, Drive([Segment("off")]), seed=1)
+    _, ch = run(sim, 20)
+    i = ch["current"]
+    q = 2 * p.i_full_scale_a / 2 ** p.adc_bits
+    assert np.allclose(i / q, np.round(i / q), atol=1e-3)            # on the ADC grid
+    spec = np.abs(np.fft.rfft(i)) * 2 / len(i)
+    freqs = np.fft.rfftfreq(len(i), 1 / FS)
+    assert freqs[np.argmax(spec)] == pytest.approx(50.0)             # mains pickup
+    assert spec.max() == pytest.approx(p.mains_a, rel=0.1)
+    p = ActuatorParams.preset("piezo1")
+    _, ch = run(Simulator(p, Drive([Segment("off")]), seed=1), 20)
+    assert np.std(ch["voltage"]) == pytest.approx(p.noise_v, rel=0.05)
+
+
+# ----------------------------------------------------------------- thermal model (thesis 6.1, Table 1)
+
+TABLE1 = [("piezo1", 100, 16, 8), ("piezo1", 120, 19, 10), ("piezo1", 180, 29, 15),
+          ("piezo3", 500, 27, 13), ("piezo3", 700, 43, 21)]
+
+
+@pytest.mark.parametrize("preset,hz,rise_c,ipp_pct", TABLE1)
+def test_table1_heating(preset, hz, rise_c, ipp_pct):
+    p = quiet(preset)
+    sim = Simulator(p, Drive.constant("triangle", 200.0, hz), seed=1)
+    _, ch0 = run(sim, 2)
+    sim.fast_forward(5 * p.thermal_tau_s)      # steady state through the thermal-only fast path
+    _, ch1 = run(sim, 2)                       # then sample-level physics again
+    rise = sim.state.temp_c - p.ambient_c
+    assert rise == pytest.approx(rise_c, rel=0.15)
+    ipp_gain_pct = 100 * (np.ptp(ch1["current"]) / np.ptp(ch0["current"]) - 1)
+    assert ipp_gain_pct == pytest.approx(ipp_pct, abs=2.0)
+
+
+def test_fast_path_matches_sample_path():
+    p = quiet("piezo3", thermal_tau_s=10.0)
+    a = Simulator(p, Drive.constant("triangle", 200.0, 700.0), seed=1)
+    b = Simulator(p, Drive.constant("triangle", 200.0, 700.0), seed=1)
+    run(a, 400)                                # 20 s sample by sample
+    b.fast_forward(20.0)
+    assert a.state.temp_c - 25 > 30
+    assert b.state.temp_c - 25 == pytest.approx(a.state.temp_c - 25, rel=0.01)
+    assert b.state.frame == a.state.frame and b.state.cycles == pytest.approx(a.state.cycles, rel=1e-6)
+
+
+def test_ipp_rises_0_49_percent_per_degc():
+    p = quiet()
+    sim = Simulator(p, Drive.constant("triangle", 200.0, 180.0), seed=1)
+    temps, ipps = [], []
+    for _ in range(12):
+        _, ch = run(sim, 2)
+        temps.append(sim.state.temp_c)
+        ipps.append(np.ptp(ch["current"]))
+        sim.fast_forward(300.0)
+    temps, ipps = np.array(temps), np.array(ipps)
+    assert temps[-1] - temps[0] > 25
+    slope = np.polyfit(temps - 25, ipps / ipps[0], 1)[0]
+    assert slope == pytest.approx(0.0049, abs=0.0003)
+    # per-actuator scatter of the coefficient (thesis: std 0.03 %/degC over 25 tests)
+    rng = np.random.default_rng(3)
+    alphas = [ActuatorParams.randomised(rng).alpha_c_per_c for _ in range(400)]
+    assert np.mean(alphas) == pytest.approx(0.0049, abs=0.00005)
+    assert np.std(alphas) == pytest.approx(0.0003, rel=0.15)
+
+
+def test_pause_cools_and_power_off_has_no_heat():
+    p = quiet(thermal_tau_s=5.0)
+    d = Drive([Segment("triangle", 200, 180, 10.0), Segment("off", duration_s=20.0)])
+    sim = Simulator(p, d, seed=1)
+    sim.fast_forward(10.0)
+    hot = sim.state.temp_c
+    sim.fast_forward(20.0)
+    assert hot - 25 > 20
+    assert sim.state.temp_c - 25 == pytest.approx((hot - 25) * math.exp(-20 / 5.0), rel=0.05)
+
+
+# ----------------------------------------------------------------- displacement (thesis 6.2)
+
+def test_displacement_amplitude_rises_8_percent_for_25_degc_and_thermal_expansion():
+    p = quiet(thermal_tau_s=1e9)               # hold the temperature
+    amp = {}
+    for t in (25.0, 50.0):
+        sim = Simulator(p, Drive.constant("sine", 200, 100), seed=1, temp0_c=t)
+        _, ch = run(sim, 4)
+        amp[t] = np.ptp(ch["displacement"])
+    assert amp[25.0] == pytest.approx(19.0e-6, rel=0.01)
+    assert amp[50.0] / amp[25.0] == pytest.approx(1.08, abs=0.005)
+    # the 200 V / 100 Hz sine heat-up of the thesis: ~+25 degC, expansion ~5 um (0.03 % of length)
+    p = quiet()
+    sim = Simulator(p, Drive.constant("sine", 200, 100), seed=1)
+    _, ch0 = run(sim, 2)
+    sim.fast_forward(5 * p.thermal_tau_s)
+    _, ch1 = run(sim, 2)
+    rise = sim.state.temp_c - 25
+    assert rise == pytest.approx(25, abs=3)
+    shift = ch1["displacement"].mean() - ch0["displacement"].mean()
+    amp_gain = np.ptp(ch1["displacement"]) / np.ptp(ch0["displacement"])
+    assert shift - (amp_gain - 1) * 9.5e-6 == pytest.approx(p.length_m * p.thermal_expansion_per_c * rise, rel=0.05)
+    assert 4e-6 < p.length_m * p.thermal_expansion_per_c * rise < 6.5e-6
+    assert amp_gain == pytest.approx(1 + 0.0032 * rise, abs=0.003)
+
+
+# ----------------------------------------------------------------- faults (thesis ch. 7)
+
+def test_broken_wire_current_at_noise_voltage_unchanged():
+    p = ActuatorParams.preset("piezo1")
+    sim = Simulator(p, seed=2, faults=[Fault("broken_wire", 0.5)])
+    _, ch = run(sim, 20)
+    v, i = ch["voltage"], ch["current"]
+    before, after = slice(0, int(0.5 * FS)), slice(int(0.5 * FS) + 2, None)
+    assert np.ptp(i[before]) > 0.2
+    assert np.ptp(v[after]) == pytest.approx(200, abs=1.0)            # the driver still drives
+    resid = i[after] - np.mean(i[after])
+    assert np.abs(resid).max() < 6 * p.noise_a + 2 * p.mains_a       # only noise and pickup left
+    assert sim.truth["faults"][0]["kind"] == "broken_wire"
+    assert sim.truth["faults"][0]["onset_ns"] == sim.t0_ns + 500_000_000
+    assert np.ptp(ch["displacement"][after]) < 0.01 * np.ptp(ch["displacement"][before])
+
+
+def test_breakdown_resistive_current_in_phase():
+    p = quiet()
+    sim = Simulator(p, seed=2, faults=[Fault("breakdown", 0.5)])
+    _, ch = run(sim, 20)
+    v, i = ch["voltage"], ch["current"]
+    after = slice(int(0.5 * FS) + 2, None)
+    cap_peak = 2 * p.capacitance_f * 200 * 100
+    assert np.abs(i[after]).max() > 5 * cap_peak
+    # remove the capacitive and dielectric part (as before the onset) and regress on V
+    healthy = Simulator(p, seed=2)
+    _, ch_h = run(healthy, 20)
+    extra = i[after] - ch_h["current"][after]
+    r = np.dot(v[after], v[after]) / np.dot(extra, v[after])
+    assert r == pytest.approx(p.breakdown_r_ohm, rel=0.01)
+    assert np.corrcoef(extra, v[after])[0, 1] > 0.999
+
+
+def test_insulation_decay_conductance_rises_by_decades():
+    p = quiet()
+    d = Drive([Segment("dc", 0, 0, offset_v=100.0)])
+    sim = Simulator(p, d, seed=1, faults=[Fault("insulation_decay", 0.2, g_start_s=1e-8, decade_s=0.5)])
+    _, ch = run(sim, 30)
+    g = ch["current"] / ch["voltage"]
+    at = lambda s: g[int(s * FS)]  # noqa: E731
+    assert at(0.1) == pytest.approx(1 / p.r_leak_25_ohm, rel=0.01)    # healthy: GOhm leakage
+    assert (at(1.2) - at(0.1)) / (at(0.7) - at(0.1)) == pytest.approx(10.0, rel=0.02)
+    assert (at(0.7) - at(0.1)) == pytest.approx(1e-7, rel=0.02)
+
+
+def test_depolarisation_stroke_collapses_current_nearly_normal():
+    p = quiet()
+    sim = Simulator(p, seed=1, faults=[Fault("depolarisation", 0.5, tau_s=0.3)])
+    _, ch = run(sim, 50)
+    d, i = ch["displacement"], ch["current"]
+    w = lambda a, b: slice(int(a * FS), int(b * FS))  # noqa: E731
+    assert np.ptp(d[w(2.2, 2.5)]) < 0.1 * np.ptp(d[w(0.1, 0.4)])
+    assert np.ptp(i[w(2.2, 2.5)]) == pytest.approx(np.ptp(i[w(0.1, 0.4)]), rel=0.05)
+    assert np.ptp(i[w(2.2, 2.5)]) < np.ptp(i[w(0.1, 0.4)])
+
+
+def test_intermittent_wire_dropouts():
+    p = quiet()
+    sim = Simulator(p, seed=5, faults=[Fault("intermittent_wire", 0.5, rate_hz=4.0)])
+    _, ch = run(sim, 60)
+    drops = sim.truth["dropouts"]
+    assert len(drops) >= 4
+    assert all(0.010 <= x["duration_s"] <= 0.050 for x in drops)
+    i = ch["current"]
+    for x in drops:
+        a = int(round((x["t_ns"] - sim.t0_ns) * 1e-9 * FS)) + 2
+        b = a + int(x["duration_s"] * FS) - 4
+        if b < len(i):
+            assert np.abs(i[a:b]).max() == 0.0                     # no current while open
+            assert np.ptp(ch["voltage"][a:b]) > 0 or b - a < 20        # the driver keeps driving
+    assert np.abs(i[: int(0.5 * FS)]).max() < 0.11
+
+
+def test_wear_lowers_capacitance_and_stroke_per_cycle_count():
+    p = quiet()
+    sim = Simulator(p, seed=1, faults=[Fault("wear", 0.0, wear_cycles=100.0, wear_frac=0.05)])
+    fr, ch = run(sim, 40)                         # 2 s = 200 cycles -> -10 %
+    i, d = ch["current"], ch["displacement"]
+    first, end = slice(0, 400), slice(len(i) - 400, None)
+    assert np.ptp(i[end]) / np.ptp(i[first]) == pytest.approx(1 - 0.05 * 199 / 100, abs=0.003)
+    assert np.ptp(d[end]) / np.ptp(d[first]) == pytest.approx(1 - 0.05 * 199 / 100, abs=0.003)
+    sim.flush()
+    c = sim.truth["windows"]["capacitance_f"]
+    assert c[-1] / c[0] == pytest.approx((1 - 0.05 * 175 / 100) / (1 - 0.05 * 25 / 100), abs=0.002)  # window means
+
+
+# ----------------------------------------------------------------- impacts (thesis 7.2)
+
+def test_impact_is_a_direct_effect_charge_pulse():
+    p = quiet()
+    imp = Impact(t_s=0.2013, force_n=100.0, duration_s=2e-3)
+    a = Simulator(p, seed=1, impacts=[imp])
+    b = Simulator(p, seed=1)
+    _, cha = run(a, 6)
+    _, chb = run(b, 6)
+    extra = cha["current"] - chb["current"]
+    q = np.cumsum(extra) / FS
+    assert q.max() == pytest.approx(p.d_eff_c_per_n * 100.0, rel=0.01)         # q = d_eff F
+    assert abs(q[-1]) < 1e-3 * q.max()                                          # F back to 0
+    assert extra.max() == pytest.approx(p.d_eff_c_per_n * 100 * math.pi / 2e-3, rel=0.02)
+    t = a.truth["impacts"][0]
+    assert t["force_n"] == 100.0 and t["charge_c"] == pytest.approx(9.5e-6)
+    assert t["t_ns"] == a.t0_ns + 201_300_000
+    # the stack yields F/k during the pulse
+    assert (chb["displacement"] - cha["displacement"]).max() == pytest.approx(100.0 / p.stiffness_n_per_m, rel=0.01)
+
+
+# ----------------------------------------------------------------- driver behaviour
+
+def test_amplitude_scale_scales_vpp_smoothly():
+    p = quiet()
+    sim = Simulator(p, seed=1)
+    _, ch0 = run(sim, 2)
+    _, ch1 = run(sim, 10, scale=0.9)
+    v = ch1["voltage"]
+    assert np.ptp(v[-2000:]) == pytest.approx(180.0, abs=0.05)
+    # no step: the driver slews, so the current never exceeds its nominal peak
+    assert np.abs(ch1["current"]).max() <= np.abs(ch0["current"]).max() * 1.01
+    sim.flush()
+    assert sim.truth["windows"]["amplitude_scale"][-1] == pytest.approx(0.9)
+    assert sim.truth["windows"]["vpp_v"][-1] == pytest.approx(180.0, abs=0.05)
+
+
+def test_driver_restart_seq_back_to_zero():
+    sim = Simulator(quiet(), seed=1, restarts=[Restart(at_s=0.5, down_s=0.2)])
+    fr, _ = run(sim, 15)
+    seqs = [f.seq for f in fr]
+    assert seqs[:10] == list(range(10)) and seqs[10:] == list(range(5))
+    assert fr[10].t0_ns - fr[9].t0_ns == 250_000_000                 # 50 ms frame + 200 ms down
+    assert sim.truth["restarts"][0]["t_ns"] == sim.t0_ns + 500_000_000
+
+
+# ----------------------------------------------------------------- state round trip
+
+def test_state_round_trip_is_bitwise():
+    def make():
+        return Simulator(ActuatorParams.preset("piezo1"), seed=9, impact_rate_hz=20.0,
+                         faults=[Fault("intermittent_wire", 0.1, rate_hz=10.0), Fault("wear", 0.0)],
+                         t0_ns=1_800_000_000_000_000_000)
+    a = make()
+    fa, _ = run(a, 40)
+    b = make()
+    fb, _ = run(b, 20, scale=None)
+    saved = json.dumps(b.state.to_dict())
+    c = make()
+    c.state = SimState.from_dict(json.loads(saved))
+    fc, _ = run(c, 20)
+    for x, y in zip(fa[20:], fc):
+        assert encode(x) == encode(y)
+    a.flush(), c.flush()
+    wa, wc = a.truth["windows"], c.truth["windows"]
+    k = len(wc["t_ns"])
+    assert k >= 1 and wa["t_ns"][-k:] == wc["t_ns"] and wa["temp_c"][-k:] == wc["temp_c"]
+    assert len(c.truth["impacts"]) > 0 and a.truth["impacts"][-len(c.truth["impacts"]):] == c.truth["impacts"]
+    assert a.truth["dropouts"][-len(c.truth["dropouts"]):] == c.truth["dropouts"]
+
+
+# ----------------------------------------------------------------- outputs
+
+def test_mcap_recording_meta_and_truth(tmp_path):
+    from click.testing import CliRunner
+
+    from piezowatch.ingest.mcap_io import ReadReport, read_messages
+    from piezowatch.models.sim.cli import simulate_cmd
+
+    out = tmp_path / "run.mcap"
+    res = CliRunner().invoke(simulate_cmd, ["-n", "2", "--duration", "2", "--faults", "broken_wire",
+                                            "--impacts-per-s", "2", "--seed", "3", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    rep = ReadReport(str(out))
+    msgs = list(read_messages(str(out), rep))
+    assert rep.corrupt_records == 0 and not rep.cut_short
+    iv = [m for m in msgs if m.key.endswith("/iv")]
+    meta = [json.loads(m.data) for m in msgs if m.key.endswith("/meta")]
+    assert len(iv) == 2 * 40 and {m["actuator"] for m in meta} == {"act-000", "act-001"}
+    for field in ("capacitance_f", "rated_voltage_v", "curie_c", "max_temp_c", "ambient_c",
+                  "ipp_temp_coeff_per_c", "disp_temp_coeff_per_c", "thermal_tau_s", "kind"):
+        assert field in meta[0]
+    assert 2.0e-6 < meta[0]["capacitance_f"] < 3.0e-6
+    frames = [decode(m.data) for m in iv if m.key == "piezo/sim/act-000/iv"]
+    assert [f.seq for f in frames] == list(range(40))
+    assert all(m.log_time_ns == decode(m.data).t0_ns for m in iv)
+    truth = json.loads((tmp_path / "run.mcap.truth.json").read_text())
+    a0 = truth["actuators"]["sim/act-000"]
+    assert a0["faults"][0]["kind"] == "broken_wire"
+    assert len(a0["windows"]["t_ns"]) == 4 and a0["windows"]["temp_c"][0] == pytest.approx(25, abs=0.5)
+    onset = a0["faults"][0]["onset_ns"]
+    cur = np.concatenate([f.current_a for f in frames if f.t0_ns > onset + 50_000_000])
+    assert np.ptp(cur) < 0.01                                        # broken wire in the file
+    assert "impacts" in a0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.zenoh
+def test_live_fleet_over_zenoh_honours_cmd():
+    from piezowatch.ingest.zenoh_io import open_session
+
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    router = open_session("router", [ep], [])
+    got: list[tuple[str, bytes]] = []
+    lock = threading.Lock()
+
+    def on(sample):
+        with lock:
+            got.append((str(sample.key_expr), sample.payload.to_bytes()))
+    sub = router.declare_subscriber("piezo/**", on)
+    try:
+        fleet = Fleet(2, seed=1, duration_s=4.0, randomise=False, noise_a=0.0, noise_v=0.0, mains_a=0.0)
+        live = LiveFleet(fleet, connect=[ep], speed=2.0, cmd_latency_s=0.25).start(4.0)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            with lock:
+                n_iv = sum(1 for k, _ in got if k == "piezo/sim/act-001/iv")
+            if n_iv >= 5:
+                break
+            time.sleep(0.02)
+        assert n_iv >= 5
+        router.put("piezo/sim/act-001/cmd", json.dumps({"type": "amplitude_scale", "scale": 0.8, "seq": 3,
+                                                       "t_ns": 0, "reason": "test"}))
+        time.sleep(0.3)
+        router.put("piezo/sim/act-001/cmd", json.dumps({"type": "amplitude_scale", "scale": 0.5, "seq": 2}))
+        live.join(30)
+    finally:
+        sub.undeclare()
+        router.close()
+    frames = {k: [decode(b) for kk, b in got if kk == f"piezo/sim/{k}/iv"] for k in ("act-000", "act-001")}
+    metas = [json.loads(b) for k, b in got if k.endswith("/meta")]
+    assert {m["actuator"] for m in metas} == {"act-000", "act-001"}
+    assert len(frames["act-001"]) == 80 and [f.seq for f in frames["act-001"]] == list(range(80))
+    last = np.concatenate([f.voltage_v for f in frames["act-001"][-4:]])
+    assert np.ptp(last) == pytest.approx(160.0, abs=0.5)             # newest seq 3 (0.8), not the stale seq 2
+    other = np.concatenate([f.voltage_v for f in frames["act-000"][-4:]])
+    assert np.ptp(other) == pytest.approx(200.0, abs=0.5)
+    applied = [c for c in live.commands if c["seq"] == 3][0]
+    assert 0.25e9 <= applied["applied_ns"] - applied["received_ns"] < 0.25e9 + 60e6
+    assert [c["applied_ns"] for c in live.commands if c["seq"] == 2] == [None]
