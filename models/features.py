@@ -4,8 +4,8 @@ Per window (<= 1 s, the pipeline's 0.5 s event-time windows) over the
 complete drive cycles it holds (:mod:`piezowatch.models.cycles`):
 
 - ``drive_on`` (1.0/0.0: a periodic drive of at least ``min_vpp_v`` and two
-  complete cycles), ``drive_hz``, ``n_cycles``, ``vpp_v`` (median of the
-  per-cycle peak-to-peak voltage), ``shape_factor`` (ac rms / half Vpp:
+  complete cycles), ``drive_hz``, ``n_cycles``, ``vpp_v`` (90th percentile of
+  the per-cycle peak-to-peak voltage: sampling cuts peaks short), ``shape_factor`` (ac rms / half Vpp:
   triangle 0.577, sine 0.707, square 1.0), ``drive_steady`` (1.0 when Vpp and
   period agree within ``steady_tol`` over the cycles: no drive step inside).
 - ``ipp_a``: thesis ch. 6's peak-to-peak current, per cycle then the median
@@ -125,7 +125,8 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     res = isf - an @ coef
     use = w > 0
     mad = np.median(np.abs(res[use] - np.median(res[use])))
-    sigma = 1.4826 * mad + 1e-15 + 1e-9 * np.sqrt(np.mean(isf * isf))
+    # Floor at 1 % of the rms current: only spikes go, never the corners of a waveform.
+    sigma = max(1.4826 * mad, 0.01 * float(np.sqrt(np.mean(isf * isf)))) + 1e-18
     keep = use & (np.abs(res) < 6 * sigma)
     if keep.sum() > a.shape[1] * 4:
         coef = _solve(an, isf, keep.astype(np.float64))
@@ -187,11 +188,15 @@ def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[flo
     sub = Cycles(bounds, cyc.crossings_s - b0 / fs, cyc.mid_v, cyc.half_amp_v)
     per = cycle_features(vs, is_, fs, sub, i_clean=i_clean)
     vpp_c, per_c = per["vpp_v"], per["period_s"]
-    vpp = float(np.median(vpp_c))
+    # Sampling cuts a sharp peak short, by a cycle-to-cycle varying amount: the 90th
+    # percentile over the cycles is near the true peak, still immune to a few spikes.
+    vpp = float(np.percentile(vpp_c, 90))
     ipp = float(np.median(per["ipp_a"]))
     lo, hi = np.percentile(vpp_c, [2, 98])
     plo, phi = np.percentile(per_c, [2, 98])
-    steady = (hi - lo) <= steady_tol * vpp and (phi - plo) <= max(steady_tol * np.median(per_c), 1.5 / fs)
+    # Sampling misses a sharp peak by up to half a sample's slope: allow for it.
+    slack_v = 2.0 * float(np.percentile(np.abs(np.diff(vs)), 99))
+    steady = (hi - lo) <= steady_tol * vpp + slack_v and (phi - plo) <= max(steady_tol * np.median(per_c), 1.5 / fs)
     c, g = fit["capacitance_f"], fit["conductance_s"]
     vrms = float(np.std(vs))
     mw = fit["mains_wave_a"]
