@@ -120,7 +120,10 @@ class RecordingWriter:
     is compressed and written; a chunk is the unit lost to damage and the unit
     buffered in memory); ``compression`` (``"zstd"``, ``"lz4"``, ``"none"``,
     default the best available). ``flush()`` writes the chunk in progress, so
-    a crash loses at most what came after the last flush.
+    a crash loses at most what came after the last flush (the reader reads
+    such a file up to there and says ``cut_short``). Times outside MCAP's u64
+    range (a clock before 1970) are clamped into it; the frame bytes keep the
+    true ``t0_ns``. Not thread-safe: one writer per thread or a lock.
     """
 
     def __init__(self, path: str | os.PathLike, *, chunk_size: int = 1 << 20,
@@ -175,6 +178,14 @@ class RecordingWriter:
             raise ValueError("recording is closed")
         cid = self._channel(key_expr, encoding)
         seq = self._seq[cid]
+        try:
+            head = _MSG.pack(Opcode.MESSAGE, _MSG_HEAD + len(data), cid, seq, log_time_ns, publish_time_ns)
+        except struct.error:
+            # MCAP times are u64: a driver clock before 1970 must not stop the recording;
+            # the frame itself keeps its true t0_ns.
+            log_time_ns = min(max(int(log_time_ns), 0), 2**64 - 1)
+            publish_time_ns = min(max(int(publish_time_ns), 0), 2**64 - 1)
+            head = _MSG.pack(Opcode.MESSAGE, _MSG_HEAD + len(data), cid, seq, log_time_ns, publish_time_ns)
         self._seq[cid] = (seq + 1) & 0xFFFFFFFF
         self._counts[cid] += 1
         chunk = self._chunk
@@ -189,7 +200,7 @@ class RecordingWriter:
             idx = self._index[cid] = array("Q")
         idx.append(log_time_ns)
         idx.append(len(chunk))
-        chunk += _MSG.pack(Opcode.MESSAGE, _MSG_HEAD + len(data), cid, seq, log_time_ns, publish_time_ns)
+        chunk += head
         chunk += data
         self.messages += 1
         if len(chunk) >= self.chunk_size:
@@ -646,6 +657,8 @@ def read_messages(path: str | os.PathLike, report: ReadReport | None = None) -> 
         except OSError as e:
             rep.error = f"read error: {e.strerror or e}"
             rep.cut_short = True
+        except Exception as e:  # noqa: BLE001 - a reader bug must not take the pipeline down; say it
+            rep.error = f"unreadable: {type(e).__name__}: {e}"
 
 
 def read_many(paths: Iterable[str | os.PathLike], reports: list[ReadReport] | None = None) -> Iterator[Message]:

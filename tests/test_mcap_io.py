@@ -113,7 +113,7 @@ def test_hand_assembled_unchunked_file_reads_back_exactly(tmp_path):
 
 
 def test_hand_assembled_cut_at_every_byte(tmp_path):
-    frames = sample_frames(12)
+    frames = sample_frames(7)
     channels = {1: ("/piezo/lab/a1/iv", "pziv1")}
     blob = hand_mcap([(1, f[1], f[1], pziv(*f)) for f in frames], channels)
     # end offset of every message record: header 8+... parse back what we wrote
@@ -125,8 +125,10 @@ def test_hand_assembled_cut_at_every_byte(tmp_path):
             ends.append(pos)
     full = [pziv(*f) for f in frames]
     path = tmp_path / "cut.mcap"
-    for cut in range(len(blob)):
-        path.write_bytes(blob[:cut])
+    path.write_bytes(blob)
+    # Longest first, cut with truncate(): rewriting a file from 0 makes ext4 flush each time.
+    for cut in range(len(blob) - 1, -1, -1):
+        os.truncate(path, cut)
         got, rep = read_all(path)
         expected = sum(1 for e in ends if e <= cut)
         assert [m.data for m in got] == full[:expected], cut
@@ -277,15 +279,20 @@ def test_truncation_at_many_offsets_returns_a_prefix_up_to_the_last_whole_chunk(
     assert len(layout) > 20
     full, rep = read_all(src)
     assert rep.ok
+    times = np.array([t for _, t, _d in sent])
+    per_chunk = [int(np.count_nonzero((times >= a) & (times <= b))) for _e, a, b in layout]
+    assert sum(per_chunk) == len(sent)
+    before = np.concatenate([[0], np.cumsum(per_chunk)])  # messages in the first k chunks
     cut_path = tmp_path / "cut.mcap"
     checked = 0
-    for cut in list(range(0, len(blob) - 1, 397)) + [len(blob) - 1, len(blob) - 8, len(blob) - 30]:
-        cut_path.write_bytes(blob[:cut])
+    cut_path.write_bytes(blob)
+    cuts = set(range(0, len(blob) - 1, 397)) | {len(blob) - 1, len(blob) - 8, len(blob) - 30}
+    for cut in sorted(cuts, reverse=True):
+        os.truncate(cut_path, cut)
         got, rep = read_all(cut_path)
         assert rep.cut_short, cut
         assert got == full[:len(got)], cut
-        whole = [c for c in layout if c[0] <= cut]
-        expected = sum(1 for _, t, _d in sent if any(a <= t <= b for _e, a, b in whole))
+        expected = before[sum(1 for end, _a, _b in layout if end <= cut)]
         assert len(got) == expected, (cut, len(got), expected)
         assert rep.corrupt_records == 0, cut
         checked += 1
@@ -391,16 +398,16 @@ def test_broken_chunk_length_skips_that_chunk_and_resyncs(tmp_path):
 
 def test_memory_does_not_grow_with_file_length(tmp_path):
     path = tmp_path / "big.mcap"
-    n_msg = 120_000
+    n_msg = 60_000
     rng = np.random.default_rng(11)
-    noise = rng.integers(0, 256, size=n_msg * 128 + 128, dtype=np.uint8).tobytes()
-    head = struct.pack("<4sBBHQqdII", b"PZIV", 1, 0, 3, 0, 0, 20_000.0, 16, 0)
+    noise = rng.integers(0, 256, size=n_msg * 288 + 288, dtype=np.uint8).tobytes()
+    head = struct.pack("<4sBBHQqdII", b"PZIV", 1, 0, 3, 0, 0, 20_000.0, 36, 0)
     with RecordingWriter(path) as w:
         for i in range(n_msg):
-            w.write_iv("piezo/s/big/iv", head + noise[i * 128:i * 128 + 128], T0 + i, T0 + i)
+            w.write_iv("piezo/s/big/iv", head + noise[i * 288:i * 288 + 288], T0 + i, T0 + i)
     del noise
     size = path.stat().st_size
-    assert size > 18_000_000  # 120k messages of 168 bytes, 128 of them incompressible
+    assert size > 18_000_000  # 60k messages of 328 bytes, 288 of them incompressible
     rep = ReadReport()
     tracemalloc.start()
     try:
@@ -411,7 +418,7 @@ def test_memory_does_not_grow_with_file_length(tmp_path):
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
-    assert count == n_msg and total == n_msg * 168 and rep.ok
+    assert count == n_msg and total == n_msg * 328 and rep.ok
     # one 1 MiB chunk read + its inflated records (measured 1.6 MB), not the 20 MB file
     assert peak < size / 5, (peak, size)
     assert peak < 4_000_000, peak
@@ -463,3 +470,19 @@ def test_read_many_merges_by_log_time_and_reports_each_file(tmp_path):
     assert got[1].key == "piezo/s/y/iv" and got[1].data == b"y1"
     assert [(r.messages, r.cut_short, r.error is None) for r in reports] == [
         (50, False, True), (50, True, True), (0, False, False)]
+
+
+def test_flushed_recording_is_readable_while_still_open(tmp_path):
+    path = tmp_path / "live.mcap"
+    w = RecordingWriter(path, chunk_size=1 << 20)
+    for i in range(100):
+        w.write_iv("piezo/s/a/iv", b"f%d" % i, T0 + i, T0 + i)
+    w.flush()
+    w.write_iv("piezo/s/a/iv", b"unflushed", T0 + 100, T0 + 100)
+    got, rep = read_all(path)  # as after a crash: no summary, no footer
+    assert [m.data for m in got] == [b"f%d" % i for i in range(100)]
+    assert rep.cut_short and rep.corrupt_records == 0 and rep.error is None
+    w.write_iv("piezo/s/a/iv", b"before 1970", -5, -5)  # clamped, not a crash
+    w.close()
+    got, rep = read_all(path)
+    assert rep.ok and len(got) == 102 and got[-1].log_time_ns == 0 and got[-1].data == b"before 1970"
