@@ -442,3 +442,31 @@ def test_live_fleet_over_zenoh_honours_cmd():
     applied = [c for c in live.commands if c["seq"] == 3][0]
     assert 0.25e9 <= applied["applied_ns"] - applied["received_ns"] < 0.25e9 + 60e6
     assert [c["applied_ns"] for c in live.commands if c["seq"] == 2] == [None]
+
+
+def test_wear_counts_driven_cycles_across_sessions():
+    p = quiet()
+    wear = Fault("wear", 0.0, wear_cycles=1000.0, wear_frac=0.05)
+    s1 = Simulator(p, Drive.sessions(2, 0.5, 0.5, "triangle", 200, 100), seed=1, faults=[wear])
+    _, ch1 = run(s1, 40)                                             # 2 s, of which 1 s driven
+    assert s1.state.cycles == pytest.approx(100.0, abs=0.5)          # pauses add no cycles
+    end_ipp = np.ptp(ch1["current"][int(1.2 * FS):int(1.5 * FS)])
+    # the next session is a new driver run; the actuator remembers its cycles
+    s2 = Simulator(p, Drive.constant("triangle", 200, 100), seed=2, faults=[wear], cycles0=s1.state.cycles)
+    _, ch2 = run(s2, 4)
+    assert np.ptp(ch2["current"][:2000]) < end_ipp                     # no reset to new
+    fresh = Simulator(p, Drive.constant("triangle", 200, 100), seed=2)
+    _, ch3 = run(fresh, 4)
+    assert np.ptp(ch2["current"][:2000]) / np.ptp(ch3["current"][:2000]) == pytest.approx(1 - 0.05 * 100 / 1000, abs=0.002)
+
+
+def test_reference_temperature_and_force_channels():
+    p = quiet(thermal_tau_s=5.0)
+    sim = Simulator(p, Drive.constant("triangle", 200, 180), seed=1, temperature_channel=True, force_channel=True,
+                    impacts=[Impact(0.1, 50.0, 2e-3)])
+    fr, ch = run(sim, 40)
+    assert fr[0].mask == 1 | 2 | 4 | 8 | 16
+    assert ch["temperature"][-1000:].mean() == pytest.approx(sim.state.temp_c, abs=0.15)  # rising ~2 degC/s
+    assert sim.state.temp_c - 25 > 2.0
+    assert ch["force"].max() == pytest.approx(50.0, rel=0.01)
+    assert np.argmax(ch["force"]) == pytest.approx(0.101 * FS, abs=2)

@@ -35,6 +35,7 @@ def _faults(ctx, param, value):
 @click.option("--waveform", default="triangle", show_default=True, type=click.Choice(["triangle", "sine", "trapezoid"]))
 @click.option("--vpp", type=float, default=None, help="Drive peak-to-peak voltage (default: rated).")
 @click.option("--freq", type=float, default=None, help="Drive frequency, Hz (default: the preset's).")
+@click.option("--schedule", default=None, help="Drive schedule, e.g. triangle:200:100:10,off:5,sine:150:120 (overrides --waveform/--vpp/--freq).")
 @click.option("--sample-rate", type=float, default=None, help="Hz (default: the preset's, 20 kHz for stacks).")
 @click.option("--frame-samples", default=1000, show_default=True, type=click.IntRange(1, 1_000_000))
 @click.option("--impacts-per-s", default=0.0, show_default=True, type=float, help="Random impact rate.")
@@ -47,7 +48,7 @@ def _faults(ctx, param, value):
 @click.option("--speed", default=1.0, show_default=True, type=float, help="Live: event time / wall time; 0 = as fast as possible.")
 @click.option("--cmd-latency", default=0.0, show_default=True, type=float, help="Live: seconds before a command takes effect.")
 @click.option("--truth", "truth_path", type=click.Path(dir_okay=False), default=None, help="Live: write the ground truth here at the end.")
-def simulate_cmd(actuators, duration, seed, preset, faults, site, waveform, vpp, freq, sample_rate,
+def simulate_cmd(actuators, duration, seed, preset, faults, site, waveform, vpp, freq, schedule, sample_rate,
                  frame_samples, impacts_per_s, restart_at, out, zenoh_connect, zenoh_listen, zenoh_mode,
                  prefix, speed, cmd_latency, truth_path):
     """Simulate actuators (physics per DOMAIN.md) to MCAP or live over zenoh."""
@@ -57,8 +58,12 @@ def simulate_cmd(actuators, duration, seed, preset, faults, site, waveform, vpp,
     if not out and not zenoh_connect and not zenoh_listen:
         raise click.UsageError("give --out FILE.mcap or --zenoh-connect/--zenoh-listen ENDPOINT")
     base = ActuatorParams.preset(preset)
-    drive = Drive([Segment(waveform, base.rated_voltage_v if vpp is None else vpp,
-                           base.default_drive_hz if freq is None else freq)])
+    try:
+        drive = (Drive.parse(schedule) if schedule else
+                 Drive([Segment(waveform, base.rated_voltage_v if vpp is None else vpp,
+                                base.default_drive_hz if freq is None else freq)]))
+    except ValueError as err:
+        raise click.BadParameter(str(err), param_hint="--schedule") from None
     fleet = Fleet(actuators, seed=seed, preset=preset, faults=faults, duration_s=duration, site=site,
                   drive=drive, sample_rate_hz=sample_rate, frame_samples=frame_samples,
                   impact_rate_hz=impacts_per_s, restart_at_s=restart_at)

@@ -233,6 +233,41 @@ class Drive:
     repeat: bool = False
 
     @classmethod
+    def sessions(cls, n: int, on_s: float, off_s: float, waveform: str = "triangle", vpp_v: float = 200.0,
+                 drive_hz: float = 100.0) -> "Drive":
+        """``n`` drive sessions of ``on_s`` separated by pauses of ``off_s``."""
+        segs: list[Segment] = []
+        for _ in range(n):
+            segs += [Segment(waveform, vpp_v, drive_hz, on_s), Segment("off", duration_s=off_s)]
+        return cls(segs)
+
+    @classmethod
+    def parse(cls, spec: str) -> "Drive":
+        """``"triangle:200:100:10,off:5,sine:150:120:10"`` (waveform:vpp:hz:duration_s,
+        ``off:duration_s``; a last segment without duration runs forever; a trailing
+        ``,repeat`` loops the schedule).
+
+        >>> d = Drive.parse("triangle:200:100:10,off:5,sine:150:120")
+        >>> [(s.waveform, s.vpp_v, s.drive_hz, s.duration_s) for s in d.segments]
+        [('triangle', 200.0, 100.0, 10.0), ('off', 0.0, 0.0, 5.0), ('sine', 150.0, 120.0, inf)]
+        """
+        parts = [p.strip() for p in spec.split(",") if p.strip()]
+        repeat = bool(parts) and parts[-1] == "repeat"
+        if repeat:
+            parts = parts[:-1]
+        segs = []
+        try:
+            for p in parts:
+                f = p.split(":")
+                if f[0] == "off":
+                    segs.append(Segment("off", 0.0, 0.0, float(f[1]) if len(f) > 1 else math.inf))
+                else:
+                    segs.append(Segment(f[0], float(f[1]), float(f[2]), float(f[3]) if len(f) > 3 else math.inf))
+        except (IndexError, ValueError) as err:
+            raise ValueError(f"bad drive schedule {spec!r}: {err}") from None
+        return cls(segs, repeat)
+
+    @classmethod
     def constant(cls, waveform: str = "triangle", vpp_v: float = 200.0, drive_hz: float = 100.0,
                  offset_v: float | None = None) -> "Drive":
         return cls([Segment(waveform, vpp_v, drive_hz, math.inf, offset_v)])
@@ -438,7 +473,10 @@ class Simulator:
     ``restarts`` (list of :class:`Restart`), ``displacement`` (emit the channel),
     ``scale_slew_per_s`` (how fast the driver moves to a new amplitude scale),
     ``truth_window_s`` (ground-truth window), ``cycles0`` (wear history of earlier sessions),
-    ``temp0_c`` (initial temperature, default ambient).
+    ``temp0_c`` (initial temperature, default ambient), ``temperature_channel`` (add a
+    reference thermistor channel, noise ``noise_temp_c``), ``force_channel`` (add the
+    external force channel). ``cycles0`` counts towards an active ``wear`` fault whose
+    onset is <= 0 (wear carried over from earlier drive sessions).
 
     Ground truth accumulates in :attr:`truth` (see :meth:`truth_dict`).
     """
@@ -448,7 +486,8 @@ class Simulator:
                  frame_samples: int = 1000, impacts=(), impact_rate_hz: float = 0.0,
                  impact_force_n: tuple[float, float] = (20.0, 200.0), restarts=(),
                  displacement: bool = True, scale_slew_per_s: float = 2.0,
-                 truth_window_s: float = 0.5, cycles0: float = 0.0, temp0_c: float | None = None):
+                 truth_window_s: float = 0.5, cycles0: float = 0.0, temp0_c: float | None = None,
+                 temperature_channel: bool = False, force_channel: bool = False, noise_temp_c: float = 0.05):
         self.params = params
         self.drive = drive if drive is not None else Drive.constant("triangle", params.rated_voltage_v,
                                                                    params.default_drive_hz)
@@ -462,6 +501,9 @@ class Simulator:
         self.impact_force_n = tuple(impact_force_n)
         self.restarts = sorted(restarts, key=lambda r: r.at_s)
         self.displacement = displacement
+        self.temperature_channel = temperature_channel
+        self.force_channel = force_channel
+        self.noise_temp_c = float(noise_temp_c)
         self.scale_slew_per_s = float(scale_slew_per_s)
         self.window_ns = int(round(truth_window_s * 1e9))
         ss = np.random.SeedSequence(seed)
@@ -471,7 +513,9 @@ class Simulator:
         self.truth: dict[str, Any] = {"windows": {k: [] for k in _WINDOW_KEYS}, "faults": [],
                                       "impacts": [], "dropouts": [], "restarts": []}
         self._state = SimState(temp_c=params.ambient_c if temp0_c is None else float(temp0_c),
-                               cycles=float(cycles0))
+                               cycles=float(cycles0),
+                               wear_cycles=float(cycles0) if any(f.kind == "wear" and f.onset_s <= 0
+                                                                 for f in self.faults) else 0.0)
         self._state.impacts = [[i.t_s, i.force_n, i.duration_s] for i in self.explicit_impacts]
 
     # -- state ---------------------------------------------------------------
@@ -577,7 +621,7 @@ class Simulator:
         st = self._state
         d = st.scale_target - st.scale
         if d == 0.0:
-            return np.full(t_rel.shape, st.scale)
+            return st.scale     # a scalar broadcasts: cheaper than a constant array
         step = np.minimum(t_rel * self.scale_slew_per_s, abs(d))
         return st.scale + math.copysign(1.0, d) * step
 
@@ -606,8 +650,8 @@ class Simulator:
         t_s = ts + k[:-1] * dt
         scale_h = self._scale_profile(t_h - ts)
         scale_s = self._scale_profile(t_s - ts)
-        v_all, vdc_all, vpp_all, f_all, _, _ = self.drive.evaluate(np.concatenate([t_h, t_s]),
-                                                                   np.concatenate([scale_h, scale_s]))
+        scale_all = scale_h if np.ndim(scale_h) == 0 else np.concatenate([scale_h, scale_s])
+        v_all, vdc_all, vpp_all, f_all, _, _ = self.drive.evaluate(np.concatenate([t_h, t_s]), scale_all)
         v_h = v_all[:n + 1]
         v_s, vdc_s, vpp_s, f_s = v_all[n + 1:], vdc_all[n + 1:], vpp_all[n + 1:], f_all[n + 1:]
         conn_h, g_heat, g_bd, c_fac, a_fac = self._fault_factors(t_h, None)
@@ -635,14 +679,14 @@ class Simulator:
         g_loss0 = p.tan_delta * 2.0 * np.pi * f_s * c0
         p_w = float(np.mean(conn_s * (g_loss0 * v_ac_s ** 2 + (p.g_leak_at(st.temp_c) + g_heat_s) * v_act_s ** 2)))
         t_ss = p.ambient_c + p_w * p.r_th_k_per_w
-        decay = np.exp(-(t_s - ts) / p.thermal_tau_s)
-        temp_s = t_ss + (st.temp_c - t_ss) * decay
         temp_end = t_ss + (st.temp_c - t_ss) * math.exp(-n * dt / p.thermal_tau_s)
+        # a frame is far shorter than tau: the exponential is linear within it
+        temp_s = st.temp_c + (temp_end - st.temp_c) * (k[:-1] / n)
 
         c_s = p.capacitance_at(temp_s, vpp_s, c_fac_s)
         g_loss = p.tan_delta * 2.0 * np.pi * f_s * c_s
         i_cap = c_s * np.diff(v_act_h) / dt
-        i_res = np.where(conn_s, g_loss * v_ac_s + (p.g_leak_at(temp_s) + g_heat_s + g_bd_s) * v_act_s, 0.0)
+        i_res = np.where(conn_s, g_loss * v_ac_s + (p.g_leak_at(0.5 * (st.temp_c + temp_end)) + g_heat_s + g_bd_s) * v_act_s, 0.0)
         i_drive = i_cap + i_res
         # impacts: direct-effect charge d_eff * F, as current through the voltage driver
         if st.impacts:
@@ -675,6 +719,11 @@ class Simulator:
         disp = stroke + p.length_m * p.thermal_expansion_per_c * (temp_s - p.ambient_c)
         if f_s_n is not None:
             disp = disp - f_s_n / p.stiffness_n_per_m
+        if self.temperature_channel:
+            noise = self._rng["noise"].standard_normal(n) * self.noise_temp_c if self.noise_temp_c else 0.0
+            chans["temperature"] = (temp_s + noise).astype(np.float32)
+        if self.force_channel:
+            chans["force"] = (np.zeros(n) if f_s_n is None else f_s_n).astype(np.float32)
         if self.displacement:
             noise = self._rng["noise"].standard_normal(n) * p.noise_m if p.noise_m else 0.0
             chans["displacement"] = (disp + noise).astype(np.float32)
@@ -687,7 +736,7 @@ class Simulator:
         self._accumulate(t_s, temp_s, c_s, v_s, stroke, i_drive, f_s, scale_s)
         frame = Frame(seq=st.seq, t0_ns=self.frame_t0_ns(st.frame), sample_rate_hz=self.fs, channels=chans)
         st.temp_c = float(temp_end)
-        st.scale = float(scale_h[-1])
+        st.scale = float(scale_h if np.ndim(scale_h) == 0 else scale_h[-1])
         st.v_act_end_v = float(v_act_h[-1])
         st.frame += 1
         st.seq += 1
@@ -708,6 +757,7 @@ class Simulator:
         t_ns = self.t0_ns + np.round(np.asarray(t_s) * 1e9).astype(np.int64)
         wid = (t_ns - self.t0_ns) // self.window_ns
         w = np.ones(len(t_ns)) if weight is None else np.asarray(weight, float)
+        scale = np.broadcast_to(scale, t_ns.shape)
         vmin, vmax = (v, v) if not isinstance(v, tuple) else v
         smin, smax = (stroke, stroke) if not isinstance(stroke, tuple) else stroke
         imin, imax = (i, i) if not isinstance(i, tuple) else i
