@@ -405,11 +405,48 @@ def _parse_channel(buf: bytes, body: int, end: int) -> tuple[int, str, str]:
 
 
 class _Channels(dict):
-    """channel id -> (topic, key, encoding)."""
+    """channel id -> (topic, key, encoding), with the summary as a last resort.
 
-    def define(self, buf: bytes, body: int, end: int) -> None:
+    Writers that put Channel records inside chunks (the ``mcap`` library does)
+    lose them with a damaged chunk; the summary repeats them. It is consulted
+    once, only when a message names an unknown channel, with ``pread`` so the
+    streaming read is not disturbed.
+    """
+
+    def __init__(self, fd: int | None = None, size: int = 0):
+        super().__init__()
+        self._fd, self._size = fd, size
+
+    def define(self, buf: bytes, body: int, end: int, replace: bool = True) -> None:
         cid, topic, encoding = _parse_channel(buf, body, end)
-        self[cid] = (topic, topic[1:] if topic.startswith("/") else topic, encoding)
+        if replace or cid not in self:
+            self[cid] = (topic, topic[1:] if topic.startswith("/") else topic, encoding)
+
+    def missing(self, cid: int) -> tuple[str, str, str] | None:
+        if self._fd is not None:
+            fd, self._fd = self._fd, None
+            try:
+                self._from_summary(fd)
+            except (OSError, struct.error, ValueError, UnicodeDecodeError):
+                pass  # no usable summary: the message stays unknown and counted
+        return self.get(cid)
+
+    def _from_summary(self, fd: int) -> None:
+        footer_at = self._size - 8 - _FOOTER_BYTES
+        tail = os.pread(fd, _FOOTER_BYTES + 8, footer_at)
+        if len(tail) != _FOOTER_BYTES + 8 or tail[-8:] != MAGIC or tail[0] != Opcode.FOOTER:
+            return
+        (pos,) = _U64.unpack_from(tail, 9)
+        if not 8 < pos < footer_at:
+            return
+        while pos + 9 <= footer_at:
+            op, length = _REC.unpack_from(os.pread(fd, 9, pos), 0)
+            if pos + 9 + length > footer_at:
+                return
+            if op == Opcode.CHANNEL and length < 1 << 20:
+                body = os.pread(fd, length, pos + 9)
+                self.define(body, 0, length, replace=False)
+            pos += 9 + length
 
 
 def _records(buf: bytes, pos: int, end: int, channels: _Channels, report: ReadReport) -> Iterator[Message]:
@@ -426,6 +463,8 @@ def _records(buf: bytes, pos: int, end: int, channels: _Channels, report: ReadRe
                     report.corrupt_records += 1
                     return
                 ch = get(cid)
+                if ch is None:
+                    ch = channels.missing(cid)
                 if ch is None:
                     report.corrupt_records += 1
                 else:
@@ -556,7 +595,7 @@ class _FileReader:
 
     def run(self) -> Iterator[Message]:
         rep = self.report
-        channels = _Channels()
+        channels = _Channels(self.f.fileno(), self.size)
         if not self.need(8) or self.buf[:8] != MAGIC:
             head = self.buf[:8]
             if len(head) < 8 and MAGIC.startswith(head):

@@ -486,3 +486,29 @@ def test_flushed_recording_is_readable_while_still_open(tmp_path):
     w.close()
     got, rep = read_all(path)
     assert rep.ok and len(got) == 102 and got[-1].log_time_ns == 0 and got[-1].data == b"before 1970"
+
+
+def test_library_file_whose_first_chunk_held_the_channels(tmp_path):
+    # The mcap library writes Channel records inside the chunk in progress: damage
+    # chunk 0 and only the summary still names the channels of the later chunks.
+    frames = sample_frames(400)
+    path = tmp_path / "lib.mcap"
+    library_file(path, frames, chunk_size=3000)
+    blob = bytearray(path.read_bytes())
+    chunks = chunk_offsets(bytes(blob))
+    assert len(chunks) > 10
+    start, length = chunks[0]
+    mid = start + length // 2
+    blob[mid:mid + 8] = b"\xff" * 8
+    path.write_bytes(bytes(blob))
+    got, rep = read_all(path)
+    assert rep.corrupt_records == 1 and not rep.cut_short and rep.error is None
+    full = [pziv(*f) for f in frames]
+    datas = [m.data for m in got]
+    lost = len(full) - len(datas)
+    assert 0 < lost < 40 and datas == full[lost:]
+    assert {m.key for m in got} == {"piezo/lab/a2/iv"}
+    # cut short as well: no summary to fall back on, every later message counted
+    os.truncate(path, len(blob) - 200)
+    got, rep = read_all(path)
+    assert got == [] and rep.cut_short and rep.corrupt_records == 1 + len(full) - lost
