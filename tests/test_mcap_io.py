@@ -5,7 +5,6 @@ import os
 import random
 import struct
 import tracemalloc
-import zlib
 
 import numpy as np
 import pytest

@@ -38,6 +38,7 @@ def test_clean_stream_is_continuous_and_counts_nothing():
     assert all(v.accept for v in vs)
     assert vs[0].discontinuity and not any(v.discontinuity for v in vs[1:])
     assert all(v.events == () for v in vs)
+    assert list(s.counters()) == list(COUNTERS)
     assert sum(s.counters().values()) - s.accepted == 0
     assert s.last_seq == 99 and s.last_end_ns == T0 + 100 * FRAME_NS
 
