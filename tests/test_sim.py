@@ -331,6 +331,11 @@ def test_driver_restart_seq_back_to_zero():
     assert seqs[:10] == list(range(10)) and seqs[10:] == list(range(5))
     assert fr[10].t0_ns - fr[9].t0_ns == 250_000_000                 # 50 ms frame + 200 ms down
     assert sim.truth["restarts"][0]["t_ns"] == sim.t0_ns + 500_000_000
+    # soft start: the driver ramps up from 0 V, no current step larger than a normal peak
+    i_after = np.concatenate([f.current_a for f in fr[10:]])
+    i_before = np.concatenate([f.current_a for f in fr[:10]])
+    assert np.abs(i_after).max() <= np.abs(i_before).max() * 1.01
+    assert np.ptp(fr[10].voltage_v) < 0.5 * np.ptp(fr[9].voltage_v)
 
 
 # ----------------------------------------------------------------- state round trip
@@ -379,7 +384,8 @@ def test_mcap_recording_meta_and_truth(tmp_path):
     for field in ("capacitance_f", "rated_voltage_v", "curie_c", "max_temp_c", "ambient_c",
                   "ipp_temp_coeff_per_c", "disp_temp_coeff_per_c", "thermal_tau_s", "kind"):
         assert field in meta[0]
-    assert 2.0e-6 < meta[0]["capacitance_f"] < 3.0e-6
+    # meta carries the datasheet values; the truth file the actuator's randomised true ones
+    assert meta[0]["capacitance_f"] == pytest.approx(ActuatorParams.preset("piezo1").capacitance_f)
     frames = [decode(m.data) for m in iv if m.key == "piezo/sim/act-000/iv"]
     assert [f.seq for f in frames] == list(range(40))
     assert all(m.log_time_ns == decode(m.data).t0_ns for m in iv)
@@ -390,7 +396,9 @@ def test_mcap_recording_meta_and_truth(tmp_path):
     onset = a0["faults"][0]["onset_ns"]
     cur = np.concatenate([f.current_a for f in frames if f.t0_ns > onset + 50_000_000])
     assert np.ptp(cur) < 0.01                                        # broken wire in the file
-    assert "impacts" in a0
+    assert a0["true"]["capacitance_f"] != a0["meta"]["capacitance_f"]
+    assert abs(a0["true"]["capacitance_f"] / a0["meta"]["capacitance_f"] - 1) < 0.25
+    assert len(a0["impacts"]) == len([x for x in a0["impacts"] if x["t_ns"] < frames[-1].end_ns]) > 0
 
 
 def _free_port() -> int:
@@ -470,3 +478,30 @@ def test_reference_temperature_and_force_channels():
     assert sim.state.temp_c - 25 > 2.0
     assert ch["force"].max() == pytest.approx(50.0, rel=0.01)
     assert np.argmax(ch["force"]) == pytest.approx(0.101 * FS, abs=2)
+
+
+@pytest.mark.zenoh
+def test_cli_live_mode_publishes(tmp_path):
+    from click.testing import CliRunner
+
+    from piezowatch.ingest.zenoh_io import open_session
+    from piezowatch.models.sim.cli import simulate_cmd
+
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    router = open_session("router", [ep], [])
+    got: list[bytes] = []
+    sub = router.declare_subscriber("piezo/sim/act-000/iv", lambda s: got.append(s.payload.to_bytes()))
+    try:
+        res = CliRunner().invoke(simulate_cmd, ["--duration", "1", "--speed", "0", "--zenoh-connect", ep,
+                                                "--truth", str(tmp_path / "t.json")])
+        assert res.exit_code == 0, res.output
+        deadline = time.monotonic() + 10
+        while len(got) < 20 and time.monotonic() < deadline:
+            time.sleep(0.02)
+    finally:
+        sub.undeclare()
+        router.close()
+    frames = [decode(b) for b in got]
+    assert [f.seq for f in frames] == list(range(20))
+    assert abs(frames[0].t0_ns - time.time_ns()) < 120e9          # live event time is now
+    assert json.loads((tmp_path / "t.json").read_text())["actuators"]["sim/act-000"]["windows"]["t_ns"]

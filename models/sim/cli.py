@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 
 import click
 
@@ -66,7 +67,8 @@ def simulate_cmd(actuators, duration, seed, preset, faults, site, waveform, vpp,
         raise click.BadParameter(str(err), param_hint="--schedule") from None
     fleet = Fleet(actuators, seed=seed, preset=preset, faults=faults, duration_s=duration, site=site,
                   drive=drive, sample_rate_hz=sample_rate, frame_samples=frame_samples,
-                  impact_rate_hz=impacts_per_s, restart_at_s=restart_at)
+                  impact_rate_hz=impacts_per_s, restart_at_s=restart_at,
+                  **({} if out else {"t0_ns": time.time_ns() // 1_000_000 * 1_000_000}))  # live: event time ~ now
     if out:
         truth = fleet.write_mcap(out, duration, prefix=prefix)
         click.echo(f"wrote {out} ({actuators} actuators, {duration:g} s) and {truth}")

@@ -17,6 +17,7 @@ True
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -81,6 +82,7 @@ class Fleet:
         self.duration_s = float(duration_s)
         self.t0_ns = int(t0_ns)
         self.members: list[Member] = []
+        self.nominal = ActuatorParams.preset(preset, **param_overrides)
         per: list[list[Fault]] = [[] for _ in range(n)]
         for k, kind in enumerate(faults):
             onset = float(rng.uniform(*onset_frac)) * self.duration_s
@@ -99,14 +101,18 @@ class Fleet:
         return self.members[0].sim.frame_s
 
     def meta(self, m: Member) -> dict[str, Any]:
-        return m.sim.params.meta(m.site, m.actuator)
+        """What the driver announces: the datasheet (preset) values, as a real driver knows
+        them, not the actuator's randomised true ones (those are in the truth file)."""
+        nominal = dataclasses.replace(self.nominal, ambient_c=m.sim.params.ambient_c)
+        return nominal.meta(m.site, m.actuator)
 
     def truth(self) -> dict[str, Any]:
         """Ground truth of every actuator, JSON-serialisable."""
         for m in self.members:
             m.sim.flush()
         return {"version": 1, "t0_ns": self.t0_ns,
-                "actuators": {m.id: {**m.sim.truth_dict(), "meta": self.meta(m)} for m in self.members}}
+                "actuators": {m.id: {**m.sim.truth_dict(), "meta": self.meta(m),
+                                     "true": m.sim.params.meta(m.site, m.actuator)} for m in self.members}}
 
     def write_mcap(self, path: str, duration_s: float | None = None, prefix: str = "piezo",
                    meta_period_s: float = 10.0, progress: Callable[[float], None] | None = None) -> str:

@@ -631,6 +631,8 @@ class Simulator:
         (the driver slews to it at ``scale_slew_per_s``); None keeps the last one."""
         st = self._state
         if amplitude_scale is not None:
+            if not (math.isfinite(amplitude_scale) and amplitude_scale >= 0):
+                raise ValueError(f"amplitude_scale must be a finite number >= 0, got {amplitude_scale!r}")
             st.scale_target = float(amplitude_scale)
         while st.restarts_done < len(self.restarts) and self.t_s >= self.restarts[st.restarts_done].at_s:
             r = self.restarts[st.restarts_done]
@@ -638,6 +640,7 @@ class Simulator:
             self.truth["restarts"].append({"t_ns": self.frame_t0_ns(st.frame), "down_s": r.down_s})
             self.fast_forward(r.down_s, drive_off=True)
             st.seq = 0
+            st.scale = 0.0   # soft start: the driver ramps its amplitude up from 0 V
         p, n, dt = self.params, self.n, self.dt
         ts = self.t_s
         te = ts + n * dt
