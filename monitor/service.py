@@ -352,8 +352,8 @@ class Monitor:
             self._last_sent[aid] = now
             self._publish(keys.state_key(*aid.split("/", 1)), self.state_message(aid, record))
 
-    def state_message(self, aid: str, record: dict | None = None) -> dict[str, Any]:
-        """The JSON of the state topic (and of the API's actuator view)."""
+    def state_message(self, aid: str, record: dict | None = None, take_events: bool = True) -> dict[str, Any]:
+        """The JSON of the state topic (and of the API's actuator view, which leaves events queued)."""
         p = self.fleet.actuators[aid]
         site, actuator = aid.split("/", 1)
         counters = p.counters()
@@ -362,7 +362,7 @@ class Monitor:
                 "t_ns": (record or p.latest or {}).get("t_ns"),
                 "record": record if record is not None else p.latest,
                 "counters": counters, "descriptor": p.descriptor.to_dict(),
-                "events": self._pending_events.pop(aid, [])}
+                "events": self._pending_events.pop(aid, []) if take_events else list(self._pending_events.get(aid, []))}
 
     def _publish(self, key: str, message: dict[str, Any]) -> None:
         pub = self._publishers.get(key)
@@ -417,6 +417,20 @@ class Monitor:
                 acts[aid] = c
             out["actuators"] = acts
             return out
+
+    def latest_records(self) -> dict[str, dict[str, Any]]:
+        """Each actuator's latest window record (actuators without one are left out)."""
+        with self.lock:
+            return {aid: dict(p.latest) for aid, p in self.fleet.actuators.items() if p.latest}
+
+    def actuator_view(self, aid: str) -> dict[str, Any] | None:
+        """What the API shows of one actuator: its state message plus receive time; None if unknown."""
+        with self.lock:
+            if aid not in self.fleet.actuators:
+                return None
+            view = self.state_message(aid, take_events=False)
+            view["last_rx_wall_ns"] = self.last_rx_wall_ns.get(aid)
+            return view
 
     def totals(self) -> dict[str, int]:
         c = self.counters()

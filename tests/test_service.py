@@ -94,8 +94,8 @@ def test_good_and_bad_input_counted_state_published(tmp_path, port):
             iv.put(frame_bytes(seq))
         iv.put(frame_bytes(5))                     # a duplicate: counted by the stream checks
         pub_session.put("piezo/s1/a1/status", b"not ours")  # unknown kind: ignored, counted
-        c = wait_for(lambda: (lambda c: c if c["actuators"]["s1/a1"]["frames"] >= 21 and c["iv_messages"] >= 25
-                              else None)(monitor.counters()), what="all frames")
+        c = wait_for(lambda: (lambda c: c if c["actuators"].get("s1/a1", {}).get("frames", 0) >= 21
+                              and c.get("iv_messages", 0) >= 25 else None)(monitor.counters()), what="all frames")
         a = c["actuators"]["s1/a1"]
         assert a["frames"] == 21
         assert a["bad_by_reason"] == {"length": 1, "magic": 1, "non_finite": 1}
