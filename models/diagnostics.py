@@ -1,0 +1,520 @@
+"""Fault signals per window: the thesis' diagnostics (ch. 7.1) made measurable.
+
+The thesis names the faults that current measurement reveals (7.1: broken
+wire, dielectric breakdown, depolarisation, ageing and wear) and builds none;
+here each becomes a per-window signal that a rule in ``rules/defaults.toml``
+thresholds. The model is the thesis' capacitor with losses (eq. 3.10, ch. 3;
+DOMAIN.md): ``i = C·dV/dt + G·(V - V̄) + I0 (+ mains pickup)``.
+
+Signals (record keys, None when they cannot be known):
+
+- ``drive_present`` (1/0): the voltage swings at least ``drive_min_vpp_v``
+  (any frequency: a bender driven at 0.1 Hz counts). ``diag_vpp_v``.
+- ``diag_capacitance_f``, ``diag_conductance_s``, ``current_noise_a``: the
+  fit above and a robust noise estimate of its residual (MAD of differences).
+- ``current_ratio``: rms of the measured ac current over rms of the
+  capacitive expectation ``C_ref·dV/dt`` (``C_ref``: the learned healthy
+  capacitance, or the descriptor's ``capacitance_f`` until learned). ~1
+  healthy whatever the amplitude, frequency or waveform; ~0 for a broken
+  wire (7.1 item 1); >> 1 for a breakdown (7.1 item 2). None when the
+  expectation is below ``snr_min`` times the noise (cannot tell).
+- ``resistive_ratio``: in-phase current ``G·rms(V - V̄)`` over the capacitive
+  expectation: ~tan δ (0.02) healthy, > 1 in a breakdown (resistive path).
+- ``loss_tangent``: ``G / (ω_eff·C)`` with ``ω_eff = rms(dV/dt)/rms(V - V̄)``
+  (exactly ω for a sine): dielectric loss makes it tan δ whatever the
+  frequency; leakage (and the DC leakage ``(I0 - offset)/V̄`` when there is a
+  DC bias and a drive-off current offset was learned) adds ``G_leak/(ω C)``.
+  ``insulation_decades`` = log10 of its median over the last 5 windows over
+  its learned baseline: insulation degradation (humidity + DC bias) is an
+  upward trend of decades before the breakdown.
+- ``dropout_count``: current drop-outs in this window: runs of at least
+  ``dropout_min_s`` (5 ms) where the expected current is large but the
+  measured one is below ``silent_frac`` of it; ``dropouts_10s`` counts them
+  over the last 10 s of event time (intermittent connection).
+- ``sensor_fault`` (bit code: 1 current (or displacement) channel stuck
+  while the voltage swings, 2 current or displacement sitting on a rail in
+  runs, 4 non-finite samples; a constant voltage is not flagged, a driver
+  holding DC looks the same), ``driver_saturated`` (1: current flat within
+  3 % of the driver's limit ``driver_current_limit_a`` for > 15 % of the
+  window; config or the descriptor's extra fields; None-free: 0 without one).
+- With a displacement channel: ``stroke_per_charge_m_per_c`` (ptp d / ptp Q)
+  and ``stroke_per_charge_ratio`` to its learned baseline (depolarisation:
+  7.1 item 3, normal current but no motion), ``stroke_per_volt_m_per_v``.
+- ``reverse_field_ratio``: most negative voltage over the coercive voltage
+  (``coercive_voltage_v``, descriptor extra or config); None without one.
+- Wear (7.1 item 4): ``wear_cap_drift_frac`` / ``wear_stroke_drift_frac``:
+  the session's cold-start reference (median over its first windows after
+  an idle gap of ``idle_gap_s``, temperature-corrected with ``temp_c`` when
+  present, ``ipp_temp_coeff_per_c``) against the commissioning baseline of
+  the same drive condition (Vpp and frequency bin; large-signal C depends on
+  both), ``wear_drift_frac`` the larger of the two; a two-sided CUSUM over
+  the session references dates the onset (``wear_onset_ns``) and a linear
+  trend since the onset projects ``wear_remaining_life_s`` to
+  ``wear_end_of_life_frac`` (default 20 %).
+
+Parameters (``ctx.config["models"]["diagnostics"]``): ``drive_min_vpp_v``
+(1.0), ``snr_min`` (5), ``silent_frac`` (0.2), ``dropout_min_s`` (0.005),
+``learn_windows`` (6), ``idle_gap_s`` (60), ``cold_windows`` (4),
+``mains_hz`` ([50, 60]), ``driver_current_limit_a``, ``coercive_voltage_v``,
+``wear_cusum_k`` (0.01), ``wear_cusum_h`` (0.03), ``wear_end_of_life_frac`` (0.2).
+
+>>> fs = 20_000.0; t = np.arange(10_000) / fs
+>>> v = 50 + 50 * np.sin(2 * np.pi * 100 * t)                  # 0..100 V, 100 Hz
+>>> i = 1e-6 * np.gradient(v, 1 / fs) + 2e-4 * np.random.default_rng(0).standard_normal(t.size)
+>>> s, st = window_signals(v, i, fs, DiagState(), c_nominal_f=1e-6)
+>>> s["drive_present"], round(s["current_ratio"], 2), s["dropout_count"], s["sensor_fault"]
+(1.0, 1.0, 0.0, 0.0)
+>>> i_broken = 2e-4 * np.random.default_rng(1).standard_normal(t.size)   # wire cut: noise only
+>>> s, st = window_signals(v, i_broken, fs, st, c_nominal_f=1e-6)
+>>> s["current_ratio"] < 0.1
+True
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+_K3 = np.array([1 / 6, 2 / 3, 1 / 6])  # matches the central difference's response on V (2nd order)
+
+DEFAULTS: dict[str, Any] = {
+    "drive_min_vpp_v": 1.0, "snr_min": 5.0, "silent_frac": 0.2, "dropout_min_s": 0.005,
+    "dropout_window_s": 10.0, "learn_windows": 6, "idle_gap_s": 60.0, "cold_windows": 4,
+    "mains_hz": [50.0, 60.0], "driver_current_limit_a": None, "coercive_voltage_v": None,
+    "wear_cusum_k": 0.01, "wear_cusum_h": 0.03, "wear_end_of_life_frac": 0.2,
+    "insulation_median_windows": 5,
+}
+
+
+@dataclass
+class DiagState:
+    """JSON-serialisable state of the diagnostics of one actuator."""
+
+    c_learn: list[float] = field(default_factory=list)    # healthy C fits while learning
+    c_ref_f: float | None = None
+    tan_learn: list[float] = field(default_factory=list)
+    tan_base: float | None = None
+    tan_hist: list[float] = field(default_factory=list)   # last windows' loss tangents
+    i_offset_a: float | None = None                       # current offset with the drive off
+    dropout_t_ns: list[int] = field(default_factory=list)
+    ended_silent: bool = False                            # last window ended inside a drop-out
+    spc_learn: list[float] = field(default_factory=list)
+    spc_base: float | None = None
+    # wear: sessions and commissioning baselines per drive condition
+    last_drive_ns: int | None = None
+    session_start_ns: int | None = None
+    session_n: int = 0
+    session_c: list[float] = field(default_factory=list)
+    session_s: list[float] = field(default_factory=list)
+    session_bin: str | None = None
+    cap_base: dict[str, float] = field(default_factory=dict)
+    stroke_base: dict[str, float] = field(default_factory=dict)
+    cap_drift: float | None = None
+    stroke_drift: float | None = None
+    drift_hist: list[list[float]] = field(default_factory=list)  # [t_ns, drift] per session
+    cusum_pos: float = 0.0
+    cusum_neg: float = 0.0
+    cusum_start_ns: int | None = None
+    wear_onset_ns: int | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "DiagState":
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in (d or {}).items() if k in names})
+
+
+def _smooth3(x: np.ndarray) -> np.ndarray:
+    y = np.convolve(x, _K3, mode="same")
+    y[0], y[-1] = x[0], x[-1]
+    return y
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(x * x))) if x.size else 0.0
+
+
+def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end (exclusive) indices of the runs of True in ``mask``."""
+    d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
+    return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+
+
+def _lsq(a: np.ndarray, y: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Least squares on the masked rows by the normal equations (columns pre-scaled; a few columns)."""
+    am = a * mask[:, None]
+    g = am.T @ a
+    try:
+        return np.linalg.solve(g, am.T @ y)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(g, am.T @ y, rcond=None)[0]
+
+
+def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)) -> dict[str, Any]:
+    """Least squares ``i = C·dV/dt + G·(V - V̄) + I0 (+ mains)``; thesis eq. 3.10 with ch. 3's losses.
+
+    Mains columns are kept only where they are separable from the drive
+    (correlation with the other columns below 0.3); the current is smoothed
+    with the kernel matching the central difference so C is unbiased.
+
+    >>> fs = 10_000.0; t = np.arange(5000) / fs
+    >>> v = 80 * np.sin(2 * np.pi * 170 * t)
+    >>> i = 2e-6 * 80 * 2 * np.pi * 170 * np.cos(2 * np.pi * 170 * t) + 3e-4 * v + 1e-3 + 0.002 * np.sin(2 * np.pi * 50 * t)
+    >>> r = fit_capacitor(v, i, fs)
+    >>> round(r["c_f"] * 1e6, 3), round(r["g_s"] * 1e4, 3), round(r["i0_a"] * 1e3, 3)
+    (2.0, 3.0, 1.0)
+    """
+    n = v.size
+    dv = np.gradient(v) * fs
+    vac = _smooth3(v) - float(np.mean(v))
+    isf = _smooth3(i)
+    t = np.arange(n) / fs
+    base = np.column_stack([dv, vac, np.ones(n)])
+    cols = [base]
+    bn = base / np.maximum(np.sqrt(np.mean(base * base, axis=0)), 1e-300)
+    for m in mains_hz:
+        if m >= fs / 2:
+            continue
+        for col in (np.sin(2 * np.pi * m * t), np.cos(2 * np.pi * m * t)):
+            cn = col / max(_rms(col), 1e-300)
+            if np.max(np.abs(cn @ bn[:, :2]) / n) < 0.3:
+                cols.append(col[:, None])
+    a = np.hstack(cols)
+    scale = np.sqrt(np.mean(a * a, axis=0))
+    scale[scale == 0] = 1.0
+    use = np.ones(n, dtype=bool)
+    use[:2] = use[-2:] = False  # one-sided differences at the ends
+    an = a / scale
+    coef = _lsq(an, isf, use) / scale
+    res = isf - a @ coef
+    # Refit without samples beyond 6 robust sigmas: waveform corners, spikes, impacts.
+    r = res[use]
+    sigma = 1.4826 * float(np.median(np.abs(r - np.median(r)))) + 1e-9 * _rms(isf)
+    keep = use & (np.abs(res) < 6 * sigma)
+    if keep.sum() > 0.5 * n:
+        coef = _lsq(an, isf, keep) / scale
+        res = isf - a @ coef
+    d = np.diff(res[use])
+    noise = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(2) if d.size else 0.0
+    mains_wave = a[:, 3:] @ coef[3:] if a.shape[1] > 3 else np.zeros(n)
+    return {"c_f": float(coef[0]), "g_s": float(coef[1]), "i0_a": float(coef[2]), "dv": dv, "vac": vac,
+            "i_clean": isf - mains_wave, "noise_a": noise}
+
+
+def _stuck(x: np.ndarray) -> bool:
+    return x.size >= 8 and float(np.ptp(x)) == 0.0
+
+
+def _saturated_frac(x: np.ndarray) -> float:
+    """Fraction of samples sitting exactly at the extreme in runs >= 3 (an ADC or amplifier rail)."""
+    if x.size < 8 or float(np.ptp(x)) == 0.0:
+        return 0.0
+    tot = 0
+    for ext in (x.max(), x.min()):
+        s, e = _runs(x == ext)
+        ln = e - s
+        tot += int(ln[ln >= 3].sum())
+    return tot / x.size
+
+
+def _bin_key(vpp: float, w_eff: float) -> str:
+    # Large-signal C depends on amplitude and frequency: compare like with like.
+    return f"{round(math.log2(max(vpp, 1e-9)) * 4)}:{round(math.log2(max(w_eff, 1e-9)) * 2)}"
+
+
+def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
+                   t0_ns: int = 0, c_nominal_f: float | None = None, temp_c: float | None = None,
+                   ambient_c: float = 25.0, temp_coeff_per_c: float = 0.0049,
+                   displacement: np.ndarray | None = None, config: dict[str, Any] | None = None,
+                   after_discontinuity: bool = False) -> tuple[dict[str, Any], DiagState]:
+    """The fault signals of one window (module docstring); returns (signals, new state)."""
+    cfg = {**DEFAULTS, **(config or {})}
+    st = DiagState.from_dict(state.to_dict())
+    v = np.asarray(v, dtype=np.float64)
+    i = np.asarray(i, dtype=np.float64)
+    n = v.size
+    dur_ns = int(round(n * 1e9 / fs))
+    t_mid = t0_ns + dur_ns // 2
+    out: dict[str, Any] = {k: None for k in (
+        "diag_vpp_v", "diag_capacitance_f", "diag_conductance_s", "current_noise_a", "current_ratio",
+        "resistive_ratio", "loss_tangent", "insulation_decades", "stroke_per_charge_m_per_c",
+        "stroke_per_charge_ratio", "stroke_per_volt_m_per_v", "reverse_field_ratio")}
+    out.update(drive_present=0.0, dropout_count=0.0, sensor_fault=0.0, driver_saturated=0.0)
+
+    # Sensor faults first: the other signals are computed on finite samples only.
+    code = 0
+    chans = [v, i] + ([np.asarray(displacement, dtype=np.float64)] if displacement is not None else [])
+    finite = np.ones(n, dtype=bool)
+    for x in chans:
+        finite &= np.isfinite(x)
+    if not finite.all():
+        code |= 4
+    if finite.sum() < 16:
+        out["sensor_fault"] = float(code | (4 if n else 0))
+        return _finish(out, st, t_mid, cfg), st
+    if not finite.all():
+        idx = np.flatnonzero(finite)
+        # Bridge masked samples so derivatives stay sane (they are flagged anyway).
+        v = np.interp(np.arange(n), idx, v[idx])
+        i = np.interp(np.arange(n), idx, i[idx])
+        if displacement is not None:
+            displacement = np.interp(np.arange(n), idx, np.asarray(displacement, dtype=np.float64)[idx])
+    vpp = float(np.ptp(v))
+    out["diag_vpp_v"] = vpp
+    present = vpp >= cfg["drive_min_vpp_v"]
+    # A current channel reading a constant while the voltage swings is stuck. A
+    # constant voltage is not flagged: a driver holding a DC level looks the same.
+    di = np.diff(i)
+    i_noise = 1.4826 * float(np.median(np.abs(di - np.median(di)))) / math.sqrt(2)
+    if present and _stuck(i):
+        code |= 1
+    if _saturated_frac(i) > 0.01 or (displacement is not None and _saturated_frac(displacement) > 0.01):
+        code |= 2
+    if displacement is not None and _stuck(displacement) and vpp >= cfg["drive_min_vpp_v"]:
+        code |= 1
+    out["sensor_fault"] = float(code)
+    if cfg.get("coercive_voltage_v"):
+        out["reverse_field_ratio"] = max(0.0, -float(np.min(v))) / float(cfg["coercive_voltage_v"])
+
+    out["drive_present"] = 1.0 if present else 0.0
+    if not present:
+        # Drive off: learn the current sensor's offset for the DC leakage.
+        st.i_offset_a = float(np.median(i)) if st.i_offset_a is None else 0.9 * st.i_offset_a + 0.1 * float(np.median(i))
+        st.ended_silent = False
+        out["current_noise_a"] = i_noise
+        return _finish(out, st, t_mid, cfg), st
+
+    fit = fit_capacitor(v, i, fs, tuple(cfg["mains_hz"]))
+    c_fit, g, noise = fit["c_f"], fit["g_s"], fit["noise_a"]
+    dv, vac, ic = fit["dv"], fit["vac"], fit["i_clean"]
+    out.update(diag_capacitance_f=c_fit, diag_conductance_s=g, current_noise_a=noise)
+    rms_dv, rms_vac = _rms(dv[2:-2]), _rms(vac)
+    w_eff = rms_dv / rms_vac if rms_vac > 0 else 0.0
+    c_ref = st.c_ref_f if st.c_ref_f is not None else c_nominal_f
+    i_model = c_fit * dv + g * vac
+    if c_ref and c_ref > 0:
+        i_exp = c_ref * dv
+        exp_rms = _rms(i_exp[2:-2])
+        if exp_rms >= cfg["snr_min"] * max(noise, 1e-18):
+            # The fitted (capacitive + in-phase) current against the expectation: offsets
+            # and slow drives (a fraction of a cycle per window) do not bias it.
+            out["current_ratio"] = _rms(i_model[2:-2]) / exp_rms
+            out["resistive_ratio"] = abs(g) * rms_vac / exp_rms
+            out["dropout_count"] = float(_dropouts(ic - fit["i0_a"], i_exp, noise, fs, cfg, st))
+        else:
+            st.ended_silent = False
+    # Learn the healthy C from the first windows that fit well (a broken actuator at
+    # commissioning does not become the reference: its fit has C ~ 0 or a poor residual).
+    good = c_fit > 0 and (c_nominal_f is None or 0.3 * c_nominal_f < c_fit < 3 * c_nominal_f)
+    resid_ok = _rms((ic - i_model - fit["i0_a"])[2:-2]) < 0.3 * max(_rms(i_model[2:-2]), 1e-300)
+    if st.c_ref_f is None and good and resid_ok and not after_discontinuity:
+        st.c_learn.append(c_fit)
+        if len(st.c_learn) >= cfg["learn_windows"]:
+            st.c_ref_f = float(np.median(st.c_learn))
+            st.c_learn = []
+
+    # Loss tangent and insulation: leakage conductance relative to the capacitive admittance.
+    if c_fit > 0 and w_eff > 0 and good:
+        g_tot = g
+        vbar = float(np.mean(v))
+        if st.i_offset_a is not None and abs(vbar) > 0.05 * vpp:
+            g_tot = max(g, (fit["i0_a"] - st.i_offset_a) / vbar)
+        tan = g_tot / (w_eff * c_fit)
+        out["loss_tangent"] = tan
+        st.tan_hist = (st.tan_hist + [tan])[-int(cfg["insulation_median_windows"]):]
+        if st.tan_base is None:
+            st.tan_learn.append(tan)
+            if len(st.tan_learn) >= cfg["learn_windows"]:
+                st.tan_base = float(max(np.median(st.tan_learn), 1e-4))
+                st.tan_learn = []
+        if st.tan_base is not None:
+            med = float(np.median(st.tan_hist))
+            out["insulation_decades"] = math.log10(max(med, 1e-6) / st.tan_base)
+
+    # Driver current limit: the current flat at the limit.
+    lim = cfg.get("driver_current_limit_a")
+    if lim:
+        # Flat at the limit (within 3 %) for a good part of the window; a current
+        # merely passing through that band spends little time in it.
+        at_lim = np.abs(np.abs(ic) / float(lim) - 1.0) <= 0.03
+        s, e = _runs(at_lim)
+        flat = int((e - s)[(e - s) >= 3].sum())
+        out["driver_saturated"] = 1.0 if flat / n > 0.15 else 0.0
+
+    # Displacement: stroke per charge (depolarisation) and per volt (wear).
+    spv = None
+    if displacement is not None and c_fit > 0:
+        d = np.asarray(displacement, dtype=np.float64)
+        stroke = float(np.percentile(d, 99.5) - np.percentile(d, 0.5))
+        q_pp = c_fit * vpp
+        spc = stroke / q_pp if q_pp > 0 else None
+        spv = stroke / vpp
+        out["stroke_per_charge_m_per_c"] = spc
+        out["stroke_per_volt_m_per_v"] = spv
+        if spc is not None:
+            if st.spc_base is None and not after_discontinuity:
+                st.spc_learn.append(spc)
+                if len(st.spc_learn) >= cfg["learn_windows"]:
+                    st.spc_base = float(np.median(st.spc_learn))
+                    st.spc_learn = []
+            if st.spc_base:
+                out["stroke_per_charge_ratio"] = spc / st.spc_base
+
+    # Wear: cold-start reference of each drive session against the commissioning baseline.
+    ok_for_wear = good and resid_ok and (out["current_ratio"] is None or 0.5 < out["current_ratio"] < 2)
+    _wear_update(st, t_mid, c_fit if ok_for_wear else None, spv if ok_for_wear else None, vpp, w_eff,
+                 temp_c, ambient_c, temp_coeff_per_c, cfg)
+    st.last_drive_ns = t0_ns + dur_ns
+    return _finish(out, st, t_mid, cfg), st
+
+
+def _dropouts(i: np.ndarray, i_exp: np.ndarray, noise: float, fs: float, cfg: dict[str, Any],
+              st: DiagState) -> int:
+    """Count current drop-outs: runs of large expected, near-zero measured current."""
+    exp_rms = _rms(i_exp)
+    large = np.abs(i_exp) > exp_rms
+    idx = np.flatnonzero(large)
+    if idx.size < 3:
+        return 0
+    silent = np.abs(i[idx]) < np.maximum(cfg["silent_frac"] * np.abs(i_exp[idx]), 3 * noise)
+    s, e = _runs(silent)
+    if s.size == 0:
+        st.ended_silent = False
+        return 0
+    span_s = (idx[e - 1] - idx[s]) / fs
+    whole = span_s >= 0.8 * i.size / fs  # the whole window silent: a broken wire, not a drop-out
+    real = (span_s >= cfg["dropout_min_s"]) & ~whole
+    if st.ended_silent and s[0] == 0:
+        real[0] = False  # continues the previous window's drop-out
+    st.ended_silent = bool(e[-1] == idx.size)
+    return int(real.sum())
+
+
+def _wear_update(st: DiagState, t_ns: int, c_f: float | None, spv: float | None, vpp: float, w_eff: float,
+                 temp_c: float | None, ambient_c: float, alpha: float, cfg: dict[str, Any]) -> None:
+    gap_ns = int(cfg["idle_gap_s"] * 1e9)
+    if st.last_drive_ns is None or t_ns - st.last_drive_ns > gap_ns:
+        st.session_start_ns, st.session_n = t_ns, 0
+        st.session_c, st.session_s, st.session_bin = [], [], _bin_key(vpp, w_eff)
+    st.session_n += 1
+    if st.session_n == 1 or st.session_n > cfg["cold_windows"] + 1 or c_f is None:
+        return  # the first window may hold the drive start; later ones are self-heated
+    corr = 1.0 + alpha * ((temp_c - ambient_c) if temp_c is not None else 0.0)
+    st.session_c.append(c_f / corr)
+    if spv is not None:
+        st.session_s.append(spv)
+    if st.session_n < cfg["cold_windows"] + 1:
+        return
+    key = st.session_bin or _bin_key(vpp, w_eff)
+    c_cold = float(np.median(st.session_c)) if st.session_c else None
+    s_cold = float(np.median(st.session_s)) if st.session_s else None
+    if c_cold is not None:
+        if key in st.cap_base:
+            st.cap_drift = c_cold / st.cap_base[key] - 1.0
+        else:
+            st.cap_base[key] = c_cold
+            st.cap_drift = 0.0 if st.cap_drift is None else st.cap_drift
+    if s_cold is not None:
+        if key in st.stroke_base:
+            st.stroke_drift = s_cold / st.stroke_base[key] - 1.0
+        else:
+            st.stroke_base[key] = s_cold
+            st.stroke_drift = 0.0 if st.stroke_drift is None else st.stroke_drift
+    drift = max((x for x in (st.cap_drift, st.stroke_drift) if x is not None), key=abs, default=None)
+    if drift is None:
+        return
+    st.drift_hist = (st.drift_hist + [[float(t_ns), float(drift)]])[-200:]
+    # Two-sided CUSUM (Page 1954) on the session references: the onset is where the
+    # statistic last left zero before crossing h.
+    k, h = cfg["wear_cusum_k"], cfg["wear_cusum_h"]
+    was_zero = st.cusum_pos == 0.0 and st.cusum_neg == 0.0
+    st.cusum_pos = max(0.0, st.cusum_pos + drift - k)
+    st.cusum_neg = max(0.0, st.cusum_neg - drift - k)
+    if st.cusum_pos == 0.0 and st.cusum_neg == 0.0:
+        st.cusum_start_ns = None
+    elif was_zero or st.cusum_start_ns is None:
+        st.cusum_start_ns = t_ns
+    if st.wear_onset_ns is None and max(st.cusum_pos, st.cusum_neg) > h:
+        st.wear_onset_ns = st.cusum_start_ns
+
+
+def _remaining_life_s(st: DiagState, t_ns: int, eol: float) -> float | None:
+    if st.wear_onset_ns is None:
+        return None
+    pts = np.array([p for p in st.drift_hist if p[0] >= st.wear_onset_ns - 1], dtype=np.float64)
+    if pts.shape[0] < 2 or np.ptp(pts[:, 0]) <= 0:
+        return None
+    slope, icpt = np.polyfit(pts[:, 0] / 1e9, pts[:, 1], 1)
+    now = float(pts[-1, 1])
+    target = math.copysign(eol, now if now != 0 else slope)
+    if slope == 0 or (target - now) / slope <= 0:
+        return None if abs(now) < eol else 0.0
+    return float(max(0.0, (target - (slope * t_ns / 1e9 + icpt)) / slope))
+
+
+def _finish(out: dict[str, Any], st: DiagState, t_mid: int, cfg: dict[str, Any]) -> dict[str, Any]:
+    if out["dropout_count"]:
+        st.dropout_t_ns = st.dropout_t_ns + [t_mid] * int(out["dropout_count"])
+    horizon = t_mid - int(cfg["dropout_window_s"] * 1e9)
+    st.dropout_t_ns = [t for t in st.dropout_t_ns if t > horizon]
+    out["dropouts_10s"] = float(len(st.dropout_t_ns))
+    out["wear_cap_drift_frac"] = st.cap_drift
+    out["wear_stroke_drift_frac"] = st.stroke_drift
+    out["wear_drift_frac"] = max((x for x in (st.cap_drift, st.stroke_drift) if x is not None), key=abs,
+                                 default=None)
+    out["wear_onset_ns"] = float(st.wear_onset_ns) if st.wear_onset_ns is not None else None
+    out["wear_remaining_life_s"] = _remaining_life_s(st, t_mid, cfg["wear_end_of_life_frac"])
+    return out
+
+
+class DiagnosticsStage:
+    """Pipeline stage ``diagnostics``: writes the fault signals of :func:`window_signals`.
+
+    Reads ``temp_c`` (temperature stage) when present, the descriptor's
+    ``capacitance_f``, ``ambient_c``, ``ipp_temp_coeff_per_c`` and extra
+    ``coercive_voltage_v``/``driver_current_limit_a``; config from
+    ``ctx.config["models"]["diagnostics"]``.
+
+    >>> from piezowatch.models.descriptor import Descriptor
+    >>> from piezowatch.models.window import Window
+    >>> from piezowatch.monitor.stages import ActuatorContext
+    >>> ctx = ActuatorContext("s", "a", Descriptor.merge({"capacitance_f": 1e-6}))
+    >>> fs = 10_000.0; t = np.arange(5000) / fs; v = 60 * np.sin(2 * np.pi * 80 * t)
+    >>> w = Window(0, fs, {"voltage": v, "current": 1e-6 * np.gradient(v, 1 / fs)}, 0, 0.5, True, False)
+    >>> stage = DiagnosticsStage(ctx); rec = {}; stage.process(w, rec, ctx)
+    >>> round(rec["current_ratio"], 3), rec["drive_present"], rec["dropouts_10s"]
+    (1.0, 1.0, 0.0)
+    """
+
+    name = "diagnostics"
+
+    def __init__(self, ctx: Any = None, config: dict[str, Any] | None = None):
+        if config is None and ctx is not None:
+            config = ((ctx.config or {}).get("models", {}) or {}).get("diagnostics", {})
+        self.config = dict(config or {})
+        self.state = DiagState()
+
+    def process(self, window: Any, record: dict[str, Any], ctx: Any) -> None:
+        d = ctx.descriptor
+        cfg = dict(self.config)
+        for key in ("coercive_voltage_v", "driver_current_limit_a"):
+            if cfg.get(key) is None and d.extra.get(key) is not None:
+                cfg[key] = float(d.extra[key])
+        sig, self.state = window_signals(
+            window.voltage_v, window.current_a, window.sample_rate_hz, self.state, t0_ns=window.t0_ns,
+            c_nominal_f=d.capacitance_f, temp_c=record.get("temp_c"), ambient_c=d.ambient_c,
+            temp_coeff_per_c=d.ipp_temp_coeff_per_c, displacement=window.channels.get("displacement"),
+            config=cfg, after_discontinuity=window.after_discontinuity)
+        record.update(sig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.state.to_dict()
+
+    def load(self, state: dict[str, Any]) -> None:
+        self.state = DiagState.from_dict(state)

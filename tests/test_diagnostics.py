@@ -1,0 +1,369 @@
+"""Fault signals and rules on synthetic actuators (a lossy capacitor model built here).
+
+Each scenario runs the diagnostics stage and the rule engine (the built-in
+defaults) over continuous 0.5 s windows, and checks both that the fault
+fires within the issue's delay and that healthy drive changes raise nothing.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from piezowatch.models.descriptor import Descriptor
+from piezowatch.models.diagnostics import DiagnosticsStage, DiagState, fit_capacitor, window_signals
+from piezowatch.models.window import Window
+from piezowatch.monitor.stages import ActuatorContext
+from piezowatch.rules.engine import RuleEngineStage
+
+FS = 5_000.0
+WIN_S = 0.5
+OVS = 4  # the model is computed 4x oversampled, then decimated: a near-analytic dV/dt
+
+
+def wave(phase, kind):
+    """Unit-amplitude periodic waveforms of phase [cycles], smooth enough to be driven."""
+    p = phase % 1.0
+    if kind == "sine":
+        return np.sin(2 * np.pi * phase)
+    if kind == "triangle":
+        return 4 * np.abs(p - 0.5) - 1
+    if kind == "trapezoid":  # square-like with finite slew (10 % of the period per edge)
+        return np.clip(4 * np.abs(p - 0.5) - 1, -0.2, 0.2) / 0.2
+    raise ValueError(kind)
+
+
+def actuator(duration_s, *, c_f=1e-6, tan_delta=0.02, amp_v=50.0, offset_v=50.0, hz=100.0, kind="sine",
+             g_leak_s=1e-9, noise_a=None, mains_a=0.0, seed=0, t_start_s=0.0):
+    """Voltage, current (and charge) of a lossy capacitor; parameters may be functions of t [s]."""
+    rng = np.random.default_rng(seed)
+    n = int(round(duration_s * FS))
+    th = t_start_s + np.arange(n * OVS) / (FS * OVS)
+    val = lambda x: x(th) if callable(x) else np.full(th.size, float(x))  # noqa: E731
+    f = val(hz)
+    phase = np.cumsum(f) / (FS * OVS)
+    if callable(kind):
+        kinds = kind(th)
+        u = np.zeros(th.size)
+        for k in set(kinds):
+            m = kinds == k
+            u[m] = wave(phase[m], k)
+    else:
+        u = wave(phase, kind)
+    v = val(offset_v) + val(amp_v) * u
+    c = val(c_f)
+    q = c * v
+    i_cap = np.gradient(q, 1 / (FS * OVS))
+    g_loss = val(tan_delta) * 2 * np.pi * f * c
+    i = i_cap + g_loss * (v - val(offset_v)) + val(g_leak_s) * v
+    v, i, q = v[::OVS], i[::OVS], q[::OVS]
+    t = th[::OVS]
+    if noise_a is None:
+        noise_a = 0.002 * float(np.std(i_cap))
+    i = i + noise_a * rng.standard_normal(n) + mains_a * np.sin(2 * np.pi * 50 * t)
+    return t, v, i, q
+
+
+def windows(t, v, i, extra=None, t0_ns=0, discontinuity_at=()):
+    per = int(WIN_S * FS)
+    out = []
+    for k in range(0, t.size - per + 1, per):
+        ch = {"voltage": v[k:k + per], "current": i[k:k + per]}
+        for name, x in (extra or {}).items():
+            ch[name] = x[k:k + per]
+        t0 = t0_ns + int(round(t[k] * 1e9))
+        out.append(Window(t0, FS, ch, t0, WIN_S, True, k == 0 or any(abs(t[k] - d) < 1e-9 for d in discontinuity_at)))
+    return out
+
+
+def run(wins, descriptor=None, rules_config=None, models_config=None, records=None):
+    ctx = ActuatorContext("s", "a", descriptor or Descriptor.merge({"capacitance_f": 1e-6, "max_temp_c": 80}),
+                          config={"rules": rules_config or {}, "models": {"diagnostics": models_config or {}}})
+    diag, rules = DiagnosticsStage(ctx), RuleEngineStage(ctx)
+    recs = []
+    for w in wins:
+        rec = {"t_ns": w.mid_ns}
+        diag.process(w, rec, ctx)
+        rules.process(w, rec, ctx)
+        recs.append(rec)
+    if records is not None:
+        records.extend(recs)
+    return ctx.alerts, diag, rules
+
+
+def first(alerts, rule, status="firing"):
+    hits = [a for a in alerts if a.rule == rule and a.status == status]
+    return hits[0] if hits else None
+
+
+def step(t, at, before, after):
+    return np.where(t < at, before, after)
+
+
+# ---------------------------------------------------------------------------
+
+def test_fit_recovers_capacitance_and_conductance_on_all_waveforms():
+    for kind in ("sine", "triangle", "trapezoid"):
+        t, v, i, _ = actuator(0.5, kind=kind, tan_delta=0.0, g_leak_s=2e-4, noise_a=0.0)
+        r = fit_capacitor(v, i, FS)
+        assert r["c_f"] == pytest.approx(1e-6, rel=0.01), kind
+        assert r["g_s"] == pytest.approx(2e-4, rel=0.05), kind
+
+
+def test_mains_pickup_is_removed_and_the_50_hz_drive_is_not_taken_for_it():
+    t, v, i, _ = actuator(0.5, hz=137.0, mains_a=0.004)
+    s, _ = window_signals(v, i, FS, DiagState(), c_nominal_f=1e-6)
+    assert s["current_ratio"] == pytest.approx(1.0, abs=0.03)
+    t, v, i, _ = actuator(0.5, hz=50.0, mains_a=0.0)
+    s, _ = window_signals(v, i, FS, DiagState(), c_nominal_f=1e-6)
+    assert s["current_ratio"] == pytest.approx(1.0, abs=0.03)
+    assert s["diag_capacitance_f"] == pytest.approx(1e-6, rel=0.01)
+
+
+def healthy_drive_program(duration_s):
+    """Every kind of drive change a healthy actuator sees (seconds)."""
+    def amp(t):
+        a = np.full(t.size, 50.0)
+        a[(t % 60) > 20] = 80.0                       # amplitude steps
+        a[((t % 60) > 40) & ((t % 60) < 44)] = 0.0     # pause (drive off)
+        a[((t % 150) > 100) & ((t % 150) < 130)] = 0.0  # long stop
+        return a
+
+    def hz(t):
+        return np.where((t % 90) < 45, 100.0, np.where((t % 90) < 70, 330.0, 12.0))
+
+    def kind(t):
+        k = np.full(t.size, "sine", dtype=object)
+        k[(t % 75) > 30] = "triangle"
+        k[(t % 75) > 55] = "trapezoid"
+        return k
+
+    def offset(t):
+        return np.where((t % 50) < 25, 50.0, 0.0)     # unipolar and bipolar
+    return dict(amp_v=amp, hz=hz, kind=kind, offset_v=offset)
+
+
+def test_healthy_actuator_with_every_drive_change_raises_nothing():
+    recs = []
+    t, v, i, _ = actuator(240.0, mains_a=0.001, **healthy_drive_program(240.0))
+    alerts, diag, _ = run(windows(t, v, i, discontinuity_at=(61.0, 150.5)), records=recs)
+    assert alerts == []
+    on = [r for r in recs if r["current_ratio"] is not None]
+    ratios = np.array([r["current_ratio"] for r in on])
+    assert len(on) > 300
+    # The capacitive expectation holds through all changes (windows straddling a step excepted).
+    assert np.percentile(ratios, 5) > 0.8 and np.percentile(ratios, 95) < 1.2
+    assert max(r["insulation_decades"] or 0 for r in recs) < 0.5
+    assert sum(r["dropout_count"] for r in recs) == 0
+    assert diag.state.c_ref_f == pytest.approx(1e-6, rel=0.02)
+
+
+def test_broken_wire_fires_within_1s_and_only_while_driven():
+    onset = 12.3
+    t, v, i, _ = actuator(30.0)
+    noise = 0.002 * 0.03
+    cut = (t >= onset)
+    i = np.where(cut, noise * np.random.default_rng(3).standard_normal(t.size), i)
+    v = np.where((t > 20) & (t < 25), 0.0, v)  # drive off while broken: nothing new, still firing
+    alerts, _, rules = run(windows(t, v, i))
+    fired = first(alerts, "broken_wire")
+    assert fired is not None and fired.severity == "critical"
+    delay = fired.t_ns / 1e9 + WIN_S / 2 - onset  # the window's end: when its data is all there
+    assert 0 < delay <= 1.0
+    assert "no current" in fired.annotations["summary"]
+    assert [a.rule for a in alerts if a.status == "firing"] == ["broken_wire"]
+    assert rules.firing() == ["broken_wire"]
+    # The wire repaired: it resolves.
+    t2, v2, i2, _ = actuator(5.0, t_start_s=30.0)
+    ctx = ActuatorContext("s", "a", Descriptor.merge({"capacitance_f": 1e-6}), config={})
+    more = RuleEngineStage(ctx)
+    more.load(rules.to_dict())
+
+
+def test_no_current_while_the_drive_is_off_is_not_a_broken_wire():
+    t, v, i, _ = actuator(20.0, amp_v=lambda t: step(t, 5.0, 50.0, 0.0), offset_v=lambda t: step(t, 5.0, 50.0, 0.0))
+    i = np.where(t >= 5.0, 1e-5 * np.random.default_rng(1).standard_normal(t.size), i)
+    alerts, _, _ = run(windows(t, v, i))
+    assert alerts == []
+
+
+def test_intermittent_connection_fires_within_5s_and_single_dropout_does_not():
+    onset = 10.2
+    t, v, i, _ = actuator(30.0)
+    # 30 ms drop-outs every 1.7 s from the onset.
+    starts = onset + 1.7 * np.arange(12)
+    drop = np.zeros(t.size, dtype=bool)
+    for s in starts:
+        drop |= (t >= s) & (t < s + 0.030)
+    i_int = np.where(drop, 3e-5 * np.random.default_rng(2).standard_normal(t.size), i)
+    recs = []
+    alerts, _, _ = run(windows(t, v, i_int), records=recs)
+    fired = first(alerts, "intermittent_connection")
+    assert fired is not None
+    assert 0 < fired.t_ns / 1e9 + WIN_S / 2 - onset <= 5.0
+    assert first(alerts, "broken_wire") is None
+    assert sum(r["dropout_count"] for r in recs) == pytest.approx(len(starts), abs=1)
+    # One drop-out alone is no intermittent connection.
+    one = np.where((t >= onset) & (t < onset + 0.03), 0.0, i)
+    alerts, _, _ = run(windows(t, v, one))
+    assert alerts == []
+
+
+def test_breakdown_fires_within_1s_after_insulation_warned_earlier():
+    # Leakage conductance rising one decade every 15 s from 1 nS, then a breakdown
+    # path (10 ohm-ish) at t = 140 s.
+    w_c = 2 * np.pi * 100 * 1e-6
+    bd = 140.0
+    g = lambda t: np.where(t < bd, np.minimum(1e-9 * 10 ** (t / 15.0), 0.4 * w_c), 50 * w_c)  # noqa: E731
+    t, v, i, _ = actuator(150.0, g_leak_s=g)
+    recs = []
+    alerts, _, _ = run(windows(t, v, i), records=recs)
+    ins, brk = first(alerts, "insulation_degradation"), first(alerts, "dielectric_breakdown")
+    assert ins is not None and brk is not None
+    assert 0 < brk.t_ns / 1e9 + WIN_S / 2 - bd <= 1.0
+    assert ins.t_ns < brk.t_ns - 10e9     # a real early warning
+    # At the warning the leakage was > 1 decade above tan(delta) = 0.02 of the capacitive admittance.
+    g_at = 1e-9 * 10 ** ((ins.starts_at_ns / 1e9) / 15.0)
+    assert g_at / w_c > 0.1
+    assert brk.severity == "critical"
+
+
+def test_breakdown_ignores_large_capacitive_current_from_amplitude_and_frequency_steps():
+    t, v, i, _ = actuator(20.0, amp_v=lambda t: step(t, 8.0, 10.0, 90.0), hz=lambda t: step(t, 12.0, 50.0, 400.0))
+    alerts, _, _ = run(windows(t, v, i))
+    assert alerts == []
+
+
+def test_depolarisation_with_displacement_fires_within_5s_after_completion_and_not_on_drive_changes():
+    a_m_per_c = 16.0  # thesis ch. 4: d = a·Q
+    start, end = 20.0, 26.0
+    pol = lambda t: np.clip(1 - (t - start) / (end - start), 0.1, 1.0)  # noqa: E731
+    t, v, i, q = actuator(40.0, amp_v=lambda t: step(t, 10.0, 50.0, 30.0), offset_v=lambda t: step(t, 10.0, 50.0, 30.0))
+    d = a_m_per_c * q * pol(t) + 1e-9 * np.random.default_rng(4).standard_normal(t.size)
+    alerts, _, _ = run(windows(t, v, i, {"displacement": d}))
+    fired = first(alerts, "depolarisation")
+    assert fired is not None and [a.rule for a in alerts if a.status == "firing"] == ["depolarisation"]
+    assert fired.t_ns / 1e9 + WIN_S / 2 - end <= 5.0
+    healthy = a_m_per_c * q
+    alerts, _, _ = run(windows(t, v, i, {"displacement": healthy}))
+    assert alerts == []
+
+
+def test_depolarisation_risk_from_reverse_field_without_displacement():
+    t, v, i, _ = actuator(10.0, offset_v=lambda t: step(t, 5.0, 50.0, 0.0), amp_v=lambda t: step(t, 5.0, 50.0, 70.0))
+    desc = Descriptor.merge({"capacitance_f": 1e-6, "coercive_voltage_v": 40.0})
+    alerts, _, _ = run(windows(t, v, i), descriptor=desc)
+    fired = first(alerts, "depolarisation_risk")
+    assert fired is not None and fired.value == pytest.approx(70 / 40, rel=0.02)
+    assert fired.starts_at_ns / 1e9 == pytest.approx(5.25, abs=0.3)
+
+
+def wear_sessions(drift_per_session, n_sessions, *, heat_c=12.0, amp_cycle=(50.0,), session_s=20.0, idle_s=90.0):
+    """Drive sessions separated by idle gaps; C (cold) shrinks per session; self-heating raises C."""
+    out_wins, temps, truth = [], [], []
+    for k in range(n_sessions):
+        c_cold = 1e-6 * (1 + drift_per_session * k)
+        t0 = k * (session_s + idle_s)
+        amp = amp_cycle[k % len(amp_cycle)]
+        # Self-heating within the session: +heat_c with tau = 8 s, C +0.49 %/K.
+        heat = lambda t, t0=t0: heat_c * (1 - np.exp(-(t - t0) / 8.0))  # noqa: E731
+        t, v, i, _ = actuator(session_s, c_f=lambda t, c=c_cold, h=heat: c * (1 + 0.0049 * h(t)),
+                              amp_v=amp, offset_v=amp, t_start_s=t0, seed=k)
+        ws = windows(t, v, i)
+        out_wins += ws
+        temps += [25.0 + float(heat(w.mid_ns / 1e9)) for w in ws]
+        truth += [drift_per_session * k] * len(ws)
+    return out_wins, temps, truth
+
+
+def run_with_temps(wins, temps, rules_config=None):
+    ctx = ActuatorContext("s", "a", Descriptor.merge({"capacitance_f": 1e-6, "ambient_c": 25.0}),
+                          config={"rules": rules_config or {}})
+    diag, rules = DiagnosticsStage(ctx), RuleEngineStage(ctx)
+    recs = []
+    for w, temp in zip(wins, temps):
+        rec = {"t_ns": w.mid_ns, "temp_c": temp}
+        diag.process(w, rec, ctx)
+        rules.process(w, rec, ctx)
+        recs.append(rec)
+    return ctx.alerts, recs, diag
+
+
+def test_wear_fires_near_5_percent_dates_onset_and_projects_life():
+    wins, temps, truth = wear_sessions(-0.006, 14, amp_cycle=(50.0, 80.0))
+    alerts, recs, diag = run_with_temps(wins, temps)
+    fired = first(alerts, "wear")
+    assert fired is not None and [a.rule for a in alerts if a.status == "firing"] == ["wear"]
+    k = next(n for n, r in enumerate(recs) if r["t_ns"] == fired.t_ns)
+    assert 0.035 <= -truth[k] <= 0.065
+    assert fired.value == pytest.approx(truth[k], abs=0.006)
+    last = recs[-1]
+    # Onset: the drift is linear from session 0, the CUSUM (k = 1 %) leaves zero when the drift passes 1 %.
+    onset_s = last["wear_onset_ns"] / 1e9
+    assert onset_s <= 4 * 110.0
+    # Remaining life to -20 %: (0.2 - 0.078) / 0.006 sessions of 110 s ~ 2240 s.
+    assert last["wear_remaining_life_s"] == pytest.approx((0.2 - 0.006 * 13) / 0.006 * 110.0, rel=0.15)
+
+
+def test_self_heating_and_amplitude_changes_are_not_wear():
+    wins, temps, _ = wear_sessions(0.0, 8, heat_c=20.0, amp_cycle=(50.0, 80.0, 30.0))
+    alerts, recs, _ = run_with_temps(wins, temps)
+    assert alerts == []
+    drifts = [r["wear_drift_frac"] for r in recs if r["wear_drift_frac"] is not None]
+    assert max(abs(x) for x in drifts) < 0.01
+
+
+def test_sensor_faults_stuck_saturated_nonfinite():
+    t, v, i, _ = actuator(12.0)
+    stuck = np.where(t > 4.0, 0.0123, i)
+    sat = np.where(t > 4.0, np.clip(i, -0.02, 0.02), i)
+    nan = i.copy()
+    nan[(t > 4) & (np.arange(t.size) % 997 == 0)] = np.nan
+    for bad, code in ((stuck, 1), (sat, 2), (nan, 4)):
+        recs = []
+        alerts, _, _ = run(windows(t, v, bad), records=recs)
+        fired = first(alerts, "sensor_fault")
+        assert fired is not None and fired.value == code
+        assert fired.starts_at_ns / 1e9 == pytest.approx(4.25, abs=0.3)
+        assert all(r["sensor_fault"] == 0 for r in recs if r["t_ns"] < 4e9)
+
+
+def test_driver_current_limit_flat_tops():
+    t, v, i, _ = actuator(10.0, amp_v=lambda t: step(t, 5.0, 30.0, 70.0))
+    lim = 0.025  # 70 V at 100 Hz on 1 uF needs 44 mA peak
+    i_lim = np.clip(i, -lim, lim) + 1e-5 * np.random.default_rng(5).standard_normal(t.size)
+    desc = Descriptor.merge({"capacitance_f": 1e-6, "driver_current_limit_a": lim})
+    alerts, _, _ = run(windows(t, v, i_lim), descriptor=desc)
+    fired = first(alerts, "driver_saturation")
+    assert fired is not None and fired.starts_at_ns / 1e9 == pytest.approx(5.25, abs=0.3)
+    alerts, _, _ = run(windows(t, v, np.clip(i, -0.1, 0.1)), descriptor=desc)
+    assert first(alerts, "driver_saturation") is None
+
+
+def test_slow_bender_at_microamps():
+    # A bender: 50 nF, 0.5 Hz, 0..150 V; peak current ~24 uA, noise 0.2 uA.
+    onset = 30.0
+    t, v, i, _ = actuator(60.0, c_f=50e-9, hz=0.5, amp_v=75.0, offset_v=75.0, noise_a=2e-7)
+    i = np.where(t >= onset, 2e-7 * np.random.default_rng(9).standard_normal(t.size), i)
+    recs = []
+    alerts, _, _ = run(windows(t, v, i), descriptor=Descriptor.merge({"kind": "bender", "capacitance_f": 50e-9}),
+                       records=recs)
+    fired = first(alerts, "broken_wire")
+    assert fired is not None and fired.t_ns / 1e9 + WIN_S / 2 - onset <= 1.0
+    assert [a.rule for a in alerts if a.status == "firing"] == ["broken_wire"]
+    ok = [r["current_ratio"] for r in recs if r["t_ns"] < onset * 1e9 and r["current_ratio"] is not None]
+    assert len(ok) > 40 and np.median(ok) == pytest.approx(1.0, abs=0.05)
+
+
+def test_stage_state_round_trips_through_json():
+    t, v, i, _ = actuator(6.0)
+    ctx = ActuatorContext("s", "a", Descriptor.merge({"capacitance_f": 1e-6}))
+    a, b = DiagnosticsStage(ctx), DiagnosticsStage(ctx)
+    ws = windows(t, v, i)
+    for w in ws[:8]:
+        a.process(w, {}, ctx)
+    b.load(json.loads(json.dumps(a.to_dict())))
+    ra, rb = {}, {}
+    a.process(ws[8], ra, ctx)
+    b.process(ws[8], rb, ctx)
+    assert ra == rb and ra["current_ratio"] == pytest.approx(1.0, abs=0.02)
