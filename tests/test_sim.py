@@ -505,3 +505,28 @@ def test_cli_live_mode_publishes(tmp_path):
     assert [f.seq for f in frames] == list(range(20))
     assert abs(frames[0].t0_ns - time.time_ns()) < 120e9          # live event time is now
     assert json.loads((tmp_path / "t.json").read_text())["actuators"]["sim/act-000"]["windows"]["t_ns"]
+
+
+def test_frequency_schedule_chirp():
+    p = quiet()
+    sim = Simulator(p, Drive([Segment("sine", 100, 100, 1.0, drive_hz_end=200)]), seed=1)
+    _, ch = run(sim, 20)
+    v = ch["voltage"] - 50.0
+    crossings = np.count_nonzero(np.diff(np.signbit(v)))
+    assert crossings / 2 == pytest.approx(150, abs=1)              # integral of f over the ramp
+    c = p.capacitance_at(25, 100)
+    late = slice(int(0.97 * FS), int(1.0 * FS))
+    assert np.ptp(ch["current"][late]) == pytest.approx(2 * math.pi * 197 * c * 100, rel=0.03)
+    sim.flush()
+    assert sim.truth["windows"]["drive_hz"][0] == pytest.approx(125, abs=1)
+
+
+def test_fleet_is_reproducible_and_randomised():
+    a, b = Fleet(3, seed=11, duration_s=5), Fleet(3, seed=11, duration_s=5)
+    fa = [encode(m.sim.next_frame()) for m in a.members]
+    fb = [encode(m.sim.next_frame()) for m in b.members]
+    assert fa == fb
+    caps = [m.sim.params.capacitance_f for m in a.members]
+    assert len(set(caps)) == 3 and max(caps) / min(caps) < 1.4
+    other = Fleet(3, seed=12, duration_s=5)
+    assert [encode(m.sim.next_frame()) for m in other.members] != fa
