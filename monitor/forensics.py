@@ -98,13 +98,13 @@ def run_forensics(paths: list[str], out_dir: str | os.PathLike, progress: bool =
     job = Forensics(fleet)
     total_bytes = sum(f.stat().st_size for f in files)
     bar = _progress(progress, total_bytes)
-    for path in files:
-        r = mcap_io.ReadReport(str(path))
-        for msg in mcap_io.read_messages(path, r):
-            job.on_message(msg.key, msg.encoding, msg.data)
-            bar.advance(r.bytes_read)
-        bar.next_file(path.stat().st_size)
-        inputs.append({"path": str(path), "messages": r.messages, "corrupt_records": r.corrupt_records,
+    reports: list[mcap_io.ReadReport] = []
+    # Merged by log time across files, so one actuator split over several files stays in order.
+    for msg in mcap_io.read_many(files, reports):
+        job.on_message(msg.key, msg.encoding, msg.data)
+        bar.advance(reports)
+    for r in reports:
+        inputs.append({"path": r.path, "messages": r.messages, "corrupt_records": r.corrupt_records,
                        "cut_short": r.cut_short, "error": r.error})
     bar.close()
     report = job.finish(inputs)
@@ -135,7 +135,6 @@ class _progress:
 
     def __init__(self, enabled: bool, total: int):
         self.bar = None
-        self.done = 0
         if enabled and total:
             from rich.progress import BarColumn, DownloadColumn, Progress, TimeRemainingColumn
             self.bar = Progress("[progress.description]{task.description}", BarColumn(), DownloadColumn(),
@@ -144,16 +143,11 @@ class _progress:
             self.bar.start()
             self._calls = 0
 
-    def advance(self, file_bytes: int) -> None:
+    def advance(self, reports: list[mcap_io.ReadReport]) -> None:
         if self.bar is not None:
             self._calls += 1
             if self._calls % 256 == 0:  # a refresh per message would cost more than the decode
-                self.bar.update(self.task, completed=self.done + file_bytes)
-
-    def next_file(self, file_bytes: int) -> None:
-        self.done += file_bytes
-        if self.bar is not None:
-            self.bar.update(self.task, completed=self.done)
+                self.bar.update(self.task, completed=sum(r.bytes_read for r in reports))
 
     def close(self) -> None:
         if self.bar is not None:
