@@ -114,28 +114,48 @@ class Fleet:
                 "actuators": {m.id: {**m.sim.truth_dict(), "meta": self.meta(m),
                                      "true": m.sim.params.meta(m.site, m.actuator)} for m in self.members}}
 
+    def write_to(self, writer, duration_s: float | None = None, prefix: str = "piezo",
+                 meta_period_s: float = 10.0, progress: Callable[[float], None] | None = None) -> int:
+        """Simulate ``duration_s`` into an open ``ingest.mcap_io.RecordingWriter``: a meta
+        message per actuator every ``meta_period_s`` and every IV frame, in event-time
+        order. Returns the number of samples per channel written."""
+        duration_s = self.duration_s if duration_s is None else duration_s
+        frames = int(math.ceil(duration_s / self.frame_s() - 1e-9))
+        meta_every = max(1, int(round(meta_period_s / self.frame_s())))
+        samples = 0
+        for k in range(frames):
+            for m in self.members:
+                if k % meta_every == 0:
+                    t = m.sim.frame_t0_ns(m.sim.state.frame)
+                    writer.write_json(meta_key(prefix, m.site, m.actuator), self.meta(m), t, t)
+                f = m.sim.next_frame()
+                writer.write_iv(iv_key(prefix, m.site, m.actuator), encode(f), f.t0_ns, f.end_ns)
+                samples += f.n
+            if progress:
+                progress((k + 1) / frames)
+        return samples
+
     def write_mcap(self, path: str, duration_s: float | None = None, prefix: str = "piezo",
                    meta_period_s: float = 10.0, progress: Callable[[float], None] | None = None) -> str:
         """Simulate ``duration_s`` into an MCAP file (CONTRACT 5) and write ``<path>.truth.json``.
         Returns the truth file's path."""
         from piezowatch.ingest.mcap_io import RecordingWriter
 
-        duration_s = self.duration_s if duration_s is None else duration_s
-        frames = int(math.ceil(duration_s / self.frame_s()))
-        meta_every = max(1, int(round(meta_period_s / self.frame_s())))
         with RecordingWriter(path) as w:
-            for k in range(frames):
-                for m in self.members:
-                    if k % meta_every == 0:
-                        t = m.sim.frame_t0_ns(m.sim.state.frame)
-                        w.write_json(meta_key(prefix, m.site, m.actuator), self.meta(m), t, t)
-                    f = m.sim.next_frame()
-                    w.write_iv(iv_key(prefix, m.site, m.actuator), encode(f), f.t0_ns, f.end_ns)
-                if progress:
-                    progress((k + 1) / frames)
+            self.write_to(w, duration_s, prefix, meta_period_s, progress)
         truth_path = path + ".truth.json"
         write_json_atomic(truth_path, self.truth())
         return truth_path
+
+
+def bench_fleet(writer, actuators: int, seconds: float, fs: float = 20_000.0, frame_n: int = 1000,
+                seed: int = 1) -> int:
+    """The benchmark's recording (bench/run.py): ``actuators`` piezo1 stacks, one of them
+    with a breakdown and one with impacts, into an open writer; returns samples written."""
+    fleet = Fleet(actuators, seed=seed, duration_s=seconds, site="bench", sample_rate_hz=fs,
+                  frame_samples=frame_n, faults=["breakdown"] if actuators > 1 else [])
+    fleet.members[-1].sim.impact_rate_hz = 1.0
+    return fleet.write_to(writer, seconds)
 
 
 def write_json_atomic(path: str, obj: Any) -> None:
