@@ -191,3 +191,14 @@ def test_delivery_settings_checked_at_start_up(tmp_path):
     assert error_of(p).startswith(f"{p}: webhook[1].name: endpoint name 'http://127.0.0.1:9/h' is already used by webhook[0]")
     p = write(tmp_path, '[[webhook]]\nurl = "http://127.0.0.1:9/h"\nsecret = "x"\ngroup_by = "site"\n')
     assert error_of(p).startswith(f"{p}: webhook[0].group_by: input should be a valid list")
+
+
+def test_shipped_example_is_valid():
+    import pathlib
+
+    import piezowatch.deploy
+    example = pathlib.Path(piezowatch.deploy.__file__).parent / "example.toml"
+    cfg = load_config(example)
+    assert cfg.zenoh.listen == ["tcp/127.0.0.1:7447"] and cfg.http.token is None
+    assert [w.name for w in cfg.webhook] == ["ops"]
+    assert cfg.actuator_defaults()["plant-1/stack-01"]["max_temp_c"] == 80.0

@@ -111,16 +111,18 @@ def test_good_and_bad_input_counted_state_published(tmp_path, port):
 
         # the state topic: 2.1 s of data close 4 windows of 0.5 s; the newest one arrives
         def newest_state():
-            last = None
-            while True:
+            # states are rate-limited (2 Hz per actuator): the newest may come 0.5 s after the data
+            last, deadline = None, time.monotonic() + 30
+            while time.monotonic() < deadline:
                 try:
                     key, body = states.get(timeout=0.5)
                 except queue.Empty:
-                    return last
+                    continue
                 if key == "piezowatch/s1/a1/state":
                     last = json.loads(body)
                     if last["record"]["t_ns"] == T0_NS + 1_750_000_000:
                         return last
+            return last
         state = newest_state()
         assert state is not None, "no state message received"
         assert state["site"] == "s1" and state["actuator"] == "a1"
