@@ -397,8 +397,6 @@ class CompensationStage:
         t = int(record["t_ns"]) if "t_ns" in record else int(window.mid_ns)
         enabled = self.enabled_for(ctx)
         status, reason, measured, err = "disabled", None, None, None
-        key, y, why = self.measure(window, record, ctx)
-        faults = self._faults(record, ctx)
         gap = self.last_t_ns is not None and t - self.last_t_ns > self.timeout_ns
         if enabled and gap and self.fallback_reason != "no_data":
             # Data stopped for longer than timeout_s; live, on_silence did this already,
@@ -406,6 +404,8 @@ class CompensationStage:
             cmds, alerts = self._silence_fallback(ctx, self.last_t_ns + self.timeout_ns)
             ctx.commands.extend(cmds)
             ctx.alerts.extend(alerts)
+        key, y, why = self.measure(window, record, ctx)
+        faults = self._faults(record, ctx)
         if enabled and faults:
             why = "fault:" + ",".join(faults)
         if not enabled:
