@@ -39,6 +39,7 @@ Everything is vectorised within a frame; the state between frames is a JSON-seri
 
 from __future__ import annotations
 
+import bisect
 import copy
 import dataclasses
 import math
@@ -293,6 +294,8 @@ class Drive:
                                else s.offset_end_v for s in seg] + [0.0])
         self._rise = np.array([s.rise_frac for s in seg] + [0.1])
         self._dur = np.append(durs, math.inf)
+        self._ends_list = [float(e) for e in self._ends]
+        self._starts_ext = np.append(self._starts, self._ends[-1])
 
     def to_dict(self) -> dict[str, Any]:
         return {"segments": [dataclasses.asdict(s) for s in self.segments], "repeat": self.repeat}
@@ -300,6 +303,21 @@ class Drive:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "Drive":
         return cls([Segment(**s) for s in d["segments"]], d.get("repeat", False))
+
+    def params_at(self, t_s: float, scale: float = 1.0) -> tuple[int, float, float, float]:
+        """Scalar ``(code, vpp_v, v_dc, drive_hz)`` at one time (the fast thermal path)."""
+        t = t_s % self._period if self.repeat else t_s
+        i = bisect.bisect_right(self._ends_list, t)
+        code = int(self._code[i])
+        if code == 0:
+            return 0, 0.0, 0.0, 0.0
+        dur = float(self._dur[i])
+        frac = (t - float(self._starts_ext[i])) / dur if math.isfinite(dur) else 0.0
+        vpp = (float(self._vpp0[i]) + (float(self._vpp1[i]) - float(self._vpp0[i])) * frac) * scale
+        off = 0.5 * vpp if self._tied[i] else float(self._off0[i]) + (float(self._off1[i]) - float(self._off0[i])) * frac
+        if code == 4:
+            return 4, 0.0, off, 0.0
+        return code, vpp, off, float(self._f0[i]) + (float(self._f1[i]) - float(self._f0[i])) * frac
 
     def locate(self, t_s: np.ndarray):
         """Segment index (len(segments) = past the end: off) and local time of each t."""
@@ -767,27 +785,33 @@ class Simulator:
         cuts = np.flatnonzero(np.diff(wid)) + 1
         bounds = np.concatenate([[0], cuts, [len(wid)]])
         for a, b in zip(bounds[:-1], bounds[1:]):
-            win = int(wid[a])
-            acc = st.window
-            if acc and acc["id"] != win:
-                self._emit_window()
-                acc = st.window
-            if not acc:
-                acc.update(id=win, w=0.0, temp=0.0, cap=0.0, f=0.0, scale=0.0,
-                           vmin=math.inf, vmax=-math.inf, smin=math.inf, smax=-math.inf,
-                           imin=math.inf, imax=-math.inf)
             ww = w[a:b]
-            acc["w"] += float(ww.sum())
-            acc["temp"] += float(np.dot(ww, temp[a:b]))
-            acc["cap"] += float(np.dot(ww, cap[a:b]))
-            acc["f"] += float(np.dot(ww, f[a:b]))
-            acc["scale"] += float(np.dot(ww, scale[a:b]))
-            acc["vmin"] = min(acc["vmin"], float(np.min(vmin[a:b])))
-            acc["vmax"] = max(acc["vmax"], float(np.max(vmax[a:b])))
-            acc["smin"] = min(acc["smin"], float(np.min(smin[a:b])))
-            acc["smax"] = max(acc["smax"], float(np.max(smax[a:b])))
-            acc["imin"] = min(acc["imin"], float(np.min(imin[a:b])))
-            acc["imax"] = max(acc["imax"], float(np.max(imax[a:b])))
+            self._acc_add(int(wid[a]), float(ww.sum()), float(np.dot(ww, temp[a:b])), float(np.dot(ww, cap[a:b])),
+                          float(np.dot(ww, f[a:b])), float(np.dot(ww, scale[a:b])),
+                          float(np.min(vmin[a:b])), float(np.max(vmax[a:b])), float(np.min(smin[a:b])),
+                          float(np.max(smax[a:b])), float(np.min(imin[a:b])), float(np.max(imax[a:b])))
+
+    def _acc_add(self, win, w, temp, cap, f, scale, vmin, vmax, smin, smax, imin, imax) -> None:
+        """Add weighted sums and extremes to truth window ``win`` (emitting the previous one)."""
+        st = self._state
+        acc = st.window
+        if acc and acc["id"] != win:
+            self._emit_window()
+            acc = st.window
+        if not acc:
+            acc.update(id=win, w=0.0, temp=0.0, cap=0.0, f=0.0, scale=0.0, vmin=math.inf, vmax=-math.inf,
+                       smin=math.inf, smax=-math.inf, imin=math.inf, imax=-math.inf)
+        acc["w"] += w
+        acc["temp"] += temp
+        acc["cap"] += cap
+        acc["f"] += f
+        acc["scale"] += scale
+        acc["vmin"] = min(acc["vmin"], vmin)
+        acc["vmax"] = max(acc["vmax"], vmax)
+        acc["smin"] = min(acc["smin"], smin)
+        acc["smax"] = max(acc["smax"], smax)
+        acc["imin"] = min(acc["imin"], imin)
+        acc["imax"] = max(acc["imax"], imax)
 
     def _emit_window(self) -> None:
         acc = self._state.window
@@ -821,12 +845,30 @@ class Simulator:
         return d
 
     # -- fast path -----------------------------------------------------------
+    def _fault_scalar(self, t: float):
+        """Scalar twin of :meth:`_fault_factors` for the fast path."""
+        conn, g_heat, c_fac, a_fac = True, 0.0, 1.0, 1.0
+        for f in self.faults:
+            end = math.inf if f.duration_s is None else f.onset_s + f.duration_s
+            if not (f.onset_s <= t < end):
+                continue
+            if f.kind == "broken_wire":
+                conn = False
+            elif f.kind == "insulation_decay":
+                g_heat += min(f.g_start_s * 10.0 ** ((t - f.onset_s) / f.decade_s), f.g_max_s)
+            elif f.kind == "depolarisation":
+                x = 1.0 - math.exp(-(t - f.onset_s) / f.tau_s)
+                a_fac *= 1.0 - (1.0 - f.floor) * x
+                c_fac *= 1.0 - f.c_drop * x
+        return conn, g_heat, c_fac, a_fac
+
     def fast_forward(self, duration_s: float, drive_off: bool = False, step_s: float | None = None) -> None:
         """Advance whole frames without generating samples: thermal model, wear cycles,
         faults and truth windows only (no noise, no impacts, no dropouts). Used to reach
         thermal steady state (tens of minutes) quickly; seq advances by the frames skipped.
         The loss power uses the waveform's analytic mean square (triangle Vpp^2/12,
-        sine Vpp^2/8), so it matches the sample-level path to well under 1 %.
+        sine Vpp^2/8), so it matches the sample-level path to well under 1 %. Scalar
+        maths per step of ``step_s`` (default max(truth window, min(2 s, tau/100))).
         """
         st, p = self._state, self.params
         frames = int(round(duration_s / self.frame_s))
@@ -835,56 +877,53 @@ class Simulator:
         step = step_s or max(self.window_ns / 1e9, min(2.0, p.thermal_tau_s / 100.0))
         per = max(1, int(round(step / self.frame_s)))
         done = 0
+        conn = True
         while done < frames:
             k = min(per, frames - done)
             ts = self.t_s
             h = k * self.frame_s
-            tm = np.array([ts + 0.5 * h])
+            tm = ts + 0.5 * h
             self._report_faults(ts + h)
+            scale = st.scale_target
             if drive_off:
-                vdc = np.zeros(1)
-                vpp = np.zeros(1)
-                f = np.zeros(1)
-                code = np.zeros(1, int)
-                scale = np.array([st.scale_target])
+                code, vpp, vdc, f = 0, 0.0, 0.0, 0.0
             else:
-                scale = np.array([st.scale_target])
-                _, vdc, vpp, f, _, code = self.drive.evaluate(tm, scale)
-            conn, g_heat, g_bd, c_fac, a_fac = self._fault_factors(tm, None)
-            conn = conn & (not drive_off)
-            c_fac = c_fac * self._wear_factor(st.cycles)
-            ms_ac = np.array([_SHAPE_MS.get(int(code[0]), 1.0 / 10.0)]) * vpp ** 2
+                code, vpp, vdc, f = self.drive.params_at(tm, scale)
+            conn, g_heat, c_fac, a_fac = self._fault_scalar(tm)
+            conn = conn and not drive_off
+            c_fac *= self._wear_factor()
+            ms_ac = _SHAPE_MS.get(code, 1.0 / 10.0) * vpp ** 2
             temp0 = st.temp_c
-            c = p.capacitance_at(temp0, vpp, c_fac)
-            g_loss = p.tan_delta * 2 * np.pi * f * c
-            v_ms = ms_ac + vdc ** 2
-            p_w = float((conn * (g_loss * ms_ac + (p.g_leak_at(temp0) + g_heat) * v_ms))[0])
+            c = float(p.capacitance_at(temp0, vpp, c_fac))
+            g_loss = p.tan_delta * 2 * math.pi * f * c
+            p_w = (g_loss * ms_ac + (float(p.g_leak_at(temp0)) + g_heat) * (ms_ac + vdc ** 2)) if conn else 0.0
             t_ss = p.ambient_c + p_w * p.r_th_k_per_w
             temp1 = t_ss + (temp0 - t_ss) * math.exp(-h / p.thermal_tau_s)
             tmid = t_ss + (temp0 - t_ss) * math.exp(-0.5 * h / p.thermal_tau_s)
-            c_mid = p.capacitance_at(tmid, vpp, c_fac)
-            stroke_pp = p.stroke_per_charge_at(tmid) * a_fac * c_mid * vpp * conn
-            ipp = np.where(code == 2, np.hypot(2 * np.pi * f * c_mid * vpp, p.tan_delta * 2 * np.pi * f * c_mid * vpp),
-                           4 * c_mid * vpp * f * (1 + 0.5 * np.pi * p.tan_delta)) * conn
-            vmid = (vdc if not drive_off else np.zeros(1))
-            self._accumulate(tm, np.array([tmid]), c_mid, (vmid - 0.5 * vpp, vmid + 0.5 * vpp),
-                             (np.zeros(1), stroke_pp), (-0.5 * ipp, 0.5 * ipp), f, scale,
-                             weight=np.array([k * self.n]))
-            st.cycles += float(f[0] * conn[0]) * h
+            c_mid = float(p.capacitance_at(tmid, vpp, c_fac))
+            stroke_pp = float(p.stroke_per_charge_at(tmid)) * a_fac * c_mid * vpp * conn
+            w = 2 * math.pi * f * c_mid * vpp
+            ipp = (math.hypot(w, p.tan_delta * w) if code == 2 else
+                   4 * c_mid * vpp * f * (1 + 0.5 * math.pi * p.tan_delta)) * conn
+            win = (int(round(tm * 1e9))) // self.window_ns
+            n_w = float(k * self.n)
+            self._acc_add(win, n_w, n_w * tmid, n_w * c_mid, n_w * f, n_w * scale, vdc - 0.5 * vpp,
+                          vdc + 0.5 * vpp, 0.0, stroke_pp, -0.5 * ipp, 0.5 * ipp)
+            cyc = f * conn * h
+            st.cycles += cyc
             if self._wear_active(ts):
-                st.wear_cycles += float(f[0] * conn[0]) * h
+                st.wear_cycles += cyc
             st.temp_c = float(temp1)
             st.scale = st.scale_target
-            if drive_off or not conn[0]:
-                pass  # actuator holds its charge (no path but leakage; neglected)
-            else:
-                v_end, *_ = self.drive.evaluate(np.array([ts + h - 0.5 * self.dt]), st.scale)
-                st.v_act_end_v = float(v_end[0])
             st.frame += k
             st.seq += k
             done += k
         if drive_off:
             st.v_act_end_v = 0.0  # the driver's output stage discharges the actuator when off
+        elif conn:
+            v_end, *_ = self.drive.evaluate(np.array([self.t_s - 0.5 * self.dt]), st.scale)
+            st.v_act_end_v = float(v_end[0])
+        # disconnected: the actuator holds its charge (leakage neglected)
 
 
 _WINDOW_KEYS = ("t_ns", "temp_c", "temp_rise_c", "disp_amplitude_m", "capacitance_f", "vpp_v",
