@@ -66,6 +66,8 @@ class Subscriber:
     estimates use the event time inside the frame (CONTRACT section 1).
 
     A processing thread drains the queue with :meth:`get` (or :meth:`drain`).
+    A thread that drains the queue and also publishes under the prefix on the
+    same session (the monitor's commands) must use ``remote_only=True``.
     :meth:`close` undeclares the subscriber first, so no callback is left
     blocked on a queue nobody reads.
 
@@ -78,11 +80,15 @@ class Subscriber:
     >>> sub.close(); s.close()
     """
 
-    def __init__(self, session: zenoh.Session, prefix: str = "piezo", maxsize: int = 4096):
+    def __init__(self, session: zenoh.Session, prefix: str = "piezo", maxsize: int = 4096,
+                 remote_only: bool = False):
         self.key_expr = prefix.rstrip("/") + "/**"
         self.queue: queue.Queue[tuple[str, bytes, int]] = queue.Queue(maxsize=maxsize)
         self._closed = threading.Event()
-        self._sub = session.declare_subscriber(self.key_expr, self._on_sample)
+        # remote_only: a put from this very session is delivered synchronously in the putting
+        # thread; if that thread is the one draining the queue, a full queue would deadlock it.
+        origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
+        self._sub = session.declare_subscriber(self.key_expr, self._on_sample, allowed_origin=origin)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # Only copy out and enqueue; decoding and the pipeline run elsewhere.

@@ -207,7 +207,8 @@ class Monitor:
             if self._own_alerts and hasattr(self.alerts, "close"):
                 self.alerts.close()
             raise
-        self.subscriber = zenoh_io.Subscriber(self.session, self.prefix, maxsize=z.queue_frames)
+        # remote_only: the worker publishes commands under the prefix itself (see Subscriber)
+        self.subscriber = zenoh_io.Subscriber(self.session, self.prefix, maxsize=z.queue_frames, remote_only=True)
         self._stop.clear()
         self._last_checkpoint = time.monotonic()
         self.started_wall_ns = time.time_ns()
@@ -312,7 +313,7 @@ class Monitor:
                     self.fleet.pipeline(site, actuator)  # the actuator shows up, with its bad meta counted
                 return
             else:
-                self.stats["cmd_messages"] += 1  # commands are ours to send, not to process
+                self.stats["cmd_messages"] += 1  # another monitor's commands: not ours to process
                 return
         except Exception:  # noqa: BLE001 - a stage bug must not stop the fleet
             self.stats["processing_errors"] += 1

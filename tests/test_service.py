@@ -159,6 +159,52 @@ def test_nothing_is_lost_under_backpressure(tmp_path, port):
         monitor.stop()
 
 
+class CmdStage:
+    """A stage that asks the driver for a new amplitude every window (as compensation does)."""
+
+    name = "test_cmd"
+
+    def __init__(self, ctx):
+        self.seq = 0
+
+    def process(self, window, record, ctx):
+        self.seq += 1
+        ctx.commands.append({"type": "amplitude_scale", "scale": 0.962, "seq": self.seq,
+                             "t_ns": record["t_ns"], "reason": "test"})
+
+    def to_dict(self):
+        return {"seq": self.seq}
+
+    def load(self, state):
+        self.seq = state["seq"]
+
+
+def test_commands_reach_the_driver_and_do_not_loop_back(tmp_path, port, monkeypatch):
+    from piezowatch.monitor import pipeline
+    monkeypatch.setitem(pipeline.STAGE_REGISTRY, "test_cmd", f"{__name__}:CmdStage")
+    # a 2-deep queue: were the monitor's own commands delivered back to it, the worker would block on itself
+    monitor = make_monitor(tmp_path, port, stage_names=["test_cmd"], queue_frames=2)
+    monitor.start()
+    sess = client_session(port)
+    try:
+        got: queue.Queue = queue.Queue()
+        sess.declare_subscriber("piezo/s1/a1/cmd", lambda s: got.put(json.loads(s.payload.to_bytes())))
+        iv = zenoh_io.data_publisher(sess, "piezo/s1/a1/iv")
+        wait_for(lambda: monitor.session.info.peers_zid(), what="the driver to connect")
+        time.sleep(0.3)
+        for seq in range(21):
+            iv.put(frame_bytes(seq))
+        cmds = [got.get(timeout=30) for _ in range(4)]
+        assert [c["seq"] for c in cmds] == [1, 2, 3, 4]
+        assert [c["t_ns"] - T0_NS for c in cmds] == [250_000_000, 750_000_000, 1_250_000_000, 1_750_000_000]
+        assert cmds[0]["scale"] == 0.962
+        c = monitor.counters()
+        assert c["commands"] == 4 and c.get("cmd_messages", 0) == 0
+    finally:
+        sess.close()
+        monitor.stop()
+
+
 def test_checkpoint_on_stop_and_resume(tmp_path, port):
     monitor = make_monitor(tmp_path, port, stage_names=[])
     monitor.start()
