@@ -86,6 +86,7 @@ def events(n):
 
 
 def floor_sqlite(d, n):
+    os.makedirs(d, exist_ok=True)
     c = sqlite3.connect(os.path.join(d, "floor.db"), isolation_level=None)
     c.execute("PRAGMA journal_mode=WAL"); c.execute("PRAGMA synchronous=FULL")
     c.execute("CREATE TABLE t(id INTEGER PRIMARY KEY, body BLOB)")
@@ -119,7 +120,7 @@ def main():
     evs = events(a.n)
     rx = Receiver()
     with tempfile.TemporaryDirectory() as d:
-        sql_floor = floor_sqlite(d, a.n)
+        sql_floor = floor_sqlite(os.path.join(d, "f1"), a.n // 2)
         svc = AlertService(os.path.join(d, "state"), webhooks=[{"url": rx.url, "secret": SECRET, "name": "bench"}],
                            idle_poll_s=0.05)
         rx.reset()
@@ -141,6 +142,8 @@ def main():
             svc2.submit_many(evs[k:k + 100])
         t_many = time.perf_counter() - t
         svc2.close()
+        # the floor again after: the machine's load drifts; use the mean of both
+        sql_floor = (sql_floor + floor_sqlite(os.path.join(d, "f2"), a.n // 2)) / 2
     http_floor = floor_http(rx, bodies)
     sub_rate, del_rate = a.n / t_sub, a.n / t_del
     print(f"alerts bench: {a.n} transitions, 1 endpoint, order errors {order_errors}")

@@ -294,3 +294,19 @@ def test_order_per_endpoint_1000_transitions_two_endpoints(tmp_path):
             assert seq == exp
     finally:
         r1.close(); r2.close()
+
+
+def test_max_attempts_dead_letters_and_moves_on(tmp_path):
+    rx = Receiver(lambda n, h, p: (500, {}) if n < 3 else (200, {}))
+    try:
+        with AlertService(str(tmp_path), webhooks=[hook(rx.url, max_attempts=3)], idle_poll_s=0.1) as svc:
+            svc.start()
+            svc.submit(event("wear", "firing", 0))
+            svc.submit(event("overheating", "firing", 1))
+            assert svc.drain(20)
+            rows = svc.deliveries(limit=10, oldest_first=True)
+            assert [(d["status"], d["attempts"], d["last_code"]) for d in rows] == [("failed", 3, 500), ("delivered", 1, 200)]
+            assert [a["outcome"] for a in svc.attempts(rows[0]["id"])] == ["retry"] * 3
+            assert svc.deliveries(status="failed")[0]["fingerprint"] == rows[0]["fingerprint"]
+    finally:
+        rx.close()

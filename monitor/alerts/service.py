@@ -145,13 +145,16 @@ class AlertService:
         else:
             st.put_alert(new)
 
-    def _muted(self, alert: dict[str, Any], t_ns: int) -> str | None:
-        return self.inhibit(alert, self.store.firing()) or self.silence(alert, self._silences, t_ns)
+    def _muted(self, alert: dict[str, Any], t_ns: int, firing: list[dict[str, Any]] | None = None) -> str | None:
+        if firing is None:
+            firing = self.store.firing()
+        return self.inhibit(alert, firing) or self.silence(alert, self._silences, t_ns)
 
     def _release(self, t_ns: int) -> None:
         """Notify firing alerts no longer muted (an inhibitor resolved, a silence ended)."""
-        for a in self.store.firing():
-            if a["notified"] or self._muted(a, max(t_ns, a["t_ns"])):
+        firing = self.store.firing()
+        for a in firing:
+            if a["notified"] or self._muted(a, max(t_ns, a["t_ns"]), firing):
                 continue
             a["notified"] = True
             self.store.put_alert(a)
