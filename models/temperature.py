@@ -30,8 +30,12 @@ Baselines (item 4): the first drive start ever, and any start after the
 actuator was idle long enough that the thermal model's residual rise is below
 ``cold_rise_c``, is a cold start: the baseline C0/Ipp0 is captured (record
 ``cold_start_baseline`` = 1.0, ``baseline_capacitance_f``, ``baseline_ipp_a``,
-``baseline_t_ns``). A warm start at a drive with no stored baseline takes the
-thermal model's predicted residual heat (``warm_restart`` = 1.0). The state
+``baseline_t_ns``). Any other start is warm (``warm_restart`` = 1.0): at a
+drive signature with a stored baseline the temperature is read from it; at a
+new one the thermal model's predicted residual heat is taken. Across a gap in
+the data the model assumes the drive was off (a driver restart); after a
+monitor outage with the drive running, the stored baseline reads the true
+temperature again from the first steady window. The state
 (:meth:`TemperatureStage.to_dict`) holds all baselines, so a monitor restart
 does not re-baseline a hot actuator. While the drive is off the rise is the
 thermal model's cooling prediction (``temp_measured`` = 0.0).
@@ -146,6 +150,7 @@ class TempState:
     drift: float = 0.0                           # d ln C per window from heating (for b)
     rate_c_per_s: float = 0.0                    # recent measured heating rate (extrapolates steps)
     cold_pending: dict[str, float] | None = None  # the cold-start window, refined by the next one
+    restart_pending: bool = False                # a (re)start seen in an unsteady window only
     thermal: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -201,7 +206,10 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
     gap = discontinuity or (st.rise_t_ns is not None and (t0_ns - st.rise_t_ns) > 1.5 * max(dur_s, 0.05) * 1e9)
     rise_pred = None
     if st.rise_c is not None:
-        rise_pred = thermal.predict_rise(th, st.rise_c, st.power_w if st.drive_was_on else 0.0, since_s,
+        # Across a gap the drive is taken as off (a driver restart, CONTRACT 2); after a monitor
+        # outage with the drive running, the stored baseline takes over at the first steady window.
+        heating = st.drive_was_on and not gap
+        rise_pred = thermal.predict_rise(th, st.rise_c, st.power_w if heating else 0.0, since_s,
                                          p.tau_fallback_s)
     c, ipp, vpp = feat.get("capacitance_f"), feat.get("ipp_a"), feat.get("vpp_v")
     on = bool(feat.get("drive_on")) and c is not None and c > 0 and ipp is not None and ipp > 0 and vpp
@@ -218,9 +226,14 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
         hz, shape = float(feat["drive_hz"]), float(feat.get("shape_factor") or 0.0)
         lv, lc = math.log(vpp), math.log(c)
         a = p.cap_coeff_per_c
-        restart = (not st.drive_was_on) or gap or st.rise_c is None
+        restart = (not st.drive_was_on) or gap or st.rise_c is None or st.restart_pending
         steady = bool(feat.get("drive_steady"))
-        if restart:
+        if restart and not steady:
+            # A start transient: no baseline from it; the next steady window is the start.
+            st.restart_pending = True
+            rise = rise_pred
+        elif restart:
+            st.restart_pending = False
             thermal.reset_blocks(th)
             st.rate_c_per_s = 0.0
             # Cold only when first seen, or seen idle and the model says it has cooled since.
@@ -245,6 +258,7 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
                 r = st.refs[n]
                 rise = (c * st.amp_factor(r["vpp_v"], vpp) / r["c_f"] - 1.0) / a
                 r0 = rise
+                out["warm_restart"] = 1.0
             st.ipp0_a = ipp / (1.0 + p.ipp_coeff_per_c * r0)
             out["temp_rise_thesis_c"] = r0
             out["temp_measured"] = 1.0
@@ -297,7 +311,8 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
             st.prev = {"lv": lv, "lc": lc, "hz": hz, "shape": shape, "end_ns": end_ns}
         if st.ipp0_a is not None and not restart:
             out["temp_rise_thesis_c"] = (ipp / st.ipp0_a - 1.0) / p.ipp_coeff_per_c
-        st.drive_was_on, st.power_w = True, power
+        if not st.restart_pending:
+            st.drive_was_on, st.power_w = True, power
     if rise is None:
         rise = 0.0
     st.rise_c, st.rise_t_ns = float(rise), int(end_ns)
