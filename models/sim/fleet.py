@@ -30,7 +30,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from piezowatch.ingest.frame import encode
-from piezowatch.ingest.keys import cmd_key, iv_key, meta_key, parse_key
+from piezowatch.ingest.keys import iv_key, meta_key, parse_key
 from piezowatch.models.sim.physics import FAULT_KINDS, ActuatorParams, Drive, Fault, Restart, Simulator
 
 DEFAULT_T0_NS = 1_767_225_600_000_000_000  # 2026-01-01T00:00:00Z: fixed, so recordings are reproducible

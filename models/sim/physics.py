@@ -513,6 +513,8 @@ class Simulator:
         self.t0_ns = int(t0_ns)
         self.fs = float(sample_rate_hz or params.default_sample_rate_hz)
         self.n = int(frame_samples)
+        if not (math.isfinite(self.fs) and self.fs > 0) or self.n < 1:
+            raise ValueError(f"need sample_rate_hz > 0 and frame_samples >= 1, got {self.fs!r}, {self.n!r}")
         self.dt = 1.0 / self.fs
         self.explicit_impacts = sorted(impacts, key=lambda i: i.t_s)
         self.impact_rate_hz = float(impact_rate_hz)
