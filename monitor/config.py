@@ -160,9 +160,33 @@ class AlertmanagerConfig(Section):
     jitter: Annotated[float, Field(ge=0, le=1)] | None = None
 
 
+class CompensationActuator(Section):
+    enabled: bool
+
+
 class CompensationConfig(Section):
+    """``[compensation]``: the keys of ``models.compensation`` (its docstring); unset = its defaults."""
+
     enabled: bool = False
     mode: Literal["ipp", "model"] = "ipp"
+    fallback: Literal["hold", "nominal"] | None = None
+    min_scale: PositiveFloat | None = None
+    max_scale: PositiveFloat | None = None
+    rate_per_s: PositiveFloat | None = None
+    kp: Annotated[float, Field(ge=0)] | None = None
+    ki: Annotated[float, Field(ge=0)] | None = None
+    timeout_s: PositiveFloat | None = None
+    capture_windows: Annotated[int, Field(ge=1)] | None = None
+    keepalive_s: PositiveFloat | None = None
+    fault_rules: list[str] | None = None
+    actuators: dict[ActuatorId, CompensationActuator] | None = None
+
+    @model_validator(mode="after")
+    def _bounds(self):
+        lo, hi = self.min_scale, self.max_scale
+        if (lo is not None and lo > 1) or (hi is not None and hi < 1) or (lo is not None and hi is not None and lo > hi):
+            raise ValueError("min_scale: the scale bounds must satisfy 0 < min_scale <= 1 <= max_scale")
+        return self
 
 
 class ActuatorConfig(Section):
@@ -181,6 +205,7 @@ class ActuatorConfig(Section):
     thermal_tau_s: PositiveFloat | None = None
     d_eff_m_per_v: float | None = None
     d_eff_c_per_n: float | None = None
+    compensation: bool | None = None     # per-actuator switch of [compensation]
 
 
 class Config(Section):
@@ -194,6 +219,10 @@ class Config(Section):
     models: dict[str, Any] = Field(default_factory=dict)
     rules: dict[str, Any] = Field(default_factory=dict)
     source: str = Field(default="<defaults>", exclude=True)  # file it came from, for messages
+
+    def models_config(self) -> dict[str, Any]:
+        """``[models]`` plus ``[compensation]`` (as ``models.compensation``), for the pipeline."""
+        return {**self.models, "compensation": self.compensation.model_dump(exclude_none=True)}
 
     def actuator_defaults(self) -> dict[str, dict[str, Any]]:
         """``{"site/actuator": {descriptor fields set in the config}}`` for the pipeline."""
@@ -278,7 +307,7 @@ def load_config(path: str | os.PathLike | None = None, listen: Sequence[str] | N
         if cli and loc[:1] == ("zenoh",) and len(loc) > 1 and loc[1] in cli.get("zenoh", {}):
             where = "<command line>"
         key = _key_path(loc)
-        if first["type"] == "value_error" and str(first.get("ctx", {}).get("error", "")).startswith(("connect:", "secret_file:", "secret:")):
+        if first["type"] == "value_error" and str(first.get("ctx", {}).get("error", "")).startswith(("connect:", "secret_file:", "secret:", "min_scale:")):
             # model-level checks name their own key
             sub, _, msg = str(first["ctx"]["error"]).partition(": ")
             key, first = f"{key}.{sub}" if key else sub, {"type": "value_error", "msg": msg, "ctx": {"error": msg}}

@@ -155,6 +155,21 @@ def write_atomic(path: Path, data: bytes) -> None:
         pass  # directories cannot be fsynced everywhere
 
 
+WATCHDOG_S = 0.5  # wall-clock period of the silence watchdog
+
+
+class _Silence:
+    """What a watchdog call produced: commands and alerts, no window record."""
+
+    def __init__(self, site: str, actuator: str, commands: list, alerts: list):
+        self.site, self.actuator, self.commands, self.alerts = site, actuator, commands, alerts
+        self.record, self.events = None, []
+
+    @property
+    def actuator_id(self) -> str:
+        return keys.actuator_id(self.site, self.actuator)
+
+
 class Monitor:
     """The live monitor. ``start()`` opens zenoh and the worker, ``stop()`` drains and checkpoints.
 
@@ -192,6 +207,8 @@ class Monitor:
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
         self._last_checkpoint = 0.0
+        self._last_watchdog = 0.0
+        self.last_iv_wall_ns: dict[str, int] = {}
 
     # -- life cycle ---------------------------------------------------------------------------------
 
@@ -281,6 +298,8 @@ class Monitor:
                     for more in sub.drain(256):  # a batch per lock round, bounded so readers get in
                         self.handle(*more)
                 self._flush_states()
+                if time.monotonic() - self._last_watchdog >= WATCHDOG_S:
+                    self.watchdog(time.time_ns())
                 if time.monotonic() - self._last_checkpoint >= self.config.state.checkpoint_s:
                     self.checkpoint()
 
@@ -300,6 +319,7 @@ class Monitor:
         try:
             if kind == "iv":
                 self.stats["iv_messages"] += 1
+                self.last_iv_wall_ns[aid] = recv_wall_ns
                 outputs = self.fleet.on_iv(site, actuator, payload)
             elif kind == "meta":
                 self.stats["meta_messages"] += 1
@@ -324,8 +344,9 @@ class Monitor:
 
     def _on_output(self, out) -> None:
         aid = out.actuator_id
-        self.stats["windows"] += 1
-        self._pending[aid] = out.record
+        if out.record is not None:
+            self.stats["windows"] += 1
+            self._pending[aid] = out.record
         if out.events:
             self._pending_events.setdefault(aid, []).extend(out.events)
             self.stats["events"] += len(out.events)
@@ -340,6 +361,27 @@ class Monitor:
             except Exception:  # noqa: BLE001 - the alert service logs its own failures
                 self.stats["alert_submit_errors"] += 1
                 log.exception("alert service refused %s", event)
+
+    def watchdog(self, now_wall_ns: int) -> None:
+        """Wall-clock watchdog: a stage with ``on_silence(now_ns, silent_since_ns)`` (compensation)
+        learns that an actuator has gone quiet; its commands and alerts go out as usual.
+        The only wall-clock input of the pipeline, and only live (forensics sees event-time gaps)."""
+        self._last_watchdog = time.monotonic()
+        with self.lock:
+            for aid, p in self.fleet.actuators.items():
+                since = self.last_iv_wall_ns.get(aid, self.started_wall_ns or now_wall_ns)
+                for stage in p.stages:
+                    hook = getattr(stage, "on_silence", None)
+                    if hook is None:
+                        continue
+                    try:
+                        commands, alerts = hook(now_wall_ns, since)
+                    except Exception:  # noqa: BLE001 - as in handle(): a stage bug must not stop the fleet
+                        self.stats["processing_errors"] += 1
+                        log.exception("%s.on_silence failed for %s", stage.name, aid)
+                        continue
+                    if commands or alerts:
+                        self._on_output(_Silence(p.site, p.actuator, commands, alerts))
 
     def _flush_states(self, force: bool = False) -> None:
         if not self._pending:
@@ -380,7 +422,7 @@ class Monitor:
 
     def _restore(self):
         cfg = self.config
-        args = dict(actuator_defaults=cfg.actuator_defaults(), models_config=cfg.models, rules_config=cfg.rules)
+        args = dict(actuator_defaults=cfg.actuator_defaults(), models_config=cfg.models_config(), rules_config=cfg.rules)
         path = self.state_dir / CHECKPOINT_FILE
         if path.exists():
             try:

@@ -202,3 +202,34 @@ def test_shipped_example_is_valid():
     assert cfg.zenoh.listen == ["tcp/127.0.0.1:7447"] and cfg.http.token is None
     assert [w.name for w in cfg.webhook] == ["ops"]
     assert cfg.actuator_defaults()["plant-1/stack-01"]["max_temp_c"] == 80.0
+
+
+def test_compensation_section_reaches_the_pipeline(tmp_path):
+    p = write(tmp_path, """
+[compensation]
+enabled = true
+mode = "ipp"
+fallback = "nominal"
+min_scale = 0.6
+max_scale = 1.05
+timeout_s = 2
+fault_rules = ["broken_wire"]
+[compensation.actuators."s/a"]
+enabled = false
+[actuators."s/b"]
+compensation = false
+[models.temperature]
+k = 1
+""")
+    cfg = load_config(p)
+    m = cfg.models_config()
+    assert m["temperature"] == {"k": 1}
+    assert m["compensation"] == {"enabled": True, "mode": "ipp", "fallback": "nominal", "min_scale": 0.6,
+                                 "max_scale": 1.05, "timeout_s": 2.0, "fault_rules": ["broken_wire"],
+                                 "actuators": {"s/a": {"enabled": False}}}
+    assert cfg.actuator_defaults()["s/b"]["compensation"] is False
+    assert load_config(None).models_config() == {"compensation": {"enabled": False, "mode": "ipp"}}
+    p = write(tmp_path, "[compensation]\nmin_scale = 1.2\n")
+    assert error_of(p).startswith(f"{p}: compensation.min_scale: the scale bounds must satisfy")
+    p = write(tmp_path, '[compensation]\nfallback = "off"\n')
+    assert error_of(p).startswith(f"{p}: compensation.fallback: input should be 'hold' or 'nominal'")

@@ -19,6 +19,7 @@ from piezowatch.ingest import zenoh_io
 from piezowatch.ingest.frame import encode, make_frame
 from piezowatch.monitor.config import load_config
 from piezowatch.monitor.service import CHECKPOINT_FILE, MemoryAlertSink, Monitor
+from piezowatch.rules.alert import AlertEvent
 
 pytestmark = pytest.mark.zenoh
 
@@ -172,6 +173,15 @@ class CmdStage:
         ctx.commands.append({"type": "amplitude_scale", "scale": 0.962, "seq": self.seq,
                              "t_ns": record["t_ns"], "reason": "test"})
 
+    def on_silence(self, now_ns, silent_since_ns):
+        """As compensation does: fall back once when no frame came for 3 s of wall clock."""
+        if now_ns - silent_since_ns <= 3_000_000_000 or self.seq < 0:
+            return [], []
+        self.seq = -1
+        alert = AlertEvent("compensation_fallback", "warning", "firing", now_ns, now_ns,
+                           labels={"alertname": "compensation_fallback", "site": "s1", "actuator": "a1"})
+        return [{"type": "amplitude_scale", "scale": 1.0, "seq": 99, "t_ns": now_ns, "reason": "fallback:no_data"}], [alert]
+
     def to_dict(self):
         return {"seq": self.seq}
 
@@ -200,6 +210,16 @@ def test_commands_reach_the_driver_and_do_not_loop_back(tmp_path, port, monkeypa
         assert cmds[0]["scale"] == 0.962
         c = monitor.counters()
         assert c["commands"] == 4 and c.get("cmd_messages", 0) == 0
+
+        # the wall-clock watchdog: 2 s of silence is nothing, 4 s makes the stage fall back once
+        last_rx = monitor.last_iv_wall_ns["s1/a1"]
+        monitor.watchdog(last_rx + 2_000_000_000)
+        monitor.watchdog(last_rx + 4_000_000_000)
+        monitor.watchdog(last_rx + 5_000_000_000)
+        fallback = got.get(timeout=30)
+        assert (fallback["seq"], fallback["scale"], fallback["reason"]) == (99, 1.0, "fallback:no_data")
+        assert [e.rule for e in monitor.alerts.history] == ["compensation_fallback"]
+        assert monitor.counters()["commands"] == 5
     finally:
         sess.close()
         monitor.stop()
