@@ -314,7 +314,29 @@ def load_config(path: str | os.PathLike | None = None, listen: Sequence[str] | N
         more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
         raise ConfigError(where, key, _message(first) + more) from None
     _check_delivery(cfg, source)
+    _check_rules(cfg, source)
     return cfg.model_copy(update={"source": source})
+
+
+def _check_rules(cfg: Config, source: str) -> None:
+    """Compile the rule tables (fleet, and each actuator's overrides) so a typo in
+    ``[rules]`` stops start-up instead of the first window."""
+    from piezowatch.rules import engine
+
+    acts = cfg.rules.get("actuators") or {}
+    if not isinstance(acts, dict):
+        raise ConfigError(source, "rules.actuators", "must be a table of \"<site>/<actuator>\" tables")
+    for aid in [None, *acts]:
+        key = "rules" if aid is None else f'rules.actuators."{aid}"'
+        if aid is not None:
+            try:
+                check_actuator_id(aid)
+            except ValueError as err:
+                raise ConfigError(source, key, str(err)) from None
+        try:
+            engine.compile_rules(engine.rule_tables(cfg.rules, aid))
+        except (engine.RuleError, TypeError, ValueError) as err:
+            raise ConfigError(source, key, str(err)) from None
 
 
 def _check_delivery(cfg: Config, source: str) -> None:

@@ -233,3 +233,15 @@ k = 1
     assert error_of(p).startswith(f"{p}: compensation.min_scale: the scale bounds must satisfy")
     p = write(tmp_path, '[compensation]\nfallback = "off"\n')
     assert error_of(p).startswith(f"{p}: compensation.fallback: input should be 'hold' or 'nominal'")
+
+
+def test_rules_compiled_at_start_up(tmp_path):
+    p = write(tmp_path, '[rules.overheating]\nfor = "10s"\n[rules.mine]\nexpr = "ipp_a > 0.3"\nseverity = "warning"\n')
+    assert load_config(p).rules["mine"]["expr"] == "ipp_a > 0.3"
+    p = write(tmp_path, '[rules.overheating]\nfro = "10s"\n')
+    msg = error_of(p)
+    assert msg.startswith(f"{p}: rules: rule 'overheating': ") and "fro" in msg
+    p = write(tmp_path, '[rules.mine]\nexpr = "ipp_a >"\n')
+    assert error_of(p).startswith(f"{p}: rules: rule 'mine': ")
+    p = write(tmp_path, '[rules.actuators."s/a".wear]\nseverity = "fatal"\n')
+    assert error_of(p).startswith(f'{p}: rules.actuators."s/a": rule \'wear\': severity must be one of')
