@@ -137,7 +137,7 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     mains_wave = a[:, 3:] @ coef[3:] if mains else np.zeros(n)
     rms_i = float(np.sqrt(np.mean((isf[keep] - isf[keep].mean()) ** 2))) or 1.0
     return {"capacitance_f": float(coef[0]), "conductance_s": float(coef[1]), "i_offset_a": float(coef[2]),
-            "mains_wave_a": mains_wave, "mains_hz": mains, "var_v": float(np.mean(vac[keep] ** 2)),
+            "mains_wave_a": mains_wave, "mains_hz": mains, "var_v": float(np.mean(vac * vac)),
             "fit_residual_rel": float(np.sqrt(np.mean(res[keep] ** 2)) / rms_i)}
 
 
