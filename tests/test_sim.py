@@ -530,3 +530,25 @@ def test_fleet_is_reproducible_and_randomised():
     assert len(set(caps)) == 3 and max(caps) / min(caps) < 1.4
     other = Fleet(3, seed=12, duration_s=5)
     assert [encode(m.sim.next_frame()) for m in other.members] != fa
+
+
+@pytest.mark.soak
+def test_soak_fleet_of_ten_for_a_minute(tmp_path):
+    """10 actuators x 60 s at 20 kHz with every fault and impacts, to MCAP and back."""
+    from piezowatch.ingest.mcap_io import ReadReport, read_messages
+
+    kinds = ["broken_wire", "intermittent_wire", "insulation_decay", "breakdown", "depolarisation", "wear"]
+    fleet = Fleet(10, seed=5, duration_s=60.0, faults=kinds, impact_rate_hz=0.5, restart_at_s=30.0)
+    path = str(tmp_path / "soak.mcap")
+    fleet.write_mcap(path, 60.0)
+    rep = ReadReport(path)
+    n = 0
+    for m in read_messages(path, rep):
+        if m.encoding == "pziv1":
+            f = decode(m.data)
+            assert np.isfinite(f.current_a).all()
+            n += 1
+    assert n == 10 * 1200 and rep.corrupt_records == 0
+    truth = json.loads(open(path + ".truth.json").read())
+    assert sorted(f["kind"] for a in truth["actuators"].values() for f in a["faults"]) == sorted(kinds)
+    assert all(len(a["windows"]["t_ns"]) >= 115 for a in truth["actuators"].values())
