@@ -292,6 +292,10 @@ class CompensationStage:
         self.fallback_reason: str | None = None
         self.alert_since_ns: int | None = None
         self.coeff_fit = CoeffFit()
+        self.probe_depth = float(cfg.get("probe_depth", 0.05))
+        self.probe_ns = int(float(cfg.get("probe_s", 3.0)) * 1e9)
+        self.probe_settle_ns = int(float(cfg.get("probe_settle_s", 2.0)) * 1e9)
+        self.probe: dict[str, Any] = {}
 
     # -- configuration -------------------------------------------------------
     def enabled_for(self, ctx: Any) -> bool:
@@ -389,6 +393,45 @@ class CompensationStage:
                            starts_at_ns=since, ends_at_ns=int(t_ns), labels=self._labels(ctx),
                            annotations={"summary": f"{ctx.actuator}: amplitude compensation resumed"})]
 
+    def _amp_gain(self, record: dict[str, Any]) -> float:
+        """C(V)/C(V/s): the large-signal capacitance's amplitude factor at the current scale."""
+        s = self.pi.scale
+        vpp = _num(record.get("vpp_v"))
+        b = _num(record.get("cap_amp_coeff_per_v"))
+        if b is not None and vpp:
+            return (1.0 + b * vpp) / (1.0 + b * vpp / s)
+        beta = _num(record.get("cap_amp_exponent"))
+        return s ** beta if beta is not None else 1.0
+
+    def _probing(self, record: dict[str, Any], t: int) -> bool:
+        """Run (or continue) the one-off amplitude step of model mode; True while it runs."""
+        if self.mode != "model" or self.probe_depth <= 0 or self.probe.get("done"):
+            return False
+        if "start_ns" not in self.probe:
+            known = record.get("cap_amp_coeff_per_v", record.get("cap_amp_exponent")) is not None
+            if known:
+                self.probe = {"done": True}
+                return False
+            self.probe = {"start_ns": t, "scale0": self.pi.scale}
+        el = t - self.probe["start_ns"]
+        s0 = self.probe["scale0"]
+        if el < self.probe_ns:
+            s = s0 * (1.0 - self.probe_depth)
+        elif el < self.probe_ns + self.probe_settle_ns:
+            s = s0
+        else:
+            self.probe = {"done": True}
+            self.pi = PIState(integ=s0, scale=s0, t_ns=t, enabled=False)   # bumpless start after it
+            return False
+        self.pi = PIState(integ=s, scale=s, t_ns=t, enabled=False)
+        return True
+
+    def _abort_probe(self, t: int) -> None:
+        if "start_ns" in self.probe:
+            s0 = self.probe["scale0"]
+            self.pi = PIState(integ=s0, scale=s0, t_ns=self.pi.t_ns, enabled=False)
+            self.probe = {}
+
     def _fallback_target(self) -> float | None:
         return 1.0 if self.fallback == "nominal" else None
 
@@ -414,6 +457,7 @@ class CompensationStage:
             status = "disabled"
             ctx.alerts.extend(self._leave_fallback(ctx, t))
         elif why is not None:
+            self._abort_probe(t)
             self.pi, scale = pi_step(self.pi, self.params, t, 0.0, False, target=self._fallback_target())
             status, reason = f"fallback_{self.fallback}", why
             self.capture = {"key": None, "values": []}
@@ -434,12 +478,14 @@ class CompensationStage:
                         # Refer the target to ambient and nominal scale (a warm start still aims cold).
                         kd, _ = self.disp_coeff(ctx)
                         rise = _num(record.get("temp_rise_c")) or 0.0
-                        beta = _num(record.get("cap_amp_exponent")) or 0.0
-                        sp = sp / ((1.0 + kd * rise) * self.pi.scale ** (1.0 + beta))
+                        sp = sp / ((1.0 + kd * rise) * self.pi.scale * self._amp_gain(record))
                     self.setpoints[key] = sp
                     self.capture = {"key": None, "values": []}
                 self.pi, scale = pi_step(self.pi, self.params, t, 0.0, False)
                 status = "capturing"
+            elif self._probing(record, t):
+                # Identification step (module doc): held, the PI frozen, y not used.
+                scale, status, measured = self.pi.scale, "probing", None
             else:
                 err = sp / y - 1.0
                 self.pi, scale = pi_step(self.pi, self.params, t, err, True)
@@ -489,7 +535,7 @@ class CompensationStage:
                 "capture": {"key": self.capture["key"], "values": list(self.capture["values"])},
                 "last_good_t_ns": self.last_good_t_ns, "last_t_ns": self.last_t_ns,
                 "fallback_reason": self.fallback_reason, "alert_since_ns": self.alert_since_ns,
-                "fault_states": self.fault_states, "coeff_fit": asdict(self.coeff_fit)}
+                "fault_states": self.fault_states, "coeff_fit": asdict(self.coeff_fit), "probe": dict(self.probe)}
 
     def load(self, state: dict[str, Any]) -> None:
         if not state:
@@ -503,3 +549,4 @@ class CompensationStage:
         self.fallback_reason, self.alert_since_ns = state["fallback_reason"], state["alert_since_ns"]
         self.fault_states = dict(state.get("fault_states") or {})
         self.coeff_fit = CoeffFit(**state["coeff_fit"])
+        self.probe = dict(state.get("probe") or {})

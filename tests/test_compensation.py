@@ -316,7 +316,8 @@ def closed_loop(preset, drive_hz, mode, tau_s, duration_s, latency_s, fs, seed=3
     scale = np.asarray(tw["amplitude_scale"])
     temp = np.asarray(tw["temp_c"])
     n30 = int(30 / 0.5)
-    return {"error": float(np.mean(disp[-10:]) / np.mean(disp[:4]) - 1.0),
+    # Table 2: relative difference between the original and the final displacement amplitude.
+    return {"error": float(np.mean(disp[-10:]) / disp[0] - 1.0),
             "heating_c": float(temp[-1] - temp[0]),
             "scale_std_rel": float(np.std(scale[-n30:]) / np.mean(scale[-n30:])),
             "scale": float(scale[-1]), "records": records, "commands": commands}
