@@ -22,11 +22,15 @@ Signals (record keys, None when they cannot be known):
   expectation: ~tan δ (0.02) healthy, > 1 in a breakdown (resistive path).
 - ``loss_tangent``: ``G / (ω_eff·C)`` with ``ω_eff = rms(dV/dt)/rms(V - V̄)``
   (exactly ω for a sine): dielectric loss makes it tan δ whatever the
-  frequency; leakage (and the DC leakage ``(I0 - offset)/V̄`` when there is a
-  DC bias and a drive-off current offset was learned) adds ``G_leak/(ω C)``.
-  ``insulation_decades`` = log10 of its median over the last 5 windows over
-  its learned baseline: insulation degradation (humidity + DC bias) is an
-  upward trend of decades before the breakdown.
+  frequency, leakage adds ``G_leak/(ω C)``; ``insulation_ac_decades`` is
+  log10 of its median over the last 5 windows over its learned baseline.
+- ``dc_conductance_s``: with a DC bias (|V̄| > 0.2 Vpp), ``(I0 - offset)/V̄``
+  (offset: the current learned with the drive off, else 0);
+  ``insulation_dc_decades`` its rise over its learned baseline, counted only
+  when significant (3 sigma of the window's mean current).
+  ``insulation_decades`` is the larger of the two: insulation degradation
+  (humidity with DC bias, electromigration) is a rise of decades in leakage
+  conductance long before the breakdown.
 - ``dropout_count``: current drop-outs in this window: runs of at least
   ``dropout_min_s`` (5 ms) where the expected current is large but the
   measured one is below ``silent_frac`` of it; ``dropouts_10s`` counts them
@@ -99,6 +103,9 @@ class DiagState:
     tan_learn: list[float] = field(default_factory=list)
     tan_base: float | None = None
     tan_hist: list[float] = field(default_factory=list)   # last windows' loss tangents
+    gdc_learn: list[float] = field(default_factory=list)
+    gdc_base: float | None = None
+    gdc_hist: list[float] = field(default_factory=list)
     i_offset_a: float | None = None                       # current offset with the drive off
     dropout_t_ns: list[int] = field(default_factory=list)
     ended_silent: bool = False                            # last window ended inside a drop-out
@@ -156,12 +163,17 @@ def _lsq(a: np.ndarray, y: np.ndarray, mask: np.ndarray) -> np.ndarray:
         return np.linalg.lstsq(g, am.T @ y, rcond=None)[0]
 
 
-def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)) -> dict[str, Any]:
+def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0),
+                  offset_a: float | None = None) -> dict[str, Any]:
     """Least squares ``i = C·dV/dt + G·(V - V̄) + I0 (+ mains)``; thesis eq. 3.10 with ch. 3's losses.
 
     Mains columns are kept only where they are separable from the drive
     (correlation with the other columns below 0.3); the current is smoothed
-    with the kernel matching the central difference so C is unbiased.
+    with the kernel matching the central difference so C is unbiased. When
+    the window holds too little of a cycle for ``dV/dt`` to differ from a
+    constant (a bender's 1 Hz triangle: one ramp per 0.5 s window), I0 is not
+    fitted but taken as ``offset_a`` (the drive-off current, else 0), or the
+    offset would swallow the capacitive current.
 
     >>> fs = 10_000.0; t = np.arange(5000) / fs
     >>> v = 80 * np.sin(2 * np.pi * 170 * t)
@@ -169,13 +181,26 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     >>> r = fit_capacitor(v, i, fs)
     >>> round(r["c_f"] * 1e6, 3), round(r["g_s"] * 1e4, 3), round(r["i0_a"] * 1e3, 3)
     (2.0, 3.0, 1.0)
+    >>> v = 100 * np.arange(1000) / 1000.0; i = 1e-7 * 100 * 2 + 1e-6    # one ramp, 1 uA offset
+    >>> r = fit_capacitor(v, np.full(1000, i), 2000.0, offset_a=1e-6)
+    >>> round(r["c_f"] * 1e9, 2), r["i0_fitted"]
+    (100.0, False)
     """
     n = v.size
     dv = np.gradient(v) * fs
     vac = _smooth3(v) - float(np.mean(v))
     isf = _smooth3(i)
     t = np.arange(n) / fs
-    base = np.column_stack([dv, vac, np.ones(n)])
+    use = np.ones(n, dtype=bool)
+    use[:2] = use[-2:] = False  # one-sided differences at the ends
+    rms_dv = _rms(dv[use])
+    fit_i0 = rms_dv == 0 or abs(float(np.mean(dv[use]))) / rms_dv < 0.5
+    y = isf if fit_i0 else isf - (offset_a or 0.0)
+    # (With a fixed offset a DC leakage G·V̄ leaks into C through the constant dV/dt;
+    # the capacitive expectation still holds, and a breakdown's ramp current shows in G.)
+    vcol = vac
+    base = np.column_stack([dv, vcol] + ([np.ones(n)] if fit_i0 else []))
+    nb = base.shape[1]
     cols = [base]
     bn = base / np.maximum(np.sqrt(np.mean(base * base, axis=0)), 1e-300)
     for m in mains_hz:
@@ -188,23 +213,28 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     a = np.hstack(cols)
     scale = np.sqrt(np.mean(a * a, axis=0))
     scale[scale == 0] = 1.0
-    use = np.ones(n, dtype=bool)
-    use[:2] = use[-2:] = False  # one-sided differences at the ends
     an = a / scale
-    coef = _lsq(an, isf, use) / scale
-    res = isf - a @ coef
+    coef = _lsq(an, y, use) / scale
+    res = y - a @ coef
     # Refit without samples beyond 6 robust sigmas: waveform corners, spikes, impacts.
     r = res[use]
     sigma = 1.4826 * float(np.median(np.abs(r - np.median(r)))) + 1e-9 * _rms(isf)
     keep = use & (np.abs(res) < 6 * sigma)
     if keep.sum() > 0.5 * n:
-        coef = _lsq(an, isf, keep) / scale
-        res = isf - a @ coef
+        coef = _lsq(an, y, keep) / scale
+        res = y - a @ coef
+    # Current noise: the smaller of two upper bounds, the residual's differences (which
+    # carry dV/dt noise on slow drives) and the raw current's second differences
+    # (which carry the waveform's curvature on fast ones).
     d = np.diff(res[use])
     noise = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(2) if d.size else 0.0
-    mains_wave = a[:, 3:] @ coef[3:] if a.shape[1] > 3 else np.zeros(n)
-    return {"c_f": float(coef[0]), "g_s": float(coef[1]), "i0_a": float(coef[2]), "dv": dv, "vac": vac,
-            "i_clean": isf - mains_wave, "noise_a": noise}
+    d2 = np.diff(i, 2)
+    if d2.size:
+        noise = min(noise, 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / math.sqrt(6))
+    mains_wave = a[:, nb:] @ coef[nb:] if a.shape[1] > nb else np.zeros(n)
+    i0 = float(coef[2]) if fit_i0 else float(offset_a or 0.0)
+    return {"c_f": float(coef[0]), "g_s": float(coef[1]), "i0_a": i0, "i0_fitted": fit_i0, "dv": dv,
+            "vac": vac, "vcol": vcol, "i_clean": isf - mains_wave, "noise_a": noise}
 
 
 def _stuck(x: np.ndarray) -> bool:
@@ -244,7 +274,8 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     out: dict[str, Any] = {k: None for k in (
         "diag_vpp_v", "diag_capacitance_f", "diag_conductance_s", "current_noise_a", "current_ratio",
         "resistive_ratio", "loss_tangent", "insulation_decades", "stroke_per_charge_m_per_c",
-        "stroke_per_charge_ratio", "stroke_per_volt_m_per_v", "reverse_field_ratio")}
+        "stroke_per_charge_ratio", "stroke_per_volt_m_per_v", "reverse_field_ratio", "dc_conductance_s",
+        "insulation_ac_decades", "insulation_dc_decades")}
     out.update(drive_present=0.0, dropout_count=0.0, sensor_fault=0.0, driver_saturated=0.0)
 
     # Sensor faults first: the other signals are computed on finite samples only.
@@ -290,14 +321,15 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
         out["current_noise_a"] = i_noise
         return _finish(out, st, t_mid, cfg), st
 
-    fit = fit_capacitor(v, i, fs, tuple(cfg["mains_hz"]))
+    fit = fit_capacitor(v, i, fs, tuple(cfg["mains_hz"]), st.i_offset_a)
     c_fit, g, noise = fit["c_f"], fit["g_s"], fit["noise_a"]
     dv, vac, ic = fit["dv"], fit["vac"], fit["i_clean"]
+    vcol = fit["vcol"]  # the column G multiplies (V - V̄, or V when the offset is not fitted)
     out.update(diag_capacitance_f=c_fit, diag_conductance_s=g, current_noise_a=noise)
     rms_dv, rms_vac = _rms(dv[2:-2]), _rms(vac)
     w_eff = rms_dv / rms_vac if rms_vac > 0 else 0.0
     c_ref = st.c_ref_f if st.c_ref_f is not None else c_nominal_f
-    i_model = c_fit * dv + g * vac
+    i_model = c_fit * dv + g * vcol
     if c_ref and c_ref > 0:
         i_exp = c_ref * dv
         exp_rms = _rms(i_exp[2:-2])
@@ -305,8 +337,9 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
             # The fitted (capacitive + in-phase) current against the expectation: offsets
             # and slow drives (a fraction of a cycle per window) do not bias it.
             out["current_ratio"] = _rms(i_model[2:-2]) / exp_rms
-            out["resistive_ratio"] = abs(g) * rms_vac / exp_rms
-            out["dropout_count"] = float(_dropouts(ic - fit["i0_a"], i_exp, noise, fs, cfg, st))
+            out["resistive_ratio"] = abs(g) * _rms(vcol) / exp_rms
+            off = st.i_offset_a or 0.0
+            out["dropout_count"] = float(_dropouts(ic - off, i_model + fit["i0_a"] - off, noise, fs, cfg, st))
         else:
             st.ended_silent = False
     # Learn the healthy C from the first windows that fit well (a broken actuator at
@@ -319,13 +352,11 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
             st.c_ref_f = float(np.median(st.c_learn))
             st.c_learn = []
 
-    # Loss tangent and insulation: leakage conductance relative to the capacitive admittance.
+    # Insulation, AC: the in-phase conductance relative to the capacitive admittance
+    # (a loss tangent: dielectric loss keeps it at tan δ whatever the frequency).
+    ac_dec = dc_dec = None
     if c_fit > 0 and w_eff > 0 and good:
-        g_tot = g
-        vbar = float(np.mean(v))
-        if st.i_offset_a is not None and abs(vbar) > 0.05 * vpp:
-            g_tot = max(g, (fit["i0_a"] - st.i_offset_a) / vbar)
-        tan = g_tot / (w_eff * c_fit)
+        tan = g / (w_eff * c_fit)
         out["loss_tangent"] = tan
         st.tan_hist = (st.tan_hist + [tan])[-int(cfg["insulation_median_windows"]):]
         if st.tan_base is None:
@@ -334,8 +365,27 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
                 st.tan_base = float(max(np.median(st.tan_learn), 1e-4))
                 st.tan_learn = []
         if st.tan_base is not None:
-            med = float(np.median(st.tan_hist))
-            out["insulation_decades"] = math.log10(max(med, 1e-6) / st.tan_base)
+            ac_dec = math.log10(max(float(np.median(st.tan_hist)), 1e-6) / st.tan_base)
+    # Insulation, DC: with a DC bias (unipolar drive, the field case of humidity plus
+    # DC bias) the leakage current G·V̄ shows in the mean current over the drive-off offset.
+    vbar = float(np.mean(v))
+    if fit["i0_fitted"] and abs(vbar) > 0.2 * vpp and good:
+        g_dc = (fit["i0_a"] - (st.i_offset_a or 0.0)) / vbar
+        sig = 3.0 * noise / math.sqrt(n) / abs(vbar)   # 3 sigma of this window's estimate
+        out["dc_conductance_s"] = g_dc
+        st.gdc_hist = (st.gdc_hist + [g_dc])[-int(cfg["insulation_median_windows"]):]
+        if st.gdc_base is None:
+            st.gdc_learn.append(g_dc)
+            if len(st.gdc_learn) >= cfg["learn_windows"]:
+                st.gdc_base = float(max(np.median(st.gdc_learn), sig, 1e-15))
+                st.gdc_learn = []
+        if st.gdc_base is not None:
+            med = float(np.median(st.gdc_hist))
+            # Only a significant leakage counts: a smaller DC bias widens the noise, not the leak.
+            dc_dec = math.log10(max(med, st.gdc_base) / st.gdc_base) if med > sig else 0.0
+    out["insulation_ac_decades"], out["insulation_dc_decades"] = ac_dec, dc_dec
+    if ac_dec is not None or dc_dec is not None:
+        out["insulation_decades"] = max(x for x in (ac_dec, dc_dec) if x is not None)
 
     # Driver current limit: the current flat at the limit.
     lim = cfg.get("driver_current_limit_a")
@@ -378,6 +428,9 @@ def _dropouts(i: np.ndarray, i_exp: np.ndarray, noise: float, fs: float, cfg: di
               st: DiagState) -> int:
     """Count current drop-outs: runs of large expected, near-zero measured current."""
     exp_rms = _rms(i_exp)
+    if exp_rms < cfg["snr_min"] * max(noise, 1e-18):
+        st.ended_silent = False
+        return 0  # the fit says there is no current at all: a broken wire, not drop-outs
     large = np.abs(i_exp) > exp_rms
     idx = np.flatnonzero(large)
     if idx.size < 3:

@@ -222,9 +222,18 @@ def test_breakdown_fires_within_1s_after_insulation_warned_earlier():
     assert ins is not None and brk is not None
     assert 0 < brk.t_ns / 1e9 + WIN_S / 2 - bd <= 1.0
     assert ins.t_ns < brk.t_ns - 10e9     # a real early warning
-    # At the warning the leakage was > 1 decade above tan(delta) = 0.02 of the capacitive admittance.
+    # The DC bias (unipolar drive) shows the leakage long before it matters to the AC
+    # current: at the warning it was decades above healthy (1 nS) and still < 1 % of the
+    # capacitive admittance.
     g_at = 1e-9 * 10 ** ((ins.starts_at_ns / 1e9) / 15.0)
-    assert g_at / w_c > 0.1
+    assert 1e-8 < g_at < 0.01 * w_c
+    # A bipolar drive has no DC leakage current: the in-phase (AC) conductance warns.
+    t, v, i, _ = actuator(150.0, g_leak_s=g, offset_v=0.0)
+    alerts, _, _ = run(windows(t, v, i))
+    ins, brk = first(alerts, "insulation_degradation"), first(alerts, "dielectric_breakdown")
+    assert ins is not None and brk is not None and ins.t_ns < brk.t_ns - 10e9
+    g_at = 1e-9 * 10 ** ((ins.starts_at_ns / 1e9) / 15.0)
+    assert 0.1 < g_at / w_c < 0.4
     assert brk.severity == "critical"
 
 
