@@ -552,3 +552,13 @@ def test_soak_fleet_of_ten_for_a_minute(tmp_path):
     truth = json.loads(open(path + ".truth.json").read())
     assert sorted(f["kind"] for a in truth["actuators"].values() for f in a["faults"]) == sorted(kinds)
     assert all(len(a["windows"]["t_ns"]) >= 115 for a in truth["actuators"].values())
+
+
+def test_fault_onset_spec_and_ageing():
+    fl = Fleet(2, seed=1, duration_s=10, faults=["breakdown@2.5", "wear"])
+    assert fl.members[0].sim.faults[0].onset_s == 2.5
+    assert 3.0 <= fl.members[1].sim.faults[0].onset_s <= 6.0
+    p = ActuatorParams.preset("piezo1")
+    # logarithmic ageing: -1.5 % per decade of time since poling, negligible within a run
+    assert p.ageing_factor(9 * p.age0_s) == pytest.approx(0.985)
+    assert 1 - p.ageing_factor(3600.0) < 1e-5

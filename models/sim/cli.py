@@ -18,9 +18,18 @@ import click
 from piezowatch.models.sim.physics import FAULT_KINDS, Drive, Segment
 
 
+def _onset_ok(text: str) -> bool:
+    if not text:
+        return True
+    try:
+        return float(text) >= 0
+    except ValueError:
+        return False
+
+
 def _faults(ctx, param, value):
     kinds = [k.strip() for k in (value or "").split(",") if k.strip()]
-    bad = [k for k in kinds if k not in FAULT_KINDS]
+    bad = [k for k in kinds if k.partition("@")[0] not in FAULT_KINDS or not _onset_ok(k.partition("@")[2])]
     if bad:
         raise click.BadParameter(f"unknown fault(s) {', '.join(bad)}; known: {', '.join(FAULT_KINDS)}")
     return kinds
@@ -31,7 +40,7 @@ def _faults(ctx, param, value):
 @click.option("--duration", default=60.0, show_default=True, type=click.FloatRange(min=0.001), help="Seconds of event time.")
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--preset", default="piezo1", show_default=True, type=click.Choice(["piezo1", "piezo3", "bender"]))
-@click.option("--faults", default="", callback=_faults, help=f"Comma-separated, one per actuator from the first: {', '.join(FAULT_KINDS)}.")
+@click.option("--faults", default="", callback=_faults, help=f"Comma-separated, one per actuator from the first, KIND or KIND@ONSET_S: {', '.join(FAULT_KINDS)}.")
 @click.option("--site", default="sim", show_default=True)
 @click.option("--waveform", default="triangle", show_default=True, type=click.Choice(["triangle", "sine", "trapezoid"]))
 @click.option("--vpp", type=float, default=None, help="Drive peak-to-peak voltage (default: rated).")

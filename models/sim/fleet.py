@@ -64,7 +64,8 @@ class Fleet:
     """N simulated actuators ``<site>/act-NNN`` with randomised parameters.
 
     Parameters: ``n``, ``seed``, ``preset``, ``faults`` (fault kinds, the k-th one on
-    actuator k mod n, onset uniform in ``onset_frac`` of ``duration_s``), ``duration_s``
+    actuator k mod n, onset uniform in ``onset_frac`` of ``duration_s``, or given as
+    ``kind@onset_s``), ``duration_s``
     (the intended run length, used to place faults), ``site``, ``t0_ns``, ``drive``
     (default: triangle at rated Vpp and the preset's frequency), ``sample_rate_hz``,
     ``frame_samples``, ``impact_rate_hz``, ``restart_at_s`` (driver restart of the last
@@ -84,8 +85,11 @@ class Fleet:
         self.members: list[Member] = []
         self.nominal = ActuatorParams.preset(preset, **param_overrides)
         per: list[list[Fault]] = [[] for _ in range(n)]
-        for k, kind in enumerate(faults):
+        for k, spec in enumerate(faults):
+            kind, _, at = spec.partition("@")      # "breakdown@30": onset at 30 s
             onset = float(rng.uniform(*onset_frac)) * self.duration_s
+            if at:
+                onset = float(at)
             base = ActuatorParams.preset(preset)
             per[k % n].append(fault_for(kind, onset, self.duration_s, base.default_drive_hz))
         for k in range(n):

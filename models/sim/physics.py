@@ -108,6 +108,12 @@ class ActuatorParams:
     mains_hz: float = 50.0
     default_sample_rate_hz: float = 20_000.0
     default_drive_hz: float = 100.0
+    ageing_per_decade: float = 0.015             # permittivity -1..-2 % per decade of time (DOMAIN)
+    age0_s: float = 3.15e7                       # age since poling at the start of the run (1 year)
+
+    def ageing_factor(self, t_s: float) -> float:
+        """C (and stroke) factor after ``t_s`` more seconds of logarithmic ageing."""
+        return 1.0 - self.ageing_per_decade * math.log10((self.age0_s + max(t_s, 0.0)) / self.age0_s)
 
     @property
     def capacitance_f(self) -> float:
@@ -693,7 +699,7 @@ class Simulator:
         # at the sample instant: the driver's voltage when connected, the held one otherwise
         v_act_s = np.where(conn_s, v_s, 0.5 * (v_act_h[:-1] + v_act_h[1:]))
         g_heat_s, g_bd_s = g_heat[1:], g_bd[1:]
-        c_fac_s = 0.5 * (c_fac[:-1] + c_fac[1:]) * self._wear_factor(st.cycles)
+        c_fac_s = 0.5 * (c_fac[:-1] + c_fac[1:]) * (self._wear_factor() * p.ageing_factor(ts))
         a_fac_s = 0.5 * (a_fac[:-1] + a_fac[1:])
         v_ac_s = np.where(conn_s, v_act_s - vdc_s, 0.0)
 
@@ -893,7 +899,7 @@ class Simulator:
                 code, vpp, vdc, f = self.drive.params_at(tm, scale)
             conn, g_heat, c_fac, a_fac = self._fault_scalar(tm)
             conn = conn and not drive_off
-            c_fac *= self._wear_factor()
+            c_fac *= self._wear_factor() * p.ageing_factor(ts)
             ms_ac = _SHAPE_MS.get(code, 1.0 / 10.0) * vpp ** 2
             temp0 = st.temp_c
             c = float(p.capacitance_at(temp0, vpp, c_fac))
