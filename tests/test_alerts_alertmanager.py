@@ -80,7 +80,7 @@ def test_push_resend_silence_and_resolve_against_real_alertmanager(tmp_path):
             svc.submit(event("wear", "firing", 6))
             got = wait_for(lambda: (lambda a: a if {"overheating", "wear"} <= set(a) else None)(am.alerts()))
             oh = got["overheating"]
-            assert oh["labels"] == {"alertname": "overheating", "site": "lab", "actuator": "a1"}
+            assert oh["labels"] == {"alertname": "overheating", "site": "lab", "actuator": "a1", "severity": "critical"}
             assert oh["annotations"] == {"summary": "74 degC, limit 70"}
             # Alertmanager renders millisecond precision; startsAt is the episode start in event time
             assert oh["startsAt"].replace(".000Z", "Z") == rfc3339_ns(T0 + 1 * S)

@@ -37,7 +37,7 @@ def test_firing_then_resolved_is_delivered_signed_with_event_times(tmp_path, rx)
     fire, res = (r["payload"] for r in got)
     assert fire["version"] == "4" and fire["truncatedAlerts"] == 0 and fire["receiver"] == rx.url
     assert fire["groupKey"] == '{}/%s:{actuator="a1",alertname="overheating",site="lab"}' % rx.url
-    assert fire["commonLabels"] == {"alertname": "overheating", "site": "lab", "actuator": "a1"}
+    assert fire["commonLabels"] == {"alertname": "overheating", "site": "lab", "actuator": "a1", "severity": "critical"}
     a = fire["alerts"][0]
     # startsAt is the episode's start (pending at t=10 s), in event time, not the delivery time
     assert a["startsAt"] == rfc3339_ns(T0 + 10 * S) == "2025-12-06T05:46:50Z"
@@ -142,7 +142,7 @@ def test_grouping_by_actuator_carries_the_group(tmp_path, rx):
         b = [d["body"] for d in svc.deliveries(limit=10, with_body=True, oldest_first=True)]
         assert [len(p["alerts"]) for p in b] == [1, 2, 2]
         assert b[1]["groupLabels"] == {"actuator": "a1", "site": "lab"}
-        assert b[1]["commonLabels"] == {"actuator": "a1", "site": "lab"}
+        assert b[1]["commonLabels"] == {"actuator": "a1", "site": "lab", "severity": "critical"}
         # still firing in the group, so the group's status is firing; the alert itself is resolved
         assert b[2]["status"] == "firing" and b[2]["alerts"][0]["status"] == "resolved"
 
@@ -310,3 +310,15 @@ def test_max_attempts_dead_letters_and_moves_on(tmp_path):
             assert svc.deliveries(status="failed")[0]["fingerprint"] == rows[0]["fingerprint"]
     finally:
         rx.close()
+
+
+def test_finished_deliveries_pruned_pending_kept_history_whole(tmp_path, rx):
+    with AlertService(str(tmp_path), webhooks=[hook(rx.url)], idle_poll_s=0.1) as svc:
+        svc.start()
+        svc.submit(event("wear", "firing", 0))
+        assert svc.drain(20)
+        svc.stop()
+        svc.submit(event("overheating", "firing", 1))  # stays pending: no worker
+        assert svc.store.prune_deliveries(time.time_ns() + 1) == 1
+        assert [d["status"] for d in svc.deliveries()] == ["pending"]
+        assert len(svc.history()) == 2

@@ -11,7 +11,7 @@ from piezowatch.monitor.alerts import AlertService
 from piezowatch.monitor.alerts.payload import rfc3339_ns
 from test_alerts_support import S, T0, Receiver, event, free_port, hook
 
-pytestmark = pytest.mark.soak
+pytestmark = [pytest.mark.soak, pytest.mark.timeout(1800)]  # beyond the suite's 300 s default
 
 
 def test_10000_transitions_in_order_per_endpoint_with_a_flapping_receiver(tmp_path):

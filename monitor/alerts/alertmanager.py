@@ -30,7 +30,7 @@ from typing import Any
 
 import httpx
 
-from .payload import rfc3339_ns
+from .payload import out_labels, rfc3339_ns
 from .pipeline import RetryPolicy
 from .store import AlertStore
 from .webhook import USER_AGENT, SendResult
@@ -75,7 +75,7 @@ class AlertmanagerConfig:
 
 def postable(a: dict[str, Any], generator_url: str = "") -> dict[str, Any]:
     """Alertmanager API v2 ``postableAlert``; ``endsAt`` None while firing (set at send time)."""
-    return {"labels": dict(a["labels"]), "annotations": dict(a.get("annotations") or {}),
+    return {"labels": out_labels(a), "annotations": dict(a.get("annotations") or {}),
             "startsAt": rfc3339_ns(a["starts_at_ns"]),
             "endsAt": rfc3339_ns(a["ends_at_ns"]) if a["status"] == "resolved" else None,
             "generatorURL": a.get("generator_url") or generator_url}

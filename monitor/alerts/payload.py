@@ -40,12 +40,21 @@ def rfc3339_ns(t_ns: int | None) -> str:
     return f"{base}.{frac}Z" if frac else f"{base}Z"
 
 
+def out_labels(a: dict[str, Any]) -> dict[str, str]:
+    """Labels as sent: the alert's, plus ``severity`` unless the rule set one,
+    since Alertmanager routes are conventionally written on it."""
+    labels = dict(a["labels"])
+    if a.get("severity"):
+        labels.setdefault("severity", a["severity"])
+    return labels
+
+
 def alert_entry(a: dict[str, Any], generator_url: str = "") -> dict[str, Any]:
     """One element of ``alerts[]`` from a stored alert state."""
     resolved = a["status"] == "resolved"
     return {
         "status": "resolved" if resolved else "firing",
-        "labels": dict(a["labels"]),
+        "labels": out_labels(a),
         "annotations": dict(a.get("annotations") or {}),
         "startsAt": rfc3339_ns(a["starts_at_ns"]),
         "endsAt": rfc3339_ns(a["ends_at_ns"]) if resolved else ZERO_TIME,

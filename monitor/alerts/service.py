@@ -66,12 +66,15 @@ class AlertService:
     ``alertmanagers``: :class:`AlertmanagerConfig`, dicts or plain urls;
     ``inhibit_rules`` (default :data:`~.pipeline.DEFAULT_INHIBIT_RULES`);
     ``external_url`` and ``generator_url`` for the payload; ``idle_poll_s``:
-    how often an idle worker looks at its outbox besides being woken."""
+    how often an idle worker looks at its outbox besides being woken;
+    ``delivery_retention_s``: finished deliveries older than this are pruned at
+    ``start()`` (None keeps them; pending ones are always kept)."""
 
     def __init__(self, state_dir: str, webhooks: Iterable[WebhookConfig | dict] = (),
                  alertmanagers: Iterable[AlertmanagerConfig | dict | str] = (),
                  inhibit_rules: Sequence[InhibitRule] = DEFAULT_INHIBIT_RULES,
-                 external_url: str = "", generator_url: str = "", idle_poll_s: float = 1.0):
+                 external_url: str = "", generator_url: str = "", idle_poll_s: float = 1.0,
+                 delivery_retention_s: float | None = 30 * 86400):
         self.state_dir = state_dir
         os.makedirs(state_dir, exist_ok=True)
         self.db_path = os.path.join(state_dir, DB_NAME)
@@ -83,6 +86,7 @@ class AlertService:
         if len(set(names)) != len(names):
             raise ValueError(f"endpoint names must be unique, got {names}")
         self.external_url, self.generator_url, self.idle_poll_s = external_url, generator_url, idle_poll_s
+        self.delivery_retention_s = delivery_retention_s
         self.inhibit = InhibitStage(inhibit_rules)
         self.silence = SilenceStage()
         self.groups = {w.name: GroupStage(w.group_by) for w in self.webhooks}
@@ -286,6 +290,11 @@ class AlertService:
             self._lockfile = None
             raise RuntimeError(f"another process delivers alerts from {self.state_dir}") from None
         self._stop.clear()
+        if self.delivery_retention_s is not None:
+            with self._lock:
+                n = self.store.prune_deliveries(time.time_ns() - int(self.delivery_retention_s * 1e9))
+            if n:
+                log.info("pruned %d finished deliveries older than %.0f s", n, self.delivery_retention_s)
         for w in self.webhooks:
             self._workers.append(DeliveryWorker(self.db_path, WebhookSender(w), w.policy(), self._stop,
                                                 idle_poll_s=self.idle_poll_s))

@@ -238,6 +238,15 @@ class AlertStore:
             out["alerts"][r["status"]] = r["n"]
         return out
 
+    def prune_deliveries(self, before_wall_ns: int) -> int:
+        """Delete finished (delivered, rejected, failed) outbox rows and their
+        attempts finished before ``before_wall_ns``; pending rows are never
+        touched, and the alert history is kept whole. Returns rows deleted."""
+        with self.tx() as c:
+            c.execute("DELETE FROM attempts WHERE outbox_id IN (SELECT id FROM outbox WHERE status!='pending'"
+                      " AND done_wall_ns < ?)", (before_wall_ns,))
+            return c.execute("DELETE FROM outbox WHERE status!='pending' AND done_wall_ns < ?", (before_wall_ns,)).rowcount
+
     # -- silences -------------------------------------------------------
     def put_silence(self, sid: str, matchers: list[dict[str, Any]], starts_at_ns: int, ends_at_ns: int,
                     created_by: str, comment: str) -> None:
