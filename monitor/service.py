@@ -401,6 +401,8 @@ class Monitor:
         site, actuator = aid.split("/", 1)
         counters = p.counters()
         counters["bad_meta"] = self.bad_meta_by_actuator.get(aid, 0)
+        if isinstance(counters.get("stream"), dict):
+            counters["stream"] = {k: v for k, v in counters["stream"].items() if k != "recent"}  # dedupe bookkeeping
         return {"version": STATE_VERSION, "site": site, "actuator": actuator,
                 "t_ns": (record or p.latest or {}).get("t_ns"),
                 "record": record if record is not None else p.latest,
