@@ -242,10 +242,8 @@ def _num(v: Any) -> float | None:
 
 def _section(ctx: Any) -> dict[str, Any]:
     cfg = getattr(ctx, "config", None) or {}
-    sec = cfg.get("compensation")
-    if sec is None:
-        sec = (cfg.get("models") or {}).get("compensation")
-    return dict(sec or {})
+    # The fleet passes [compensation] as models.compensation; a top-level section overrides it.
+    return {**((cfg.get("models") or {}).get("compensation") or {}), **(cfg.get("compensation") or {})}
 
 
 def _shape_key(shape: float | None) -> str:
