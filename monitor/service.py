@@ -221,6 +221,7 @@ class Monitor:
             self.alerts.start()
         except BaseException:
             self.session.close()
+            self.session = None
             if self._own_alerts and hasattr(self.alerts, "close"):
                 self.alerts.close()
             raise

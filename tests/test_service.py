@@ -53,11 +53,11 @@ def wait_for(predicate, timeout_s: float = 30.0, what: str = "condition"):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def make_monitor(tmp_path, port, stage_names=None, **zenoh_over) -> Monitor:
+def make_monitor(tmp_path, port, stage_names=None, real_alerts=False, **zenoh_over) -> Monitor:
     cfg = load_config(None, listen=[f"tcp/127.0.0.1:{port}"], overrides={
         "zenoh": zenoh_over, "state": {"dir": str(tmp_path / "state")}, "http": {"listen": ""},
         "actuators": {"s1/a1": {"max_temp_c": 70.0, "capacitance_f": C_F}}})
-    return Monitor(cfg, alert_sink=MemoryAlertSink(), stage_names=stage_names)
+    return Monitor(cfg, alert_sink=None if real_alerts else MemoryAlertSink(), stage_names=stage_names)
 
 
 @pytest.fixture
@@ -316,3 +316,22 @@ def iter_queue(q: queue.Queue):
             yield q.get_nowait()
         except queue.Empty:
             return
+
+
+def test_busy_port_or_state_dir_refuses_to_start(tmp_path, port):
+    first = make_monitor(tmp_path / "one", port, stage_names=[], real_alerts=True)
+    first.start()
+    try:
+        first.handle("piezo/s1/a1/iv", frame_bytes(0), time.time_ns())
+        same_port = make_monitor(tmp_path / "two", port, stage_names=[])
+        with pytest.raises(ValueError, match=f"tcp/127.0.0.1:{port}"):
+            same_port.start()
+        assert same_port.session is None
+        same_dir = make_monitor(tmp_path / "one", free_port(), stage_names=[], real_alerts=True)
+        with pytest.raises(RuntimeError, match="another process delivers alerts"):
+            same_dir.start()
+        assert same_dir.session is None
+    finally:
+        first.stop()
+    # the refused monitor wrote nothing over the running one's checkpoint
+    assert json.loads((tmp_path / "one" / "state" / CHECKPOINT_FILE).read_text())["actuators"]["s1/a1"]["frames"] == 1
