@@ -93,7 +93,7 @@ from piezowatch.rules.alert import AlertEvent
 MODES = ("ipp", "model")
 FALLBACKS = ("hold", "nominal")
 COMP_KEYS = ("amplitude_scale", "comp_setpoint", "comp_measured", "comp_error", "comp_mode", "comp_status",
-             "comp_fallback", "comp_fallback_reason", "comp_disp_coeff_per_c", "comp_seq")
+             "comp_fallback", "comp_fallback_reason", "comp_disp_coeff_per_c", "comp_disp_coeff_source", "comp_seq")
 DEFAULT_FAULT_RULES = ("broken_wire", "intermittent_connection", "dielectric_breakdown", "depolarisation",
                        "insulation_degradation", "sensor_fault", "driver_saturation")
 DEFAULT_DISP_COEFF_PER_C = 0.0032   # DOMAIN.md: +8 % stroke for about +25 °C

@@ -19,6 +19,7 @@ import pytest
 
 from piezowatch.models.compensation import (CoeffFit, CompensationStage, PIParams, PIState, disp_pp_m,
                                             pi_step)
+from piezowatch.ingest.frame import encode
 from piezowatch.models.descriptor import Descriptor
 from piezowatch.monitor.stages import ActuatorContext
 
@@ -284,7 +285,7 @@ def test_stage_rejects_bad_config():
 # --------------------------------------------------------------------------- offline closed loop
 
 def closed_loop(preset, drive_hz, mode, tau_s, duration_s, latency_s, fs, seed=3, displacement=False,
-                desc_over=None):
+                desc_over=None, writer=None):
     from piezowatch.models.features import FeatureStage
     from piezowatch.models.sim.physics import ActuatorParams, Drive, Simulator
     from piezowatch.models.temperature import TemperatureStage
@@ -301,15 +302,22 @@ def closed_loop(preset, drive_hz, mode, tau_s, duration_s, latency_s, fs, seed=3
     pipe.stages = [FeatureStage(pipe.ctx), TemperatureStage(pipe.ctx), CompensationStage(pipe.ctx)]
     lag = int(round(latency_s / frame_s))
     pending, records, commands = [], [], []
+    if writer is not None:
+        writer.write_json("piezo/s/a/meta", meta, sim.frame_t0_ns(0), sim.frame_t0_ns(0))
     for k in range(int(round(duration_s / frame_s))):
         scale = None
         while pending and pending[0][0] <= k:
             scale = pending.pop(0)[1]
-        for out in pipe.on_frame(sim.next_frame(scale)):
+        frame = sim.next_frame(scale)
+        if writer is not None:
+            writer.write("piezo/s/a/iv", "pziv1", encode(frame), frame.t0_ns, frame.t0_ns)
+        for out in pipe.on_frame(frame):
             records.append(out.record)
             for c in out.commands:
                 commands.append(c)
                 pending.append((k + 1 + lag, c["scale"]))
+                if writer is not None:
+                    writer.write_json("piezo/s/a/cmd", c, c["t_ns"], c["t_ns"])
     sim.flush()
     tw = sim.truth_dict()["windows"]
     disp = np.asarray(tw["disp_amplitude_m"])
@@ -364,3 +372,31 @@ def test_closed_loop_model_mode_identifies_the_stroke_coefficient_from_displacem
     assert last["comp_disp_coeff_source"] == "identified"
     assert abs(last["comp_disp_coeff_per_c"] - 0.0032) < 0.0006
     assert abs(r["error"]) <= 0.008
+
+
+def test_recording_of_a_compensated_run_replays_to_the_same_estimates(tmp_path, monkeypatch):
+    """Record a closed-loop run (MCAP: meta, IV frames, commands), replay it with forensics:
+    the scale, setpoint, status and temperature series are the live ones, exactly."""
+    from piezowatch.ingest.mcap_io import RecordingWriter
+    from piezowatch.monitor import pipeline as pl
+    from piezowatch.monitor.forensics import run_forensics
+
+    stages = {"features": "piezowatch.models.features:FeatureStage",
+              "temperature": "piezowatch.models.temperature:TemperatureStage",
+              "compensation": "piezowatch.models.compensation:CompensationStage"}
+    for name, where in stages.items():
+        monkeypatch.setitem(pl.STAGE_REGISTRY, name, where)
+    path = tmp_path / "run.mcap"
+    with RecordingWriter(path) as w:
+        live = closed_loop("piezo1", 180.0, "model", tau_s=25.0, duration_s=40.0, latency_s=1.0,
+                           fs=10_000.0, writer=w)
+    fleet = pl.Fleet(models_config={"compensation": {"enabled": True, "mode": "model"}},
+                     stage_names=list(stages))
+    status, report = run_forensics([str(path)], tmp_path / "out", fleet=fleet)
+    assert status == 0
+    series = report["actuators"]["s/a"]["series"]
+    n = len(live["records"])
+    assert len(series["t_ns"]) >= n and series["t_ns"][:n] == [r["t_ns"] for r in live["records"]]
+    for key in ("amplitude_scale", "comp_setpoint", "comp_status", "comp_seq", "temp_rise_c", "comp_measured"):
+        assert series[key][:n] == [r[key] for r in live["records"]], key
+    assert min(series["amplitude_scale"]) < 0.97 and series["comp_mode"][-1] == "model"
