@@ -12,7 +12,8 @@ Routes (all JSON but ``/metrics``):
 * ``GET /api/v1/alerts?state=active|pending|firing|resolved|all``, ``GET /api/v1/alerts/history``
 * ``POST /api/v1/alerts/{fingerprint}/ack``
 * ``GET|POST /api/v1/silences``, ``DELETE /api/v1/silences/{id}``
-* ``GET /api/v1/deliveries``
+* ``GET /api/v1/deliveries``, ``GET /api/v1/deliveries/{id}/attempts``
+* ``GET /api/v1/endpoints``, ``POST /api/v1/endpoints/{name}/enable`` (after a 410 Gone)
 * ``GET /metrics`` (Prometheus text, :mod:`piezowatch.monitor.metrics`)
 
 Mutating calls (POST, DELETE) need ``Authorization: Bearer <[http] token>``;
@@ -193,6 +194,25 @@ def create_app(monitor: Any, token: str | None = None) -> FastAPI:
                    limit: int = Query(100, ge=1, le=10_000)) -> list[dict[str, Any]]:
         """The delivery log: one row per notification per endpoint, newest first."""
         return service("deliveries").deliveries(endpoint, status, limit, fingerprint=fingerprint)
+
+    @app.get("/api/v1/deliveries/{outbox_id}/attempts")
+    def attempts(outbox_id: int = Path(ge=1, le=MAX_NS)) -> list[dict[str, Any]]:
+        """Every attempt of one notification: time, HTTP code, outcome, error, duration."""
+        return monitor_json(service("attempts").attempts(outbox_id))
+
+    @app.get("/api/v1/endpoints")
+    def endpoints() -> list[dict[str, Any]]:
+        """Delivery endpoints; one that answered 410 Gone is disabled until re-enabled."""
+        return service("endpoints").endpoints()
+
+    @app.post("/api/v1/endpoints/{name:path}/enable", dependencies=[Depends(require_token)],
+              responses={401: {}, 403: {}, 404: {}})
+    def enable_endpoint(name: str = Path(max_length=2000)) -> Done:
+        try:
+            service("enable_endpoint").enable_endpoint(name)
+        except KeyError:
+            raise HTTPException(404, f"no endpoint {name!r}") from None
+        return Done(ok=True)
 
     @app.get("/metrics", response_class=Response, responses={200: {"content": {"text/plain": {}}}})
     def prometheus() -> Response:

@@ -148,6 +148,12 @@ def test_deliveries_and_metrics(api, monitor):
     rows = api.get("/api/v1/deliveries", params={"fingerprint": ev.fingerprint}).json()
     assert [(r["endpoint"], r["status"]) for r in rows] == [("ops", "delivered")]
     assert any(b["body"]["alerts"][0]["labels"].get("alertname") == "broken_wire" for b in Receiver.bodies)
+    tries = api.get(f"/api/v1/deliveries/{rows[0]['id']}/attempts").json()
+    assert [(t["code"], t["outcome"]) for t in tries] == [(200, "delivered")]
+    eps = api.get("/api/v1/endpoints").json()
+    assert [(e["name"], bool(e["disabled"])) for e in eps] == [("ops", False)]
+    assert api.post("/api/v1/endpoints/ops/enable", headers=AUTH).json() == {"ok": True}
+    assert api.post("/api/v1/endpoints/nope/enable", headers=AUTH).status_code == 404
 
     text = api.get("/metrics").text
     def value(pattern: str) -> float:
