@@ -37,6 +37,16 @@ immediate rather than delayed by the command latency):
   not depend on the amplitude, so the loop cannot fool it. The setpoint is
   referred to ambient and nominal scale, so a warm start still targets the
   cold stroke.
+- the temperature estimate itself must not read the loop's slow amplitude
+  changes as cooling (the large-signal C falls with the amplitude). The
+  temperature stage learns that dependence only from amplitude *steps*, which
+  a rate-limited loop never makes; so model mode runs one identification step
+  after capturing its setpoint, while the actuator is still nearly cold:
+  ``probe_depth`` (5 %) down for ``probe_s`` (3 s), back, then ``probe_settle_s``
+  (2 s, longer than the command latency) before the PI starts. It is skipped
+  when the temperature stage already reports ``cap_amp_coeff_per_v``.
+  Without it the estimate reads ~2.5 °C low at a 7 % scale cut and the
+  stroke error triples (offline test: −0.4 % -> −1.0 %).
 
 Safety: the loop falls back (``fallback = "hold"``: keep the last scale;
 ``"nominal"``: ramp back to 1.0) when the drive is off or a window's
@@ -52,7 +62,8 @@ live and replay agree). Fallback shows in the record (``comp_status``,
 
 Record keys: ``amplitude_scale`` (the scale in effect), ``comp_setpoint``,
 ``comp_measured`` (the measured variable, same units as the setpoint),
-``comp_error`` (relative), ``comp_mode``, ``comp_status``, ``comp_fallback``,
+``comp_error`` (relative), ``comp_mode``, ``comp_status`` (disabled | capturing |
+probing | active | saturated | fallback_hold | fallback_nominal), ``comp_fallback``,
 ``comp_fallback_reason``, ``comp_disp_coeff_per_c`` (model mode), ``comp_seq``.
 
 Config (``[compensation]``, in ``ctx.config["compensation"]`` or
@@ -61,7 +72,9 @@ Config (``[compensation]``, in ``ctx.config["compensation"]`` or
 (0.02), ``kp`` (0.2), ``ki`` (0.4 1/s), ``fallback`` ("hold" | "nominal"),
 ``timeout_s`` (3.0), ``capture_windows`` (4: windows averaged for a setpoint),
 ``fault_rules`` (list of rule names), ``keepalive_s`` (5: a command is
-re-sent this often even when the scale does not move). Per actuator:
+re-sent this often even when the scale does not move), ``probe_depth``
+(0.05; 0 turns the identification step off), ``probe_s`` (3),
+``probe_settle_s`` (2). Per actuator:
 ``compensation = true | false`` in ``[actuators."<site>/<actuator>"]`` (it
 reaches the descriptor's extra fields) or ``[compensation.actuators."<id>"]``
 with ``enabled``.
