@@ -12,8 +12,8 @@ Signals (record keys, None when they cannot be known):
   (any frequency: a bender driven at 0.1 Hz counts). ``diag_vpp_v``.
 - ``diag_capacitance_f``, ``diag_conductance_s``, ``current_noise_a``: the
   fit above and a robust noise estimate of its residual (MAD of differences).
-- ``current_ratio``: rms of the measured ac current over rms of the
-  capacitive expectation ``C_ref·dV/dt`` (``C_ref``: the learned healthy
+- ``current_ratio``: rms of the measured current (less offset, mains and
+  noise power) over rms of the capacitive expectation ``C_ref·dV/dt`` (``C_ref``: the learned healthy
   capacitance, or the descriptor's ``capacitance_f`` until learned). ~1
   healthy whatever the amplitude, frequency or waveform; ~0 for a broken
   wire (7.1 item 1); >> 1 for a breakdown (7.1 item 2). None when the
@@ -58,7 +58,7 @@ Signals (record keys, None when they cannot be known):
 
 Parameters (``ctx.config["models"]["diagnostics"]``): ``drive_min_vpp_v``
 (1.0), ``snr_min`` (5), ``silent_frac`` (0.2), ``dropout_min_s`` (0.005),
-``learn_windows`` (6), ``idle_gap_s`` (60), ``cold_windows`` (4),
+``learn_windows`` (6), ``idle_gap_s`` (20), ``cold_windows`` (4),
 ``mains_hz`` ([50, 60]), ``driver_current_limit_a``, ``coercive_voltage_v``,
 ``wear_cusum_k`` (0.01), ``wear_cusum_h`` (0.03), ``wear_end_of_life_frac`` (0.2).
 
@@ -87,7 +87,7 @@ _K3 = np.array([1 / 6, 2 / 3, 1 / 6])  # matches the central difference's respon
 
 DEFAULTS: dict[str, Any] = {
     "drive_min_vpp_v": 1.0, "snr_min": 5.0, "silent_frac": 0.2, "dropout_min_s": 0.005,
-    "dropout_window_s": 10.0, "learn_windows": 6, "idle_gap_s": 60.0, "cold_windows": 4,
+    "dropout_window_s": 10.0, "learn_windows": 6, "idle_gap_s": 20.0, "cold_windows": 4,
     "mains_hz": [50.0, 60.0], "driver_current_limit_a": None, "coercive_voltage_v": None,
     "wear_cusum_k": 0.01, "wear_cusum_h": 0.03, "wear_end_of_life_frac": 0.2,
     "insulation_median_windows": 5,
@@ -334,12 +334,21 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
         i_exp = c_ref * dv
         exp_rms = _rms(i_exp[2:-2])
         if exp_rms >= cfg["snr_min"] * max(noise, 1e-18):
-            # The fitted (capacitive + in-phase) current against the expectation: offsets
-            # and slow drives (a fraction of a cycle per window) do not bias it.
-            out["current_ratio"] = _rms(i_model[2:-2]) / exp_rms
+            # The measured current (offset and mains removed, noise power subtracted)
+            # against the expectation: no fit involved, so a window holding a fraction
+            # of a slow cycle (where C and G are ill-conditioned) is not biased.
+            i_meas = (ic - fit["i0_a"])[2:-2]
+            ms = max(float(np.mean(i_meas * i_meas)) - noise * noise, 0.0)
+            out["current_ratio"] = math.sqrt(ms) / exp_rms
             out["resistive_ratio"] = abs(g) * _rms(vcol) / exp_rms
             off = st.i_offset_a or 0.0
-            out["dropout_count"] = float(_dropouts(ic - off, i_model + fit["i0_a"] - off, noise, fs, cfg, st))
+            if 0.5 < out["current_ratio"] < 2.0:
+                # Drop-outs of tens of ms barely move the window's current; a window where
+                # it mostly vanished is a broken wire's onset, not a drop-out. The
+                # expectation is the healthy C·dV/dt: no fit to be fooled.
+                out["dropout_count"] = float(_dropouts(ic - off, i_exp + fit["i0_a"] - off, noise, fs, cfg, st))
+            else:
+                st.ended_silent = False
         else:
             st.ended_silent = False
     # Learn the healthy C from the first windows that fit well (a broken actuator at
@@ -431,7 +440,11 @@ def _dropouts(i: np.ndarray, i_exp: np.ndarray, noise: float, fs: float, cfg: di
     if exp_rms < cfg["snr_min"] * max(noise, 1e-18):
         st.ended_silent = False
         return 0  # the fit says there is no current at all: a broken wire, not drop-outs
-    large = np.abs(i_exp) > exp_rms
+    # "Large" must be large against the expectation's own noise too (dV/dt of a noisy
+    # voltage near a slow waveform's peak is mostly noise).
+    d2 = np.diff(i_exp, 2)
+    e_noise = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / math.sqrt(6) if d2.size else 0.0
+    large = np.abs(i_exp) > max(exp_rms, 5 * e_noise, 5 * noise)
     idx = np.flatnonzero(large)
     if idx.size < 3:
         return 0
@@ -442,7 +455,7 @@ def _dropouts(i: np.ndarray, i_exp: np.ndarray, noise: float, fs: float, cfg: di
         return 0
     span_s = (idx[e - 1] - idx[s]) / fs
     whole = span_s >= 0.8 * i.size / fs  # the whole window silent: a broken wire, not a drop-out
-    real = (span_s >= cfg["dropout_min_s"]) & ~whole
+    real = (span_s >= cfg["dropout_min_s"]) & ((e - s) >= 5) & ~whole
     if st.ended_silent and s[0] == 0:
         real[0] = False  # continues the previous window's drop-out
     st.ended_silent = bool(e[-1] == idx.size)
