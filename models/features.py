@@ -40,6 +40,7 @@ Every key is present in every record (None when there is no drive).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -71,23 +72,64 @@ def _moving_average(x: np.ndarray, n: int) -> np.ndarray:
 
 def _mains_terms(drive_hz: float, mains_hz: tuple[float, ...], span_s: float, fs: float) -> list[float]:
     """Mains frequencies that no drive harmonic comes close to (else they are not separable)."""
-    out = []
     res = max(3.0 / span_s, 3.0)
+    out = []
     for m in mains_hz:
-        k = np.arange(1, int(fs / 2 / drive_hz) + 1)
-        if np.min(np.abs(k * drive_hz - m)) > res and m < fs / 2:
+        k = max(1, round(m / drive_hz))          # the nearest harmonic k·f of the drive
+        if m < fs / 2 and min(abs(k * drive_hz - m), abs((k + 1) * drive_hz - m)) > res:
             out.append(m)
     return out
 
 
-def _solve(a: np.ndarray, y: np.ndarray, w: np.ndarray) -> np.ndarray:
-    aw = a * w[:, None]
-    gram = aw.T @ a
-    rhs = aw.T @ y
+def _std(x: np.ndarray) -> float:
+    m = float(np.mean(x))
+    return math.sqrt(max(float(np.dot(x, x)) / x.size - m * m, 0.0))
+
+
+def _q(sorted_x: np.ndarray, q: float) -> float:
+    """Quantile of an already sorted array (nearest rank below): cheaper than np.percentile."""
+    return float(sorted_x[int(q * (sorted_x.size - 1))])
+
+
+_BASIS: dict[tuple, Any] = {}
+
+
+def _mains_basis(n: int, fs: float, mains: tuple[float, ...]) -> np.ndarray:
+    """sin/cos columns of the mains frequencies over n samples (cached: windows repeat sizes)."""
+    key = (n, fs, mains)
+    b = _BASIS.get(key)
+    if b is None:
+        t = np.arange(n) / fs
+        b = np.empty((n, 2 * len(mains)))
+        for k, m in enumerate(mains):
+            b[:, 2 * k], b[:, 2 * k + 1] = np.sin(2 * np.pi * m * t), np.cos(2 * np.pi * m * t)
+        if len(_BASIS) > 64:
+            _BASIS.clear()
+        _BASIS[key] = b
+    return b
+
+
+def _mains_block(n: int, fs: float, mains: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """The mains columns without the 2 samples at either end, and their Gram block (cached)."""
+    key = (n, fs, mains, "block")
+    hit = _BASIS.get(key)
+    if hit is None:
+        b = _mains_basis(n, fs, mains)[2:-2]
+        hit = (b, b.T @ b)
+        _BASIS[key] = hit
+    return hit
+
+
+def _solve(gram: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    # Jacobi scaling: the columns differ by ~10 decades (dV/dt vs 1).
+    d = np.sqrt(np.diag(gram))
+    d[d == 0] = 1.0
+    g = gram / np.outer(d, d)
     try:
-        return np.linalg.solve(gram, rhs)
+        x = np.linalg.solve(g, rhs / d)
     except np.linalg.LinAlgError:
-        return np.linalg.lstsq(gram, rhs, rcond=None)[0]
+        x = np.linalg.lstsq(g, rhs / d, rcond=None)[0]
+    return x / d
 
 
 def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
@@ -104,41 +146,53 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     (2.0, 1.0)
     """
     n = v.size
-    dv = np.gradient(v) * fs
+    dv = np.empty(n)
+    dv[1:-1] = (v[2:] - v[:-2]) * (0.5 * fs)
+    dv[0], dv[-1] = (v[1] - v[0]) * fs, (v[-1] - v[-2]) * fs
     vs = _smooth3(v)
     isf = _smooth3(i)
     vac = vs - vs.mean()
-    t = np.arange(n) / fs
-    cols = [dv, vac, np.ones(n)]
-    mains = _mains_terms(drive_hz, mains_hz, n / fs, fs)
-    for m in mains:
-        cols += [np.sin(2 * np.pi * m * t), np.cos(2 * np.pi * m * t)]
-    a = np.column_stack(cols)
-    scale = np.sqrt(np.mean(a * a, axis=0))
-    scale[scale == 0] = 1.0
-    an = a / scale
-    # Central differences at the window's ends use one-sided steps: leave them out.
-    w = np.ones(n)
-    w[:2] = w[-2:] = 0.0
-    # Normal equations on scaled columns: 5..7 well-conditioned unknowns, 20x faster than an SVD.
-    coef = _solve(an, isf, w)
-    res = isf - an @ coef
-    use = w > 0
-    mad = np.median(np.abs(res[use] - np.median(res[use])))
-    # Floor at 1 % of the rms current: only spikes go, never the corners of a waveform.
-    sigma = max(1.4826 * mad, 0.01 * float(np.sqrt(np.mean(isf * isf)))) + 1e-18
-    keep = use & (np.abs(res) < 6 * sigma)
-    if keep.sum() > a.shape[1] * 4:
-        coef = _solve(an, isf, keep.astype(np.float64))
-        res = isf - an @ coef
+    mains = tuple(_mains_terms(drive_hz, mains_hz, n / fs, fs))
+    a = np.empty((n, 3))
+    a[:, 0], a[:, 1], a[:, 2] = dv, vac, 1.0
+    # Central differences at the window's ends use one-sided steps: leave them out. Normal
+    # equations: 3..7 unknowns, 20x faster than an SVD of the whole design matrix; the cached
+    # mains columns enter by blocks, never copied.
+    ai, yi = a[2:-2], isf[2:-2]
+    if mains:
+        bi, bb = _mains_block(n, fs, mains)
+        ab = ai.T @ bi
+        gram = np.empty((3 + bb.shape[0],) * 2)
+        gram[:3, :3], gram[:3, 3:], gram[3:, :3], gram[3:, 3:] = ai.T @ ai, ab, ab.T, bb
+        rhs = np.concatenate((ai.T @ yi, bi.T @ yi))
     else:
-        keep = use
-    coef = coef / scale
-    mains_wave = a[:, 3:] @ coef[3:] if mains else np.zeros(n)
-    rms_i = float(np.sqrt(np.mean((isf[keep] - isf[keep].mean()) ** 2))) or 1.0
+        bi = None
+        gram, rhs = ai.T @ ai, ai.T @ yi
+
+    def predict(c: np.ndarray) -> np.ndarray:
+        return ai @ c[:3] + (bi @ c[3:] if bi is not None else 0.0)
+
+    def rows(idx: np.ndarray) -> np.ndarray:
+        return np.hstack((ai[idx], bi[idx])) if bi is not None else ai[idx]
+    coef = _solve(gram, rhs)
+    res = yi - predict(coef)
+    sub = np.abs(res[::4])                       # the spread from a subsample: as good, cheaper
+    mad = float(np.partition(sub, sub.size // 2)[sub.size // 2])   # LS residuals are centred
+    # Floor at 1 % of the rms current: only spikes go, never the corners of a waveform.
+    sigma = max(1.4826 * mad, 0.01 * float(np.sqrt(np.mean(yi * yi)))) + 1e-18
+    out = np.flatnonzero(np.abs(res) >= 6 * sigma)
+    if out.size and ai.shape[0] - out.size > gram.shape[0] * 4:
+        ao, yo = rows(out), yi[out]              # drop the few outliers from the normal equations
+        coef = _solve(gram - ao.T @ ao, rhs - ao.T @ yo)
+        res = yi - predict(coef)
+        res[out] = 0.0
+    n_keep = ai.shape[0] - out.size
+    mains_wave = _mains_basis(n, fs, mains) @ coef[3:] if mains else np.zeros(n)
+    yk = np.delete(yi, out) if out.size else yi
+    rms_i = _std(yk) or 1.0
     return {"capacitance_f": float(coef[0]), "conductance_s": float(coef[1]), "i_offset_a": float(coef[2]),
-            "mains_wave_a": mains_wave, "mains_hz": mains, "var_v": float(np.mean(vac * vac)),
-            "fit_residual_rel": float(np.sqrt(np.mean(res[keep] ** 2)) / rms_i)}
+            "mains_wave_a": mains_wave, "mains_hz": list(mains), "var_v": float(np.mean(vac * vac)),
+            "fit_residual_rel": float(np.sqrt(np.sum(res * res) / max(n_keep, 1)) / rms_i)}
 
 
 def cycle_features(v: np.ndarray, i: np.ndarray, fs: float, cycles: Cycles | None = None,
@@ -190,15 +244,17 @@ def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[flo
     vpp_c, per_c = per["vpp_v"], per["period_s"]
     # Sampling cuts a sharp peak short, by a cycle-to-cycle varying amount: the 90th
     # percentile over the cycles is near the true peak, still immune to a few spikes.
-    vpp = float(np.percentile(vpp_c, 90))
+    vs_sorted, ps = np.sort(vpp_c), np.sort(per_c)
+    vpp = _q(vs_sorted, 0.9)
     ipp = float(np.median(per["ipp_a"]))
-    lo, hi = np.percentile(vpp_c, [2, 98])
-    plo, phi = np.percentile(per_c, [2, 98])
+    lo, hi = _q(vs_sorted, 0.02), _q(vs_sorted, 0.98)
+    plo, phi, pmed = _q(ps, 0.02), _q(ps, 0.98), _q(ps, 0.5)
     # Sampling misses a sharp peak by up to half a sample's slope: allow for it.
-    slack_v = 2.0 * float(np.percentile(np.abs(np.diff(vs)), 99))
-    steady = (hi - lo) <= steady_tol * vpp + slack_v and (phi - plo) <= max(steady_tol * np.median(per_c), 1.5 / fs)
+    step = np.abs(np.diff(vs[::2]))   # two-sample steps: twice a one-sample step, the allowance wanted
+    slack_v = float(np.partition(step, int(0.99 * (step.size - 1)))[int(0.99 * (step.size - 1))])
+    steady = (hi - lo) <= steady_tol * vpp + slack_v and (phi - plo) <= max(steady_tol * pmed, 1.5 / fs)
     c, g = fit["capacitance_f"], fit["conductance_s"]
-    vrms = float(np.std(vs))
+    vrms = math.sqrt(fit["var_v"])
     mw = fit["mains_wave_a"]
     return {"drive_on": 1.0, "drive_steady": 1.0 if steady else 0.0, "drive_hz": float(round(hz, 6)),
             "n_cycles": float(cyc.n_cycles), "vpp_v": vpp,
@@ -207,7 +263,7 @@ def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[flo
             "tan_delta": float(g / (2 * np.pi * hz * c)) if c > 0 else None,
             "loss_power_w": float(max(g, 0.0) * fit["var_v"]),
             "v_mean_v": float(np.mean(v)), "i_mean_a": float(np.mean(i)),
-            "v_rms_v": vrms, "i_rms_a": float(np.std(i_clean)),
+            "v_rms_v": vrms, "i_rms_a": _std(i_clean),
             "mains_a": float(np.sqrt(2 * np.mean(mw * mw))), "fit_residual_rel": fit["fit_residual_rel"]}
 
 

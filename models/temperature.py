@@ -151,14 +151,22 @@ class TempState:
     rate_c_per_s: float = 0.0                    # recent measured heating rate (extrapolates steps)
     cold_pending: dict[str, float] | None = None  # the cold-start window, refined by the next one
     restart_pending: bool = False                # a (re)start seen in an unsteady window only
-    thermal: dict[str, Any] | None = None
+    thermal: thermal.ThermalState | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        th, self.thermal = self.thermal, None
+        try:
+            d = asdict(self)
+        finally:
+            self.thermal = th
+        d["thermal"] = th.to_dict() if th is not None else None
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TempState":
-        return cls(**d)
+        d = dict(d)
+        th = d.pop("thermal", None)
+        return cls(**d, thermal=thermal.ThermalState.from_dict(th) if th else None)
 
     @property
     def amp_b_per_v(self) -> float:
@@ -198,7 +206,9 @@ def _set_ref(st: TempState, n: int | None, hz: float, shape: float, vpp: float, 
 def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Params,
            discontinuity: bool = False) -> tuple[TempState, dict[str, Any]]:
     """One window: features in, temperature keys out (module docstring)."""
-    th = thermal.ThermalState.from_dict(st.thermal) if st.thermal else thermal.ThermalState(block_s=p.thermal_block_s)
+    if st.thermal is None:
+        st.thermal = thermal.ThermalState(block_s=p.thermal_block_s)
+    th = st.thermal
     dur_s = (end_ns - t0_ns) / 1e9
     out: dict[str, Any] = {"cold_start_baseline": 0.0, "warm_restart": 0.0, "temp_measured": 0.0,
                            "temp_rise_thesis_c": None}
@@ -316,7 +326,6 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
     if rise is None:
         rise = 0.0
     st.rise_c, st.rise_t_ns = float(rise), int(end_ns)
-    st.thermal = th.to_dict()
     cap_rise = float(rise)
     thesis = out["temp_rise_thesis_c"]
     chosen = thesis if (p.mode == "thesis" and thesis is not None) else cap_rise
