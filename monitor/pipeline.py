@@ -43,7 +43,13 @@ from piezowatch.monitor.stages import ActuatorContext, Stage
 from piezowatch.rules.alert import AlertEvent
 
 # Stage order: each reads what the ones before it wrote (monitor/stages.py).
-STAGE_REGISTRY: dict[str, str] = {}
+STAGE_REGISTRY: dict[str, str] = {
+    "features": "piezowatch.models.features:FeatureStage",
+    "temperature": "piezowatch.models.temperature:TemperatureStage",
+    "diagnostics": "piezowatch.models.diagnostics:DiagnosticsStage",
+    "compensation": "piezowatch.models.compensation:CompensationStage",
+    "rules": "piezowatch.rules.engine:RuleEngineStage",
+}
 DEFAULT_STAGES: list[str] = list(STAGE_REGISTRY)
 
 
