@@ -237,6 +237,10 @@ def disp_pp_m(d: np.ndarray) -> float | None:
     d = d[np.isfinite(d)]
     if d.size < 16:
         return None
+    # Thermal expansion drifts the offset within a window (5 µm over a heat-up): detrend first.
+    x = np.arange(d.size, dtype=np.float64)
+    slope, icpt = np.polyfit(x, d, 1)
+    d = d - (slope * x + icpt)
     lo, hi = np.percentile(d, [0.5, 99.5])
     return float(hi - lo)
 
