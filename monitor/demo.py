@@ -103,9 +103,9 @@ def table(views: dict[str, ActuatorView], elapsed_s: float):
         style = "bold red" if any(a.get("severity") == "critical" for a in v.firing.values()) else (
             "yellow" if firing else "green")
         t.add_row(aid, str(v.counters.get("frames", 0)), str(v.counters.get("bad_frames", 0)),
-                  _num(r.get("drive_hz"), ".1f"), _num(r.get("vpp_v"), ".1f"),
-                  _num((r.get("ipp_a") or 0) * 1e3 if r.get("ipp_a") is not None else None, ".2f"),
-                  _num((r.get("capacitance_f") or 0) * 1e9 if r.get("capacitance_f") is not None else None, ".1f"),
+                  _num(r.get("drive_hz"), ".0f"), _num(r.get("vpp_v"), ".0f"),
+                  _num((r.get("ipp_a") or 0) * 1e3 if r.get("ipp_a") is not None else None, ".1f"),
+                  _num((r.get("capacitance_f") or 0) * 1e9 if r.get("capacitance_f") is not None else None, ".0f"),
                   _num(r.get("temp_c"), ".1f"), _num(r.get("temp_rise_c"), ".1f"),
                   f"[{style}]{state}[/{style}]" + (f" ({len(v.events)} impacts)" if v.events else ""))
     return t
