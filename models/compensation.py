@@ -238,9 +238,10 @@ def disp_pp_m(d: np.ndarray) -> float | None:
     if d.size < 16:
         return None
     # Thermal expansion drifts the offset within a window (5 µm over a heat-up): detrend first.
-    x = np.arange(d.size, dtype=np.float64)
-    slope, icpt = np.polyfit(x, d, 1)
-    d = d - (slope * x + icpt)
+    # Medians of the two halves: a robust slope (an impact spike does not tilt it).
+    h = d.size // 2
+    slope = (np.median(d[h:]) - np.median(d[:h])) / h
+    d = d - slope * np.arange(d.size, dtype=np.float64)
     lo, hi = np.percentile(d, [0.5, 99.5])
     return float(hi - lo)
 
