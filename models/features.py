@@ -15,8 +15,10 @@ complete drive cycles it holds (:mod:`piezowatch.models.cycles`):
 - ``capacitance_f``, ``conductance_s``, ``i_offset_a``: least-squares fit of
   the current ``i = C·dV/dt + G·(V - mean V) + offset (+ mains)`` over the
   cycles (thesis eq. 3.10 with the capacitive and in-phase loss currents of
-  ch. 3/6; DOMAIN.md "physics in one page"), refitted once without samples
-  whose residual is beyond 6 robust sigmas (spikes). The current is filtered
+  ch. 3/6; DOMAIN.md "physics in one page"), without the samples of isolated
+  spikes (far from the current's 3-sample running median, which keeps a
+  waveform's steps) and of the waveform's corners (large curvature of V,
+  where a sampled derivative is not the current's). The current is filtered
   by a 3-tap kernel matching the central difference's response on V to
   second order, so the sampled derivative does not bias C.
 - ``tan_delta = G/(2π f C)`` and ``loss_power_w = G·var(V)``, the in-phase
@@ -30,9 +32,10 @@ Every key is present in every record (None when there is no drive).
 >>> import numpy as np
 >>> fs = 20_000.0
 >>> t = np.arange(10_000) / fs
->>> ph = (100.0 * t) % 1.0
->>> v = 200 * np.where(ph < 0.5, 2 * ph, 2 - 2 * ph)          # 0..200 V triangle, 100 Hz
->>> i = 1.0e-6 * np.gradient(v, 1 / fs) + 0.004 * np.sin(2 * np.pi * 50 * t)
+>>> tri = lambda t: 200 * np.abs(2 * ((100.0 * t) % 1.0) - 1)   # 0..200 V triangle, 100 Hz
+>>> v = tri(t)
+>>> q = 1.0e-6 * tri((np.arange(10_001) - 0.5) / fs)          # charge at the sample edges
+>>> i = np.diff(q) * fs + 0.004 * np.sin(2 * np.pi * 50 * t)   # 1 µF, plus mains pickup
 >>> f = window_features(v, i, fs)
 >>> f["drive_hz"], round(f["vpp_v"]), round(f["ipp_a"], 4), round(f["capacitance_f"] * 1e6, 4), f["shape_factor"]
 (100.0, 200, 0.08, 1.0, 0.577)
@@ -45,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from piezowatch.models.cycles import Cycles, per_cycle_range, segment_cycles
+from piezowatch.models.cycles import Cycles, _median3, per_cycle_range, segment_cycles
 from piezowatch.models.window import Window
 
 FEATURE_KEYS = ("drive_on", "drive_steady", "drive_hz", "n_cycles", "vpp_v", "shape_factor", "ipp_a",
@@ -174,18 +177,35 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
 
     def rows(idx: np.ndarray) -> np.ndarray:
         return np.hstack((ai[idx], bi[idx])) if bi is not None else ai[idx]
-    coef = _solve(gram, rhs)
-    res = yi - predict(coef)
-    sub = np.abs(res[::4])                       # the spread from a subsample: as good, cheaper
-    mad = float(np.partition(sub, sub.size // 2)[sub.size // 2])   # LS residuals are centred
-    # Floor at 1 % of the rms current: only spikes go, never the corners of a waveform.
-    sigma = max(1.4826 * mad, 0.01 * float(np.sqrt(np.mean(yi * yi)))) + 1e-18
-    out = np.flatnonzero(np.abs(res) >= 6 * sigma)
+    # Spikes are isolated samples: far from the 3-sample median of the raw current, which a
+    # waveform's corners and steps are not. They (and the 2 neighbours the smoothing spreads them
+    # to) leave the normal equations by a low-rank downdate.
+    ii = i[2:-2]
+    dev = np.abs(ii - _median3(ii))
+    sub = dev[::4]
+    mad = float(np.partition(sub, sub.size // 2)[sub.size // 2])
+    thr = max(8 * 1.4826 * mad, 0.05 * _std(ii)) + 1e-18
+    bad = dev > thr
+    # Corners (a triangle's vertices, a trapezoid's knees): the sampled derivative and the
+    # smoothed current only agree where V is locally smooth; their curvature gives them away.
+    d2 = np.abs(v[3:-1] - 2 * v[2:-2] + v[1:-3])
+    step = np.abs(dv[2:-2][::4]) / fs
+    k99 = int(0.99 * (step.size - 1))
+    step99 = float(np.partition(step, k99)[k99])
+    sub2 = d2[::4]
+    noise2 = 1.4826 * float(np.partition(sub2, sub2.size // 2)[sub2.size // 2])
+    bad |= d2 > max(0.5 * step99, 8 * noise2, 1e-12)
+    out = np.flatnonzero(bad)
+    if out.size:
+        out = np.unique(np.clip(np.concatenate((out - 2, out - 1, out, out + 1, out + 2)), 0, ii.size - 1))
     if out.size and ai.shape[0] - out.size > gram.shape[0] * 4:
-        ao, yo = rows(out), yi[out]              # drop the few outliers from the normal equations
+        ao, yo = rows(out), yi[out]
         coef = _solve(gram - ao.T @ ao, rhs - ao.T @ yo)
-        res = yi - predict(coef)
-        res[out] = 0.0
+    else:
+        out = out[:0]
+        coef = _solve(gram, rhs)
+    res = yi - predict(coef)
+    res[out] = 0.0
     n_keep = ai.shape[0] - out.size
     mains_wave = _mains_basis(n, fs, mains) @ coef[3:] if mains else np.zeros(n)
     yk = np.delete(yi, out) if out.size else yi
