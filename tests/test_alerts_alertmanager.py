@@ -102,8 +102,9 @@ def test_push_resend_silence_and_resolve_against_real_alertmanager(tmp_path):
             # resolved with endsAt in event time (in the past): gone from the active list
             svc.submit(event("overheating", "resolved", 30, starts_s=1))
             assert wait_for(lambda: "overheating" not in am.alerts() and "wear" in am.alerts())
-            rows = svc.deliveries(endpoint=f"alertmanager:{am.url}", limit=10, with_body=True, oldest_first=True)
-            assert [r["status"] for r in rows] == ["delivered"] * 3
+            rows = lambda: svc.deliveries(endpoint=f"alertmanager:{am.url}", limit=10, with_body=True, oldest_first=True)
+            assert wait_for(lambda: [r["status"] for r in rows()] == ["delivered"] * 3)
+            rows = rows()
             assert rows[2]["body"][0]["endsAt"] == rfc3339_ns(T0 + 30 * S)
     finally:
         am.stop()

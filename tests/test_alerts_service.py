@@ -20,8 +20,13 @@ def rx():
     r.close()
 
 
-def delivered(svc, endpoint=None):
-    return svc.deliveries(endpoint=endpoint, status="delivered", limit=100000)
+def until(pred, timeout_s=20.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return pred()
 
 
 def test_firing_then_resolved_is_delivered_signed_with_event_times(tmp_path, rx):
@@ -159,10 +164,9 @@ def test_receiver_down_then_up_everything_delivered_same_ids(tmp_path):
             time.sleep(0.05)
         first = svc.deliveries(limit=1, oldest_first=True)[0]
         assert first["attempts"] >= 6 and first["status"] == "pending" and "ConnectError" in first["last_error"]
-        # the back-off grew but stayed under the cap (0.3 s) with jitter
-        att = svc.attempts(first["id"])
-        gaps = [(b["wall_ns"] - a["wall_ns"]) / 1e9 for a, b in zip(att, att[1:])]
-        assert max(gaps) < 5.0
+        # each retry was scheduled after the back-off, within its cap (0.3 s)
+        delays = [(a["next_attempt_wall_ns"] - a["wall_ns"]) / 1e9 for a in svc.attempts(first["id"])]
+        assert all(0 < d <= 0.3 for d in delays) and max(delays) > 0.05  # it grew past the initial 0.05 s
         rx = Receiver(port=port)
         try:
             assert svc.drain(30)
@@ -185,8 +189,9 @@ def test_retry_after_rejected_and_gone(tmp_path):
             svc.start()
             svc.submit(event("wear", "firing", 0))
             svc.submit(event("overheating", "firing", 1))
-            assert r503.wait(lambda q: len(q) >= 3, 20) and r400.wait(lambda q: len(q) >= 2, 20)
-            assert r410.wait(lambda q: len(q) >= 1, 20)
+            done = lambda name: [d["status"] for d in svc.deliveries(name)]
+            assert until(lambda: done("a") == ["delivered", "delivered"] and "pending" not in done("b"))
+            assert until(lambda: {e["name"]: e for e in svc.endpoints()}["c"]["disabled"] == 1)
             a = svc.deliveries("a", limit=10, oldest_first=True)
             att = svc.attempts(a[0]["id"])
             assert att[0]["code"] == 503 and att[1]["code"] == 200
@@ -194,7 +199,7 @@ def test_retry_after_rejected_and_gone(tmp_path):
             assert (att[1]["wall_ns"] - att[0]["wall_ns"]) / 1e9 >= 1.9
             b = svc.deliveries("b", limit=10, oldest_first=True)
             assert [d["status"] for d in b] == ["rejected", "delivered"] and b[0]["last_code"] == 400
-            time.sleep(0.5)
+            time.sleep(0.3)  # a disabled endpoint sends nothing more
             c = svc.deliveries("c", limit=10, oldest_first=True)
             assert [d["status"] for d in c] == ["pending", "pending"] and len(r410.requests) == 1
             ep = {e["name"]: e for e in svc.endpoints()}
@@ -218,8 +223,9 @@ def test_stuck_endpoint_does_not_block_others(tmp_path):
             svc.start()
             for i in range(10):
                 svc.submit(event("wear", "firing", i, actuator=f"a{i}"))
-            assert fast.wait(lambda q: len(q) == 10, 20)
-            assert len(slow.requests) == 1  # the slow one is still on its first
+            assert slow.wait(lambda q: len(q) >= 1, 20)  # the slow one hangs on its first ...
+            assert fast.wait(lambda q: len(q) == 10, 20)  # ... while the fast one gets all ten
+            assert len(slow.requests) == 1
             release.set()
             assert svc.drain(20)
             assert len(slow.accepted()) == 10

@@ -57,9 +57,10 @@ def test_receiver_down_for_three_minutes_then_up(tmp_path):
         time.sleep(180)
         first = svc.deliveries(limit=1, oldest_first=True)[0]
         att = svc.attempts(first["id"])
-        gaps = [(b["wall_ns"] - a["wall_ns"]) / 1e9 for a, b in zip(att, att[1:])]
-        # 1, 2, 4, 8, 16, then capped at 30 s (jitter lowers each by up to half)
-        assert 6 <= len(att) <= 40 and max(gaps) <= 31.0 and first["status"] == "pending"
+        # back-off 1, 2, 4, 8, 16 s, then capped at 30 s (jitter lowers each by up to half)
+        assert len(att) >= 6 and first["status"] == "pending"
+        delays = [(a["next_attempt_wall_ns"] - a["wall_ns"]) / 1e9 for a in att]
+        assert all(0 < d <= 30.0 for d in delays) and max(delays) > 15.0
         rx = Receiver(port=port)
         try:
             assert svc.drain(120)

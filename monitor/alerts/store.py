@@ -58,7 +58,7 @@ CREATE TABLE IF NOT EXISTS outbox(
 CREATE INDEX IF NOT EXISTS outbox_pending ON outbox(endpoint, status, id);
 CREATE TABLE IF NOT EXISTS attempts(
   id INTEGER PRIMARY KEY AUTOINCREMENT, outbox_id INTEGER, attempt INTEGER,
-  wall_ns INTEGER, code INTEGER, outcome TEXT, error TEXT, duration_s REAL);
+  wall_ns INTEGER, code INTEGER, outcome TEXT, error TEXT, duration_s REAL, next_attempt_wall_ns INTEGER);
 CREATE INDEX IF NOT EXISTS attempts_outbox ON attempts(outbox_id);
 CREATE TABLE IF NOT EXISTS silences(
   id TEXT PRIMARY KEY, matchers TEXT, starts_at_ns INTEGER, ends_at_ns INTEGER,
@@ -200,8 +200,9 @@ class AlertStore:
         """Log one attempt and move the row on, in one transaction (the log stage)."""
         now = _wall_ns()
         with self.tx() as c:
-            c.execute("INSERT INTO attempts(outbox_id,attempt,wall_ns,code,outcome,error,duration_s) VALUES(?,?,?,?,?,?,?)",
-                      (outbox_id, attempt, now, code, outcome, error, duration_s))
+            c.execute("INSERT INTO attempts(outbox_id,attempt,wall_ns,code,outcome,error,duration_s,next_attempt_wall_ns)"
+                      " VALUES(?,?,?,?,?,?,?,?)", (outbox_id, attempt, now, code, outcome, error, duration_s,
+                                                   next_attempt_wall_ns or None))
             c.execute("UPDATE outbox SET attempts=?, status=?, next_attempt_wall_ns=?, last_code=?, last_error=?,"
                       " done_wall_ns=? WHERE id=?",
                       (attempt, status, next_attempt_wall_ns, code, error, now if status != "pending" else None, outbox_id))
