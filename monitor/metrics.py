@@ -105,7 +105,8 @@ class MonitorCollector:
             if rec.get("t_ns") is not None:
                 last.add_metric(lv, rec["t_ns"] / 1e9)
             for key, value in rec.items():
-                if key in NOT_ESTIMATES or isinstance(value, bool) or not isinstance(value, (int, float)):
+                if (key in NOT_ESTIMATES or key.endswith("_ns") or isinstance(value, bool)
+                        or not isinstance(value, (int, float))):  # times are not estimates
                     continue
                 if not math.isfinite(value):
                     continue
