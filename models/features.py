@@ -195,9 +195,12 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     sub2 = d2[::4]
     noise2 = 1.4826 * float(np.partition(sub2, sub2.size // 2)[sub2.size // 2])
     bad |= d2 > max(0.5 * step99, 8 * noise2, 1e-12)
+    for _ in range(2):                           # widen by 2 samples each side (the 3-tap kernels)
+        grown = bad.copy()
+        grown[1:] |= bad[:-1]
+        grown[:-1] |= bad[1:]
+        bad = grown
     out = np.flatnonzero(bad)
-    if out.size:
-        out = np.unique(np.clip(np.concatenate((out - 2, out - 1, out, out + 1, out + 2)), 0, ii.size - 1))
     if out.size and ai.shape[0] - out.size > gram.shape[0] * 4:
         ao, yo = rows(out), yi[out]
         coef = _solve(gram - ao.T @ ao, rhs - ao.T @ yo)
@@ -208,7 +211,7 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     res[out] = 0.0
     n_keep = ai.shape[0] - out.size
     mains_wave = _mains_basis(n, fs, mains) @ coef[3:] if mains else np.zeros(n)
-    yk = np.delete(yi, out) if out.size else yi
+    yk = yi[~bad] if out.size else yi
     rms_i = _std(yk) or 1.0
     return {"capacitance_f": float(coef[0]), "conductance_s": float(coef[1]), "i_offset_a": float(coef[2]),
             "mains_wave_a": mains_wave, "mains_hz": list(mains), "var_v": float(np.mean(vac * vac)),
