@@ -335,3 +335,60 @@ def test_busy_port_or_state_dir_refuses_to_start(tmp_path, port):
         first.stop()
     # the refused monitor wrote nothing over the running one's checkpoint
     assert json.loads((tmp_path / "one" / "state" / CHECKPOINT_FILE).read_text())["actuators"]["s1/a1"]["frames"] == 1
+
+
+def test_live_equals_offline_on_a_simulated_faulty_fleet(tmp_path, port):
+    """CONTRACT section 1: the live monitor, fed over zenoh, gives the same records and the
+    same alerts (rule, status, starts_at_ns) as the pipeline run offline on the same frames."""
+    from piezowatch.ingest.keys import iv_key, meta_key
+    from piezowatch.models.sim.fleet import Fleet as SimFleet
+    from piezowatch.monitor.pipeline import Fleet
+
+    sim = SimFleet(2, seed=3, duration_s=8.0, faults=["broken_wire@3"])
+    messages = [(meta_key("piezo", m.site, m.actuator), json.dumps(sim.meta(m)).encode()) for m in sim.members]
+    for _ in range(int(round(8.0 / sim.frame_s()))):
+        for m in sim.members:
+            messages.append((iv_key("piezo", m.site, m.actuator), encode(m.sim.next_frame())))
+
+    offline = Fleet()
+    offline_alerts = []
+    for key, payload in messages:
+        _, site, actuator, kind = key.split("/")
+        if kind == "meta":
+            offline.on_meta(site, actuator, json.loads(payload))
+        else:
+            offline_alerts += [a for o in offline.on_iv(site, actuator, payload) for a in o.alerts]
+
+    monitor = make_monitor(tmp_path, port)
+    monitor.start()
+    sess = client_session(port)
+    try:
+        alerts_topic: queue.Queue = queue.Queue()
+        sess.declare_subscriber("piezowatch/sim/alerts", lambda s: alerts_topic.put(json.loads(s.payload.to_bytes())))
+        pubs = {}
+        wait_for(lambda: monitor.session.info.peers_zid(), what="the driver to connect")
+        time.sleep(0.3)
+        for key, payload in messages:
+            pub = pubs.get(key) or pubs.setdefault(key, zenoh_io.data_publisher(sess, key))
+            pub.put(payload)
+        n_iv = sum(1 for k, _ in messages if k.endswith("/iv"))
+        wait_for(lambda: monitor.counters().get("iv_messages", 0) >= n_iv and monitor.counters()["queued"] == 0,
+                 what="all frames processed")
+        live = monitor.latest_records()
+        assert set(live) == set(offline.actuators) == {"sim/act-000", "sim/act-001"}
+        for aid, p in offline.actuators.items():   # identical estimates, key by key
+            assert json.dumps(live[aid], sort_keys=True) == json.dumps(p.latest, sort_keys=True), aid
+        assert live["sim/act-001"]["ipp_a"] > 0.1 and live["sim/act-000"]["ipp_a"] < 0.01  # the wire is broken
+        key = lambda a: (a.rule, a.status, a.starts_at_ns, a.labels["actuator"])
+        assert [key(a) for a in monitor.alerts.history] == [key(a) for a in offline_alerts]
+        firing = {(a.rule, a.labels["actuator"]) for a in offline_alerts if a.status == "firing"}
+        assert ("broken_wire", "act-000") in firing
+        assert not any(actuator == "act-001" for _, actuator in firing)   # the healthy one raises nothing
+        published = []
+        while len(published) < len(offline_alerts):
+            published.append(alerts_topic.get(timeout=30))
+        assert [(a["rule"], a["status"], a["starts_at_ns"]) for a in published] == \
+            [(a.rule, a.status, a.starts_at_ns) for a in offline_alerts]
+    finally:
+        sess.close()
+        monitor.stop()
