@@ -328,3 +328,16 @@ def test_finished_deliveries_pruned_pending_kept_history_whole(tmp_path, rx):
         assert svc.store.prune_deliveries(time.time_ns() + 1) == 1
         assert [d["status"] for d in svc.deliveries()] == ["pending"]
         assert len(svc.history()) == 2
+
+
+def test_malformed_event_rejected_and_counted_batch_kept(tmp_path):
+    import numpy as np
+    from piezowatch.rules.alert import AlertEvent
+    with AlertService(str(tmp_path), webhooks=[hook("http://127.0.0.1:9/h")]) as svc:
+        bad = AlertEvent("wear", "warning", "firing", "not a time", 0, labels={"alertname": "wear", "actuator": "b"})
+        ok = event("wear", "firing", 1, value=np.float32(0.061))  # numpy value from an estimator
+        svc.submit_many([bad, ok])
+        assert svc.stats()["dropped"]["error"] == 1
+        [a] = svc.active_alerts()
+        assert a["labels"]["actuator"] == "a1" and abs(a["value"] - 0.061) < 1e-6
+        assert len(svc.deliveries()) == 1

@@ -59,13 +59,22 @@ class Transition:
     new_episode: bool
 
 
+def _value(v: Any) -> float | None:
+    # numpy scalars from the estimators, made JSON/SQLite-safe; NaN stored as None
+    if v is None:
+        return None
+    f = float(v)
+    return f if f == f else None
+
+
 def new_state(event: AlertEvent) -> dict[str, Any]:
     """Stored state of an alert whose episode starts with ``event``."""
     return {
-        "fingerprint": event.fingerprint, "rule": event.rule, "severity": event.severity,
+        "fingerprint": event.fingerprint, "rule": str(event.rule), "severity": str(event.severity),
         "status": event.status, "starts_at_ns": int(event.starts_at_ns), "ends_at_ns": None,
-        "t_ns": int(event.t_ns), "labels": dict(event.labels), "annotations": dict(event.annotations),
-        "value": event.value, "notified": False,
+        "t_ns": int(event.t_ns), "labels": {str(k): str(v) for k, v in event.labels.items()},
+        "annotations": {str(k): str(v) for k, v in event.annotations.items()},
+        "value": _value(event.value), "notified": False,
         "acked_by": None, "acked_at_ns": None, "ack_comment": None,
     }
 
@@ -86,8 +95,9 @@ def step(state: dict[str, Any] | None, event: AlertEvent) -> tuple[dict[str, Any
         s = new_state(event)
     else:
         s = dict(state)
-        s.update(status=event.status, t_ns=int(event.t_ns), severity=event.severity,
-                 annotations=dict(event.annotations) or s["annotations"], value=event.value)
+        s.update(status=event.status, t_ns=int(event.t_ns), severity=str(event.severity),
+                 annotations={str(k): str(v) for k, v in event.annotations.items()} or s["annotations"],
+                 value=_value(event.value))
     if event.status == "resolved":
         # endsAt is event time: the rule's own end, else the transition time.
         s["ends_at_ns"] = int(event.ends_at_ns if event.ends_at_ns is not None else event.t_ns)

@@ -110,9 +110,18 @@ class AlertService:
 
     def submit_many(self, events: Iterable[AlertEvent]) -> None:
         """Several events in one transaction (one fsync), in order."""
-        with self._lock, self.store.tx():
+        with self._lock, self.store.tx() as c:
             for ev in events:
-                self._apply(ev)
+                # a savepoint per event: one malformed event is rejected and
+                # counted, the others in the batch are still recorded
+                c.execute("SAVEPOINT ev")
+                try:
+                    self._apply(ev)
+                except Exception as e:
+                    c.execute("ROLLBACK TO ev")
+                    self.counters["error"] += 1
+                    log.error("alert event rejected (%s: %s): %r", type(e).__name__, e, ev)
+                c.execute("RELEASE ev")
         self._wake()
 
     def _apply(self, ev: AlertEvent) -> None:
@@ -126,7 +135,7 @@ class AlertService:
                                {"reason": why})
             return
         self.counters["transitions"] += 1
-        detail: dict[str, Any] = {"starts_at_ns": new["starts_at_ns"], "ends_at_ns": new["ends_at_ns"], "value": ev.value}
+        detail: dict[str, Any] = {"starts_at_ns": new["starts_at_ns"], "ends_at_ns": new["ends_at_ns"], "value": new["value"]}
         if tr.new_episode:
             detail.update(labels=new["labels"], annotations=new["annotations"], severity=new["severity"])
         st.add_history(ev.fingerprint, "transition", tr.from_status, tr.to_status, ev.t_ns, detail)
