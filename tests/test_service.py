@@ -392,3 +392,41 @@ def test_live_equals_offline_on_a_simulated_faulty_fleet(tmp_path, port):
     finally:
         sess.close()
         monitor.stop()
+
+
+def test_restart_mid_stream_resumes_every_estimator(tmp_path):
+    """Stop (checkpoint) half-way and start again on the same state dir: the records and the
+    alerts are those of an uninterrupted run."""
+    from piezowatch.ingest.keys import iv_key, meta_key
+    from piezowatch.models.sim.fleet import Fleet as SimFleet
+    from piezowatch.monitor.pipeline import Fleet
+
+    sim = SimFleet(2, seed=5, duration_s=8.0, faults=["broken_wire@5.2"])
+    messages = [(meta_key("piezo", m.site, m.actuator), json.dumps(sim.meta(m)).encode()) for m in sim.members]
+    for _ in range(int(round(8.0 / sim.frame_s()))):
+        for m in sim.members:
+            messages.append((iv_key("piezo", m.site, m.actuator), encode(m.sim.next_frame())))
+    whole = make_monitor(tmp_path / "whole", free_port())
+    whole.start()
+    for key, payload in messages:
+        whole.handle(key, payload, 0)
+    whole.stop()
+
+    half = len(messages) // 2 + 1   # mid-window: the windower holds samples across the restart
+    first = make_monitor(tmp_path / "split", free_port())
+    first.start()
+    for key, payload in messages[:half]:
+        first.handle(key, payload, 0)
+    first.stop()
+    second = make_monitor(tmp_path / "split", free_port())
+    second.start()
+    for key, payload in messages[half:]:
+        second.handle(key, payload, 0)
+    second.stop()
+
+    assert json.dumps(second.latest_records(), sort_keys=True) == json.dumps(whole.latest_records(), sort_keys=True)
+    key = lambda a: (a.rule, a.status, a.starts_at_ns, a.labels["actuator"])
+    split_alerts = [key(a) for a in first.alerts.history + second.alerts.history]
+    assert split_alerts == [key(a) for a in whole.alerts.history]
+    assert ("broken_wire", "firing") in {(r, s) for r, s, _, _ in split_alerts}
+    assert second.counters()["actuators"]["sim/act-000"]["frames"] == whole.counters()["actuators"]["sim/act-000"]["frames"]
