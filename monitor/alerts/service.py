@@ -12,7 +12,9 @@ Muted alerts: a firing alert that is inhibited or silenced is recorded but not
 notified, and then its resolution is not notified either. When what muted it
 goes away (the inhibiting alert resolves, the silence is expired, or its end
 passes in event time at a later transition) a still-firing alert is notified
-then, as Alertmanager does at its next group flush. Silences are judged at the
+then, as Alertmanager does at its next group flush. Muting is decided when an
+alert starts firing: one already notified stays notified (its resolution is
+sent) if an inhibiting alert fires later. Silences are judged at the
 transition's event time, so a replay mutes what the live run muted.
 
 Grouping: each notification carries the transitioning alert plus the other
