@@ -27,7 +27,10 @@ complete drive cycles it holds (:mod:`piezowatch.models.cycles`):
   the cycles), ``mains_a`` (amplitude of the removed mains pickup),
   ``fit_residual_rel`` (rms residual / rms current).
 
-Every key is present in every record (None when there is no drive).
+Every key is present in every record (None when there is no drive). A drive
+slower than two cycles per window (a bender at 1 Hz) still gets the fit keys
+(``capacitance_f``, ``conductance_s``, ``vpp_v`` as the window's range...) with
+``drive_hz``/``ipp_a`` None and ``drive_steady`` 0.0.
 
 >>> import numpy as np
 >>> fs = 20_000.0
@@ -136,7 +139,7 @@ def _solve(gram: np.ndarray, rhs: np.ndarray) -> np.ndarray:
 
 
 def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
-                      mains_hz: tuple[float, ...] = (50.0, 60.0)) -> dict[str, Any]:
+                      mains_hz: tuple[float, ...] = (50.0, 60.0), offset: bool = True) -> dict[str, Any]:
     """Fit ``i = C·dV/dt + G·(V - V̄) + I0 + mains`` by robust least squares (see module doc).
 
     Returns C, G, I0, the fitted mains waveform (to subtract), the rms residual.
@@ -157,7 +160,9 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     vac = vs - vs.mean()
     mains = tuple(_mains_terms(drive_hz, mains_hz, n / fs, fs))
     a = np.empty((n, 3))
-    a[:, 0], a[:, 1], a[:, 2] = dv, vac, 1.0
+    # Without the offset column (a single ramp: dV/dt constant, an offset indistinguishable
+    # from C·dV/dt) the column is zero and its normal equation pinned below.
+    a[:, 0], a[:, 1], a[:, 2] = dv, vac, 1.0 if offset else 0.0
     # Central differences at the window's ends use one-sided steps: leave them out. Normal
     # equations: 3..7 unknowns, 20x faster than an SVD of the whole design matrix; the cached
     # mains columns enter by blocks, never copied.
@@ -171,6 +176,8 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     else:
         bi = None
         gram, rhs = ai.T @ ai, ai.T @ yi
+    if not offset:
+        gram[2, 2] = 1.0
 
     def predict(c: np.ndarray) -> np.ndarray:
         return ai @ c[:3] + (bi @ c[3:] if bi is not None else 0.0)
@@ -212,7 +219,7 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     n_keep = ai.shape[0] - out.size
     mains_wave = _mains_basis(n, fs, mains) @ coef[3:] if mains else np.zeros(n)
     yk = yi[~bad] if out.size else yi
-    rms_i = _std(yk) or 1.0
+    rms_i = math.sqrt(float(np.dot(yk, yk)) / max(yk.size, 1)) or 1.0
     return {"capacitance_f": float(coef[0]), "conductance_s": float(coef[1]), "i_offset_a": float(coef[2]),
             "mains_wave_a": mains_wave, "mains_hz": list(mains), "var_v": float(np.mean(vac * vac)),
             "fit_residual_rel": float(np.sqrt(np.sum(res * res) / max(n_keep, 1)) / rms_i)}
@@ -246,6 +253,31 @@ def _none_features(v: np.ndarray, i: np.ndarray) -> dict[str, Any]:
     return out
 
 
+def _slow_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[float, ...], min_vpp_v: float,
+                   cyc: Cycles) -> dict[str, Any]:
+    """A drive slower than two cycles per window (a bender at 1 Hz): no cycle features, but the
+    voltage moves enough for the capacitance fit, which needs no complete cycle."""
+    out = _none_features(v, i)
+    if 2 * cyc.half_amp_v < min_vpp_v or v.size < 64:
+        return out
+    # Block averages (charge per block for the current) tame the derivative's noise, which at
+    # such slow slopes would otherwise bias C low (errors in the regressor).
+    lb = max(1, v.size // 256)
+    m = v.size // lb * lb
+    vd, id_ = v[:m].reshape(-1, lb).mean(axis=1), i[:m].reshape(-1, lb).mean(axis=1)
+    fd = fs / lb
+    slope = np.diff(vd)
+    ramp = float(np.std(slope)) < 0.2 * abs(float(np.mean(slope)))   # one straight ramp
+    fit = fit_current_model(vd, id_, fd, fd / 2, mains_hz, offset=not ramp)   # no harmonic near mains
+    c, g = fit["capacitance_f"], fit["conductance_s"]
+    out.update(drive_on=1.0, drive_steady=0.0, vpp_v=2 * cyc.half_amp_v, capacitance_f=c, conductance_s=g,
+               i_offset_a=fit["i_offset_a"], v_rms_v=math.sqrt(fit["var_v"]),
+               i_rms_a=_std(id_ - fit["mains_wave_a"]), loss_power_w=float(max(g, 0.0) * fit["var_v"]),
+               mains_a=float(np.sqrt(2 * np.mean(fit["mains_wave_a"] ** 2))),
+               fit_residual_rel=fit["fit_residual_rel"])
+    return out
+
+
 def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[float, ...] = (50.0, 60.0),
                     min_vpp_v: float = 1.0, steady_tol: float = 0.01) -> dict[str, Any]:
     """All features of one window (see the module docstring for the keys)."""
@@ -255,7 +287,7 @@ def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[flo
         return _none_features(v[np.isfinite(v)], i[np.isfinite(i)])
     cyc = segment_cycles(v, fs, min_vpp_v=min_vpp_v)
     if cyc.n_cycles < 2:
-        return _none_features(v, i)
+        return _slow_features(v, i, fs, mains_hz, min_vpp_v, cyc)
     b0, b1 = int(cyc.bounds[0]), int(cyc.bounds[-1])
     bounds = cyc.bounds - b0
     vs, is_ = v[b0:b1], i[b0:b1]

@@ -153,3 +153,16 @@ def test_feature_stage_on_a_window():
     assert record["drive_hz"] == pytest.approx(250.0, rel=1e-4)
     assert record["capacitance_f"] == pytest.approx(0.5e-6, rel=0.003)
     stage.load(stage.to_dict())
+
+
+def test_slow_drive_still_gets_the_capacitance_fit():
+    # A bender at 1 Hz: half a cycle per 0.5 s window, 120 nF.
+    v, i = actuator("sine", 1.0, 100.0, c_f=120e-9, noise_a=1e-8, noise_v=0.01, seed=2)
+    f = window_features(v, i, FS)
+    assert f["drive_on"] == 1.0 and f["drive_hz"] is None and f["ipp_a"] is None and f["drive_steady"] == 0.0
+    assert f["capacitance_f"] == pytest.approx(120e-9, rel=0.01)
+    assert f["vpp_v"] == pytest.approx(100.0, rel=0.02)
+    # A triangle's half cycle is one straight ramp: C·dV/dt is then a constant current.
+    v, i = actuator("triangle", 1.0, 100.0, c_f=120e-9, noise_a=1e-8, noise_v=0.01, seed=2)
+    f = window_features(v, i, FS)
+    assert f["capacitance_f"] == pytest.approx(120e-9, rel=0.01) and f["fit_residual_rel"] < 0.01
