@@ -56,6 +56,7 @@ CREATE TABLE IF NOT EXISTS outbox(
   next_attempt_wall_ns INTEGER, last_code INTEGER, last_error TEXT,
   created_wall_ns INTEGER, done_wall_ns INTEGER);
 CREATE INDEX IF NOT EXISTS outbox_pending ON outbox(endpoint, status, id);
+CREATE INDEX IF NOT EXISTS outbox_status ON outbox(status, endpoint);
 CREATE TABLE IF NOT EXISTS attempts(
   id INTEGER PRIMARY KEY AUTOINCREMENT, outbox_id INTEGER, attempt INTEGER,
   wall_ns INTEGER, code INTEGER, outcome TEXT, error TEXT, duration_s REAL, next_attempt_wall_ns INTEGER);
