@@ -48,6 +48,8 @@ trajectory and ``loss_power_w``: ``thermal_tau_s``,
 
 Record keys written: ``temp_c`` (ambient + rise), ``temp_rise_c``,
 ``temp_rise_cap_c``, ``temp_rise_thesis_c``, ``temp_measured``,
+``temp_implausible`` (1.0: the fitted C would mean a rise outside
+[−10, 400] °C, a fault not a temperature: the prediction is kept),
 ``cold_start_baseline``, ``warm_restart``, ``baseline_capacitance_f``,
 ``baseline_ipp_a``, ``baseline_t_ns``, ``cap_amp_coeff_per_v`` (b),
 ``thermal_tau_s``, ``thermal_resistance_c_per_w``,
@@ -92,7 +94,7 @@ from piezowatch.models.window import Window
 
 MODES = ("capacitance", "thesis")
 
-TEMPERATURE_KEYS = ("temp_c", "temp_rise_c", "temp_rise_cap_c", "temp_rise_thesis_c", "temp_measured",
+TEMPERATURE_KEYS = ("temp_c", "temp_rise_c", "temp_rise_cap_c", "temp_rise_thesis_c", "temp_measured", "temp_implausible",
                     "cold_start_baseline", "warm_restart", "baseline_capacitance_f", "baseline_ipp_a",
                     "baseline_t_ns", "cap_amp_coeff_per_v", "thermal_tau_s", "thermal_resistance_c_per_w",
                     "predicted_steady_temp_c", "time_to_max_temp_s", "overheat_predicted", "linear_limit_c",
@@ -116,6 +118,9 @@ class Params:
     shape_tol: float = 0.03       # and shape factor within 0.03
     amp_step: float = 0.003       # |Δ ln Vpp| that counts as an amplitude step
     thermal_block_s: float = 10.0
+    capacitance_nom_f: float | None = None   # descriptor's C: a plausibility range for the fit
+    min_rise_c: float = -10.0                # outside [min, max] a reading is no temperature
+    max_rise_c: float = 400.0
 
     @classmethod
     def from_descriptor(cls, d: Descriptor, cfg: dict[str, Any] | None = None) -> "Params":
@@ -128,7 +133,7 @@ class Params:
                    ambient_c=float(d.ambient_c), max_temp_c=d.max_temp_c, curie_c=d.curie_c,
                    tau_fallback_s=d.thermal_tau_s, cold_rise_c=float(cfg.get("cold_rise_c", 0.5)),
                    overheat_horizon_s=float(cfg.get("overheat_horizon_s", 600.0)),
-                   thermal_block_s=float(cfg.get("thermal_block_s", 10.0)))
+                   thermal_block_s=float(cfg.get("thermal_block_s", 10.0)), capacitance_nom_f=d.capacitance_f)
 
 
 @dataclass
@@ -211,7 +216,7 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
     th = st.thermal
     dur_s = (end_ns - t0_ns) / 1e9
     out: dict[str, Any] = {"cold_start_baseline": 0.0, "warm_restart": 0.0, "temp_measured": 0.0,
-                           "temp_rise_thesis_c": None}
+                           "temp_implausible": 0.0, "temp_rise_thesis_c": None}
     since_s = (end_ns - st.rise_t_ns) / 1e9 if st.rise_t_ns is not None else dur_s
     gap = discontinuity or (st.rise_t_ns is not None and (t0_ns - st.rise_t_ns) > 1.5 * max(dur_s, 0.05) * 1e9)
     rise_pred = None
@@ -223,6 +228,8 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
                                          p.tau_fallback_s)
     c, ipp, vpp = feat.get("capacitance_f"), feat.get("ipp_a"), feat.get("vpp_v")
     on = bool(feat.get("drive_on")) and c is not None and c > 0 and ipp is not None and ipp > 0 and vpp
+    if on and p.capacitance_nom_f and not 0.3 * p.capacitance_nom_f < c < 3.0 * p.capacitance_nom_f:
+        on = False   # no capacitor on the wire (broken, shorted): nothing to read a temperature from
     power = float(feat.get("loss_power_w") or 0.0)
     rise = rise_pred
     if st.drive_was_on and not gap and st.rise_c is not None and since_s < 5.0:
@@ -298,6 +305,13 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
                 st.active = _set_ref(st, n, hz, shape, vpp, c / (1.0 + a * rise), end_ns)
             else:
                 rise = (c * st.amp_factor(r["vpp_v"], vpp) / r["c_f"] - 1.0) / a
+                if not p.min_rise_c <= rise <= p.max_rise_c:
+                    # Not a temperature (a fault moved C): keep the prediction, touch nothing.
+                    st.prev = None
+                    out["temp_implausible"] = 1.0
+                    rise = rise_pred
+                    st.drive_was_on, st.power_w = True, power
+                    return _finish(st, out, rise, end_ns, p, th)
                 cp = st.cold_pending
                 if cp is not None and prev is not None and prev["end_ns"] == cp["end_ns"]:
                     # The cold-start window was already heating: its mean rise is about half the
@@ -323,6 +337,11 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
             out["temp_rise_thesis_c"] = (ipp / st.ipp0_a - 1.0) / p.ipp_coeff_per_c
         if not st.restart_pending:
             st.drive_was_on, st.power_w = True, power
+    return _finish(st, out, rise, end_ns, p, th)
+
+
+def _finish(st: TempState, out: dict[str, Any], rise: float | None, end_ns: int, p: Params,
+            th: thermal.ThermalState) -> tuple[TempState, dict[str, Any]]:
     if rise is None:
         rise = 0.0
     st.rise_c, st.rise_t_ns = float(rise), int(end_ns)

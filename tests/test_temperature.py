@@ -266,3 +266,17 @@ def test_drive_off_from_the_start_reports_ambient():
     assert out["temp_rise_c"] == 0.0 and out["temp_c"] == 25.0 and out["temp_measured"] == 0.0
     assert out["time_to_max_temp_s"] is None and out["temp_rise_thesis_c"] is None
     assert TempState.from_dict(json.loads(json.dumps(st.to_dict()))) == st
+
+
+def test_broken_wire_is_no_temperature_reading():
+    """No current at all: no capacitor to read; the cooling prediction stands, never −200 °C."""
+    from piezowatch.models.sim.physics import Fault
+    p = ActuatorParams.randomised(np.random.default_rng(51), "piezo1", thermal_tau_s=40.0)
+    sim = Simulator(p, Drive.constant("triangle", 200.0, 180.0), faults=[Fault("broken_wire", onset_s=20.0)],
+                    seed=51, sample_rate_hz=10_000.0)
+    pipe = make_pipeline(p)
+    recs = feed(pipe, sim, 40.0)
+    tr, est, t = paired(recs, truth_rise(sim), measured_only=False)
+    assert np.max(np.abs(est - tr)) < 2.0
+    after = [r for r in recs if r["t0_ns"] / 1e9 > t[0] + 21.0]
+    assert after and all(r["temp_measured"] == 0.0 for r in after)
