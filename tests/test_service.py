@@ -430,3 +430,27 @@ def test_restart_mid_stream_resumes_every_estimator(tmp_path):
     assert split_alerts == [key(a) for a in whole.alerts.history]
     assert ("broken_wire", "firing") in {(r, s) for r, s, _, _ in split_alerts}
     assert second.counters()["actuators"]["sim/act-000"]["frames"] == whole.counters()["actuators"]["sim/act-000"]["frames"]
+
+
+@pytest.mark.soak
+def test_soak_live_fleet_for_two_minutes(tmp_path, port):
+    """8 simulated actuators published in real time for 120 s through a real router: every frame
+    counted, no processing error, a checkpoint at least every 30 s, and the state topic alive."""
+    from piezowatch.models.sim.fleet import Fleet as SimFleet, LiveFleet
+
+    monitor = make_monitor(tmp_path, port, real_alerts=True)
+    monitor.start()
+    try:
+        live = LiveFleet(SimFleet(8, seed=11, duration_s=120.0, faults=["wear", "intermittent_wire"]),
+                         connect=[f"tcp/127.0.0.1:{port}"], speed=1.0)
+        live.run(120.0)
+        assert live.error is None
+        wait_for(lambda: sum(a["frames"] for a in monitor.counters()["actuators"].values()) >= live.frames_sent,
+                 timeout_s=120, what="every frame")
+        c = monitor.counters()
+        assert sum(a["frames"] for a in c["actuators"].values()) == live.frames_sent
+        assert sum(a["bad_frames"] for a in c["actuators"].values()) == 0
+        assert c.get("processing_errors", 0) == 0 and c["checkpoints"] >= 3
+        assert c["published"] >= 8 * 60  # about 2 Hz per actuator
+    finally:
+        monitor.stop()
