@@ -280,3 +280,21 @@ def test_broken_wire_is_no_temperature_reading():
     assert np.max(np.abs(est - tr)) < 2.0
     after = [r for r in recs if r["t0_ns"] / 1e9 > t[0] + 21.0]
     assert after and all(r["temp_measured"] == 0.0 for r in after)
+
+
+@pytest.mark.soak
+def test_soak_continuous_heat_up_with_the_real_time_constant():
+    """30 min continuous at 20 kHz, τ = 900 s (piezo1, 180 Hz): every window, and τ identified."""
+    p = ActuatorParams.randomised(np.random.default_rng(61), "piezo1")
+    sim = Simulator(p, Drive.constant("triangle", 200.0, 180.0), seed=61)
+    pipe = make_pipeline(p)
+    recs = feed(pipe, sim, 1800.0)
+    tr, cap, _ = paired(recs, truth_rise(sim))
+    tr2, th, _ = paired(recs, truth_rise(sim), "temp_rise_thesis_c")
+    sel = tr >= 1.0
+    for est, truth in ((cap, tr), (th, tr2)):
+        assert np.mean(np.abs(est - truth)[sel] / truth[sel]) < 0.05
+        assert np.all(np.abs(est - truth) <= 1.0 + 0.07 * truth)
+    assert recs[-1]["thermal_tau_s"] == pytest.approx(p.thermal_tau_s, rel=0.1)
+    assert recs[-1]["predicted_steady_temp_c"] - 25.0 == pytest.approx(p.r_th_k_per_w * recs[-1]["loss_power_w"],
+                                                                       rel=0.1)
