@@ -170,7 +170,7 @@ def forensics_cmd(paths: tuple[str, ...], out_dir: str, config_path: str | None,
         except ConfigError as err:
             click.echo(f"piezowatch: {err}", err=True)
             sys.exit(EXIT_NOTHING_READ)
-        fleet = Fleet(cfg.actuator_defaults(), cfg.models, cfg.rules)
+        fleet = Fleet(cfg.actuator_defaults(), cfg.models_config(), cfg.rules)
     status, report = run_forensics(list(paths), out_dir, sys.stderr.isatty() if progress is None else progress, fleet)
     n_act = len(report["actuators"])
     frames = sum(a["frames"] for a in report["actuators"].values())

@@ -146,9 +146,13 @@ class ActuatorPipeline:
                 "latest": self.latest, "stages": {s.name: s.to_dict() for s in self.stages}}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any], config: dict[str, Any] | None = None) -> "ActuatorPipeline":
+    def from_dict(cls, d: dict[str, Any], config: dict[str, Any] | None = None,
+                  stage_names: list[str] | None = None) -> "ActuatorPipeline":
+        """Resume; ``config`` and ``stage_names`` given now win over the saved ones (a stage
+        added since starts fresh, a stage removed is dropped)."""
         p = cls(d["site"], d["actuator"], Descriptor.merge(d["descriptor"]), d["windower"]["window_s"],
-                d["stage_names"], d["config"] if config is None else config)
+                d["stage_names"] if stage_names is None else stage_names,
+                d["config"] if config is None else config)
         p.stream = stream.StreamState.from_dict(d["stream"])
         p.windower = windowing.WindowerState.from_dict(d["windower"])
         p.frames, p.samples, p.latest = d["frames"], d["samples"], d["latest"]
@@ -221,7 +225,8 @@ class Fleet:
         fleet = cls(actuator_defaults, models_config, rules_config, d["window_s"], stage_names, compensation_config)
         fleet.meta, fleet.bad_meta = d["meta"], d["bad_meta"]
         for aid, pd in d["actuators"].items():
-            p = ActuatorPipeline.from_dict(pd, config=fleet.config)
+            p = ActuatorPipeline.from_dict(pd, config=fleet.config,
+                                           stage_names=DEFAULT_STAGES if stage_names is None else stage_names)
             p.descriptor = fleet._descriptor(p.site, p.actuator)
             fleet.actuators[aid] = p
         return fleet
