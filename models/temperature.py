@@ -28,7 +28,9 @@ cold. Two estimators run side by side on every window:
 
 Baselines (item 4): the first drive start ever, and any start after the
 actuator was idle long enough that the thermal model's residual rise is below
-``cold_rise_c``, is a cold start: the baseline C0/Ipp0 is captured (record
+``cold_rise_c``, is a cold start: the baseline C0/Ipp0 is captured (and the C drift since the
+last cold start at that drive, ageing, is carried over to the baselines of
+the other drives; record
 ``cold_start_baseline`` = 1.0, ``baseline_capacitance_f``, ``baseline_ipp_a``,
 ``baseline_t_ns``). Any other start is warm (``warm_restart`` = 1.0): at a
 drive signature with a stored baseline the temperature is read from it; at a
@@ -259,6 +261,12 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
             n = _match(st, hz, shape, vpp, p)
             if cold or n is None:
                 # Cold start: the baseline; warm start at an unknown drive: the model's residual heat.
+                if cold and n is not None:
+                    # Ageing moved C since this drive's last baseline: move the other drives' too.
+                    old = st.refs[n]
+                    drift = c * st.amp_factor(old["vpp_v"], vpp) / (1.0 + a * r0) / old["c_f"]
+                    for other in st.refs:
+                        other["c_f"] *= drift
                 st.active = _set_ref(st, n, hz, shape, vpp, c / (1.0 + a * r0), end_ns)
                 rise = r0
                 if cold:

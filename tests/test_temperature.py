@@ -298,3 +298,32 @@ def test_soak_continuous_heat_up_with_the_real_time_constant():
     assert recs[-1]["thermal_tau_s"] == pytest.approx(p.thermal_tau_s, rel=0.1)
     assert recs[-1]["predicted_steady_temp_c"] - 25.0 == pytest.approx(p.r_th_k_per_w * recs[-1]["loss_power_w"],
                                                                        rel=0.1)
+
+
+def test_cold_restart_carries_ageing_over_to_other_drives():
+    """C fell 2 % (ageing) while idle: the cold start re-baselines every stored drive."""
+    p = Params(max_temp_c=80.0)
+    tri = dict(drive_on=1.0, drive_steady=1.0, drive_hz=100.0, vpp_v=200.0, shape_factor=0.577, ipp_a=0.2,
+               capacitance_f=2.5e-6, loss_power_w=0.0)
+    sine = dict(tri, drive_hz=150.0, shape_factor=0.707, capacitance_f=2.6e-6)
+    st = TempState()
+    t = 0
+    for feat in (tri, tri, sine, sine):             # learn both drives at ambient
+        st, out = update(st, feat, t, t + 500_000_000, p)
+        t += 500_000_000
+    assert out["temp_rise_c"] == pytest.approx(0.0, abs=1e-9)
+    st, out = update(st, {"drive_on": 0.0}, t, t + 500_000_000, p)
+    t += 10 ** 13                                   # ~3 h idle: cold
+    aged = 0.98
+    st, out = update(st, dict(tri, capacitance_f=2.5e-6 * aged), t, t + 500_000_000, p)
+    assert out["cold_start_baseline"] == 1.0
+    t += 500_000_000
+    hot = 1 + 0.0049 * 10.0                         # then it ran 10 °C hot (on the triangle)
+    st, out = update(st, dict(tri, capacitance_f=2.5e-6 * aged * hot), t, t + 500_000_000, p)
+    assert out["temp_rise_c"] == pytest.approx(10.0, abs=0.1)
+    st, out = update(st, {"drive_on": 0.0}, t + 500_000_000, t + 10**9, p)
+    # A warm restart at the sine drive: read from its baseline, aged by the carry-over.
+    t += 10**9
+    st, out = update(st, dict(sine, capacitance_f=2.6e-6 * aged * hot), t, t + 500_000_000, p)
+    assert out["warm_restart"] == 1.0
+    assert out["temp_rise_c"] == pytest.approx(10.0, abs=0.1)   # −4 °C without the carry-over
