@@ -327,3 +327,29 @@ def test_cold_restart_carries_ageing_over_to_other_drives():
     st, out = update(st, dict(sine, capacitance_f=2.6e-6 * aged * hot), t, t + 500_000_000, p)
     assert out["warm_restart"] == 1.0
     assert out["temp_rise_c"] == pytest.approx(10.0, abs=0.1)   # −4 °C without the carry-over
+
+
+def test_robust_to_noise_quantisation_mains_and_spikes_on_the_simulator():
+    """5x the ADC noise, 12 bits, 10 mA of mains pickup and 20 spikes of ±1 A per second."""
+    from piezowatch.ingest.frame import make_frame
+    p = ActuatorParams.randomised(np.random.default_rng(71), "piezo1", thermal_tau_s=40.0,
+                                  noise_v=0.25, noise_a=1e-3, mains_a=1e-2, adc_bits=12)
+    sim = Simulator(p, Drive.constant("triangle", 200.0, 120.0), seed=71, sample_rate_hz=20_000.0)
+    pipe = make_pipeline(p)
+    rng = np.random.default_rng(72)
+    recs = []
+    for _ in range(int(30.0 * sim.fs / sim.n)):
+        f = sim.next_frame()
+        cur = f.channels["current"].astype(np.float64)
+        at = rng.choice(cur.size, 1, replace=False)
+        cur[at] += rng.choice([-1.0, 1.0], at.size)
+        recs += [o.record for o in pipe.on_frame(make_frame(f.seq, f.t0_ns, f.sample_rate_hz,
+                                                            voltage=f.channels["voltage"], current=cur))]
+    truth = truth_rise(sim)
+    tr, cap, _ = paired(recs, truth)
+    tr2, th, _ = paired(recs, truth, "temp_rise_thesis_c")
+    assert tr.max() > 8.0
+    print(f"noisy: max error {np.max(np.abs(cap - tr)):.3f} °C (capacitance), {np.max(np.abs(th - tr2)):.3f} °C (thesis)")
+    for est, t in ((cap, tr), (th, tr2)):
+        assert np.all(np.abs(est - t) <= 1.0 + 0.07 * t), f"max error {np.max(np.abs(est - t)):.2f} °C"
+        assert np.mean(np.abs(est - t)) < 0.5
