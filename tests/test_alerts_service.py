@@ -341,3 +341,18 @@ def test_malformed_event_rejected_and_counted_batch_kept(tmp_path):
         [a] = svc.active_alerts()
         assert a["labels"]["actuator"] == "a1" and abs(a["value"] - 0.061) < 1e-6
         assert len(svc.deliveries()) == 1
+
+
+def test_configured_from_the_contract_toml(tmp_path, rx):
+    from piezowatch.monitor.config import delivery_kwargs, load_config
+    (tmp_path / "secret").write_text(__import__("test_alerts_support").SECRET + "\n")
+    toml = tmp_path / "piezowatch.toml"
+    toml.write_text(f'[state]\ndir = "{tmp_path / "state"}"\n\n[[webhook]]\nurl = "{rx.url}"\n'
+                    f'secret_file = "{tmp_path / "secret"}"\n')
+    cfg = load_config(toml)
+    with AlertService(str(cfg.state.dir), **delivery_kwargs(cfg), idle_poll_s=0.1) as svc:
+        svc.start()
+        svc.submit(event("depolarisation", "firing", 3))
+        assert svc.drain(20)
+    [got] = rx.accepted()
+    assert got["verified"] and got["payload"]["alerts"][0]["labels"]["alertname"] == "depolarisation"
