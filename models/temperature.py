@@ -279,9 +279,13 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
                     out["warm_restart"] = 1.0
             else:
                 # A known drive signature: its stored baseline reads the temperature directly.
-                st.active = n
                 r = st.refs[n]
                 rise = (c * st.amp_factor(r["vpp_v"], vpp) / r["c_f"] - 1.0) / a
+                if not p.min_rise_c <= rise <= p.max_rise_c:
+                    out["temp_implausible"] = 1.0      # a fault, not a temperature: try again later
+                    st.restart_pending = True
+                    return _finish(st, out, r0, end_ns, p, th)
+                st.active = n
                 r0 = rise
                 out["warm_restart"] = 1.0
             st.ipp0_a = ipp / (1.0 + p.ipp_coeff_per_c * r0)
