@@ -99,8 +99,10 @@ def test_table1_conditions_both_estimators(preset, hz, table_rise_c):
         true_all.append(tr), cap_all.append(cap), thesis_all.append(th)
     tr, cap, th = (np.concatenate(x) for x in (true_all, cap_all, thesis_all))
     sel = tr >= 1.0
-    for est in (cap, th):
+    for name, est in (("capacitance", cap), ("thesis", th)):
         err = est - tr
+        print(f"{preset} {hz:g} Hz {name}: true rise up to {tr.max():.1f} °C, mean relative error "
+              f"{np.mean(np.abs(err[sel]) / tr[sel]) * 100:.2f} %, max error {np.max(np.abs(err)):.2f} °C")
         assert np.mean(np.abs(err[sel]) / tr[sel]) < 0.05, "mean relative error of the rise over 5 %"
         assert np.all(np.abs(err) <= 1.0 + 0.07 * tr), f"max error {np.max(np.abs(err)):.2f} °C"
     # On this clean constant drive both agree to a fraction of a degree.
