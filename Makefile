@@ -27,6 +27,7 @@ soak: setup
 
 bench: setup
 	$(BIN)/python bench/run.py
+	$(BIN)/python bench/bench_alerts.py
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache .hypothesis

@@ -178,6 +178,9 @@ class CompensationConfig(Section):
     timeout_s: PositiveFloat | None = None
     capture_windows: Annotated[int, Field(ge=1)] | None = None
     keepalive_s: PositiveFloat | None = None
+    probe_depth: Annotated[float, Field(ge=0, lt=0.5)] | None = None  # model mode's identification step; 0 = off
+    probe_s: PositiveFloat | None = None
+    probe_settle_s: PositiveFloat | None = None
     fault_rules: list[str] | None = None
     actuators: dict[ActuatorId, CompensationActuator] | None = None
 

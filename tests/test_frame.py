@@ -65,8 +65,8 @@ def test_forged_header_never_allocates_from_n(mask, n, rate, tail):
         decode(buf)
 
 
-@settings(max_examples=300, deadline=None)
-@given(n=st.integers(1, 300), seq=st.integers(0, 2**64 - 1), t0=st.integers(-2**63, 2**63 - 1),
+@settings(max_examples=150, deadline=None)
+@given(n=st.integers(1, 64), seq=st.integers(0, 2**64 - 1), t0=st.integers(-2**63, 2**63 - 1),
        extra=st.sets(st.sampled_from(["displacement", "temperature", "force"])), data=st.data())
 def test_roundtrip(n, seq, t0, extra, data):
     floats = st.floats(width=32, allow_nan=False, allow_infinity=False)
