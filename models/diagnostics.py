@@ -234,7 +234,7 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     mains_wave = a[:, nb:] @ coef[nb:] if a.shape[1] > nb else np.zeros(n)
     i0 = float(coef[2]) if fit_i0 else float(offset_a or 0.0)
     return {"c_f": float(coef[0]), "g_s": float(coef[1]), "i0_a": i0, "i0_fitted": fit_i0, "dv": dv,
-            "vac": vac, "vcol": vcol, "i_clean": isf - mains_wave, "noise_a": noise}
+            "vac": vac, "vcol": vcol, "i_clean": isf - mains_wave, "mains_wave_a": mains_wave, "noise_a": noise}
 
 
 def _stuck(x: np.ndarray) -> bool:

@@ -1,0 +1,337 @@
+"""Impact detection from the drive current (thesis 7.2).
+
+Thesis 7.2: an impact shows in the current as a peak whose size correlates
+with the impact strength; under voltage drive the direct piezoelectric
+effect moves a charge ``q ≈ d_eff·F`` through the driver (DOMAIN.md). The
+detector subtracts what the drive explains and looks for what is left:
+
+- periodic drive with >= 5 cycles per window: a cycle-synchronous template,
+  the median of the current two and one cycles before and after at the same
+  phase (mains pickup removed first with the capacitor fit of
+  :func:`piezowatch.models.diagnostics.fit_capacitor`); the measured
+  voltage's derivative is too noisy at 20 kHz to explain the current sample
+  by sample. Drive changes (amplitude, frequency, waveform, start, stop)
+  show as a template mismatch of V itself and are masked two cycles around;
+  the last two cycles of a window wait for the next window's context;
+- slow drive (a bender's 1 Hz) or none: a 20 ms running median of the
+  current (impacts last a few ms);
+- waveform corners (outliers of V's second difference) are masked too; an
+  impact under voltage drive leaves V alone;
+- noise ``σ``: 1.4826·MAD of the residual per 25 ms block (the larger of a
+  block and its neighbours); samples beyond ``k_sigma`` (6) σ are impact
+  candidates, grouped when closer than ``merge_s`` (4 ms).
+
+Each event: ``t_ns`` (first sample over the threshold: the pulse's onset,
+within a sample or two), ``peak_t_ns``, ``peak_a`` (largest |residual|,
+signed), ``charge_c`` (largest excursion of the integrated residual over the
+event ± 2 ms: ``d_eff·F_peak`` for a force pulse), ``force_n`` = charge /
+``d_eff_c_per_n`` (descriptor; None without it), ``snr`` (peak / σ).
+
+Parameters (``ctx.config["models"]["impacts"]``): ``k_sigma`` (6.0),
+``merge_s`` (0.004), ``min_sigma_a`` (0: a floor for σ, e.g. the ADC step).
+
+>>> fs = 20_000.0; t = np.arange(10_000) / fs
+>>> v = 100 + 100 * np.sin(2 * np.pi * 100 * t)
+>>> i = 1e-6 * 100 * 2 * np.pi * 100 * np.cos(2 * np.pi * 100 * t)
+>>> i = i + 2e-4 * np.random.default_rng(0).standard_normal(t.size)
+>>> f = np.where((t >= 0.2) & (t < 0.201), 50 * np.sin(np.pi * (t - 0.2) / 0.001), 0.0)   # 50 N, 1 ms
+>>> i = i + 9.5e-8 * np.gradient(f, 1 / fs)                   # direct effect: d_eff·dF/dt
+>>> ev, st = detect(v, i, fs, ImpactState(), t0_ns=0, d_eff_c_per_n=9.5e-8)
+>>> len(ev), abs(ev[0]["t_ns"] - 200_000_000) < 1_000_000, round(ev[0]["force_n"], -1)
+(1, True, 50.0)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import numpy as np
+from scipy.ndimage import median_filter
+from scipy.signal import savgol_filter
+
+from piezowatch.models.diagnostics import fit_capacitor
+
+DEFAULTS = {"k_sigma": 6.0, "merge_s": 0.004, "min_sigma_a": 0.0, "mains_hz": [50.0, 60.0]}
+
+
+@dataclass
+class ImpactState:
+    """Across windows: the end of the last event (an impact cut by a window edge is one event)."""
+
+    last_end_ns: int | None = None
+    count: int = 0
+    noise_a: float | None = None   # the last window's residual σ
+    # The last samples, as context for the template (two cycles each side); the
+    # last ``tail_unreported`` of them were not searched yet (their right-hand
+    # neighbours were still to come).
+    tail_v: list = field(default_factory=list)
+    tail_i: list = field(default_factory=list)
+    tail_end_ns: int | None = None
+    tail_fs: float | None = None
+    tail_unreported: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ImpactState":
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in (d or {}).items() if k in names})
+
+
+def _mad_sigma(x: np.ndarray) -> float:
+    return 1.4826 * float(np.median(np.abs(x - np.median(x)))) if x.size else 0.0
+
+
+def drive_period_samples(v: np.ndarray) -> float | None:
+    """Mean drive period [samples] from the upward crossings of V - mean (interpolated), or None."""
+    x = v - float(np.mean(v))
+    amp = float(np.ptp(v))
+    if amp <= 0:
+        return None
+    # Hysteresis against noise: a crossing counts only after the signal went below -10 % of the swing.
+    lo = x < -0.1 * amp / 2
+    hi = x > 0.1 * amp / 2
+    state = np.where(lo, -1, np.where(hi, 1, 0))
+    nz = np.flatnonzero(state)
+    if nz.size < 2:
+        return None
+    s = state[nz]
+    up = nz[1:][(s[1:] == 1) & (s[:-1] == -1)]   # first "high" sample after a "low" one
+    if up.size < 3:
+        return None
+    # Interpolate the zero crossing just before each of those samples.
+    k = np.array([np.flatnonzero(x[:u + 1] <= 0)[-1] if np.any(x[:u + 1] <= 0) else u for u in up])
+    frac = np.where(x[k + 1] != x[k], -x[k] / (x[k + 1] - x[k]), 0.0)
+    tc = k + frac
+    per = np.diff(tc)
+    med = float(np.median(per))
+    return med if np.all(np.abs(per - med) < 0.05 * med + 2) else None
+
+
+def _shift(x: np.ndarray, d: float) -> np.ndarray:
+    """x(t + d) by linear interpolation, NaN outside."""
+    n = x.size
+    pos = np.arange(n) + d
+    out = np.interp(pos, np.arange(n), x)
+    out[(pos < 0) | (pos > n - 1)] = np.nan
+    return out
+
+
+def _template_residual(x: np.ndarray, period: float, cycles=(-2, -1, 1, 2)) -> np.ndarray:
+    # The median of the neighbouring cycles at the same phase: a cycle-synchronous
+    # template, robust to an impact in one of them.
+    stack = np.vstack([_shift(x, k * period) for k in cycles])
+    with np.errstate(all="ignore"):
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            tmpl = np.nanmedian(stack, axis=0)
+    return x - tmpl
+
+
+def _block_sigma(r: np.ndarray, good: np.ndarray, block: int, fallback: float) -> np.ndarray:
+    """Robust σ per block of samples (masked samples ignored), one value per sample."""
+    m = r.size
+    nb = -(-m // block)
+    x = np.full(nb * block, np.nan)
+    x[:m] = np.where(good, r, np.nan)
+    x = x.reshape(nb, block)
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = np.nanmedian(x, axis=1)
+        sig = 1.4826 * np.nanmedian(np.abs(x - med[:, None]), axis=1)
+    cnt = np.sum(np.isfinite(x), axis=1)
+    sig = np.where((cnt >= 32) & np.isfinite(sig), sig, fallback)
+    # A block's σ is the largest of it and its neighbours: at the edge between a quiet and a
+    # busy stretch (drive stopping), the busy one's noise is not judged by the quiet one's.
+    padded = np.concatenate(([sig[0]], sig, [sig[-1]]))
+    sig = np.maximum.reduce([padded[:-2], padded[1:-1], padded[2:]])
+    return np.repeat(sig, block)[:m]
+
+
+def _slow_width(fs: float) -> int:
+    return max(int(0.02 * fs) | 1, 5)
+
+
+def _slow_reach(fs: float) -> int:
+    return _slow_width(fs) // 2 + 2
+
+
+def _dilate(mask: np.ndarray, reach: int) -> np.ndarray:
+    c = np.concatenate(([0], np.cumsum(mask.astype(np.int64))))
+    n = mask.size
+    j = np.arange(n)
+    return (c[np.minimum(j + reach + 1, n)] - c[np.maximum(j - reach, 0)]) > 0
+
+
+def _kinks(v: np.ndarray) -> np.ndarray:
+    """Kinks of V (corners, steps, drive start/stop): outliers of its second difference."""
+    d2 = np.abs(np.diff(v, 2))
+    kink = np.zeros(v.size, dtype=bool)
+    if d2.size:
+        kink[1:-1] = d2 > np.median(d2) + 10 * _mad_sigma(d2) + 1e-12
+    return kink
+
+
+def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
+             ) -> tuple[np.ndarray, np.ndarray, float | None]:
+    """The current the drive does not explain, the mask of samples not to trust, the period used.
+
+    A periodic drive with >= 5 cycles in the window: cycle-synchronous
+    template (the measured voltage's derivative is too noisy at high sample
+    rates to explain the current sample by sample); drive changes show as a
+    template mismatch of V itself and are masked. Otherwise (slow drives, no
+    drive): a 20 ms running median of the current, kinks of V masked.
+    """
+    n = v.size
+    period = drive_period_samples(v) if float(np.ptp(v)) > 0 else None
+    if period is not None and 5 * period <= n and period >= 8:
+        # Mains pickup is not cycle-synchronous with the drive: remove it first.
+        fit = fit_capacitor(v, i, fs, mains_hz)
+        r = _template_residual(i - fit["mains_wave_a"], period)
+        rv = _template_residual(v, period)
+        ok = np.isfinite(rv) & np.isfinite(r)
+        sv = _mad_sigma(rv[ok]) if ok.any() else 0.0
+        bad = ~ok | (np.abs(np.nan_to_num(rv)) > 6 * sv + 1e-9 * float(np.ptp(v)))
+        # A drive change anywhere in the template's reach (two cycles) spoils it.
+        mask = _dilate(bad, int(2 * period) + 3)
+        # Kinks of V (waveform corners): the current jumps there and a fractional
+        # cycle shift smears the jump.
+        mask |= _dilate(_kinks(v), 3)
+        return np.nan_to_num(r), mask, period
+    # Slow drive (or none): the drive's current changes little within a few tens of ms,
+    # an impact lasts a few ms: a running median of the current is the baseline (it
+    # keeps the jumps of a slow triangle's current too).
+    width = _slow_width(fs)
+    # The median ignores the impact; the Savitzky-Golay pass smooths the median's
+    # staircase (on a monotone stretch the median alone returns the sample itself
+    # and the residual would be no noise at all).
+    base = median_filter(i, size=width, mode="nearest")
+    if i.size > width:
+        base = savgol_filter(base, width, 2, mode="interp")
+    r = i - base
+    reach = _slow_reach(fs)
+    mask = _dilate(_kinks(v), reach)
+    mask[:reach] = mask[-reach:] = True  # the window's ends: a one-sided median
+    return r, mask, None
+
+
+def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns: int = 0,
+           d_eff_c_per_n: float | None = None, config: dict[str, Any] | None = None
+           ) -> tuple[list[dict[str, Any]], ImpactState]:
+    """Impact events in one window (module docstring); returns (events, new state)."""
+    cfg = {**DEFAULTS, **(config or {})}
+    st = ImpactState.from_dict(state.to_dict())
+    st.noise_a = None
+    v = np.asarray(v, dtype=np.float64)
+    i = np.asarray(i, dtype=np.float64)
+    n = v.size
+    if n < 32 or not (np.isfinite(v).all() and np.isfinite(i).all()):
+        st.tail_v, st.tail_i, st.tail_unreported, st.tail_end_ns = [], [], 0, None
+        return [], st
+    contiguous = (st.tail_end_ns is not None and st.tail_fs == fs and st.tail_v
+                  and abs(st.tail_end_ns - t0_ns) <= 0.5e9 / fs)
+    nc = len(st.tail_v) if contiguous else 0
+    xv = np.concatenate((np.asarray(st.tail_v, dtype=np.float64), v)) if nc else v
+    xi = np.concatenate((np.asarray(st.tail_i, dtype=np.float64), i)) if nc else i
+    r, mask, period = residual(xv, xi, fs, tuple(cfg["mains_hz"]))
+    m = xv.size
+    # Samples whose right-hand context is still to come wait for the next window.
+    hold = int(math.ceil(2 * period)) + 4 if period is not None else _slow_reach(fs)
+    # Without context the template (or the median) has no left-hand side: those samples
+    # are not searched (a drive start right at a window edge must not look like an impact).
+    lo = nc - st.tail_unreported if nc else min(hold, m)
+    hi = max(lo, m - hold)
+    keep = min(m, 2 * hold)
+    st.tail_v, st.tail_i = (xv[m - keep:].tolist(), xi[m - keep:].tolist()) if keep else ([], [])
+    st.tail_unreported, st.tail_end_ns, st.tail_fs = m - hi, t0_ns + int(round(n * 1e9 / fs)), fs
+
+    def t_of(j: int) -> int:
+        return t0_ns + int(round((j - nc) * 1e9 / fs))
+
+    good = ~mask
+    if good.sum() < 16:
+        return [], st
+    sigma = max(_mad_sigma(r[good]), float(cfg["min_sigma_a"]), 1e-18)
+    st.noise_a = sigma
+    # The noise is local: a drive stopping or changing inside the span changes it.
+    block = max(int(0.025 * fs), 4 * int(period or 0), 64)
+    local = _block_sigma(r, good, block, sigma)
+    local = np.maximum(local, max(float(cfg["min_sigma_a"]), 1e-18))
+    over = good & (np.abs(r) > cfg["k_sigma"] * local)
+    idx = np.flatnonzero(over)
+    events: list[dict[str, Any]] = []
+    if idx.size == 0:
+        return events, st
+    gap = max(1, int(round(cfg["merge_s"] * fs)))
+    splits = np.flatnonzero(np.diff(idx) > gap) + 1
+    groups = np.split(idx, splits)
+    peaks = np.array([int(g[np.argmax(np.abs(r[g]))]) for g in groups])
+    amp = np.abs(r[peaks])
+    pad = int(round(0.002 * fs))
+    q = np.cumsum(r) / fs
+    echo_reach = (2 * period + gap) if period is not None else 0
+    for grp, k in zip(groups, peaks):   # one iteration per event, not per sample
+        a, b = int(grp[0]), int(grp[-1])
+        if not lo <= a < hi:
+            continue  # context already searched, or waiting for its right-hand context
+        # A template carries a strong impact's echo to the cycles around it.
+        near = (np.abs(peaks - k) <= echo_reach) & (amp >= 1.3 * abs(r[k]))
+        if echo_reach and near.any():
+            continue
+        t_on = t_of(a)
+        if st.last_end_ns is not None and t_on - st.last_end_ns <= cfg["merge_s"] * 1e9:
+            st.last_end_ns = max(st.last_end_ns, t_of(b))
+            continue  # the tail of an event already reported
+        k = int(k)
+        s0, s1 = max(0, a - pad), min(m, b + pad + 1)
+        seg = q[s0:s1] - (q[s0 - 1] if s0 > 0 else 0.0)
+        charge = float(np.max(np.abs(seg)))
+        events.append({"kind": "impact", "t_ns": t_on, "peak_t_ns": t_of(k),
+                       "peak_a": float(r[k]), "charge_c": charge,
+                       "force_n": charge / d_eff_c_per_n if d_eff_c_per_n else None,
+                       "duration_s": (b - a + 1) / fs, "snr": float(abs(r[k]) / max(local[k], 1e-18)),
+                       "noise_a": float(local[k])})
+        st.last_end_ns = t_of(b)
+        st.count += 1
+    return events, st
+
+
+class ImpactStage:
+    """Pipeline stage ``impacts``: appends impact events to ``ctx.events``.
+
+    Record keys: ``impacts`` (events in this window), ``impact_noise_a``
+    (the residual's robust σ, the detector's floor is ``k_sigma`` times it),
+    ``impacts_total``. Force from the descriptor's ``d_eff_c_per_n``.
+    """
+
+    name = "impacts"
+
+    def __init__(self, ctx: Any = None, config: dict[str, Any] | None = None):
+        if config is None and ctx is not None:
+            config = ((ctx.config or {}).get("models", {}) or {}).get("impacts", {})
+        self.config = dict(config or {})
+        self.state = ImpactState()
+
+    def process(self, window: Any, record: dict[str, Any], ctx: Any) -> None:
+        if window.after_discontinuity:
+            # No template context across a hole in the data.
+            self.state.last_end_ns, self.state.tail_end_ns = None, None
+            self.state.tail_v, self.state.tail_i, self.state.tail_unreported = [], [], 0
+        ev, self.state = detect(window.voltage_v, window.current_a, window.sample_rate_hz, self.state,
+                                t0_ns=window.t0_ns, d_eff_c_per_n=ctx.descriptor.d_eff_c_per_n,
+                                config=self.config)
+        ctx.events.extend(ev)
+        record["impacts"] = float(len(ev))
+        record["impact_noise_a"] = self.state.noise_a
+        record["impacts_total"] = float(self.state.count)
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.state.to_dict()
+
+    def load(self, state: dict[str, Any]) -> None:
+        self.state = ImpactState.from_dict(state)

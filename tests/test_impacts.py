@@ -1,0 +1,90 @@
+"""Impact detector on the simulator: recall, timing, force, and silence under drive changes."""
+
+import json
+
+import numpy as np
+import pytest
+
+from piezowatch.models import window as windowing
+from piezowatch.models.descriptor import Descriptor
+from piezowatch.models.impacts import ImpactStage, drive_period_samples
+from piezowatch.models.sim.physics import ActuatorParams, Drive, Segment, Simulator
+from piezowatch.monitor.stages import ActuatorContext
+
+T0 = 1_700_000_000_000_000_000
+
+
+def run(preset, drive, duration_s, seed, restore_every=None, **kw):
+    rng = np.random.default_rng(seed)
+    p = ActuatorParams.randomised(rng, preset)
+    sim = Simulator(p, drive, [], seed=seed, t0_ns=T0, **kw)
+    ctx = ActuatorContext("s", "a", Descriptor.merge(p.meta("s", "a")))
+    stage = ImpactStage(ctx)
+    ws = windowing.WindowerState(0.5)
+    k = 0
+    for n in range(int(round(duration_s / sim.frame_s))):
+        ws, done = windowing.push(ws, sim.next_frame(), discontinuity=n == 0)
+        for w in done:
+            stage.process(w, {}, ctx)
+            k += 1
+            if restore_every and k % restore_every == 0:   # a monitor restart: state through JSON
+                fresh = ImpactStage(ctx)
+                fresh.load(json.loads(json.dumps(stage.to_dict())))
+                stage = fresh
+    return ctx.events, sim.truth["impacts"], p
+
+
+def score(events, truth, p):
+    det = np.array([e["t_ns"] for e in events], dtype=np.int64)
+    strong = [t for t in truth if t["peak_a"] >= 8 * p.noise_a]
+    hits, dts, ferr = 0, [], []
+    for t in strong:
+        if det.size == 0:
+            break
+        j = int(np.argmin(np.abs(det - t["t_ns"])))
+        if abs(det[j] - t["t_ns"]) <= 1_000_000:          # ±1 ms
+            hits += 1
+            dts.append((det[j] - t["t_ns"]) / 1e6)
+            ferr.append(events[j]["force_n"] / t["force_n"] - 1)
+    false = [e for e in events if not any(abs(e["t_ns"] - t["t_ns"]) <= 10_000_000 for t in truth)]
+    return len(strong), hits, false, np.array(dts), np.array(ferr)
+
+
+@pytest.mark.parametrize("preset,force,seed", [("piezo1", (1.0, 100.0), 1), ("piezo3", (1.0, 100.0), 2),
+                                               ("bender", (5e-4, 0.05), 3)])
+def test_recall_timing_and_force(preset, force, seed):
+    # piezo1/3: stacks at 100/500 Hz and ~0.2 A; bender: 1 Hz and ~20 uA.
+    events, truth, p = run(preset, None, 60.0, seed, impact_rate_hz=1.0, impact_force_n=force, restore_every=7)
+    n_strong, hits, false, dts, ferr = score(events, truth, p)
+    assert n_strong >= 40
+    assert hits >= 0.95 * n_strong
+    assert false == []
+    assert np.max(np.abs(dts)) <= 1.0
+    assert np.median(np.abs(ferr)) < 0.10     # charge / d_eff: force within 10 % typically
+    assert all(e["kind"] == "impact" and e["charge_c"] > 0 for e in events)
+
+
+def test_no_impacts_under_every_kind_of_drive_change():
+    drive = Drive([Segment("triangle", 200.0, 100.0, 6.0), Segment("off", duration_s=2.0),
+                   Segment("sine", 120.0, 100.0, 6.0), Segment("sine", 160.0, 180.0, 6.0),
+                   Segment("trapezoid", 150.0, 60.0, 6.0), Segment("off", duration_s=1.3),
+                   Segment("triangle", 100.0, 100.0, 6.0, vpp_end_v=200.0),
+                   Segment("sine", 100.0, 40.0, 6.0, offset_v=0.0),
+                   Segment("triangle", 200.0, 150.0, 6.0, drive_hz_end=80.0)], repeat=True)
+    events, truth, _ = run("piezo1", drive, 50.0, 4)
+    assert truth == [] and events == []
+
+
+def test_no_impacts_on_a_slow_bender_with_drive_changes():
+    drive = Drive([Segment("triangle", 100.0, 1.0, 10.0), Segment("off", duration_s=3.0),
+                   Segment("sine", 60.0, 0.5, 10.0), Segment("sine", 80.0, 5.0, 10.0, offset_v=0.0)], repeat=True)
+    events, truth, _ = run("bender", drive, 66.0, 5)
+    assert truth == [] and events == []
+
+
+def test_drive_period_estimate():
+    fs = 20_000.0
+    t = np.arange(10_000) / fs
+    v = 80 * np.sin(2 * np.pi * 137.0 * t) + 0.05 * np.random.default_rng(0).standard_normal(t.size)
+    assert drive_period_samples(v) == pytest.approx(fs / 137.0, rel=1e-3)
+    assert drive_period_samples(np.zeros(100)) is None
