@@ -268,6 +268,7 @@ def _truth(v: Any) -> bool | None:
 
 _DUR = re.compile(r"^\s*(\d+\.?\d*|\.\d+)\s*(ms|s|m|h|d)?\s*$")
 _DUR_UNIT = {"ms": 1e-3, "s": 1.0, "m": 60.0, "h": 3600.0, "d": 86400.0, None: 1.0}
+ENGINE_KEYS = {"emit_pending"}  # engine settings in [rules], not rule tables
 RULE_KEYS = {"expr", "signal", "op", "threshold", "when", "for", "for_s", "keep_firing_for",
              "keep_firing_for_s", "clear", "severity", "labels", "annotations", "params", "enabled",
              "value", "description"}
@@ -392,7 +393,7 @@ def rule_tables(rules_config: dict[str, Any] | None = None, actuator_id: str | N
     ('10s', 'warning', 'temp_c > max_temp_c', False, True)
     """
     tables = load_defaults() if defaults is None else copy.deepcopy(defaults)
-    cfg = dict(rules_config or {})
+    cfg = {k: v for k, v in (rules_config or {}).items() if k not in ENGINE_KEYS}
     per_actuator = cfg.pop("actuators", {}) or {}
     for layer in (cfg, per_actuator.get(actuator_id, {}) if actuator_id else {}):
         for name, d in layer.items():

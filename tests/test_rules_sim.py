@@ -13,6 +13,7 @@ from piezowatch.models import window as windowing
 from piezowatch.models.descriptor import Descriptor
 from piezowatch.models.diagnostics import DiagnosticsStage
 from piezowatch.models.features import FeatureStage
+from piezowatch.models.impacts import ImpactStage
 from piezowatch.models.sim.physics import ActuatorParams, Drive, Fault, Restart, Segment, Simulator
 from piezowatch.models.temperature import TemperatureStage
 from piezowatch.monitor.stages import ActuatorContext
@@ -21,10 +22,11 @@ from piezowatch.rules.engine import RuleEngineStage
 T0 = 1_700_000_000_000_000_000
 
 
-def simulate(params, drive, faults, duration_s, seed=0, per_window=None, **kw):
+def simulate(params, drive, faults, duration_s, seed=0, per_window=None, impacts=False, events=None, **kw):
     sim = Simulator(params, drive, faults, seed=seed, t0_ns=T0, **kw)
     ctx = ActuatorContext("s", "a", Descriptor.merge(params.meta("s", "a")))
-    stages = [FeatureStage(ctx), TemperatureStage(ctx), DiagnosticsStage(ctx), RuleEngineStage(ctx)]
+    stages = [FeatureStage(ctx), TemperatureStage(ctx), DiagnosticsStage(ctx)]
+    stages += ([ImpactStage(ctx)] if impacts else []) + [RuleEngineStage(ctx)]
     ws = windowing.WindowerState(0.5)
     recs = []
     seq = None
@@ -40,6 +42,8 @@ def simulate(params, drive, faults, duration_s, seed=0, per_window=None, **kw):
             if per_window:
                 per_window(sim, rec)
             recs.append(rec)
+    if events is not None:
+        events.extend(ctx.events)
     return ctx.alerts, recs, sim
 
 
@@ -146,8 +150,11 @@ def healthy_drive():
 def test_healthy_fleet_every_drive_change_raises_nothing(preset, seed):
     rng = np.random.default_rng(seed)
     p = ActuatorParams.randomised(rng, preset)
-    alerts, recs, _ = simulate(p, healthy_drive(), [], 135.0, seed=seed, restarts=[Restart(100.0, 1.5)])
+    events = []
+    alerts, recs, _ = simulate(p, healthy_drive(), [], 135.0, seed=seed, restarts=[Restart(100.0, 1.5)],
+                               impacts=True, events=events)
     assert [(a.rule, a.status) for a in alerts] == []
+    assert events == []
     assert sum(r["dropout_count"] for r in recs) == 0
 
 
@@ -156,8 +163,10 @@ def test_healthy_bender_slow_drive_raises_nothing():
     p = ActuatorParams.randomised(rng, "bender")
     drive = Drive([Segment("triangle", 100.0, 1.0, 20.0), Segment("off", duration_s=5.0),
                    Segment("sine", 60.0, 0.5, 20.0), Segment("sine", 80.0, 5.0, 20.0, offset_v=0.0)], repeat=True)
-    alerts, recs, _ = simulate(p, drive, [], 130.0, seed=15)
+    events = []
+    alerts, recs, _ = simulate(p, drive, [], 130.0, seed=15, impacts=True, events=events)
     assert [(a.rule, a.status) for a in alerts] == []
+    assert events == []
 
 
 @pytest.mark.soak
@@ -165,6 +174,8 @@ def test_soak_healthy_fleet_one_hour():
     for seed, preset in ((21, "piezo1"), (22, "piezo3"), (23, "bender")):
         rng = np.random.default_rng(seed)
         p = ActuatorParams.randomised(rng, preset)
+        events = []
         alerts, _, _ = simulate(p, healthy_drive(), [], 3600.0, seed=seed,
-                                restarts=[Restart(900.0, 2.0), Restart(2000.0, 30.0)])
+                                restarts=[Restart(900.0, 2.0), Restart(2000.0, 30.0)], impacts=True, events=events)
         assert [(a.rule, a.status) for a in alerts] == [], preset
+        assert events == [], preset
