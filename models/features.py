@@ -115,13 +115,13 @@ def _mains_basis(n: int, fs: float, mains: tuple[float, ...]) -> np.ndarray:
     return b
 
 
-def _mains_block(n: int, fs: float, mains: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """The mains columns without the 2 samples at either end, and their Gram block (cached)."""
+def _mains_block(n: int, fs: float, mains: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The mains columns without the 2 samples at either end, their Gram block and sums (cached)."""
     key = (n, fs, mains, "block")
     hit = _BASIS.get(key)
     if hit is None:
         b = _mains_basis(n, fs, mains)[2:-2]
-        hit = (b, b.T @ b)
+        hit = (b, b.T @ b, b.sum(axis=0))
         _BASIS[key] = hit
     return hit
 
@@ -159,31 +159,36 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     isf = _smooth3(i)
     vac = vs - vs.mean()
     mains = tuple(_mains_terms(drive_hz, mains_hz, n / fs, fs))
-    a = np.empty((n, 3))
-    # Without the offset column (a single ramp: dV/dt constant, an offset indistinguishable
-    # from C·dV/dt) the column is zero and its normal equation pinned below.
-    a[:, 0], a[:, 1], a[:, 2] = dv, vac, 1.0 if offset else 0.0
     # Central differences at the window's ends use one-sided steps: leave them out. Normal
-    # equations: 3..7 unknowns, 20x faster than an SVD of the whole design matrix; the cached
-    # mains columns enter by blocks, never copied.
-    ai, yi = a[2:-2], isf[2:-2]
+    # equations from dot products (3..7 unknowns, far cheaper than an SVD of the design
+    # matrix); the cached mains columns enter by blocks. Without the offset (a single ramp:
+    # dV/dt constant, an offset indistinguishable from C·dV/dt) its equation is pinned.
+    off = 1.0 if offset else 0.0
+    dvi, vci, yi = dv[2:-2], vac[2:-2], isf[2:-2]
+    m = yi.size
+    sdv, svc = float(dvi.sum()), float(vci.sum())
+    k = 3 + 2 * len(mains)
+    gram = np.empty((k, k))
+    gram[:3, :3] = [[dvi @ dvi, dvi @ vci, sdv * off], [0.0, vci @ vci, svc * off], [0.0, 0.0, m if offset else 1.0]]
+    gram[1, 0], gram[2, 0], gram[2, 1] = gram[0, 1], gram[0, 2], gram[1, 2]
+    rhs = np.empty(k)
+    rhs[:3] = dvi @ yi, vci @ yi, float(yi.sum()) * off
     if mains:
-        bi, bb = _mains_block(n, fs, mains)
-        ab = ai.T @ bi
-        gram = np.empty((3 + bb.shape[0],) * 2)
-        gram[:3, :3], gram[:3, 3:], gram[3:, :3], gram[3:, 3:] = ai.T @ ai, ab, ab.T, bb
-        rhs = np.concatenate((ai.T @ yi, bi.T @ yi))
+        bi, bb, bsum = _mains_block(n, fs, mains)
+        gram[3:, 3:] = bb
+        gram[3:, 0], gram[3:, 1], gram[3:, 2] = dvi @ bi, vci @ bi, bsum * off
+        gram[:3, 3:] = gram[3:, :3].T
+        rhs[3:] = yi @ bi
     else:
         bi = None
-        gram, rhs = ai.T @ ai, ai.T @ yi
-    if not offset:
-        gram[2, 2] = 1.0
 
     def predict(c: np.ndarray) -> np.ndarray:
-        return ai @ c[:3] + (bi @ c[3:] if bi is not None else 0.0)
+        y = dvi * c[0] + vci * c[1] + c[2] * off
+        return y + bi @ c[3:] if bi is not None else y
 
     def rows(idx: np.ndarray) -> np.ndarray:
-        return np.hstack((ai[idx], bi[idx])) if bi is not None else ai[idx]
+        cols = [dvi[idx], vci[idx], np.full(idx.size, off)]
+        return np.column_stack(cols + ([bi[idx]] if bi is not None else []))
     # Spikes are isolated samples: far from the 3-sample median of the raw current, which a
     # waveform's corners and steps are not. They (and the 2 neighbours the smoothing spreads them
     # to) leave the normal equations by a low-rank downdate.
@@ -208,7 +213,7 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
         grown[:-1] |= bad[1:]
         bad = grown
     out = np.flatnonzero(bad)
-    if out.size and ai.shape[0] - out.size > gram.shape[0] * 4:
+    if out.size and m - out.size > k * 4:
         ao, yo = rows(out), yi[out]
         coef = _solve(gram - ao.T @ ao, rhs - ao.T @ yo)
     else:
@@ -216,7 +221,7 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
         coef = _solve(gram, rhs)
     res = yi - predict(coef)
     res[out] = 0.0
-    n_keep = ai.shape[0] - out.size
+    n_keep = m - out.size
     mains_wave = _mains_basis(n, fs, mains) @ coef[3:] if mains else np.zeros(n)
     yk = yi[~bad] if out.size else yi
     rms_i = math.sqrt(float(np.dot(yk, yk)) / max(yk.size, 1)) or 1.0
