@@ -28,11 +28,12 @@ cold. Two estimators run side by side on every window:
 
 Baselines (item 4): the first drive start ever, and any start after the
 actuator was idle long enough that the thermal model's residual rise is below
-``cold_rise_c``, is a cold start: the baseline C0/Ipp0 is captured (and the C drift since the
-last cold start at that drive, ageing, is carried over to the baselines of
-the other drives; record
+``cold_rise_c``, is a cold start: the baseline C0/Ipp0 is captured (record
 ``cold_start_baseline`` = 1.0, ``baseline_capacitance_f``, ``baseline_ipp_a``,
-``baseline_t_ns``). Any other start is warm (``warm_restart`` = 1.0): at a
+``baseline_t_ns``), and the drift of C since the last cold start at that
+drive (ageing) is carried over to the other drives' baselines. A start
+transient (an unsteady window) never makes a baseline, nor does a C outside
+0.3..3x the descriptor's ``capacitance_f`` (a broken or shorted wire). Any other start is warm (``warm_restart`` = 1.0): at a
 drive signature with a stored baseline the temperature is read from it; at a
 new one the thermal model's predicted residual heat is taken. Across a gap in
 the data the model assumes the drive was off (a driver restart); after a
