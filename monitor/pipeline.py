@@ -47,6 +47,7 @@ STAGE_REGISTRY: dict[str, str] = {
     "features": "piezowatch.models.features:FeatureStage",
     "temperature": "piezowatch.models.temperature:TemperatureStage",
     "diagnostics": "piezowatch.models.diagnostics:DiagnosticsStage",
+    "impacts": "piezowatch.models.impacts:ImpactStage",
     "compensation": "piezowatch.models.compensation:CompensationStage",
     "rules": "piezowatch.rules.engine:RuleEngineStage",
 }
