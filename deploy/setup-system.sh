@@ -3,7 +3,7 @@
 # package already installed is not fetched again. Skipped where apt is absent.
 set -euo pipefail
 need=()
-for pkg in ${PIEZOWATCH_DEBIAN_PACKAGES:-prometheus-alertmanager}; do
+for pkg in ${PIEZOWATCH_DEBIAN_PACKAGES:-prometheus-alertmanager chromium}; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
 done
 if ((${#need[@]})) && command -v apt-get >/dev/null; then

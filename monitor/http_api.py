@@ -29,6 +29,7 @@ read-only. Bad input is a 4xx with a reason, never a 500.
 from __future__ import annotations
 
 import hmac
+import pathlib
 import socket
 import threading
 import time
@@ -36,7 +37,7 @@ from typing import Any, Literal
 
 import uvicorn
 from fastapi import Depends, FastAPI, HTTPException, Path, Query, Request
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import HTMLResponse, JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -44,6 +45,7 @@ from piezowatch.ingest.keys import actuator_id
 from piezowatch.monitor import metrics
 
 NAME = r"^[A-Za-z0-9_.-]{1,64}$"
+DASHBOARD = pathlib.Path(__file__).with_name("static") / "dashboard.html"
 MAX_NS = 2**63 - 1  # SQLite INTEGER
 ALERT_STATES = ("active", "pending", "firing", "resolved", "all")
 OUTBOX_STATUSES = ("pending", "delivered", "rejected", "failed")
@@ -112,6 +114,11 @@ def create_app(monitor: Any, token: str | None = None) -> FastAPI:
     @app.exception_handler(UnicodeError)
     async def _unicode(_request: Request, err: UnicodeError):  # lone surrogates SQLite cannot store
         return JSONResponse({"detail": f"text cannot be encoded: {err}"}, status_code=400)
+
+    @app.get("/", include_in_schema=False)
+    def dashboard() -> HTMLResponse:
+        """The dashboard: a page that reads this API (actuators, active alerts) every 2 s."""
+        return HTMLResponse(DASHBOARD.read_text(encoding="utf-8"))
 
     @app.get("/healthz")
     def healthz() -> dict[str, Any]:

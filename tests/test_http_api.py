@@ -209,3 +209,27 @@ def test_api_fuzz_finds_no_server_errors(monitor):
         def fuzz(case):
             case.call_and_validate(headers=AUTH, checks=[not_a_server_error])
         fuzz()
+
+
+def test_dashboard_page_is_served(api):
+    page = api.get("/")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    assert "api/v1/actuators" in page.text  # the page reads the same API
+    assert "/" not in [p for p in api.get("/openapi.json").json()["paths"]]
+
+
+CHROMIUM = "/usr/bin/chromium"
+
+
+@pytest.mark.skipif(not __import__("os").path.exists(CHROMIUM), reason="Debian chromium not installed (make test installs it)")
+def test_dashboard_renders_actuators_in_a_real_browser(monitor, tmp_path):
+    import subprocess
+    out = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                          "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                          f"--user-data-dir={tmp_path}", "--virtual-time-budget=5000", "--dump-dom",
+                          monitor.http.url + "/"], capture_output=True, text=True, timeout=120)
+    dom = out.stdout
+    row = re.search(r"<tr><td class=\"l\">s1/a1</td><td>(\d+)</td><td>(\d+)</td>", dom)
+    assert row is not None, dom[-2000:]
+    assert row.groups() == ("6", "1")  # frames accepted, bad frames: the same numbers as the API
+    assert "1 actuators" in dom
