@@ -113,7 +113,8 @@ def table(views: dict[str, ActuatorView], elapsed_s: float):
 
 def summary(views: dict[str, ActuatorView], truth: dict[str, Any], t0_ns: int) -> str:
     lines = ["", "summary per actuator (times in s from the start of the run):"]
-    faults = {aid: t.get("faults", []) for aid, t in truth.get("actuators", {}).items()}
+    acts = truth.get("actuators", {})
+    faults = {aid: t.get("faults", []) for aid, t in acts.items()}
     for aid in sorted(set(views) | set(faults)):
         v = views.get(aid, ActuatorView())
         r = v.record
@@ -125,8 +126,9 @@ def summary(views: dict[str, ActuatorView], truth: dict[str, Any], t0_ns: int) -
         for a in v.alerts_seen:
             lines.append(f"      alert {a['rule']} ({a['severity']}) from {(a['starts_at_ns'] - t0_ns) / 1e9:.1f} s: "
                          f"{a.get('annotations', {}).get('summary', '')}")
-        if v.events:
-            lines.append(f"      {len(v.events)} impacts")
+        simulated = len(acts.get(aid, {}).get("impacts", []))
+        if v.events or simulated:
+            lines.append(f"      impacts: {len(v.events)} detected, {simulated} simulated")
         if not faults.get(aid) and not v.alerts_seen:
             lines.append("      healthy, no alerts")
     return "\n".join(lines)
