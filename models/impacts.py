@@ -13,8 +13,10 @@ detector subtracts what the drive explains and looks for what is left:
   by sample. Drive changes (amplitude, frequency, waveform, start, stop)
   show as a template mismatch of V itself and are masked two cycles around;
   the last two cycles of a window wait for the next window's context;
-- slow drive (a bender's 1 Hz) or none: a 20 ms running median of the
-  current (impacts last a few ms);
+- slow drive (a bender's 1 Hz) or none: a robust cubic Savitzky-Golay
+  baseline over 20 ms (impacts last a few ms), its disagreement with a
+  running median (large at a slow triangle's current jumps) added to the
+  threshold;
 - waveform corners (outliers of V's second difference) are masked too; an
   impact under voltage drive leaves V alone;
 - noise ``σ``: 1.4826·MAD of the residual per 25 ms block (the larger of a
@@ -120,16 +122,19 @@ def _shift(x: np.ndarray, d: float) -> np.ndarray:
     return out
 
 
-def _template_residual(x: np.ndarray, period: float, cycles=(-2, -1, 1, 2)) -> np.ndarray:
-    # The median of the neighbouring cycles at the same phase: a cycle-synchronous
-    # template, robust to an impact in one of them.
-    stack = np.vstack([_shift(x, k * period) for k in cycles])
-    with np.errstate(all="ignore"):
-        import warnings
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            tmpl = np.nanmedian(stack, axis=0)
-    return x - tmpl
+def _template_residual(x: np.ndarray, period: float, cycles=(-2, -1, 1, 2)) -> tuple[np.ndarray, np.ndarray]:
+    """x less the median of its neighbouring cycles at the same phase (a cycle-synchronous
+    template, robust to an impact in one of them), and the spread of the two middle
+    neighbours (large where the template cannot be trusted: a current jump smeared by a
+    fractional shift, a changing drive)."""
+    stack = np.sort(np.vstack([_shift(x, k * period) for k in cycles]), axis=0)  # NaNs sort last
+    full = np.isfinite(stack).all(axis=0)
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        tmpl = np.nanmedian(stack, axis=0)
+    spread = np.where(full, stack[2] - stack[1], 0.0)
+    return x - tmpl, spread
 
 
 def _block_sigma(r: np.ndarray, good: np.ndarray, block: int, fallback: float) -> np.ndarray:
@@ -178,46 +183,55 @@ def _kinks(v: np.ndarray) -> np.ndarray:
 
 
 def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
-             ) -> tuple[np.ndarray, np.ndarray, float | None]:
-    """The current the drive does not explain, the mask of samples not to trust, the period used.
+             ) -> tuple[np.ndarray, np.ndarray, float | None, np.ndarray]:
+    """The current the drive does not explain, the mask of samples not to trust, the period
+    used (None: slow branch) and the baseline's uncertainty per sample [A].
 
     A periodic drive with >= 5 cycles in the window: cycle-synchronous
     template (the measured voltage's derivative is too noisy at high sample
     rates to explain the current sample by sample); drive changes show as a
     template mismatch of V itself and are masked. Otherwise (slow drives, no
-    drive): a 20 ms running median of the current, kinks of V masked.
+    drive): a robust 20 ms cubic Savitzky-Golay baseline of the current,
+    kinks of V masked, and the baseline's uncertainty (its disagreement
+    with a running median).
     """
     n = v.size
     period = drive_period_samples(v) if float(np.ptp(v)) > 0 else None
     if period is not None and 5 * period <= n and period >= 8:
         # Mains pickup is not cycle-synchronous with the drive: remove it first.
         fit = fit_capacitor(v, i, fs, mains_hz)
-        r = _template_residual(i - fit["mains_wave_a"], period)
-        rv = _template_residual(v, period)
+        r, spread = _template_residual(i - fit["mains_wave_a"], period)
+        rv, _ = _template_residual(v, period)
         ok = np.isfinite(rv) & np.isfinite(r)
         sv = _mad_sigma(rv[ok]) if ok.any() else 0.0
+        si = _mad_sigma(r[ok]) if ok.any() else 0.0
         bad = ~ok | (np.abs(np.nan_to_num(rv)) > 6 * sv + 1e-9 * float(np.ptp(v)))
         # A drive change anywhere in the template's reach (two cycles) spoils it.
         mask = _dilate(bad, int(2 * period) + 3)
+        mask |= _dilate(spread > 4 * si, 3)
         # Kinks of V (waveform corners): the current jumps there and a fractional
         # cycle shift smears the jump.
         mask |= _dilate(_kinks(v), 3)
-        return np.nan_to_num(r), mask, period
-    # Slow drive (or none): the drive's current changes little within a few tens of ms,
-    # an impact lasts a few ms: a running median of the current is the baseline (it
-    # keeps the jumps of a slow triangle's current too).
+        return np.nan_to_num(r), mask, period, np.zeros(r.size)
+    # Slow drive (or none): the drive's current changes little within 20 ms, an impact
+    # lasts a few ms. Two baselines: a robust (outlier-reweighted) cubic Savitzky-Golay
+    # fit, unbiased on smooth currents, and a running median, exact at the jumps of a
+    # slow triangle's current. Where they disagree the baseline is uncertain by that much;
+    # the detector's threshold is raised by it (``uncertainty``).
     width = _slow_width(fs)
-    # The median ignores the impact; the Savitzky-Golay pass smooths the median's
-    # staircase (on a monotone stretch the median alone returns the sample itself
-    # and the residual would be no noise at all).
-    base = median_filter(i, size=width, mode="nearest")
-    if i.size > width:
-        base = savgol_filter(base, width, 2, mode="interp")
-    r = i - base
+    b0 = median_filter(i, size=width, mode="nearest")
+    if i.size > 2 * width:
+        b1 = savgol_filter(i, width, 3, mode="interp")
+        r1 = i - b1
+        out = np.abs(r1) > 4 * _mad_sigma(r1)
+        b2 = savgol_filter(np.where(out, b1, i), width, 3, mode="interp")
+    else:
+        b2 = b0
+    r = i - b2
     reach = _slow_reach(fs)
     mask = _dilate(_kinks(v), reach)
-    mask[:reach] = mask[-reach:] = True  # the window's ends: a one-sided median
-    return r, mask, None
+    mask[:reach] = mask[-reach:] = True  # the window's ends: one-sided filters
+    return r, mask, None, np.abs(b2 - b0)
 
 
 def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns: int = 0,
@@ -238,7 +252,7 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     nc = len(st.tail_v) if contiguous else 0
     xv = np.concatenate((np.asarray(st.tail_v, dtype=np.float64), v)) if nc else v
     xi = np.concatenate((np.asarray(st.tail_i, dtype=np.float64), i)) if nc else i
-    r, mask, period = residual(xv, xi, fs, tuple(cfg["mains_hz"]))
+    r, mask, period, unc = residual(xv, xi, fs, tuple(cfg["mains_hz"]))
     m = xv.size
     # Samples whose right-hand context is still to come wait for the next window.
     hold = int(math.ceil(2 * period)) + 4 if period is not None else _slow_reach(fs)
@@ -262,7 +276,7 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     block = max(int(0.025 * fs), 4 * int(period or 0), 64)
     local = _block_sigma(r, good, block, sigma)
     local = np.maximum(local, max(float(cfg["min_sigma_a"]), 1e-18))
-    over = good & (np.abs(r) > cfg["k_sigma"] * local)
+    over = good & (np.abs(r) > cfg["k_sigma"] * local + unc)
     idx = np.flatnonzero(over)
     events: list[dict[str, Any]] = []
     if idx.size == 0:
