@@ -76,7 +76,8 @@ def segment_cycles(voltage_v: np.ndarray, sample_rate_hz: float, hysteresis_frac
                    min_vpp_v: float = 1.0) -> Cycles:
     """Cut ``voltage_v`` into complete cycles at its rising mid-level crossings (vectorised)."""
     v = np.asarray(voltage_v, dtype=np.float64)
-    if v.size < 8 or not np.all(np.isfinite(v)):
+    # A finite sum means finite samples (an overflow of huge samples falls back to the exact test).
+    if v.size < 8 or not (np.isfinite(v.sum()) or np.all(np.isfinite(v))):
         return Cycles(_EMPTY, np.zeros(0), float("nan"), 0.0)
     vf = _median3(v)                             # isolated spikes cannot cross both thresholds
     sub = vf[:: max(1, vf.size // 4096)]          # levels from a subsample: same answer, 4x cheaper
@@ -86,23 +87,26 @@ def segment_cycles(voltage_v: np.ndarray, sample_rate_hz: float, hysteresis_frac
     if hi - lo < min_vpp_v:
         return Cycles(_EMPTY, np.zeros(0), float((hi + lo) / 2), float((hi - lo) / 2))
     mid, half = (hi + lo) / 2, (hi - lo) / 2
-    x = vf - mid
+    x = vf
+    x -= mid                                     # vf is a fresh array: centre it in place
     h = hysteresis_frac * half
     # Hysteresis without a loop: among the samples beyond a threshold, a rise is a high one
     # following a low one; the state before the first such sample is unknown (no crossing).
-    d = np.flatnonzero(np.abs(x) > h)
+    high = x > h
+    d = np.flatnonzero(high | (x < -h))
     if d.size < 2:
         return Cycles(_EMPTY, np.zeros(0), float(mid), float(half))
-    up = x[d] > 0
+    up = high[d]
     edges = d[np.flatnonzero(~up[:-1] & up[1:]) + 1]     # first sample above +h after being low
     if edges.size < 2:
         return Cycles(_EMPTY, np.zeros(0), float(mid), float(half))
     z = np.flatnonzero(x <= 0)
-    j = z[np.searchsorted(z, edges) - 1]         # last sample at or below mid before the edge
-    j = np.clip(j, 0, x.size - 2)
+    # The last sample at or below mid before each edge: one exists (a low sample precedes
+    # every edge), and the sample after it is above mid, so x1 > x0 and 0 <= frac < 1.
+    j = z[np.searchsorted(z, edges) - 1]
     x0, x1 = x[j], x[j + 1]
-    frac = np.where(x1 != x0, -x0 / np.where(x1 != x0, x1 - x0, 1.0), 0.0)
-    cross = (j + np.clip(frac, 0.0, 1.0)) / sample_rate_hz
+    frac = np.minimum(np.maximum(-x0 / (x1 - x0), 0.0), 1.0)
+    cross = (j + frac) / sample_rate_hz
     bounds = j + 1                               # the cycle starts at the first sample above mid
     keep = np.concatenate(([True], np.diff(bounds) > 1))
     return Cycles(bounds[keep].astype(np.int64), cross[keep], float(mid), float(half))

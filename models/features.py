@@ -70,8 +70,11 @@ def _smooth3(x: np.ndarray) -> np.ndarray:
 def _moving_average(x: np.ndarray, n: int) -> np.ndarray:
     if n <= 1:
         return x
-    c = np.cumsum(np.concatenate(([0.0], x)))
-    y = (c[n:] - c[:-n]) / n
+    if n <= 8:                                   # a short kernel: one pass, no cumulative sum
+        y = np.convolve(x, np.full(n, 1.0 / n), mode="valid")
+    else:
+        c = np.cumsum(np.concatenate(([0.0], x)))
+        y = (c[n:] - c[:-n]) / n
     pad = n - 1
     return np.concatenate((np.full(pad // 2, y[0]), y, np.full(pad - pad // 2, y[-1])))
 
@@ -90,6 +93,13 @@ def _mains_terms(drive_hz: float, mains_hz: tuple[float, ...], span_s: float, fs
 def _std(x: np.ndarray) -> float:
     m = float(np.mean(x))
     return math.sqrt(max(float(np.dot(x, x)) / x.size - m * m, 0.0))
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median of a small array (same value), without its dispatch overhead."""
+    s = np.sort(x)
+    h = s.size // 2
+    return float(s[h]) if s.size % 2 else float((s[h - 1] + s[h]) / 2)
 
 
 def _q(sorted_x: np.ndarray, q: float) -> float:
@@ -115,34 +125,47 @@ def _mains_basis(n: int, fs: float, mains: tuple[float, ...]) -> np.ndarray:
     return b
 
 
+def _mains_rows(n: int, fs: float, mains: tuple[float, ...]) -> np.ndarray:
+    """:func:`_mains_basis` transposed, contiguous (a vector-matrix product is then fast)."""
+    key = (n, fs, mains, "rows")
+    b = _BASIS.get(key)
+    if b is None:
+        b = _BASIS[key] = np.ascontiguousarray(_mains_basis(n, fs, mains).T)
+    return b
+
+
 def _mains_block(n: int, fs: float, mains: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The mains columns without the 2 samples at either end, their Gram block and sums (cached)."""
+    """The mains columns as rows (contiguous: fast products) without the 2 samples at either
+    end, their Gram block and sums (cached)."""
     key = (n, fs, mains, "block")
     hit = _BASIS.get(key)
     if hit is None:
-        b = _mains_basis(n, fs, mains)[2:-2]
-        hit = (b, b.T @ b, b.sum(axis=0))
+        bt = _mains_rows(n, fs, mains)[:, 2:-2]
+        hit = (bt, bt @ bt.T, bt.sum(axis=1))
         _BASIS[key] = hit
     return hit
 
 
 def _solve(gram: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     # Jacobi scaling: the columns differ by ~10 decades (dV/dt vs 1).
-    d = np.sqrt(np.diag(gram))
+    d = np.sqrt(gram.diagonal())
     d[d == 0] = 1.0
-    g = gram / np.outer(d, d)
+    s = 1.0 / d
+    g = gram * s[:, None] * s
     try:
-        x = np.linalg.solve(g, rhs / d)
+        x = np.linalg.solve(g, rhs * s)
     except np.linalg.LinAlgError:
-        x = np.linalg.lstsq(g, rhs / d, rcond=None)[0]
-    return x / d
+        x = np.linalg.lstsq(g, rhs * s, rcond=None)[0]
+    return x * s
 
 
 def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
                       mains_hz: tuple[float, ...] = (50.0, 60.0), offset: bool = True) -> dict[str, Any]:
     """Fit ``i = C·dV/dt + G·(V - V̄) + I0 + mains`` by robust least squares (see module doc).
 
-    Returns C, G, I0, the fitted mains waveform (to subtract), the rms residual.
+    Returns C, G, I0, the fitted mains waveform (to subtract), the rms residual, and
+    ``dvdt_v_per_s`` (the central-difference dV/dt of samples 2..n-3, the fit's regressor;
+    later stages reuse it rather than differentiate again).
 
     >>> fs = 20_000.0; t = np.arange(4000) / fs
     >>> v = 100 * np.sin(2 * np.pi * 200 * t)
@@ -152,82 +175,98 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     (2.0, 1.0)
     """
     n = v.size
-    dv = np.empty(n)
-    dv[1:-1] = (v[2:] - v[:-2]) * (0.5 * fs)
-    dv[0], dv[-1] = (v[1] - v[0]) * fs, (v[-1] - v[-2]) * fs
-    vs = _smooth3(v)
-    isf = _smooth3(i)
-    vac = vs - vs.mean()
+    m = n - 4
     mains = tuple(_mains_terms(drive_hz, mains_hz, n / fs, fs))
-    # Central differences at the window's ends use one-sided steps: leave them out. Normal
-    # equations from dot products (3..7 unknowns, far cheaper than an SVD of the design
-    # matrix); the cached mains columns enter by blocks. Without the offset (a single ramp:
-    # dV/dt constant, an offset indistinguishable from C·dV/dt) its equation is pinned.
+    # The regressors and the target as the rows of one array, samples 2..n-3 (central
+    # differences at the window's ends would be one-sided: left out), so the normal equations
+    # come from one matrix product (3..7 unknowns, far cheaper than an SVD of the design
+    # matrix); the cached mains columns enter by blocks.
+    a = np.empty((3, m))
+    dvi, vci, yi = a[0], a[1], a[2]
+    np.subtract(v[3:-1], v[1:-3], out=dvi)
+    dvi *= 0.5 * fs
+    vs = _smooth3(v)
+    v_mean = float(vs.mean())
+    np.subtract(vs[2:-2], v_mean, out=vci)
+    yi[:] = _smooth3(i)[2:-2]
+    # Without the offset (a single ramp: dV/dt constant, an offset indistinguishable from
+    # C·dV/dt) its equation is pinned.
     off = 1.0 if offset else 0.0
-    dvi, vci, yi = dv[2:-2], vac[2:-2], isf[2:-2]
-    m = yi.size
-    sdv, svc = float(dvi.sum()), float(vci.sum())
     k = 3 + 2 * len(mains)
+    vv = float(vci @ vci)
+    sums = a.sum(axis=1)
     gram = np.empty((k, k))
-    gram[:3, :3] = [[dvi @ dvi, dvi @ vci, sdv * off], [0.0, vci @ vci, svc * off], [0.0, 0.0, m if offset else 1.0]]
-    gram[1, 0], gram[2, 0], gram[2, 1] = gram[0, 1], gram[0, 2], gram[1, 2]
+    gram[:2, :2] = [[dvi @ dvi, dvi @ vci], [0.0, vv]]
+    gram[1, 0] = gram[0, 1]
+    gram[:2, 2] = gram[2, :2] = sums[:2] * off
+    gram[2, 2] = m if offset else 1.0
     rhs = np.empty(k)
-    rhs[:3] = dvi @ yi, vci @ yi, float(yi.sum()) * off
+    rhs[:3] = dvi @ yi, vci @ yi, sums[2] * off
     if mains:
-        bi, bb, bsum = _mains_block(n, fs, mains)
+        bt, bb, bsum = _mains_block(n, fs, mains)
+        ab = bt @ a.T                            # (mains columns) x (dV/dt, V, i)
         gram[3:, 3:] = bb
-        gram[3:, 0], gram[3:, 1], gram[3:, 2] = dvi @ bi, vci @ bi, bsum * off
+        gram[3:, :2] = ab[:, :2]
+        gram[3:, 2] = bsum * off
         gram[:3, 3:] = gram[3:, :3].T
-        rhs[3:] = yi @ bi
+        rhs[3:] = ab[:, 2]
     else:
-        bi = None
+        bt = None
 
-    def predict(c: np.ndarray) -> np.ndarray:
-        y = dvi * c[0] + vci * c[1] + c[2] * off
-        return y + bi @ c[3:] if bi is not None else y
-
-    def rows(idx: np.ndarray) -> np.ndarray:
-        cols = [dvi[idx], vci[idx], np.full(idx.size, off)]
-        return np.column_stack(cols + ([bi[idx]] if bi is not None else []))
     # Spikes are isolated samples: far from the 3-sample median of the raw current, which a
     # waveform's corners and steps are not. They (and the 2 neighbours the smoothing spreads them
     # to) leave the normal equations by a low-rank downdate.
-    ii = i[2:-2]
-    dev = np.abs(ii - _median3(ii))
+    ip, ic, inx = i[1:-3], i[2:-2], i[3:-1]
+    med = np.maximum(np.minimum(ip, ic), np.minimum(np.maximum(ip, ic), inx))
+    dev = np.abs(np.subtract(ic, med, out=med), out=med)
     sub = dev[::4]
     mad = float(np.partition(sub, sub.size // 2)[sub.size // 2])
-    thr = max(8 * 1.4826 * mad, 0.05 * _std(ii)) + 1e-18
+    thr = max(8 * 1.4826 * mad, 0.05 * _std(ic)) + 1e-18
     bad = dev > thr
     # Corners (a triangle's vertices, a trapezoid's knees): the sampled derivative and the
     # smoothed current only agree where V is locally smooth; their curvature gives them away.
-    d2 = np.abs(v[3:-1] - 2 * v[2:-2] + v[1:-3])
-    step = np.abs(dv[2:-2][::4]) / fs
+    d2 = v[3:-1] - v[2:-2]
+    d2 -= v[2:-2]
+    d2 += v[1:-3]
+    np.abs(d2, out=d2)
+    step = np.abs(dvi[::4]) * (1.0 / fs)
     k99 = int(0.99 * (step.size - 1))
     step99 = float(np.partition(step, k99)[k99])
     sub2 = d2[::4]
     noise2 = 1.4826 * float(np.partition(sub2, sub2.size // 2)[sub2.size // 2])
     bad |= d2 > max(0.5 * step99, 8 * noise2, 1e-12)
-    for _ in range(2):                           # widen by 2 samples each side (the 3-tap kernels)
-        grown = bad.copy()
-        grown[1:] |= bad[:-1]
-        grown[:-1] |= bad[1:]
-        bad = grown
-    out = np.flatnonzero(bad)
+    grown = bad.copy()                           # widen by 2 samples each side (the 3-tap kernels)
+    grown[1:] |= bad[:-1]
+    grown[:-1] |= bad[1:]
+    grown[2:] |= bad[:-2]
+    grown[:-2] |= bad[2:]
+    out = np.flatnonzero(grown)
+    yy = float(yi @ yi)
     if out.size and m - out.size > k * 4:
-        ao, yo = rows(out), yi[out]
-        coef = _solve(gram - ao.T @ ao, rhs - ao.T @ yo)
+        xo = np.empty((k + 1, out.size))        # the left-out rows: dV/dt, V, 1, mains..., i
+        xo[:2] = a[:2, out]
+        xo[2] = off
+        if bt is not None:
+            xo[3:k] = bt[:, out]
+        xo[k] = yi[out]
+        p = xo @ xo.T
+        gram -= p[:k, :k]
+        rhs -= p[:k, k]
+        yy -= float(p[k, k])
     else:
         out = out[:0]
-        coef = _solve(gram, rhs)
-    res = yi - predict(coef)
-    res[out] = 0.0
+    coef = _solve(gram, rhs)
     n_keep = m - out.size
-    mains_wave = _mains_basis(n, fs, mains) @ coef[3:] if mains else np.zeros(n)
-    yk = yi[~bad] if out.size else yi
-    rms_i = math.sqrt(float(np.dot(yk, yk)) / max(yk.size, 1)) or 1.0
+    # The kept samples' residual sum of squares from the normal equations: y'y - 2c'r + c'Gc.
+    rss = max(yy - 2.0 * float(coef @ rhs) + float(coef @ gram @ coef), 0.0)
+    mains_wave = coef[3:] @ _mains_rows(n, fs, mains) if mains else np.zeros(n)
+    rms_i = math.sqrt(yy / max(n_keep, 1)) or 1.0
+    # Variance of the smoothed V over all n samples (the ends included).
+    ends = vs[[0, 1, -2, -1]] - v_mean
+    var_v = (vv + float(ends @ ends)) / n
     return {"capacitance_f": float(coef[0]), "conductance_s": float(coef[1]), "i_offset_a": float(coef[2]),
-            "mains_wave_a": mains_wave, "mains_hz": list(mains), "var_v": float(np.mean(vac * vac)),
-            "fit_residual_rel": float(np.sqrt(np.sum(res * res) / max(n_keep, 1)) / rms_i)}
+            "mains_wave_a": mains_wave, "mains_hz": list(mains), "var_v": var_v,
+            "fit_residual_rel": math.sqrt(rss / max(n_keep, 1)) / rms_i, "dvdt_v_per_s": dvi}
 
 
 def cycle_features(v: np.ndarray, i: np.ndarray, fs: float, cycles: Cycles | None = None,
@@ -288,7 +327,11 @@ def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[flo
     """All features of one window (see the module docstring for the keys)."""
     v = np.asarray(v, dtype=np.float64)
     i = np.asarray(i, dtype=np.float64)
-    if v.size != i.size or v.size < 16 or not (np.all(np.isfinite(v)) and np.all(np.isfinite(i))):
+    # The sums give the means and, being finite, tell that every sample is (an overflow of
+    # huge finite samples falls back to the exact test).
+    sv, si = float(v.sum()), float(i.sum())
+    finite = math.isfinite(sv + si) or (bool(np.all(np.isfinite(v))) and bool(np.all(np.isfinite(i))))
+    if v.size != i.size or v.size < 16 or not finite:
         return _none_features(v[np.isfinite(v)], i[np.isfinite(i)])
     cyc = segment_cycles(v, fs, min_vpp_v=min_vpp_v)
     if cyc.n_cycles < 2:
@@ -306,7 +349,7 @@ def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[flo
     # percentile over the cycles is near the true peak, still immune to a few spikes.
     vs_sorted, ps = np.sort(vpp_c), np.sort(per_c)
     vpp = _q(vs_sorted, 0.9)
-    ipp = float(np.median(per["ipp_a"]))
+    ipp = _median(per["ipp_a"])
     lo, hi = _q(vs_sorted, 0.02), _q(vs_sorted, 0.98)
     plo, phi, pmed = _q(ps, 0.02), _q(ps, 0.98), _q(ps, 0.5)
     # Sampling misses a sharp peak by up to half a sample's slope: allow for it.
@@ -322,9 +365,9 @@ def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[flo
             "ipp_a": ipp, "capacitance_f": c, "conductance_s": g, "i_offset_a": fit["i_offset_a"],
             "tan_delta": float(g / (2 * np.pi * hz * c)) if c > 0 else None,
             "loss_power_w": float(max(g, 0.0) * fit["var_v"]),
-            "v_mean_v": float(np.mean(v)), "i_mean_a": float(np.mean(i)),
+            "v_mean_v": sv / v.size, "i_mean_a": si / i.size,
             "v_rms_v": vrms, "i_rms_a": _std(i_clean),
-            "mains_a": float(np.sqrt(2 * np.mean(mw * mw))), "fit_residual_rel": fit["fit_residual_rel"]}
+            "mains_a": math.sqrt(2 * float(mw @ mw) / mw.size), "fit_residual_rel": fit["fit_residual_rel"]}
 
 
 def _section(ctx: Any, name: str) -> dict[str, Any]:
