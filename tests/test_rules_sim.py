@@ -136,6 +136,21 @@ def test_wear_across_sessions_fires_within_5_plus_minus_1_5_percent():
     assert last["wear_remaining_life_s"] == pytest.approx(expect, rel=0.35)
 
 
+def test_overheating_fires_within_3s_of_the_true_crossing():
+    # piezo3 at 700 Hz heats ~+43 °C (thesis Table 1); a short thermal tau and a low
+    # limit make it cross 40 °C in half a minute.
+    p = ActuatorParams.preset("piezo3", thermal_tau_s=60.0, max_temp_c=40.0)
+    alerts, recs, sim = simulate(p, Drive.constant("triangle", 200.0, 700.0), [], 40.0, seed=3)
+    tw = sim.truth["windows"]
+    cross_ns = next(t for t, temp in zip(tw["t_ns"], tw["temp_c"]) if temp > 40.0)
+    fired = firing(alerts)
+    assert set(fired) == {"overheating"} and fired["overheating"].severity == "critical"
+    oh = fired["overheating"]
+    assert abs(oh.starts_at_ns - cross_ns) <= 1.0e9          # the pending start: the crossing
+    assert 0 < (oh.t_ns - cross_ns) / 1e9 <= 3.0               # for = 2 s
+    assert "above its limit of 40" in oh.annotations["summary"]
+
+
 def healthy_drive():
     seg = [Segment("triangle", 200.0, 100.0, 20.0), Segment("off", duration_s=5.0),
            Segment("sine", 120.0, 100.0, 15.0), Segment("sine", 160.0, 180.0, 15.0),
