@@ -3,7 +3,9 @@
 floor    = read the MCAP and decode every frame, nothing else;
 pipeline = `piezowatch forensics` on the same recording (every stage).
 
-Each measurement runs in its own process so peak RSS is its own. Memory is
+Each measurement runs in its own process so peak RSS is its own. The stage
+modules (numpy, scipy) are imported before the clock starts and their import
+time is printed apart: a fixed start-up cost, not throughput. Memory is
 compared between a recording and one 4x as long: streaming means the peak
 does not grow with the length (the report's series grow by a few bytes per
 window and are the only thing that may).
@@ -54,9 +56,16 @@ def make_recording(path: Path, actuators: int, seconds: float, fs: float = 20_00
 
 
 def measure(kind: str, path: str) -> dict:
+    import importlib
     from piezowatch.ingest import mcap_io
     from piezowatch.ingest.frame import FrameError, decode
     from piezowatch.monitor.forensics import run_forensics
+    from piezowatch.monitor.pipeline import STAGE_REGISTRY
+    start = time.perf_counter()
+    if kind != "floor":
+        for spec in STAGE_REGISTRY.values():
+            importlib.import_module(spec.partition(":")[0])
+    import_s = time.perf_counter() - start
     start = time.perf_counter()
     samples = 0
     if kind == "floor":
@@ -71,7 +80,7 @@ def measure(kind: str, path: str) -> dict:
             _, report = run_forensics([path], out)
         samples = sum(a["samples"] for a in report["actuators"].values())
     seconds = time.perf_counter() - start
-    return {"samples": samples, "seconds": seconds,
+    return {"samples": samples, "seconds": seconds, "import_s": import_s,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
@@ -102,6 +111,7 @@ def main() -> None:
     print(f"recording: {args.actuators} actuators x {args.seconds:g} s at 20 kHz, {floor['samples']:,} samples per channel")
     print(f"floor (read MCAP + decode):  {rate_floor / 1e6:8.2f} M samples/s")
     print(f"forensics pipeline:          {rate_pipe / 1e6:8.2f} M samples/s")
+    print(f"(stage modules imported first, in {pipe['import_s']:.2f} s, not counted)")
     print(f"slowdown vs floor:           {rate_floor / rate_pipe:8.2f} x   (budget 3x)")
     print(f"peak RSS {args.seconds:g} s / {4 * args.seconds:g} s recording: {pipe['peak_rss_mb']:.0f} / "
           f"{pipe_long['peak_rss_mb']:.0f} MB, ratio {pipe_long['peak_rss_mb'] / pipe['peak_rss_mb']:.2f} "

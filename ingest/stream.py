@@ -58,7 +58,7 @@ True
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 #: How many recently accepted ``(seq, t0_ns)`` pairs are kept to spot duplicates.
@@ -115,6 +115,14 @@ class Verdict:
     gap_ns: int = 0
 
 
+def _replace(state: StreamState, **changes: Any) -> StreamState:
+    """``dataclasses.replace`` without its per-call field introspection (this runs per frame)."""
+    new = object.__new__(StreamState)
+    new.__dict__.update(state.__dict__)
+    new.__dict__.update(changes)
+    return new
+
+
 def _rate_changed(a: float, b: float) -> bool:
     return abs(a - b) > 1e-9 * max(abs(a), abs(b))
 
@@ -132,19 +140,19 @@ def check_frame(state: StreamState, frame) -> tuple[StreamState, Verdict]:
     end = int(frame.end_ns)
 
     if state.last_seq is None:
-        new = replace(state, accepted=state.accepted + 1, last_seq=seq, last_t0_ns=t0,
+        new = _replace(state, accepted=state.accepted + 1, last_seq=seq, last_t0_ns=t0,
                       last_end_ns=end, sample_rate_hz=rate, recent=[[seq, t0]])
         return new, Verdict(True, (), True, 0)
 
     gap_ns = t0 - state.last_end_ns
     if [seq, t0] in state.recent:
-        return replace(state, duplicates=state.duplicates + 1), Verdict(False, ("duplicate",), False, gap_ns)
+        return _replace(state, duplicates=state.duplicates + 1), Verdict(False, ("duplicate",), False, gap_ns)
     # Half a sample of the previous stream: driver clock jitter, rounding of t0.
     tol_ns = 0.5e9 / state.sample_rate_hz
     if t0 <= state.last_t0_ns:
-        return replace(state, backwards=state.backwards + 1), Verdict(False, ("backwards",), False, gap_ns)
+        return _replace(state, backwards=state.backwards + 1), Verdict(False, ("backwards",), False, gap_ns)
     if gap_ns < -tol_ns:
-        return replace(state, overlaps=state.overlaps + 1), Verdict(False, ("overlap",), False, gap_ns)
+        return _replace(state, overlaps=state.overlaps + 1), Verdict(False, ("overlap",), False, gap_ns)
 
     events: list[str] = []
     changes: dict[str, int] = {}
@@ -166,6 +174,6 @@ def check_frame(state: StreamState, frame) -> tuple[StreamState, Verdict]:
         changes["rate_changes"] = state.rate_changes + 1
         discontinuity = True
     recent = state.recent[-(RECENT - 1):] + [[seq, t0]]
-    new = replace(state, accepted=state.accepted + 1, last_seq=seq, last_t0_ns=t0, last_end_ns=end,
+    new = _replace(state, accepted=state.accepted + 1, last_seq=seq, last_t0_ns=t0, last_end_ns=end,
                   sample_rate_hz=rate, recent=recent, **changes)
     return new, Verdict(True, tuple(events), discontinuity, gap_ns)

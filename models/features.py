@@ -160,12 +160,13 @@ def _solve(gram: np.ndarray, rhs: np.ndarray) -> np.ndarray:
 
 
 def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
-                      mains_hz: tuple[float, ...] = (50.0, 60.0), offset: bool = True) -> dict[str, Any]:
+                      mains_hz: tuple[float, ...] = (50.0, 60.0), offset: bool = True,
+                      dvdt_v_per_s: np.ndarray | None = None) -> dict[str, Any]:
     """Fit ``i = C·dV/dt + G·(V - V̄) + I0 + mains`` by robust least squares (see module doc).
 
-    Returns C, G, I0, the fitted mains waveform (to subtract), the rms residual, and
-    ``dvdt_v_per_s`` (the central-difference dV/dt of samples 2..n-3, the fit's regressor;
-    later stages reuse it rather than differentiate again).
+    Returns C, G, I0, the fitted mains waveform (to subtract), the rms residual.
+    ``dvdt_v_per_s``, when given, is the central-difference dV/dt of ``v`` (as
+    :func:`dvdt` computes it), so a derivative taken once per window is reused.
 
     >>> fs = 20_000.0; t = np.arange(4000) / fs
     >>> v = 100 * np.sin(2 * np.pi * 200 * t)
@@ -183,8 +184,11 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     # matrix); the cached mains columns enter by blocks.
     a = np.empty((3, m))
     dvi, vci, yi = a[0], a[1], a[2]
-    np.subtract(v[3:-1], v[1:-3], out=dvi)
-    dvi *= 0.5 * fs
+    if dvdt_v_per_s is not None:
+        dvi[:] = dvdt_v_per_s[2:-2]
+    else:
+        np.subtract(v[3:-1], v[1:-3], out=dvi)
+        dvi *= 0.5 * fs
     vs = _smooth3(v)
     v_mean = float(vs.mean())
     np.subtract(vs[2:-2], v_mean, out=vci)
@@ -266,7 +270,7 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     var_v = (vv + float(ends @ ends)) / n
     return {"capacitance_f": float(coef[0]), "conductance_s": float(coef[1]), "i_offset_a": float(coef[2]),
             "mains_wave_a": mains_wave, "mains_hz": list(mains), "var_v": var_v,
-            "fit_residual_rel": math.sqrt(rss / max(n_keep, 1)) / rms_i, "dvdt_v_per_s": dvi}
+            "fit_residual_rel": math.sqrt(rss / max(n_keep, 1)) / rms_i}
 
 
 def cycle_features(v: np.ndarray, i: np.ndarray, fs: float, cycles: Cycles | None = None,
@@ -323,8 +327,16 @@ def _slow_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[floa
 
 
 def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[float, ...] = (50.0, 60.0),
-                    min_vpp_v: float = 1.0, steady_tol: float = 0.01) -> dict[str, Any]:
-    """All features of one window (see the module docstring for the keys)."""
+                    min_vpp_v: float = 1.0, steady_tol: float = 0.01,
+                    derived: dict[str, Any] | None = None) -> dict[str, Any]:
+    """All features of one window (see the module docstring for the keys).
+
+    ``derived``, when given (the stage passes ``Window.derived``), receives arrays later
+    stages of the same window may reuse instead of recomputing: ``dvdt_v_per_s``
+    (:func:`dvdt` of the whole window), and when the cycle fit ran ``fit_span`` (first
+    and end sample of the complete cycles it covered) and ``mains_wave_a`` (the fitted
+    mains pickup over that span).
+    """
     v = np.asarray(v, dtype=np.float64)
     i = np.asarray(i, dtype=np.float64)
     # The sums give the means and, being finite, tell that every sample is (an overflow of
@@ -340,7 +352,13 @@ def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[flo
     bounds = cyc.bounds - b0
     vs, is_ = v[b0:b1], i[b0:b1]
     hz = cyc.drive_hz
-    fit = fit_current_model(vs, is_, fs, hz, mains_hz)
+    dv = None
+    if derived is not None:
+        dv = derived["dvdt_v_per_s"] = dvdt(v, fs)
+    # The span's central differences at its ends reach into the window: the same numbers.
+    fit = fit_current_model(vs, is_, fs, hz, mains_hz, dvdt_v_per_s=None if dv is None else dv[b0:b1])
+    if derived is not None:
+        derived["fit_span"], derived["mains_wave_a"] = (b0, b1), fit["mains_wave_a"]
     i_clean = is_ - fit["mains_wave_a"]
     sub = Cycles(bounds, cyc.crossings_s - b0 / fs, cyc.mid_v, cyc.half_amp_v)
     per = cycle_features(vs, is_, fs, sub, i_clean=i_clean)
@@ -370,6 +388,19 @@ def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[flo
             "mains_a": math.sqrt(2 * float(mw @ mw) / mw.size), "fit_residual_rel": fit["fit_residual_rel"]}
 
 
+def dvdt(v: np.ndarray, fs: float) -> np.ndarray:
+    """dV/dt [V/s] by central differences, one-sided at the ends (``np.gradient(v) * fs``).
+
+    >>> dvdt(np.array([0.0, 1.0, 4.0, 9.0]), 10.0)
+    array([10., 20., 40., 50.])
+    """
+    d = np.empty(v.size)
+    np.subtract(v[2:], v[:-2], out=d[1:-1])
+    d[1:-1] *= 0.5 * fs
+    d[0], d[-1] = (v[1] - v[0]) * fs, (v[-1] - v[-2]) * fs
+    return d
+
+
 def _section(ctx: Any, name: str) -> dict[str, Any]:
     """``ctx.config["models"][name]`` (the fleet's layout), or ``ctx.config[name]``."""
     conf = (getattr(ctx, "config", None) or {}) if ctx is not None else {}
@@ -394,7 +425,8 @@ class FeatureStage:
 
     def process(self, window: Window, record: dict[str, Any], ctx: Any) -> None:
         record.update(window_features(window.voltage_v, window.current_a, window.sample_rate_hz,
-                                      self.mains_hz, self.min_vpp_v, self.steady_tol))
+                                      self.mains_hz, self.min_vpp_v, self.steady_tol,
+                                      getattr(window, "derived", None)))
 
     def to_dict(self) -> dict[str, Any]:
         return {}

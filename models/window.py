@@ -29,6 +29,7 @@ from __future__ import annotations
 import base64
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -46,6 +47,10 @@ class Window:
     window_s: float
     complete: bool                  # False when cut short by a discontinuity or end of data
     after_discontinuity: bool       # the data before this window is not continuous with it
+    # Arrays a stage derived from this window's samples, for the later stages of the same
+    # window (e.g. the features stage's ``dvdt_v_per_s``, see models/features.py), so the
+    # same derivative or fit is not computed twice. Never state: it dies with the window.
+    derived: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def n(self) -> int:
@@ -107,7 +112,13 @@ class WindowerState:
 def _emit(state: WindowerState, complete: bool) -> Window | None:
     if not state.pieces:
         return None
-    channels = {k: v.astype(np.float64) for k, v in state.pending().items()}
+    pieces = state.pieces
+    if len(pieces) == 1:
+        channels = {k: v.astype(np.float64) for k, v in pieces[0].items()}
+    else:
+        # Joined straight into float64: one pass, no float32 intermediate.
+        common = set(pieces[0]).intersection(*pieces[1:])
+        channels = {k: np.concatenate([p[k] for p in pieces], dtype=np.float64) for k in pieces[0] if k in common}
     grid = (state.t0_ns // state.window_ns) * state.window_ns
     w = Window(t0_ns=state.t0_ns, sample_rate_hz=state.sample_rate_hz, channels=channels,
                grid_start_ns=grid, window_s=state.window_s, complete=complete,

@@ -44,17 +44,25 @@ class ActuatorReport:
         self._open: dict[str, dict[str, Any]] = {}  # fingerprint -> alert entry still firing
 
     def add_record(self, record: dict[str, Any]) -> None:
+        appended = 0
         for key, value in record.items():
-            if isinstance(value, (dict, list, tuple)):
+            t = type(value)
+            if t is float:
+                value = value if math.isfinite(value) else None  # the common case, inline
+            elif t in (dict, list, tuple) or isinstance(value, (dict, list, tuple)):
                 continue  # series hold scalars; structured values go to the state topic only
+            elif value is not None:
+                value = _jsonable(value)
             col = self._columns.get(key)
             if col is None:
                 col = self._columns[key] = [None] * self._points
-            col.append(_jsonable(value))
+            col.append(value)
+            appended += 1
         self._points += 1
-        for col in self._columns.values():
-            if len(col) < self._points:
-                col.append(None)
+        if appended < len(self._columns):  # keys this record lacks (a key repeated is one column)
+            for col in self._columns.values():
+                if len(col) < self._points:
+                    col.append(None)
 
     def add_event(self, event: dict[str, Any]) -> None:
         self.events.append({k: _jsonable(v) for k, v in event.items()})
