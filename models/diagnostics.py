@@ -131,6 +131,12 @@ class DiagState:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    def copy(self) -> "DiagState":
+        # Lists and dicts are only ever replaced or appended to, never edited in place
+        # element-wise, so a one-level copy keeps the input state untouched (and is cheap).
+        return DiagState(**{f.name: (list(v) if isinstance(v, list) else dict(v) if isinstance(v, dict) else v)
+                            for f in dataclasses.fields(self) for v in (getattr(self, f.name),)})
+
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "DiagState":
         names = {f.name for f in dataclasses.fields(cls)}
@@ -265,7 +271,7 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
                    after_discontinuity: bool = False) -> tuple[dict[str, Any], DiagState]:
     """The fault signals of one window (module docstring); returns (signals, new state)."""
     cfg = {**DEFAULTS, **(config or {})}
-    st = DiagState.from_dict(state.to_dict())
+    st = state.copy()
     v = np.asarray(v, dtype=np.float64)
     i = np.asarray(i, dtype=np.float64)
     n = v.size

@@ -185,12 +185,17 @@ def test_healthy_bender_slow_drive_raises_nothing():
 
 
 @pytest.mark.soak
-def test_soak_healthy_fleet_one_hour():
-    for seed, preset in ((21, "piezo1"), (22, "piezo3"), (23, "bender")):
-        rng = np.random.default_rng(seed)
-        p = ActuatorParams.randomised(rng, preset)
-        events = []
-        alerts, _, _ = simulate(p, healthy_drive(), [], 3600.0, seed=seed,
-                                restarts=[Restart(900.0, 2.0), Restart(2000.0, 30.0)], impacts=True, events=events)
-        assert [(a.rule, a.status) for a in alerts] == [], preset
-        assert events == [], preset
+@pytest.mark.timeout(2400)
+@pytest.mark.parametrize("preset,seed", [("piezo1", 21), ("piezo3", 22), ("bender", 23)])
+def test_soak_healthy_fleet_one_hour(preset, seed):
+    """An hour per actuator of every drive change, two driver restarts: no alert, no impact."""
+    rng = np.random.default_rng(seed)
+    p = ActuatorParams.randomised(rng, preset)
+    drive = healthy_drive() if preset != "bender" else Drive(
+        [Segment("triangle", 100.0, 1.0, 20.0), Segment("off", duration_s=5.0), Segment("sine", 60.0, 0.5, 20.0),
+         Segment("sine", 80.0, 5.0, 20.0, offset_v=0.0), Segment("trapezoid", 90.0, 2.0, 20.0)], repeat=True)
+    events = []
+    alerts, _, _ = simulate(p, drive, [], 3600.0, seed=seed,
+                            restarts=[Restart(900.0, 2.0), Restart(2000.0, 30.0)], impacts=True, events=events)
+    assert [(a.rule, a.status) for a in alerts] == []
+    assert events == []
