@@ -42,6 +42,16 @@ from piezowatch.models.descriptor import Descriptor
 from piezowatch.monitor.stages import ActuatorContext, Stage
 from piezowatch.rules.alert import AlertEvent
 
+try:
+    # One BLAS thread. The stages' products are thin (a few columns by 10^4 samples): BLAS
+    # threads (OpenBLAS threads even a dot product past ~10^4) gain nothing there, and on a
+    # busy host their wake-ups cost 10x the work (measured: the impact stage 1.4 s -> 21 s
+    # per 80 actuator-seconds). Actuators run in parallel by processes, not by BLAS.
+    from threadpoolctl import threadpool_limits as _threadpool_limits
+    _threadpool_limits(1, user_api="blas")
+except ImportError:  # pragma: no cover - a dependency; without it only speed suffers
+    pass
+
 # Stage order: each reads what the ones before it wrote (monitor/stages.py).
 STAGE_REGISTRY: dict[str, str] = {
     "features": "piezowatch.models.features:FeatureStage",
