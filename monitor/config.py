@@ -208,6 +208,8 @@ class ActuatorConfig(Section):
     thermal_tau_s: PositiveFloat | None = None
     d_eff_m_per_v: float | None = None
     d_eff_c_per_n: float | None = None
+    coercive_voltage_v: PositiveFloat | None = None     # depolarisation risk: reverse field vs coercive field
+    driver_current_limit_a: PositiveFloat | None = None  # driver_saturation: current clipping at this limit
     compensation: bool | None = None     # per-actuator switch of [compensation]
 
 

@@ -245,3 +245,12 @@ def test_rules_compiled_at_start_up(tmp_path):
     assert error_of(p).startswith(f"{p}: rules: rule 'mine': ")
     p = write(tmp_path, '[rules.actuators."s/a".wear]\nseverity = "fatal"\n')
     assert error_of(p).startswith(f'{p}: rules.actuators."s/a": rule \'wear\': severity must be one of')
+
+
+def test_diagnostics_descriptor_fields_per_actuator_reach_the_descriptor():
+    from piezowatch.models.descriptor import Descriptor
+    cfg = load_config(None, overrides={"actuators": {"s/a": {"coercive_voltage_v": 60.0, "driver_current_limit_a": 0.5}}})
+    d = Descriptor.merge(cfg.actuator_defaults()["s/a"])
+    assert d.extra == {"coercive_voltage_v": 60.0, "driver_current_limit_a": 0.5}
+    with pytest.raises(ConfigError, match="driver_current_limit_a"):
+        load_config(None, overrides={"actuators": {"s/a": {"driver_current_limit_a": -1.0}}})
