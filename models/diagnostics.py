@@ -169,8 +169,52 @@ def _lsq(a: np.ndarray, y: np.ndarray, mask: np.ndarray) -> np.ndarray:
         return np.linalg.lstsq(g, am.T @ y, rcond=None)[0]
 
 
+_MAINS_ROWS: dict[tuple, tuple[np.ndarray, float]] = {}
+
+
+def _mains_row(n: int, fs: float, m: float, kind: int) -> tuple[np.ndarray, float]:
+    """sin (kind 0) or cos (1) of mains frequency m over n samples and its rms (cached: windows repeat sizes)."""
+    key = (n, fs, m, kind)
+    hit = _MAINS_ROWS.get(key)
+    if hit is None:
+        ph = 2 * np.pi * m * (np.arange(n) / fs)
+        col = np.sin(ph) if kind == 0 else np.cos(ph)
+        if len(_MAINS_ROWS) > 256:
+            _MAINS_ROWS.clear()
+        hit = _MAINS_ROWS[key] = (col, math.sqrt(float(col @ col) / n))
+    return hit
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median's value by one partition (no dispatch overhead)."""
+    n = x.size
+    h = n // 2
+    if n % 2:
+        return float(np.partition(x, h)[h])
+    p = np.partition(x, (h - 1, h))
+    return float((p[h - 1] + p[h]) / 2)
+
+
+def _mad(x: np.ndarray) -> float:
+    """Median absolute deviation from the median (unscaled)."""
+    if not x.size:
+        return 0.0
+    return _median(np.abs(x - _median(x)))
+
+
+def _solve_scaled(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """Solve the normal equations of the columns divided by ``scale`` (as _lsq on pre-scaled columns)."""
+    s = 1.0 / scale
+    g = gram * s[:, None] * s
+    try:
+        x = np.linalg.solve(g, rhs * s)
+    except np.linalg.LinAlgError:
+        x = np.linalg.lstsq(g, rhs * s, rcond=None)[0]
+    return x * s
+
+
 def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0),
-                  offset_a: float | None = None) -> dict[str, Any]:
+                  offset_a: float | None = None, noise: bool = True) -> dict[str, Any]:
     """Least squares ``i = C·dV/dt + G·(V - V̄) + I0 (+ mains)``; thesis eq. 3.10 with ch. 3's losses.
 
     Mains columns are kept only where they are separable from the drive
@@ -179,7 +223,10 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     the window holds too little of a cycle for ``dV/dt`` to differ from a
     constant (a bender's 1 Hz triangle: one ramp per 0.5 s window), I0 is not
     fitted but taken as ``offset_a`` (the drive-off current, else 0), or the
-    offset would swallow the capacitive current.
+    offset would swallow the capacitive current. ``noise=False`` skips the noise
+    estimate (``noise_a`` None) for a caller that needs the fit only. The normal equations come from
+    dot products of the columns (a handful), the robust refit drops its
+    outliers by a downdate.
 
     >>> fs = 10_000.0; t = np.arange(5000) / fs
     >>> v = 80 * np.sin(2 * np.pi * 170 * t)
@@ -193,54 +240,70 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     (100.0, False)
     """
     n = v.size
-    dv = np.gradient(v) * fs
-    vac = _smooth3(v) - float(np.mean(v))
+    dv = np.empty(n)                              # np.gradient(v) * fs
+    np.subtract(v[2:], v[:-2], out=dv[1:-1])
+    dv[1:-1] *= 0.5 * fs
+    dv[0], dv[-1] = (v[1] - v[0]) * fs, (v[-1] - v[-2]) * fs
+    vac = _smooth3(v)
+    vac -= float(v.sum()) / n
     isf = _smooth3(i)
-    t = np.arange(n) / fs
-    use = np.ones(n, dtype=bool)
-    use[:2] = use[-2:] = False  # one-sided differences at the ends
-    rms_dv = _rms(dv[use])
-    fit_i0 = rms_dv == 0 or abs(float(np.mean(dv[use]))) / rms_dv < 0.5
+    u = slice(2, n - 2)                          # one-sided differences at the ends: not used
+    m_use = max(n - 4, 0)
+    dvu = dv[u]
+    ss_dv = float(dvu @ dvu)
+    rms_dv = math.sqrt(ss_dv / m_use) if m_use else 0.0
+    fit_i0 = rms_dv == 0 or abs(float(dvu.sum()) / m_use) / rms_dv < 0.5
     y = isf if fit_i0 else isf - (offset_a or 0.0)
     # (With a fixed offset a DC leakage G·V̄ leaks into C through the constant dV/dt;
     # the capacitive expectation still holds, and a breakdown's ramp current shows in G.)
     vcol = vac
-    base = np.column_stack([dv, vcol] + ([np.ones(n)] if fit_i0 else []))
-    nb = base.shape[1]
-    cols = [base]
-    bn = base / np.maximum(np.sqrt(np.mean(base * base, axis=0)), 1e-300)
-    for m in mains_hz:
-        if m >= fs / 2:
+    rows = [dv, vac] + ([np.ones(n)] if fit_i0 else [])
+    nb = len(rows)
+    rms_all = [math.sqrt(float(dv @ dv) / n), math.sqrt(float(vac @ vac) / n)]
+    bn0, bn1 = max(rms_all[0], 1e-300), max(rms_all[1], 1e-300)
+    scale = rms_all + ([1.0] if fit_i0 else [])
+    for mf in mains_hz:
+        if mf >= fs / 2:
             continue
-        for col in (np.sin(2 * np.pi * m * t), np.cos(2 * np.pi * m * t)):
-            cn = col / max(_rms(col), 1e-300)
-            if np.max(np.abs(cn @ bn[:, :2]) / n) < 0.3:
-                cols.append(col[:, None])
-    a = np.hstack(cols)
-    scale = np.sqrt(np.mean(a * a, axis=0))
-    scale[scale == 0] = 1.0
-    an = a / scale
-    coef = _lsq(an, y, use) / scale
-    res = y - a @ coef
+        for kind in (0, 1):
+            col, rms_c = _mains_row(n, fs, mf, kind)
+            cn = max(rms_c, 1e-300)
+            if max(abs(float(col @ dv)) / bn0, abs(float(col @ vac)) / bn1) / (cn * n) < 0.3:
+                rows.append(col)
+                scale.append(rms_c)
+    a = np.vstack(rows)                          # columns as rows: contiguous dot products
+    sc = np.array(scale)
+    sc[sc == 0] = 1.0
+    au = a[:, u]
+    # einsum, not matmul: BLAS would spread these thin products over threads, which on a
+    # busy machine costs 10x more than it saves.
+    gram = np.einsum("ik,jk->ij", au, au)
+    rhs = np.einsum("ik,k->i", au, y[u])
+    coef = _solve_scaled(gram, rhs, sc)
+    res = y - np.einsum("i,ik->k", coef, a)
     # Refit without samples beyond 6 robust sigmas: waveform corners, spikes, impacts.
-    r = res[use]
-    sigma = 1.4826 * float(np.median(np.abs(r - np.median(r)))) + 1e-9 * _rms(isf)
-    keep = use & (np.abs(res) < 6 * sigma)
-    if keep.sum() > 0.5 * n:
-        coef = _lsq(an, y, keep) / scale
-        res = y - a @ coef
+    r = res[u]
+    sigma = 1.4826 * _mad(r) + 1e-9 * math.sqrt(float(isf @ isf) / n)
+    out = np.flatnonzero(np.abs(r) >= 6 * sigma)
+    if m_use - out.size > 0.5 * n:
+        if out.size:
+            ao = au[:, out]
+            coef = _solve_scaled(gram - np.einsum("ik,jk->ij", ao, ao), rhs - np.einsum("ik,k->i", ao, y[u][out]), sc)
+            res = y - np.einsum("i,ik->k", coef, a)
     # Current noise: the smaller of two upper bounds, the residual's differences (which
     # carry dV/dt noise on slow drives) and the raw current's second differences
     # (which carry the waveform's curvature on fast ones).
-    d = np.diff(res[use])
-    noise = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(2) if d.size else 0.0
-    d2 = np.diff(i, 2)
-    if d2.size:
-        noise = min(noise, 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / math.sqrt(6))
-    mains_wave = a[:, nb:] @ coef[nb:] if a.shape[1] > nb else np.zeros(n)
+    noise_a = None
+    if noise:
+        d = np.diff(res[u])
+        noise_a = 1.4826 * _mad(d) / math.sqrt(2) if d.size else 0.0
+        if n > 2:
+            d2 = i[2:] - 2 * i[1:-1] + i[:-2]
+            noise_a = min(noise_a, 1.4826 * _mad(d2) / math.sqrt(6))
+    mains_wave = np.einsum("i,ik->k", coef[nb:], a[nb:]) if a.shape[0] > nb else np.zeros(n)
     i0 = float(coef[2]) if fit_i0 else float(offset_a or 0.0)
     return {"c_f": float(coef[0]), "g_s": float(coef[1]), "i0_a": i0, "i0_fitted": fit_i0, "dv": dv,
-            "vac": vac, "vcol": vcol, "i_clean": isf - mains_wave, "mains_wave_a": mains_wave, "noise_a": noise}
+            "vac": vac, "vcol": vcol, "i_clean": isf - mains_wave, "mains_wave_a": mains_wave, "noise_a": noise_a}
 
 
 def _stuck(x: np.ndarray) -> bool:
@@ -253,7 +316,10 @@ def _saturated_frac(x: np.ndarray) -> float:
         return 0.0
     tot = 0
     for ext in (x.max(), x.min()):
-        s, e = _runs(x == ext)
+        at = x == ext
+        if np.count_nonzero(at) < 3:
+            continue  # no run of 3 possible (the usual case: one sample at the extreme)
+        s, e = _runs(at)
         ln = e - s
         tot += int(ln[ln >= 3].sum())
     return tot / x.size
@@ -287,9 +353,12 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     # Sensor faults first: the other signals are computed on finite samples only.
     code = 0
     chans = [v, i] + ([np.asarray(displacement, dtype=np.float64)] if displacement is not None else [])
-    finite = np.ones(n, dtype=bool)
-    for x in chans:
-        finite &= np.isfinite(x)
+    if all(math.isfinite(float(x.sum())) for x in chans):   # finite sums: finite samples (the usual case)
+        finite = np.ones(n, dtype=bool)
+    else:
+        finite = np.ones(n, dtype=bool)
+        for x in chans:
+            finite &= np.isfinite(x)
     if not finite.all():
         code |= 4
     if finite.sum() < 16:
@@ -307,8 +376,6 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     present = vpp >= cfg["drive_min_vpp_v"]
     # A current channel reading a constant while the voltage swings is stuck. A
     # constant voltage is not flagged: a driver holding a DC level looks the same.
-    di = np.diff(i)
-    i_noise = 1.4826 * float(np.median(np.abs(di - np.median(di)))) / math.sqrt(2)
     if present and _stuck(i):
         code |= 1
     if _saturated_frac(i) > 0.01 or (displacement is not None and _saturated_frac(displacement) > 0.01):
@@ -324,7 +391,7 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
         # Drive off: learn the current sensor's offset for the DC leakage.
         st.i_offset_a = float(np.median(i)) if st.i_offset_a is None else 0.9 * st.i_offset_a + 0.1 * float(np.median(i))
         st.ended_silent = False
-        out["current_noise_a"] = i_noise
+        out["current_noise_a"] = 1.4826 * _mad(np.diff(i)) / math.sqrt(2)   # only needed here
         return _finish(out, st, t_mid, cfg), st
 
     fit = fit_capacitor(v, i, fs, tuple(cfg["mains_hz"]), st.i_offset_a)
@@ -416,7 +483,8 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     spv = None
     if displacement is not None and c_fit > 0:
         d = np.asarray(displacement, dtype=np.float64)
-        stroke = float(np.percentile(d, 99.5) - np.percentile(d, 0.5))
+        p_lo, p_hi = np.percentile(d, [0.5, 99.5])   # one partition for both
+        stroke = float(p_hi - p_lo)
         q_pp = c_fit * vpp
         spc = stroke / q_pp if q_pp > 0 else None
         spv = stroke / vpp
@@ -449,7 +517,7 @@ def _dropouts(i: np.ndarray, i_exp: np.ndarray, noise: float, fs: float, cfg: di
     # "Large" must be large against the expectation's own noise too (dV/dt of a noisy
     # voltage near a slow waveform's peak is mostly noise).
     d2 = np.diff(i_exp, 2)
-    e_noise = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / math.sqrt(6) if d2.size else 0.0
+    e_noise = 1.4826 * _mad(d2) / math.sqrt(6) if d2.size else 0.0
     large = np.abs(i_exp) > max(exp_rms, 5 * e_noise, 5 * noise)
     idx = np.flatnonzero(large)
     if idx.size < 3:
