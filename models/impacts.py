@@ -45,6 +45,7 @@ Parameters (``ctx.config["models"]["impacts"]``): ``k_sigma`` (6.0),
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
@@ -105,21 +106,54 @@ def drive_period_samples(v: np.ndarray) -> float | None:
     if up.size < 3:
         return None
     # Interpolate the zero crossing just before each of those samples.
-    k = np.array([np.flatnonzero(x[:u + 1] <= 0)[-1] if np.any(x[:u + 1] <= 0) else u for u in up])
-    frac = np.where(x[k + 1] != x[k], -x[k] / (x[k + 1] - x[k]), 0.0)
+    z = np.flatnonzero(x <= 0)
+    pos = np.searchsorted(z, up, side="right") - 1      # the last sample <= 0 at or before u
+    k = np.where(pos >= 0, z[np.maximum(pos, 0)], up)
+    x0, x1 = x[k], x[np.minimum(k + 1, x.size - 1)]
+    frac = np.where(x1 != x0, -x0 / np.where(x1 != x0, x1 - x0, 1.0), 0.0)
     tc = k + frac
     per = np.diff(tc)
-    med = float(np.median(per))
+    med = float(np.sort(per)[per.size // 2]) if per.size % 2 else float(np.median(per))
     return med if np.all(np.abs(per - med) < 0.05 * med + 2) else None
 
 
-def _shift(x: np.ndarray, d: float) -> np.ndarray:
-    """x(t + d) by linear interpolation, NaN outside."""
+def _shift_range(n: int, d: float) -> tuple[int, int, int, float]:
+    """For x(t + d) over n samples: the output samples [a, b) inside x, floor(d), frac(d)."""
+    fl = math.floor(d)
+    f = d - fl
+    return max(0, -fl), min(n, n - fl - (1 if f > 0 else 0)), fl, f
+
+
+def _shift(x: np.ndarray, d: float, fill: float = np.nan) -> np.ndarray:
+    """x(t + d) by linear interpolation, ``fill`` (NaN) outside; a constant shift is two slices."""
     n = x.size
-    pos = np.arange(n) + d
-    out = np.interp(pos, np.arange(n), x)
-    out[(pos < 0) | (pos > n - 1)] = np.nan
+    a, b, fl, f = _shift_range(n, d)
+    out = np.full(n, fill)
+    # Output sample j reads x[j + fl] and x[j + fl + 1] with weights 1 - f and f.
+    if b > a:
+        lo = x[a + fl:b + fl]
+        if f > 0:
+            hi = x[a + fl + 1:b + fl + 1]
+            np.subtract(hi, lo, out=out[a:b])
+            out[a:b] *= f
+            out[a:b] += lo
+        else:
+            out[a:b] = lo
     return out
+
+
+def _median_cols(stack: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per column of a column-sorted stack (+inf for missing, sorted last): the median of the
+    finite values (np.nanmedian's value; NaN when none) and the spread of the middle two
+    (0 unless the column is full)."""
+    k = stack.shape[0]
+    cnt = np.isfinite(stack).sum(axis=0)
+    j = np.arange(stack.shape[1])
+    lo_i, hi_i = np.maximum((cnt - 1) // 2, 0), np.minimum(np.maximum(cnt // 2, 0), k - 1)
+    tmpl = np.where(cnt > 0, (stack[lo_i, j] + stack[hi_i, j]) / 2, np.nan)
+    with np.errstate(invalid="ignore"):   # inf - inf where a column is not full: not used
+        spread = np.where(cnt == k, stack[2] - stack[1], 0.0) if k > 2 else np.zeros(stack.shape[1])
+    return tmpl, spread
 
 
 def _template_residual(x: np.ndarray, period: float, cycles=(-2, -1, 1, 2)) -> tuple[np.ndarray, np.ndarray]:
@@ -127,35 +161,64 @@ def _template_residual(x: np.ndarray, period: float, cycles=(-2, -1, 1, 2)) -> t
     template, robust to an impact in one of them), and the spread of the two middle
     neighbours (large where the template cannot be trusted: a current jump smeared by a
     fractional shift, a changing drive)."""
-    stack = np.sort(np.vstack([_shift(x, k * period) for k in cycles]), axis=0)  # NaNs sort last
-    full = np.isfinite(stack).all(axis=0)
-    import warnings
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        tmpl = np.nanmedian(stack, axis=0)
-    spread = np.where(full, stack[2] - stack[1], 0.0)
-    return x - tmpl, spread
+    n = x.size
+    rows = [_shift(x, k * period, np.inf) for k in cycles]   # outside: +inf, sorts last
+    if len(rows) != 4:
+        tmpl, spread = _median_cols(np.sort(np.vstack(rows), axis=0))
+        return x - tmpl, spread
+    # A 4-input sorting network (5 compare-exchanges), elementwise: far cheaper than
+    # np.sort along the short axis and np.nanmedian's masked path.
+    a, b, c, d = rows
+    a, b = np.minimum(a, b), np.maximum(a, b)
+    c, d = np.minimum(c, d), np.maximum(c, d)
+    a, c = np.minimum(a, c), np.maximum(a, c)
+    b, d = np.minimum(b, d), np.maximum(b, d)
+    b, c = np.minimum(b, c), np.maximum(b, c)
+    # Columns where every neighbour exists (all but the ends): median (b + c)/2, spread c - b.
+    ranges = [_shift_range(n, k * period) for k in cycles]
+    f0, f1 = max(r[0] for r in ranges), min(r[1] for r in ranges)
+    f1 = max(f0, f1)
+    tmpl = np.add(b, c)
+    tmpl *= 0.5
+    spread = np.zeros(n)
+    np.subtract(c[f0:f1], b[f0:f1], out=spread[f0:f1])
+    for s0, s1 in ((0, f0), (f1, n)):            # the ends: fewer neighbours
+        if s1 > s0:
+            t, sp = _median_cols(np.vstack([a[s0:s1], b[s0:s1], c[s0:s1], d[s0:s1]]))
+            tmpl[s0:s1], spread[s0:s1] = t, sp
+    tmpl = np.subtract(x, tmpl, out=tmpl)
+    return tmpl, spread
 
 
 def _block_sigma(r: np.ndarray, good: np.ndarray, block: int, fallback: float) -> np.ndarray:
     """Robust σ per block of samples (masked samples ignored), one value per sample."""
     m = r.size
     nb = -(-m // block)
-    x = np.full(nb * block, np.nan)
-    x[:m] = np.where(good, r, np.nan)
+    x = np.full(nb * block, np.inf)
+    x[:m] = np.where(good, r, np.inf)
     x = x.reshape(nb, block)
-    import warnings
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(x, axis=1)
-        sig = 1.4826 * np.nanmedian(np.abs(x - med[:, None]), axis=1)
+    # Per-row medians of the finite (kept) samples, as np.nanmedian but by one sort per row
+    # (masked samples are +inf: they sort last).
     cnt = np.sum(np.isfinite(x), axis=1)
+    med = _row_median(np.sort(x, axis=1), cnt)
+    dev = np.abs(x - med[:, None])
+    dev[~np.isfinite(x)] = np.inf
+    sig = 1.4826 * _row_median(np.sort(dev, axis=1), cnt)
     sig = np.where((cnt >= 32) & np.isfinite(sig), sig, fallback)
     # A block's σ is the largest of it and its neighbours: at the edge between a quiet and a
     # busy stretch (drive stopping), the busy one's noise is not judged by the quiet one's.
     padded = np.concatenate(([sig[0]], sig, [sig[-1]]))
     sig = np.maximum.reduce([padded[:-2], padded[1:-1], padded[2:]])
     return np.repeat(sig, block)[:m]
+
+
+def _row_median(sorted_rows: np.ndarray, cnt: np.ndarray) -> np.ndarray:
+    """Median of the first ``cnt[k]`` values of each sorted row (NaN for an empty row)."""
+    rows = np.arange(sorted_rows.shape[0])
+    lo, hi = np.maximum((cnt - 1) // 2, 0), np.maximum(cnt // 2, 0)
+    hi = np.minimum(hi, sorted_rows.shape[1] - 1)
+    med = (sorted_rows[rows, lo] + sorted_rows[rows, hi]) / 2
+    return np.where(cnt > 0, med, np.nan)
 
 
 def _slow_width(fs: float) -> int:
@@ -178,7 +241,8 @@ def _kinks(v: np.ndarray) -> np.ndarray:
     d2 = np.abs(np.diff(v, 2))
     kink = np.zeros(v.size, dtype=bool)
     if d2.size:
-        kink[1:-1] = d2 > np.median(d2) + 10 * _mad_sigma(d2) + 1e-12
+        med = float(np.median(d2))
+        kink[1:-1] = d2 > med + 10 * 1.4826 * float(np.median(np.abs(d2 - med))) + 1e-12
     return kink
 
 
@@ -199,7 +263,7 @@ def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     period = drive_period_samples(v) if float(np.ptp(v)) > 0 else None
     if period is not None and 5 * period <= n and period >= 8:
         # Mains pickup is not cycle-synchronous with the drive: remove it first.
-        fit = fit_capacitor(v, i, fs, mains_hz)
+        fit = fit_capacitor(v, i, fs, mains_hz, noise=False)   # only its mains wave is used
         r, spread = _template_residual(i - fit["mains_wave_a"], period)
         rv, _ = _template_residual(v, period)
         ok = np.isfinite(rv) & np.isfinite(r)
@@ -239,7 +303,7 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
            ) -> tuple[list[dict[str, Any]], ImpactState]:
     """Impact events in one window (module docstring); returns (events, new state)."""
     cfg = {**DEFAULTS, **(config or {})}
-    st = ImpactState.from_dict(state.to_dict())
+    st = copy.copy(state)   # detect rebinds the tails, never mutates them: no deep copy per window
     st.noise_a = None
     v = np.asarray(v, dtype=np.float64)
     i = np.asarray(i, dtype=np.float64)
