@@ -568,7 +568,13 @@ class RuleEngineStage:
     def process(self, window: Any, record: dict[str, Any], ctx: Any) -> None:
         if "t_ns" not in record:
             record["t_ns"] = window.mid_ns
-        env = {**ctx.descriptor.to_dict(), "site": ctx.site, "actuator": ctx.actuator}
+        # The descriptor is frozen and replaced (not changed) on a meta message: its dict is
+        # built once per descriptor, not per window (evaluate only reads env).
+        d = ctx.descriptor
+        if getattr(self, "_env_for", None) is not d:
+            self._env = {**d.to_dict(), "site": ctx.site, "actuator": ctx.actuator}
+            self._env_for = d
+        env = self._env
         self.states, events = evaluate(self.rules, self.states, record, env, self.emit_pending)
         ctx.alerts.extend(events)
         record["alerts_firing"] = float(sum(s["state"] == "firing" for s in self.states.values()))
