@@ -54,7 +54,7 @@ import numpy as np
 from scipy.ndimage import median_filter
 from scipy.signal import savgol_filter
 
-from piezowatch.models.diagnostics import fit_capacitor
+from piezowatch.models.diagnostics import _median, fit_capacitor
 
 DEFAULTS = {"k_sigma": 6.0, "merge_s": 0.004, "min_sigma_a": 0.0, "mains_hz": [50.0, 60.0]}
 
@@ -85,7 +85,13 @@ class ImpactState:
 
 
 def _mad_sigma(x: np.ndarray) -> float:
-    return 1.4826 * float(np.median(np.abs(x - np.median(x)))) if x.size else 0.0
+    """Robust σ (1.4826 MAD) from a regular subsample of at least 4096 samples: the same
+    estimate within its own statistical error (~1 %), a third of the partitions' cost on a
+    window with its context."""
+    if not x.size:
+        return 0.0
+    x = x[::max(1, x.size // 4096)]
+    return 1.4826 * _median(np.abs(x - _median(x)))
 
 
 def drive_period_samples(v: np.ndarray) -> float | None:
@@ -241,8 +247,9 @@ def _kinks(v: np.ndarray) -> np.ndarray:
     d2 = np.abs(np.diff(v, 2))
     kink = np.zeros(v.size, dtype=bool)
     if d2.size:
-        med = float(np.median(d2))
-        kink[1:-1] = d2 > med + 10 * 1.4826 * float(np.median(np.abs(d2 - med))) + 1e-12
+        sub = d2[::max(1, d2.size // 4096)]     # the levels from a subsample (see _mad_sigma)
+        med = _median(sub)
+        kink[1:-1] = d2 > med + 10 * 1.4826 * _median(np.abs(sub - med)) + 1e-12
     return kink
 
 
