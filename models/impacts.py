@@ -236,10 +236,19 @@ def _slow_reach(fs: float) -> int:
 
 
 def _dilate(mask: np.ndarray, reach: int) -> np.ndarray:
-    c = np.concatenate(([0], np.cumsum(mask.astype(np.int64))))
+    """True within ``reach`` samples of a True (running count by a cumulative sum, by slices)."""
     n = mask.size
-    j = np.arange(n)
-    return (c[np.minimum(j + reach + 1, n)] - c[np.maximum(j - reach, 0)]) > 0
+    c = np.empty(n + 1, dtype=np.int64)
+    c[0] = 0
+    np.cumsum(mask, out=c[1:])
+    r = max(int(reach), 0)
+    hi = np.full(n, c[n])                        # c[min(j + r + 1, n)]
+    k = max(n - r - 1, 0)
+    hi[:k] = c[r + 1:r + 1 + k]
+    lo = np.zeros(n, dtype=np.int64)             # c[max(j - r, 0)]
+    if n > r:
+        lo[r:] = c[:n - r]
+    return (hi - lo) > 0
 
 
 def _kinks(v: np.ndarray) -> np.ndarray:
