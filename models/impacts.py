@@ -51,8 +51,6 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
-from scipy.ndimage import median_filter
-from scipy.signal import savgol_filter
 
 from piezowatch.models.diagnostics import _median, fit_capacitor
 
@@ -298,6 +296,9 @@ def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     # fit, unbiased on smooth currents, and a running median, exact at the jumps of a
     # slow triangle's current. Where they disagree the baseline is uncertain by that much;
     # the detector's threshold is raised by it (``uncertainty``).
+    # scipy.signal and scipy.ndimage take ~1 s to import: only when a slow drive needs them.
+    from scipy.ndimage import median_filter
+    from scipy.signal import savgol_filter
     width = _slow_width(fs)
     b0 = median_filter(i, size=width, mode="nearest")
     if i.size > 2 * width:
