@@ -58,14 +58,11 @@ class FrameError(ValueError):
         self.detail = detail
 
 
-@dataclass(frozen=True)
-class Frame:
-    """One decoded frame. ``channels`` maps a channel name to float32 samples."""
+class SampleBlock:
+    """Accessors shared by everything that carries ``channels`` of consecutive samples."""
 
-    seq: int
-    t0_ns: int
+    channels: dict[str, np.ndarray]
     sample_rate_hz: float
-    channels: dict[str, np.ndarray] = field(repr=False)
 
     @property
     def n(self) -> int:
@@ -78,6 +75,16 @@ class Frame:
     @property
     def current_a(self) -> np.ndarray:
         return self.channels["current"]
+
+
+@dataclass(frozen=True)
+class Frame(SampleBlock):
+    """One decoded frame. ``channels`` maps a channel name to float32 samples."""
+
+    seq: int
+    t0_ns: int
+    sample_rate_hz: float
+    channels: dict[str, np.ndarray] = field(repr=False)
 
     @property
     def mask(self) -> int:

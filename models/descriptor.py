@@ -53,9 +53,13 @@ class Descriptor:
         return cls(**values, extra=extra)
 
     def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d.update(d.pop("extra"))
+        # Field by field: asdict deep-copies, and stages call this per window.
+        d = {name: getattr(self, name) for name in _FIELD_NAMES}
+        d.update(self.extra)
         return d
+
+
+_FIELD_NAMES = tuple(f.name for f in dataclasses.fields(Descriptor) if f.name != "extra")
 
 
 def _coerce(name: str, value: Any) -> Any:

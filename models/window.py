@@ -33,11 +33,11 @@ from typing import Any
 
 import numpy as np
 
-from piezowatch.ingest.frame import Frame
+from piezowatch.ingest.frame import Frame, SampleBlock
 
 
 @dataclass(frozen=True)
-class Window:
+class Window(SampleBlock):
     """Samples of one actuator in one grid cell of event time."""
 
     t0_ns: int                      # event time of the first sample
@@ -51,18 +51,6 @@ class Window:
     # window (e.g. the features stage's ``dvdt_v_per_s``, see models/features.py), so the
     # same derivative or fit is not computed twice. Never state: it dies with the window.
     derived: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
-
-    @property
-    def n(self) -> int:
-        return int(self.channels["voltage"].size)
-
-    @property
-    def voltage_v(self) -> np.ndarray:
-        return self.channels["voltage"]
-
-    @property
-    def current_a(self) -> np.ndarray:
-        return self.channels["current"]
 
     @property
     def duration_s(self) -> float:

@@ -11,6 +11,7 @@ input could be read at all.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import sys
@@ -28,6 +29,7 @@ from piezowatch.monitor.report import ActuatorReport
 EXIT_OK, EXIT_NOTHING_READ, EXIT_PARTIAL = 0, 2, 3
 
 
+@functools.lru_cache(maxsize=4096)  # a recording has few topics and many messages
 def split_topic(key: str) -> tuple[str, str, str] | None:
     """``<prefix>/<site>/<actuator>/<kind>`` with any prefix; None for other topics.
 
