@@ -83,6 +83,8 @@ from typing import Any
 
 import numpy as np
 
+from piezowatch.models.features import solve_normal
+
 _K3 = np.array([1 / 6, 2 / 3, 1 / 6])  # matches the central difference's response on V (2nd order)
 
 DEFAULTS: dict[str, Any] = {
@@ -202,17 +204,6 @@ def _mad(x: np.ndarray) -> float:
     return _median(np.abs(x - _median(x)))
 
 
-def _solve_scaled(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """Solve the normal equations of the columns divided by ``scale`` (as _lsq on pre-scaled columns)."""
-    s = 1.0 / scale
-    g = gram * s[:, None] * s
-    try:
-        x = np.linalg.solve(g, rhs * s)
-    except np.linalg.LinAlgError:
-        x = np.linalg.lstsq(g, rhs * s, rcond=None)[0]
-    return x * s
-
-
 def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0),
                   offset_a: float | None = None, noise: bool = True) -> dict[str, Any]:
     """Least squares ``i = C·dV/dt + G·(V - V̄) + I0 (+ mains)``; thesis eq. 3.10 with ch. 3's losses.
@@ -279,7 +270,7 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     # busy machine costs 10x more than it saves.
     gram = np.einsum("ik,jk->ij", au, au)
     rhs = np.einsum("ik,k->i", au, y[u])
-    coef = _solve_scaled(gram, rhs, sc)
+    coef = solve_normal(gram, rhs, sc)
     res = y - np.einsum("i,ik->k", coef, a)
     # Refit without samples beyond 6 robust sigmas: waveform corners, spikes, impacts.
     r = res[u]
@@ -288,7 +279,7 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     if m_use - out.size > 0.5 * n:
         if out.size:
             ao = au[:, out]
-            coef = _solve_scaled(gram - np.einsum("ik,jk->ij", ao, ao), rhs - np.einsum("ik,k->i", ao, y[u][out]), sc)
+            coef = solve_normal(gram - np.einsum("ik,jk->ij", ao, ao), rhs - np.einsum("ik,k->i", ao, y[u][out]), sc)
             res = y - np.einsum("i,ik->k", coef, a)
     # Current noise: the smaller of two upper bounds, the residual's differences (which
     # carry dV/dt noise on slow drives) and the raw current's second differences

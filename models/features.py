@@ -146,11 +146,13 @@ def _mains_block(n: int, fs: float, mains: tuple[float, ...]) -> tuple[np.ndarra
     return hit
 
 
-def _solve(gram: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    # Jacobi scaling: the columns differ by ~10 decades (dV/dt vs 1).
-    d = np.sqrt(gram.diagonal())
-    d[d == 0] = 1.0
-    s = 1.0 / d
+def solve_normal(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
+    """Solve normal equations with the columns divided by ``scale`` (default: Jacobi scaling,
+    the root of the diagonal), because the columns differ by ~10 decades (dV/dt vs 1)."""
+    if scale is None:
+        scale = np.sqrt(gram.diagonal())
+        scale[scale == 0] = 1.0
+    s = 1.0 / scale
     g = gram * s[:, None] * s
     try:
         x = np.linalg.solve(g, rhs * s)
@@ -259,7 +261,7 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
         yy -= float(p[k, k])
     else:
         out = out[:0]
-    coef = _solve(gram, rhs)
+    coef = solve_normal(gram, rhs)
     n_keep = m - out.size
     # The kept samples' residual sum of squares from the normal equations: y'y - 2c'r + c'Gc.
     rss = max(yy - 2.0 * float(coef @ rhs) + float(coef @ gram @ coef), 0.0)
