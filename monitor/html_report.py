@@ -81,7 +81,7 @@ def render(report: dict[str, Any]) -> str:
             keys = sorted({k for e in shown for k in e} - {"kind", "t_ns"})
             parts.append(_table(["kind", "time", *keys], [
                 [f"<td class=l>{html.escape(str(e.get('kind')))}</td>", f"<td>{_ns(e.get('t_ns'))}</td>",
-                 *[f"<td>{_fmt(e.get(k))}</td>" for k in keys]] for e in shown]))
+                 *[f"<td>{_ns(e.get(k)) if k.endswith('_ns') else _fmt(e.get(k))}</td>" for k in keys]] for e in shown]))
             if len(a["events"]) > len(shown):
                 parts.append(f"<p>… and {len(a['events']) - len(shown)} more events in report.json</p>")
     parts.append("</body></html>")
