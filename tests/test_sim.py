@@ -433,6 +433,11 @@ def test_live_fleet_over_zenoh_honours_cmd():
         assert n_iv >= 5
         router.put("piezo/sim/act-001/cmd", json.dumps({"type": "amplitude_scale", "scale": 0.8, "seq": 3,
                                                        "t_ns": 0, "reason": "test"}))
+        # bad commands are counted, not fatal: a JSON list once crashed the simulation loop
+        for key, bad in (("act-001", "[1, 2]"), ("act-001", "not json"),
+                         ("act-001", json.dumps({"type": "amplitude_scale", "scale": 5.0, "seq": 9})),
+                         ("act-999", json.dumps({"type": "amplitude_scale", "scale": 0.1, "seq": 9}))):
+            router.put(f"piezo/sim/{key}/cmd", bad)
         time.sleep(0.3)
         router.put("piezo/sim/act-001/cmd", json.dumps({"type": "amplitude_scale", "scale": 0.5, "seq": 2}))
         live.join(30)
@@ -450,6 +455,7 @@ def test_live_fleet_over_zenoh_honours_cmd():
     applied = [c for c in live.commands if c["seq"] == 3][0]
     assert 0.25e9 <= applied["applied_ns"] - applied["received_ns"] < 0.25e9 + 60e6
     assert [c["applied_ns"] for c in live.commands if c["seq"] == 2] == [None]
+    assert live.commands_rejected == 4 and len(live.commands) == 2
 
 
 def test_wear_counts_driven_cycles_across_sessions():

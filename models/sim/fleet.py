@@ -179,8 +179,9 @@ class LiveFleet:
     ``meta_period_s``; ``session`` (use an open session instead of opening one).
 
     ``run(duration_s)`` blocks; ``start(duration_s)`` runs it in a thread, ``stop()``
-    ends early, ``join()`` waits. ``frames_sent``, ``commands`` (received, applied)
-    and ``truth()`` report what happened. The receive callback only enqueues.
+    ends early, ``join()`` waits. ``frames_sent``, ``commands`` (received, applied),
+    ``commands_rejected`` (bad JSON, other types, scale outside [0, 2], unknown
+    actuator) and ``truth()`` report what happened. The receive callback only enqueues.
     """
 
     def __init__(self, fleet: Fleet, connect: Sequence[str] = ("tcp/127.0.0.1:7447",),
@@ -200,9 +201,10 @@ class LiveFleet:
         self._thread: threading.Thread | None = None
         self.frames_sent = 0
         self.commands: list[dict[str, Any]] = []
+        self.commands_rejected = 0  # malformed, out-of-range or unknown-actuator commands
         self.error: BaseException | None = None
         self._by_id = {m.id: m for m in fleet.members}
-        self._pending: dict[str, list[tuple[float, int, float]]] = {m.id: [] for m in fleet.members}
+        self._pending: dict[str, list[tuple[float, int, float, int]]] = {m.id: [] for m in fleet.members}
         self._last_seq: dict[str, int] = {m.id: -1 for m in fleet.members}
         self._scale: dict[str, float] = {m.id: 1.0 for m in fleet.members}
         self.ready = threading.Event()
@@ -219,19 +221,23 @@ class LiveFleet:
                 return
             parts = parse_key(self.prefix, key)
             if parts is None or parts[2] != "cmd":
+                self.commands_rejected += 1
                 continue
             aid = f"{parts[0]}/{parts[1]}"
             m = self._by_id.get(aid)
             try:
                 cmd = json.loads(payload)
-                if cmd.get("type") != "amplitude_scale":
-                    continue
+                # a JSON list or number is not a command (cmd.get would raise AttributeError)
+                if not isinstance(cmd, dict) or cmd.get("type") != "amplitude_scale":
+                    raise ValueError("not an amplitude_scale command")
                 scale, seq = float(cmd["scale"]), int(cmd.get("seq", 0))
                 if not (math.isfinite(scale) and 0.0 <= scale <= 2.0):
-                    continue
-            except (ValueError, TypeError, KeyError):
+                    raise ValueError(f"scale {scale!r} outside [0, 2]")
+            except (ValueError, TypeError, KeyError, OverflowError):
+                self.commands_rejected += 1
                 continue
             if m is None:
+                self.commands_rejected += 1
                 continue
             now_s = m.sim.t_s
             rec = {"actuator": aid, "scale": scale, "seq": seq, "received_ns": m.sim.frame_t0_ns(m.sim.state.frame),
