@@ -45,6 +45,9 @@ CHANNEL_OF_NAME = {name: bit for bit, name in CHANNEL_BITS.items()}
 REQUIRED_MASK = 1 | 2
 KNOWN_MASK = sum(CHANNEL_BITS)
 
+# Longest frame span in ns event time can carry (int64).
+_MAX_SPAN_NS = float(2**63 - 1)
+
 REASONS = ("magic", "version", "length", "n", "sample_rate", "channels", "non_finite")
 
 
@@ -122,6 +125,12 @@ def decode(buf: bytes | bytearray | memoryview) -> Frame:
         raise FrameError("sample_rate", f"sample rate {rate!r} is not a finite positive number")
     if n == 0:
         raise FrameError("n", "frame has no samples (n = 0)")
+    # A rate so low that the frame's span overflows int64 event time (1e-300 Hz is finite
+    # and positive) would crash every consumer of end_ns; reject it as a bad rate instead.
+    span_ns = n * 1e9 / rate
+    if not span_ns < _MAX_SPAN_NS:
+        raise FrameError("sample_rate", f"sample rate {rate!r} Hz makes {n} samples span {span_ns:.3g} ns, "
+                                        "beyond int64 event time")
     names = [name for bit, name in CHANNEL_BITS.items() if mask & bit]
     expected = HEADER_BYTES + 4 * n * len(names)
     if size != expected:

@@ -86,3 +86,18 @@ def test_non_finite_counts_the_bad_samples():
     with pytest.raises(FrameError, match="2 NaN or Inf") as err:
         decode(encode(make_frame(0, 0, 1e3, voltage=v, current=i)))
     assert err.value.reason == "non_finite"
+
+
+@pytest.mark.parametrize("rate", [1e-300, 5e-324, 1e-9])
+def test_rate_whose_span_overflows_event_time_is_rejected(rate):
+    # 1e-9 Hz: 100 samples span 1e20 ns, past int64 (9.2e18 ns); finite and > 0 all the same.
+    v = np.zeros(100, np.float32)
+    with pytest.raises(FrameError) as err:
+        decode(encode(make_frame(0, 0, rate, voltage=v, current=v)))
+    assert err.value.reason == "sample_rate"
+
+
+def test_slow_but_representable_rate_still_decodes():
+    v = np.zeros(100, np.float32)
+    frame = decode(encode(make_frame(0, 0, 1e-3, voltage=v, current=v)))
+    assert frame.end_ns == 100_000 * 10**9  # 100 samples at 1 mHz: 1e5 s

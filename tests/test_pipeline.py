@@ -89,3 +89,14 @@ def test_meta_updates_descriptor_and_bad_meta_is_counted():
     d = fleet.pipeline("site", "a1").descriptor
     assert (d.max_temp_c, d.curie_c, d.site) == (85.0, 300.0, "site")
     assert fleet.bad_meta == 2
+
+
+def test_frame_with_an_unrepresentable_span_is_counted_not_a_crash():
+    # 1e-300 Hz is finite and > 0, but 1000 samples would span ~1e312 ns: end_ns overflowed.
+    v, i = capacitor_run(0.2)
+    good = frames_of(v, i, [1000])
+    slow = encode(make_frame(len(good), T0 + 10**9, 1e-300, voltage=v[:1000], current=i[:1000]))
+    fleet, records = run(good + [slow])
+    c = fleet.actuators["site/a1"].counters()
+    assert c["bad_by_reason"] == {"sample_rate": 1}
+    assert sum(r["n_samples"] for r in records) == 4000
