@@ -331,7 +331,7 @@ class Drive:
         if self.repeat:
             t = np.mod(t, self._period)
         idx = np.searchsorted(self._ends, t, side="right")
-        local = t - np.append(self._starts, self._ends[-1])[idx]
+        local = t - self._starts_ext[idx]
         return idx, local
 
     def evaluate(self, t_s: np.ndarray, scale=1.0):
@@ -571,7 +571,7 @@ class Simulator:
         return self.t0_ns + int(round(frame * self.n * 1e9 / self.fs))
 
     # -- helpers -------------------------------------------------------------
-    def _fault_factors(self, t: np.ndarray, temp_c: np.ndarray):
+    def _fault_factors(self, t: np.ndarray):
         """Per-time connection mask, extra conductance (heating, non-heating), C and a factors."""
         conn = np.ones(t.shape, bool)
         g_heat = np.zeros(t.shape)
@@ -596,8 +596,9 @@ class Simulator:
                 c_fac *= 1.0 - f.c_drop * x
         return conn, g_heat, g_bd, c_fac, a_fac
 
-    def _wear_factor(self, cycles: float | None = None) -> float:
-        """C and stroke-per-volt factor after the cycles driven since the wear onset."""
+    def _wear_factor(self) -> float:
+        """C and stroke-per-volt factor after the cycles driven since the wear onset
+        (``state.wear_cycles``)."""
         w = 1.0
         for f in self.faults:
             if f.kind == "wear":
@@ -683,7 +684,7 @@ class Simulator:
         v_all, vdc_all, vpp_all, f_all, _, _ = self.drive.evaluate(np.concatenate([t_h, t_s]), scale_all)
         v_h = v_all[:n + 1]
         v_s, vdc_s, vpp_s, f_s = v_all[n + 1:], vdc_all[n + 1:], vpp_all[n + 1:], f_all[n + 1:]
-        conn_h, g_heat, g_bd, c_fac, a_fac = self._fault_factors(t_h, None)
+        conn_h, g_heat, g_bd, c_fac, a_fac = self._fault_factors(t_h)
         if st.dropouts:
             for a, b in st.dropouts:
                 conn_h &= ~((t_h >= a) & (t_h < b))
