@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from standardwebhooks import Webhook
 
+from piezowatch.monitor.alerts.alertmanager import AlertmanagerConfig
 from piezowatch.monitor.alerts.lifecycle import step
 from piezowatch.monitor.alerts.matchers import Matcher, parse_matcher
 from piezowatch.monitor.alerts.payload import build_payload, encode_body, rfc3339_ns, secret_key, sign
@@ -57,6 +58,11 @@ def test_retry_policy_jitter_bounds_and_retry_after_forms():
     assert p.retry_after_s(date, now_s=1_000_000_000) == pytest.approx(60.0)
     assert p.retry_after_s("99999999") == 3600.0  # capped
     assert p.retry_after_s("soon") is None and p.retry_after_s(None) is None
+    # retrying for ever: attempt 2000 (days of a receiver down) waits the cap, no OverflowError
+    assert RetryPolicy(initial_s=1.0, max_s=300.0, jitter=0.0).delay_s(2000) == 300.0
+    for bad in ({"jitter": 1.5}, {"initial_s": 0.0}, {"max_s": float("nan")}, {"max_attempts": 0}):
+        with pytest.raises(ValueError):
+            RetryPolicy(**bad)
     assert [classify(c) for c in (201, 204, 408, 429, 500, 502, 301, 401, 422)] == \
         ["delivered", "delivered", "retry", "retry", "retry", "retry", "retry", "rejected", "rejected"]
 
@@ -78,6 +84,10 @@ def test_signature_verifies_with_standardwebhooks_and_fails_on_tamper():
         WebhookConfig(url="http://127.0.0.1:1/h")
     with pytest.raises(ValueError, match="unknown key"):
         WebhookConfig.from_dict({"url": "http://127.0.0.1:1/h", "secret": SECRET, "retries": 3})
+    with pytest.raises(ValueError, match="jitter"):
+        WebhookConfig(url="http://127.0.0.1:1/h", secret=SECRET, jitter=2.0)
+    with pytest.raises(ValueError, match="resend_interval_s"):
+        AlertmanagerConfig("http://127.0.0.1:9093", resend_interval_s=0.0)
 
 
 def test_rfc3339_matches_go_rfc3339nano():

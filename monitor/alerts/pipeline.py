@@ -29,6 +29,7 @@ magnitude above normal) supersedes ``insulation_degradation``.
 from __future__ import annotations
 
 import email.utils
+import math
 import random
 import time
 from dataclasses import dataclass, field
@@ -145,8 +146,20 @@ class RetryPolicy:
     retry_after_max_s: float = 3600.0
     rng: random.Random = field(default_factory=random.Random, compare=False, repr=False)
 
+    def __post_init__(self) -> None:
+        # checked here so a bad [[webhook]]/[[alertmanager]] fails at start-up, not
+        # with negative or busy-looping delays at the first failed delivery
+        if not (0 < self.initial_s < math.inf and 0 < self.max_s < math.inf):
+            raise ValueError(f"back-off must be finite and > 0, got initial {self.initial_s!r} s, max {self.max_s!r} s")
+        if not 0.0 <= self.jitter <= 1.0:
+            raise ValueError(f"jitter must be in [0, 1], got {self.jitter!r}")
+        if self.max_attempts is not None and self.max_attempts < 1:
+            raise ValueError(f"max_attempts must be >= 1 or None, got {self.max_attempts!r}")
+
     def delay_s(self, attempt: int) -> float:
-        base = min(self.max_s, self.initial_s * 2.0 ** max(0, attempt - 1))
+        # exponent capped: 2.0 ** 1024 overflows, and with max_attempts None a
+        # receiver down for days reaches attempt 1025 (the cap is hit long before)
+        base = min(self.max_s, self.initial_s * 2.0 ** min(max(0, attempt - 1), 512))
         return base * (1.0 - self.jitter * self.rng.random()) if self.jitter else base
 
     def retry_after_s(self, header: str | None, now_s: float | None = None) -> float | None:
