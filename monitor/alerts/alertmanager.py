@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -57,6 +58,10 @@ class AlertmanagerConfig:
         object.__setattr__(self, "url", self.url.rstrip("/"))
         if self.name is None:
             object.__setattr__(self, "name", f"alertmanager:{self.url}")
+        # 0 or NaN would make the idle worker re-send (and poll) in a busy loop
+        if not (0 < self.resend_interval_s < math.inf and self.timeout_s > 0):
+            raise ValueError(f"alertmanager {self.url!r}: resend_interval_s and timeout_s must be finite and > 0")
+        self.policy()  # back-off values checked at start-up (RetryPolicy raises)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "AlertmanagerConfig":
@@ -92,7 +97,7 @@ class AlertmanagerSender:
     def __init__(self, cfg: AlertmanagerConfig, generator_url: str = ""):
         self.cfg, self.name, self.url = cfg, cfg.name, cfg.alerts_url
         self.generator_url = generator_url
-        self._last_resend = 0.0
+        self._last_resend = -math.inf  # re-send at the first idle moment (monotonic may be < interval after boot)
         self.resends = 0
 
     def _post(self, client: httpx.Client, alerts: list[dict[str, Any]]) -> SendResult:

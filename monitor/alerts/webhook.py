@@ -76,6 +76,9 @@ class WebhookConfig:
         if self.receiver is None:
             object.__setattr__(self, "receiver", self.name)
         object.__setattr__(self, "group_by", tuple(self.group_by))
+        if not self.timeout_s > 0:
+            raise ValueError(f"webhook {self.url!r}: timeout_s must be > 0, got {self.timeout_s!r}")
+        self.policy()  # back-off values checked at start-up (RetryPolicy raises)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "WebhookConfig":
