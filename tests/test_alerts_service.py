@@ -127,6 +127,8 @@ def test_silence_with_matchers_and_expiry(tmp_path, rx):
         assert oh["suppressed"] and svc.history(oh["fingerprint"], 1)[0]["detail"]["reason"] == f"silenced by {sid}"
         assert svc.silences()[0]["created_by"] == "ana" and not svc.silences()[0]["expired"]
         assert svc.expire_silence(sid) and not svc.expire_silence(sid)
+        # released at the alert's own event time, not at t = 0
+        assert [(h["kind"], h["t_ns"]) for h in svc.history(oh["fingerprint"], 1)] == [("released", T0 + 10 * S)]
         rows = svc.deliveries(limit=10, with_body=True)
         assert len(rows) == 3 and rows[0]["fingerprint"] == oh["fingerprint"]
         assert rows[0]["body"]["alerts"][0]["startsAt"] == rfc3339_ns(T0 + 10 * S)
@@ -336,8 +338,11 @@ def test_malformed_event_rejected_and_counted_batch_kept(tmp_path):
     with AlertService(str(tmp_path), webhooks=[hook("http://127.0.0.1:9/h")]) as svc:
         bad = AlertEvent("wear", "warning", "firing", "not a time", 0, labels={"alertname": "wear", "actuator": "b"})
         ok = event("wear", "firing", 1, value=np.float32(0.061))  # numpy value from an estimator
-        svc.submit_many([bad, ok])
-        assert svc.stats()["dropped"]["error"] == 1
+        # starts in the year ~33658: its payload cannot be rendered, after the lifecycle step succeeded
+        far = AlertEvent("wear", "warning", "firing", 10**21, 10**21, labels={"alertname": "wear", "actuator": "c"})
+        svc.submit_many([bad, ok, far])
+        assert svc.stats()["dropped"]["error"] == 2
+        assert svc.stats()["transitions"] == 1  # the rolled-back event is not counted as a transition
         [a] = svc.active_alerts()
         assert a["labels"]["actuator"] == "a1" and abs(a["value"] - 0.061) < 1e-6
         assert len(svc.deliveries()) == 1

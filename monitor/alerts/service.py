@@ -11,8 +11,8 @@ original ``startsAt``) and the Alertmanager re-send of every firing alert.
 Muted alerts: a firing alert that is inhibited or silenced is recorded but not
 notified, and then its resolution is not notified either. When what muted it
 goes away (the inhibiting alert resolves, the silence is expired, or its end
-passes in event time at a later transition) a still-firing alert is notified
-then, as Alertmanager does at its next group flush. Muting is decided when an
+has passed in event time when some alert next resolves) a still-firing alert is
+notified then, as Alertmanager does at its next group flush. Muting is decided when an
 alert starts firing: one already notified stays notified (its resolution is
 sent) if an inhibiting alert fires later. Silences are judged at the
 transition's event time, so a replay mutes what the live run muted.
@@ -136,7 +136,6 @@ class AlertService:
                 st.add_history(ev.fingerprint, "dropped", cur["status"] if cur else "inactive", ev.status, ev.t_ns,
                                {"reason": why})
             return
-        self.counters["transitions"] += 1
         detail: dict[str, Any] = {"starts_at_ns": new["starts_at_ns"], "ends_at_ns": new["ends_at_ns"], "value": new["value"]}
         if tr.new_episode:
             detail.update(labels=new["labels"], annotations=new["annotations"], severity=new["severity"])
@@ -159,6 +158,8 @@ class AlertService:
             self._release(ev.t_ns)
         else:
             st.put_alert(new)
+        # counted last: an event that raises above is rolled back and counted as "error" only
+        self.counters["transitions"] += 1
 
     def _muted(self, alert: dict[str, Any], t_ns: int, firing: list[dict[str, Any]] | None = None) -> str | None:
         if firing is None:
@@ -169,11 +170,12 @@ class AlertService:
         """Notify firing alerts no longer muted (an inhibitor resolved, a silence ended)."""
         firing = self.store.firing()
         for a in firing:
-            if a["notified"] or self._muted(a, max(t_ns, a["t_ns"]), firing):
+            t = max(t_ns, a["t_ns"])  # expire_silence passes 0: judge (and record) at the alert's own time
+            if a["notified"] or self._muted(a, t, firing):
                 continue
             a["notified"] = True
             self.store.put_alert(a)
-            self.store.add_history(a["fingerprint"], "released", None, "firing", t_ns, {"reason": "no longer muted"})
+            self.store.add_history(a["fingerprint"], "released", None, "firing", t, {"reason": "no longer muted"})
             self._notify(a)
 
     def _notify(self, alert: dict[str, Any]) -> None:

@@ -171,7 +171,7 @@ class AlertStore:
 
     def history(self, fingerprint: str | None = None, limit: int = 100, before_id: int | None = None) -> list[dict[str, Any]]:
         """History rows, newest first: kinds ``transition``, ``suppressed``,
-        ``notify``, ``ack``, ``silence``, ``dropped``."""
+        ``released``, ``ack``, ``silence``, ``dropped``."""
         q, args = "SELECT * FROM history WHERE 1=1", []
         if fingerprint is not None:
             q += " AND fingerprint=?"; args.append(fingerprint)
