@@ -22,6 +22,9 @@ demo: setup
 test: setup
 	$(BIN)/python -m pytest -n 2 -m "not soak" $(PYTEST_ARGS)
 
+doctest: setup
+	$(BIN)/python -m pytest -q tests/test_doctests.py $(PYTEST_ARGS)
+
 soak: setup
 	$(BIN)/python -m pytest -m soak $(PYTEST_ARGS)
 
