@@ -1,16 +1,22 @@
 """Actuator descriptor (CONTRACT section 4): what the monitor knows of an actuator.
 
 Configuration supplies defaults per actuator, the driver's ``meta`` message
-overrides them; unknown fields are kept and ignored.
+overrides them; unknown fields are kept and ignored. A numeric field must be a
+finite number (``ValueError`` otherwise).
 
 >>> d = Descriptor.merge({"site": "s", "actuator": "a", "max_temp_c": 80}, {"actuator": "a", "curie_c": 320, "colour": "red"})
 >>> d.max_temp_c, d.curie_c, d.ambient_c, d.ipp_temp_coeff_per_c, d.extra
 (80.0, 320.0, 25.0, 0.0049, {'colour': 'red'})
+>>> Descriptor.merge({"max_temp_c": float("nan")})
+Traceback (most recent call last):
+...
+ValueError: descriptor field 'max_temp_c' must be a finite number, got nan
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -65,9 +71,13 @@ _FIELD_NAMES = tuple(f.name for f in dataclasses.fields(Descriptor) if f.name !=
 def _coerce(name: str, value: Any) -> Any:
     if name in FLOAT_FIELDS:
         try:
-            return float(value)
+            number = float(value)
         except (TypeError, ValueError):
             raise ValueError(f"descriptor field {name!r} must be a number, got {value!r}") from None
+        # NaN or Inf (JSON's NaN, TOML's nan) would pass every comparison a rule makes silently.
+        if not math.isfinite(number):
+            raise ValueError(f"descriptor field {name!r} must be a finite number, got {value!r}")
+        return number
     if not isinstance(value, str):
         raise ValueError(f"descriptor field {name!r} must be a string, got {value!r}")
     return value

@@ -23,7 +23,7 @@ import click
 from piezowatch.ingest import mcap_io
 from piezowatch.ingest.keys import actuator_id, valid_name
 from piezowatch.monitor import html_report
-from piezowatch.monitor.pipeline import Fleet, Output
+from piezowatch.monitor.pipeline import Fleet, Output, parse_meta
 from piezowatch.monitor.report import ActuatorReport
 
 EXIT_OK, EXIT_NOTHING_READ, EXIT_PARTIAL = 0, 2, 3
@@ -50,7 +50,6 @@ class Forensics:
         self.fleet = fleet or Fleet()
         self.reports: dict[str, ActuatorReport] = {}
         self.other_topics = 0
-        self.bad_json = 0
 
     def collect(self, outputs: Iterable[Output]) -> None:
         for out in outputs:
@@ -70,12 +69,7 @@ class Forensics:
         if kind == "iv":
             self.collect(self.fleet.on_iv(site, actuator, data))
         else:
-            try:
-                meta = json.loads(data)
-            except (ValueError, UnicodeDecodeError):
-                meta = None
-            if not self.fleet.on_meta(site, actuator, meta):
-                self.bad_json += 1
+            self.fleet.on_meta(site, actuator, parse_meta(data))  # a bad one is counted in fleet.bad_meta
 
     def finish(self, inputs: list[dict[str, Any]]) -> dict[str, Any]:
         self.collect(self.fleet.finish())

@@ -30,6 +30,7 @@ round-trips through JSON (:meth:`Fleet.checkpoint`, :meth:`Fleet.restore`).
 from __future__ import annotations
 
 import importlib
+import json
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
@@ -172,6 +173,25 @@ class ActuatorPipeline:
             if s.name in d["stages"]:
                 s.load(d["stages"][s.name])
         return p
+
+
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not JSON")
+
+
+def parse_meta(payload: bytes) -> Any:
+    """A meta message's JSON, or None when it is not JSON (RFC 8259: no NaN, no Infinity).
+
+    Python's ``json`` would take ``NaN``; a NaN kept in the descriptor's extra fields
+    made ``report.json`` (``allow_nan=False``) fail at the end of a forensics run.
+
+    >>> parse_meta(b'{"actuator": "a"}'), parse_meta(b'{"x": NaN}'), parse_meta(b"\\xff")
+    ({'actuator': 'a'}, None, None)
+    """
+    try:
+        return json.loads(payload, parse_constant=_no_constant)
+    except (ValueError, UnicodeDecodeError):
+        return None
 
 
 class Fleet:

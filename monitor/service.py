@@ -181,9 +181,10 @@ class Monitor:
 
     def __init__(self, config: Config, alert_sink: AlertSink | None = None,
                  stage_names: list[str] | None = None, window_s: float = 0.5):
-        from piezowatch.monitor.pipeline import Fleet  # imported here: the pipeline pulls in every model
+        from piezowatch.monitor.pipeline import Fleet, parse_meta  # imported here: the pipeline pulls in every model
 
         self._fleet_cls = Fleet
+        self._parse_meta = parse_meta
         self.config = config
         self.prefix = config.zenoh.prefix
         self.stage_names = stage_names
@@ -324,11 +325,7 @@ class Monitor:
                 outputs = self.fleet.on_iv(site, actuator, payload)
             elif kind == "meta":
                 self.stats["meta_messages"] += 1
-                try:
-                    meta = json.loads(payload)
-                except (ValueError, UnicodeDecodeError):
-                    meta = None
-                if meta is None or not self.fleet.on_meta(site, actuator, meta):
+                if not self.fleet.on_meta(site, actuator, self._parse_meta(payload)):
                     self.stats["bad_meta"] += 1
                     self.bad_meta_by_actuator[aid] += 1
                     self.fleet.pipeline(site, actuator)  # the actuator shows up, with its bad meta counted

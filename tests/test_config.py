@@ -254,3 +254,10 @@ def test_diagnostics_descriptor_fields_per_actuator_reach_the_descriptor():
     assert d.extra == {"coercive_voltage_v": 60.0, "driver_current_limit_a": 0.5}
     with pytest.raises(ConfigError, match="driver_current_limit_a"):
         load_config(None, overrides={"actuators": {"s/a": {"driver_current_limit_a": -1.0}}})
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
+def test_non_finite_numbers_are_refused(tmp_path, value):
+    # TOML has nan and inf; a NaN overheating limit would never compare true.
+    p = write(tmp_path, f'[actuators."s/a"]\nmax_temp_c = {value}\n')
+    assert 'actuators."s/a".max_temp_c' in error_of(p)

@@ -107,3 +107,26 @@ def test_folders_and_globs_and_several_files_merge_per_actuator(tmp_path):
     assert status == 0 and {k: v["frames"] for k, v in report["actuators"].items()} == {"plant/x": 10, "plant/y": 12}
     status, report = run_forensics([str(tmp_path / "d" / "r*.mcap")], tmp_path / "o")
     assert len(report["inputs"]) == 2
+
+
+def test_meta_with_nan_is_bad_meta_and_the_report_is_still_written(tmp_path):
+    # Python's json reads NaN/Infinity; kept in the descriptor they made report.json
+    # (allow_nan=False) raise at the very end of the run.
+    path = tmp_path / "rec.mcap"
+    independent_recording(path, actuators=("a1",), frames=4)
+    with open(tmp_path / "nan.mcap", "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="independent")
+        meta = w.register_channel(topic="/piezo/plant/a1/meta", message_encoding="json", schema_id=0)
+        for k, text in enumerate([b'{"actuator": "a1", "max_temp_c": NaN}',
+                                  b'{"actuator": "a1", "colour": Infinity}',
+                                  b'{"actuator": "a1", "curie_c": 1e999}']):
+            w.add_message(meta, log_time=T0 + 10**9 + k, publish_time=0, data=text)
+        w.finish()
+    status, report = run_forensics([str(path), str(tmp_path / "nan.mcap")], tmp_path / "out")
+    assert status == 0
+    assert report["bad_meta"] == 3
+    a1 = report["actuators"]["plant/a1"]
+    assert a1["descriptor"]["max_temp_c"] == 90.0 and "colour" not in a1["descriptor"]
+    on_disk = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert on_disk["actuators"]["plant/a1"]["frames"] == 4
