@@ -568,3 +568,16 @@ def test_fault_onset_spec_and_ageing():
     # logarithmic ageing: -1.5 % per decade of time since poling, negligible within a run
     assert p.ageing_factor(9 * p.age0_s) == pytest.approx(0.985)
     assert 1 - p.ageing_factor(3600.0) < 1e-5
+
+
+def test_cli_rejects_non_physical_numbers(tmp_path):
+    from click.testing import CliRunner
+    from piezowatch.models.sim.cli import simulate_cmd
+
+    out = str(tmp_path / "x.mcap")
+    # --sample-rate 0 used to fall back silently to 20 kHz, -5 to raise a traceback
+    for opt, val in (("--sample-rate", "0"), ("--sample-rate", "-5"), ("--vpp", "nan"), ("--freq", "-3"),
+                     ("--impacts-per-s", "nan")):
+        res = CliRunner().invoke(simulate_cmd, ["--duration", "0.1", "--out", out, opt, val])
+        assert res.exit_code == 2 and f"Invalid value for '{opt}'" in res.output, (opt, val, res.output)
+    assert not (tmp_path / "x.mcap").exists()

@@ -31,8 +31,20 @@ def _faults(ctx, param, value):
     kinds = [k.strip() for k in (value or "").split(",") if k.strip()]
     bad = [k for k in kinds if k.partition("@")[0] not in FAULT_KINDS or not _onset_ok(k.partition("@")[2])]
     if bad:
-        raise click.BadParameter(f"unknown fault(s) {', '.join(bad)}; known: {', '.join(FAULT_KINDS)}")
+        raise click.BadParameter(f"unknown fault(s) or bad onset {', '.join(bad)}; known: {', '.join(FAULT_KINDS)}"
+                                 " (KIND or KIND@ONSET_S, onset >= 0)")
     return kinds
+
+
+def _finite(min_v: float, open_min: bool):
+    """Option callback: None or a finite float above ``min_v`` (click's FloatRange lets NaN through)."""
+    def check(ctx, param, value):
+        if value is None:
+            return None
+        if not math.isfinite(value) or value < min_v or (open_min and value == min_v):
+            raise click.BadParameter(f"{value!r}: must be a finite number {'>' if open_min else '>='} {min_v:g}")
+        return value
+    return check
 
 
 @click.command("simulate")
@@ -43,20 +55,20 @@ def _faults(ctx, param, value):
 @click.option("--faults", default="", callback=_faults, help=f"Comma-separated, one per actuator from the first, KIND or KIND@ONSET_S: {', '.join(FAULT_KINDS)}.")
 @click.option("--site", default="sim", show_default=True)
 @click.option("--waveform", default="triangle", show_default=True, type=click.Choice(["triangle", "sine", "trapezoid"]))
-@click.option("--vpp", type=float, default=None, help="Drive peak-to-peak voltage (default: rated).")
-@click.option("--freq", type=float, default=None, help="Drive frequency, Hz (default: the preset's).")
+@click.option("--vpp", type=float, default=None, callback=_finite(0.0, False), help="Drive peak-to-peak voltage (default: rated).")
+@click.option("--freq", type=float, default=None, callback=_finite(0.0, True), help="Drive frequency, Hz (default: the preset's).")
 @click.option("--schedule", default=None, help="Drive schedule, e.g. triangle:200:100:10,off:5,sine:150:120 (overrides --waveform/--vpp/--freq).")
-@click.option("--sample-rate", type=float, default=None, help="Hz (default: the preset's, 20 kHz for stacks).")
+@click.option("--sample-rate", type=float, default=None, callback=_finite(0.0, True), help="Hz (default: the preset's, 20 kHz for stacks).")
 @click.option("--frame-samples", default=1000, show_default=True, type=click.IntRange(1, 1_000_000))
-@click.option("--impacts-per-s", default=0.0, show_default=True, type=float, help="Random impact rate.")
-@click.option("--restart-at", type=float, default=None, help="Restart the last actuator's driver at this time (s).")
+@click.option("--impacts-per-s", default=0.0, show_default=True, type=float, callback=_finite(0.0, False), help="Random impact rate.")
+@click.option("--restart-at", type=float, default=None, callback=_finite(0.0, False), help="Restart the last actuator's driver at this time (s).")
 @click.option("--out", type=click.Path(dir_okay=False), default=None, help="Write an MCAP recording (and OUT.truth.json).")
 @click.option("--zenoh-connect", multiple=True, help="Publish live, connecting to this zenoh endpoint.")
 @click.option("--zenoh-listen", multiple=True, help="Listen endpoint for the live session.")
 @click.option("--zenoh-mode", default="peer", show_default=True, type=click.Choice(["peer", "client", "router"]))
 @click.option("--prefix", default="piezo", show_default=True)
 @click.option("--speed", default=1.0, show_default=True, type=float, help="Live: event time / wall time; 0 = as fast as possible.")
-@click.option("--cmd-latency", default=0.0, show_default=True, type=float, help="Live: seconds before a command takes effect.")
+@click.option("--cmd-latency", default=0.0, show_default=True, type=float, callback=_finite(0.0, False), help="Live: seconds before a command takes effect.")
 @click.option("--truth", "truth_path", type=click.Path(dir_okay=False), default=None, help="Live: write the ground truth here at the end.")
 def simulate_cmd(actuators, duration, seed, preset, faults, site, waveform, vpp, freq, schedule, sample_rate,
                  frame_samples, impacts_per_s, restart_at, out, zenoh_connect, zenoh_listen, zenoh_mode,
