@@ -24,35 +24,14 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
-T0 = 1_760_000_000_000_000_000
-
 
 def make_recording(path: Path, actuators: int, seconds: float, fs: float = 20_000.0, frame_n: int = 1000) -> int:
-    """A fleet recording; the simulator when present, else a noisy triangle-driven capacitor."""
-    from piezowatch.ingest.frame import encode, make_frame
+    """The simulator's bench fleet recording (``models.sim.bench_fleet``); returns samples written."""
     from piezowatch.ingest.mcap_io import RecordingWriter
-    try:
-        from piezowatch.models.sim import bench_fleet  # type: ignore[attr-defined]
-    except ImportError:
-        bench_fleet = None
-    frames = int(seconds * fs / frame_n)
+    from piezowatch.models.sim import bench_fleet
+
     with RecordingWriter(path) as w:
-        if bench_fleet is not None:
-            return bench_fleet(w, actuators, seconds, fs, frame_n)
-        rng = np.random.default_rng(1)
-        t = np.arange(frame_n) / fs
-        for a in range(actuators):
-            w.write_json(f"piezo/bench/a{a}/meta", {"actuator": f"a{a}", "max_temp_c": 90}, T0, T0)
-        for k in range(frames):
-            t0 = T0 + int(k * frame_n * 1e9 / fs)
-            tt = t + k * frame_n / fs
-            v = 100 + 100 * (2 / np.pi) * np.arcsin(np.sin(2 * np.pi * 200 * tt))
-            for a in range(actuators):
-                i = 1e-6 * (1 + 0.1 * a) * np.gradient(v, 1 / fs) + rng.normal(0, 1e-3, frame_n)
-                w.write_iv(f"piezo/bench/a{a}/iv", encode(make_frame(k, t0, fs, voltage=v, current=i)), t0, t0)
-    return frames * actuators * frame_n
+        return bench_fleet(w, actuators, seconds, fs, frame_n)
 
 
 def measure(kind: str, path: str) -> dict:
