@@ -27,7 +27,6 @@ series point, the fault rules want <= 1 s detection delay).
 from __future__ import annotations
 
 import base64
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -141,18 +140,13 @@ def push(state: WindowerState, frame: Frame, discontinuity: bool) -> tuple[Windo
         state.after_discontinuity = True
     wn = state.window_ns
     n = frame.n
-    first_cell = frame.t0_ns // wn
-    last_cell = _sample_ns(frame.t0_ns, n - 1, fs) // wn
-    # Index of the first sample of every grid cell that starts inside the frame.
-    bounds = [0]
-    for cell in range(first_cell + 1, last_cell + 1):
-        k = math.ceil((cell * wn - frame.t0_ns) * fs / 1e9)
-        while k > 0 and _sample_ns(frame.t0_ns, k - 1, fs) >= cell * wn:  # rounding of the sample grid
-            k -= 1
-        while _sample_ns(frame.t0_ns, k, fs) < cell * wn:
-            k += 1
-        bounds.append(k)
-    bounds.append(n)
+    # Index of the first sample of every grid cell that starts inside the frame: where the
+    # cell of the sample times (rounded as Frame.t_ns) changes. Over samples, not cells: a
+    # slow rate would make a loop over the cells a frame spans run for millions of empty ones.
+    offs_ns = np.round(np.arange(n) * (1e9 / fs)).astype(np.int64)
+    t0_rem = frame.t0_ns % wn
+    cells = offs_ns // wn + (t0_rem + offs_ns % wn) // wn  # split so t0 + offset never overflows int64
+    bounds = [0, *(np.flatnonzero(np.diff(cells)) + 1).tolist(), n]
     for a, b in zip(bounds[:-1], bounds[1:]):
         if b <= a:
             continue
