@@ -120,3 +120,24 @@ def test_lifecycle_invariants_under_any_event_sequence(seq):
             assert new["ends_at_ns"] >= new["starts_at_ns"]
         assert state is None or new["t_ns"] >= state["t_ns"]
         state = new
+
+
+def test_store_recovers_from_a_failed_commit(tmp_path):
+    """A COMMIT that fails (here a deferred foreign key; in the field disk full or
+    an I/O error) is rolled back and raised, and the next transaction works."""
+    import sqlite3
+
+    from piezowatch.monitor.alerts.store import AlertStore
+    st = AlertStore(str(tmp_path / "piezowatch.db"))
+    c = st.conn
+    c.execute("PRAGMA foreign_keys=ON")
+    c.execute("CREATE TABLE p(id INTEGER PRIMARY KEY)")
+    c.execute("CREATE TABLE ch(pid INTEGER REFERENCES p(id) DEFERRABLE INITIALLY DEFERRED)")
+    with pytest.raises(sqlite3.IntegrityError):
+        with st.tx():
+            c.execute("INSERT INTO ch VALUES(7)")  # fails only at COMMIT
+    assert not c.in_transaction
+    with st.tx():
+        oid = st.enqueue("hook", "webhook", "f", T0, b"{}", webhook_id="msg_after")
+    assert st.next_pending("hook")["id"] == oid and c.execute("SELECT COUNT(*) FROM ch").fetchone()[0] == 0
+    st.close()

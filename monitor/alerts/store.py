@@ -120,7 +120,14 @@ class AlertStore:
                 self.conn.execute("ROLLBACK")
                 raise
             else:
-                self.conn.execute("COMMIT")
+                try:
+                    self.conn.execute("COMMIT")
+                except BaseException:
+                    # a failed COMMIT (disk full, I/O error, busy) can leave the
+                    # transaction open: every later BEGIN would then fail for good
+                    if self.conn.in_transaction:
+                        self.conn.execute("ROLLBACK")
+                    raise
             finally:
                 self._depth = 0
 
