@@ -32,6 +32,7 @@ True
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import re
@@ -40,6 +41,8 @@ from typing import Any, Iterator
 
 from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, Metric
+
+log = logging.getLogger("piezowatch.metrics")
 
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 # Bookkeeping keys of a record that are not estimates.
@@ -159,8 +162,11 @@ class MonitorCollector:
                 buckets = [(str(b), int(k or 0)) for b, k in zip(LATENCY_BUCKETS_S, row[3:])] + [("+Inf", n)]
                 latency.add_metric([ep], buckets, total)
             yield latency
-        except sqlite3.Error:
-            return  # the schema is not there yet (a service that never started)
+        except sqlite3.Error as err:
+            # the schema is not there yet (a service that never started), or the file is damaged:
+            # the scrape still has the pipeline's families; say why the alert ones are missing
+            log.warning("alert metrics skipped: %s: %s", db, err)
+            return
         finally:
             conn.close()
 
