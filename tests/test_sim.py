@@ -143,6 +143,20 @@ def test_fast_path_matches_sample_path():
     assert b.state.frame == a.state.frame and b.state.cycles == pytest.approx(a.state.cycles, rel=1e-6)
 
 
+def test_fast_path_matches_sample_path_for_a_trapezoid():
+    # edge fraction 0.1: mean square (1/4 - 0.1/3) Vpp^2 heats ~2.2x a triangle; Ipp = 2 C Vpp f (1/0.1 + pi tan d)
+    p = quiet("piezo3", thermal_tau_s=10.0)
+    a = Simulator(p, Drive.constant("trapezoid", 200.0, 700.0), seed=1)
+    b = Simulator(p, Drive.constant("trapezoid", 200.0, 700.0), seed=1)
+    run(a, 400)
+    b.fast_forward(20.0)
+    assert a.state.temp_c - 25 > 80
+    assert b.state.temp_c - 25 == pytest.approx(a.state.temp_c - 25, rel=0.015)
+    a.flush(), b.flush()
+    ipp_a, ipp_b = a.truth["windows"]["ipp_a"][-1], b.truth["windows"]["ipp_a"][-1]
+    assert ipp_a > 1.0 and ipp_b == pytest.approx(ipp_a, rel=0.02)
+
+
 def test_ipp_rises_0_49_percent_per_degc():
     p = quiet()
     sim = Simulator(p, Drive.constant("triangle", 200.0, 180.0), seed=1)

@@ -876,7 +876,7 @@ class Simulator:
         faults and truth windows only (no noise, no impacts, no dropouts). Used to reach
         thermal steady state (tens of minutes) quickly; seq advances by the frames skipped.
         The loss power uses the waveform's analytic mean square (triangle Vpp^2/12,
-        sine Vpp^2/8), so it matches the sample-level path to well under 1 %. Scalar
+        sine Vpp^2/8, trapezoid Vpp^2 (1/4 - rise_frac/3)), so it matches the sample-level path to well under 1 %. Scalar
         maths per step of ``step_s`` (default max(truth window, min(2 s, tau/100))).
         """
         st, p = self._state, self.params
@@ -901,7 +901,11 @@ class Simulator:
             conn, g_heat, c_fac, a_fac = self._fault_scalar(tm)
             conn = conn and not drive_off
             c_fac *= self._wear_factor() * p.ageing_factor(ts)
-            ms_ac = _SHAPE_MS.get(code, 1.0 / 10.0) * vpp ** 2
+            # trapezoid with edge fraction r of the period: mean square (1/4 - r/3) Vpp^2 and
+            # edges r/f long (was a flat 1/10 and the triangle's Ipp: under half the heating
+            # and a fifth of the Ipp of the sample path for r = 0.1); a triangle is r = 1/2
+            rise = float(self.drive._rise[int(self.drive.locate(np.array([tm]))[0][0])]) if code == 3 else 0.5
+            ms_ac = (0.25 - rise / 3.0) * vpp ** 2 if code == 3 else _SHAPE_MS[code] * vpp ** 2
             temp0 = st.temp_c
             c = float(p.capacitance_at(temp0, vpp, c_fac))
             g_loss = p.tan_delta * 2 * math.pi * f * c
@@ -913,7 +917,7 @@ class Simulator:
             stroke_pp = float(p.stroke_per_charge_at(tmid)) * a_fac * c_mid * vpp * conn
             w = 2 * math.pi * f * c_mid * vpp
             ipp = (math.hypot(w, p.tan_delta * w) if code == 2 else
-                   4 * c_mid * vpp * f * (1 + 0.5 * math.pi * p.tan_delta)) * conn
+                   2 * c_mid * vpp * f * (1 / rise + math.pi * p.tan_delta)) * conn
             win = (int(round(tm * 1e9))) // self.window_ns
             n_w = float(k * self.n)
             self._acc_add(win, n_w, n_w * tmid, n_w * c_mid, n_w * f, n_w * scale, vdc - 0.5 * vpp,
