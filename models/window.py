@@ -76,13 +76,16 @@ class WindowerState:
     def window_ns(self) -> int:
         return int(round(self.window_s * 1e9))
 
-    def pending(self) -> dict[str, np.ndarray]:
-        if not self.pieces:
+    def pending(self, dtype: Any = None) -> dict[str, np.ndarray]:
+        """The pending samples joined, channels common to all pieces only, in the first piece's order."""
+        pieces = self.pieces
+        if not pieces:
             return {}
-        common = set(self.pieces[0]).intersection(*self.pieces[1:])
-        if len(self.pieces) == 1:
-            return {k: self.pieces[0][k] for k in common}
-        return {k: np.concatenate([p[k] for p in self.pieces]) for k in common}
+        if len(pieces) == 1:
+            return {k: v.astype(dtype) if dtype is not None else v for k, v in pieces[0].items()}
+        common = set(pieces[0]).intersection(*pieces[1:])
+        # Joined straight into dtype (float64 for a window): one pass, no float32 intermediate.
+        return {k: np.concatenate([p[k] for p in pieces], dtype=dtype) for k in pieces[0] if k in common}
 
     def to_dict(self) -> dict:
         return {"window_s": self.window_s, "t0_ns": self.t0_ns, "sample_rate_hz": self.sample_rate_hz,
@@ -99,13 +102,7 @@ class WindowerState:
 def _emit(state: WindowerState, complete: bool) -> Window | None:
     if not state.pieces:
         return None
-    pieces = state.pieces
-    if len(pieces) == 1:
-        channels = {k: v.astype(np.float64) for k, v in pieces[0].items()}
-    else:
-        # Joined straight into float64: one pass, no float32 intermediate.
-        common = set(pieces[0]).intersection(*pieces[1:])
-        channels = {k: np.concatenate([p[k] for p in pieces], dtype=np.float64) for k in pieces[0] if k in common}
+    channels = state.pending(np.float64)
     grid = (state.t0_ns // state.window_ns) * state.window_ns
     w = Window(t0_ns=state.t0_ns, sample_rate_hz=state.sample_rate_hz, channels=channels,
                grid_start_ns=grid, window_s=state.window_s, complete=complete,
