@@ -584,6 +584,13 @@ def test_fault_onset_spec_and_ageing():
     assert 1 - p.ageing_factor(3600.0) < 1e-5
 
 
+def test_bad_simulator_arguments_are_clear_errors():
+    for kw in ({"truth_window_s": 0.0}, {"truth_window_s": float("nan")}, {"sample_rate_hz": -1.0},
+               {"frame_samples": 0}):
+        with pytest.raises(ValueError):
+            Simulator(quiet(), **kw)
+
+
 def test_cli_rejects_non_physical_numbers(tmp_path):
     from click.testing import CliRunner
     from piezowatch.models.sim.cli import simulate_cmd

@@ -531,6 +531,9 @@ class Simulator:
         self.force_channel = force_channel
         self.noise_temp_c = float(noise_temp_c)
         self.scale_slew_per_s = float(scale_slew_per_s)
+        if not (math.isfinite(truth_window_s) and truth_window_s * 1e9 >= 1):
+            # 0 divided by zero at the first frame's truth accumulation
+            raise ValueError(f"need a finite truth_window_s >= 1 ns, got {truth_window_s!r}")
         self.window_ns = int(round(truth_window_s * 1e9))
         ss = np.random.SeedSequence(seed)
         gens = {name: np.random.Generator(np.random.PCG64(s))
