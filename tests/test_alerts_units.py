@@ -67,6 +67,20 @@ def test_retry_policy_jitter_bounds_and_retry_after_forms():
         ["delivered", "delivered", "retry", "retry", "retry", "retry", "retry", "rejected", "rejected"]
 
 
+def test_retry_after_http_date_is_utc_whatever_the_local_zone(monkeypatch):
+    import time
+    monkeypatch.setenv("TZ", "America/New_York")
+    time.tzset()
+    try:
+        p = RetryPolicy()
+        # "-0000" makes email.utils return a naive datetime: it was read as local time (+4 h here)
+        assert p.retry_after_s("Sun, 09 Sep 2001 01:47:40 -0000", now_s=1_000_000_000) == pytest.approx(60.0)
+        assert p.retry_after_s("Sun, 09 Sep 2001 01:47:40 GMT", now_s=1_000_000_000) == pytest.approx(60.0)
+    finally:
+        monkeypatch.undo()
+        time.tzset()
+
+
 def test_signature_verifies_with_standardwebhooks_and_fails_on_tamper():
     payload = build_payload([{"fingerprint": "f", "status": "firing", "labels": {"alertname": "wear"}, "annotations": {},
                               "starts_at_ns": T0, "ends_at_ns": None}], receiver="r", group_key="k", group_labels={})

@@ -28,6 +28,7 @@ magnitude above normal) supersedes ``insulation_degradation``.
 
 from __future__ import annotations
 
+import datetime
 import email.utils
 import math
 import random
@@ -174,6 +175,8 @@ class RetryPolicy:
                 dt = email.utils.parsedate_to_datetime(header)
             except (TypeError, ValueError):
                 return None
+            if dt.tzinfo is None:  # "-0000" parses naive; an HTTP-date is UTC, not local time
+                dt = dt.replace(tzinfo=datetime.timezone.utc)
             s = dt.timestamp() - (time.time() if now_s is None else now_s)
         return min(max(0.0, s), self.retry_after_max_s)
 
