@@ -28,10 +28,20 @@ SERIES_FIRST = ("t_ns", "temp_rise_c", "ipp_a", "vpp_v", "drive_hz")
 
 
 def _jsonable(v: Any) -> Any:
+    """``v`` as report.json can hold it (``allow_nan=False``): NaN/Inf -> None, numpy -> Python.
+
+    >>> import numpy as np
+    >>> _jsonable(np.float32("nan")), _jsonable(np.array([1.5, np.inf])), _jsonable({"a": (np.int64(2), float("nan"))})
+    (None, [1.5, None], {'a': [2, None]})
+    """
     if isinstance(v, float) and not math.isfinite(v):
         return None  # JSON has no NaN; a missing estimate is null
-    if hasattr(v, "item"):  # numpy scalar
-        return _jsonable(v.item())
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if hasattr(v, "tolist"):  # numpy scalar or array (.item() raised on an array of several values)
+        return _jsonable(v.tolist())
     return v
 
 
