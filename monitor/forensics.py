@@ -6,13 +6,15 @@ live monitor, and writes ``report.json`` and ``report.html``.
 
 Exit status: 0 when every input was read (bad frames are reported, not
 fatal), 3 when some input was cut short or unreadable in part, 2 when no
-input could be read at all.
+input could be read at all. A message a stage raises on is skipped, counted
+in ``processing_errors`` and logged, as in the live monitor.
 """
 
 from __future__ import annotations
 
 import functools
 import json
+import logging
 import os
 import sys
 from pathlib import Path
@@ -27,6 +29,8 @@ from piezowatch.monitor.pipeline import Fleet, Output, parse_meta
 from piezowatch.monitor.report import ActuatorReport
 
 EXIT_OK, EXIT_NOTHING_READ, EXIT_PARTIAL = 0, 2, 3
+
+log = logging.getLogger("piezowatch.forensics")
 
 
 @functools.lru_cache(maxsize=4096)  # a recording has few topics and many messages
@@ -50,6 +54,7 @@ class Forensics:
         self.fleet = fleet or Fleet()
         self.reports: dict[str, ActuatorReport] = {}
         self.other_topics = 0
+        self.processing_errors = 0  # messages a stage raised on (the live monitor counts them the same)
 
     def collect(self, outputs: Iterable[Output]) -> None:
         for out in outputs:
@@ -67,12 +72,23 @@ class Forensics:
             return
         site, actuator, kind = where
         if kind == "iv":
-            self.collect(self.fleet.on_iv(site, actuator, data))
+            try:
+                outputs = self.fleet.on_iv(site, actuator, data)
+            except Exception:  # noqa: BLE001 - as the live monitor does: counted, logged, message skipped
+                self.processing_errors += 1
+                log.exception("processing %s failed; message skipped", key)
+                return
+            self.collect(outputs)
         else:
             self.fleet.on_meta(site, actuator, parse_meta(data))  # a bad one is counted in fleet.bad_meta
 
     def finish(self, inputs: list[dict[str, Any]]) -> dict[str, Any]:
-        self.collect(self.fleet.finish())
+        for aid, p in self.fleet.actuators.items():  # one by one: a stage raising loses its actuator's tail only
+            try:
+                self.collect(p.finish())
+            except Exception:  # noqa: BLE001 - counted and logged as in on_message
+                self.processing_errors += 1
+                log.exception("closing the last window of %s failed", aid)
         actuators = {}
         for aid, p in sorted(self.fleet.actuators.items()):
             rep = self.reports.get(aid) or ActuatorReport()
@@ -82,7 +98,8 @@ class Forensics:
                               "stream": p.stream.counters(), "descriptor": p.descriptor.to_dict(),
                               "series": rep.series(), "events": rep.events, "alerts": rep.alerts}
         return {"version": 1, "inputs": inputs, "actuators": actuators,
-                "other_messages": self.other_topics, "bad_meta": self.fleet.bad_meta}
+                "other_messages": self.other_topics, "bad_meta": self.fleet.bad_meta,
+                "processing_errors": self.processing_errors}
 
 
 def run_forensics(paths: list[str], out_dir: str | os.PathLike, progress: bool = False,

@@ -130,3 +130,37 @@ def test_meta_with_nan_is_bad_meta_and_the_report_is_still_written(tmp_path):
     assert a1["descriptor"]["max_temp_c"] == 90.0 and "colour" not in a1["descriptor"]
     on_disk = json.loads((tmp_path / "out" / "report.json").read_text())
     assert on_disk["actuators"]["plant/a1"]["frames"] == 4
+
+
+class _Boom:
+    """A stage with a bug: raises on the third window it sees."""
+
+    name = "boom"
+
+    def __init__(self):
+        self.seen = 0
+
+    def process(self, window, record, ctx):
+        self.seen += 1
+        if self.seen == 3:
+            raise RuntimeError("stage bug")
+
+    def to_dict(self):
+        return {"seen": self.seen}
+
+    def load(self, state):
+        self.seen = state["seen"]
+
+
+def test_a_stage_raising_is_counted_and_the_run_goes_on(tmp_path):
+    from piezowatch.monitor.pipeline import Fleet
+    independent_recording(tmp_path / "rec.mcap", actuators=("a1",), frames=40)  # 2 s: 4 windows of 0.5 s
+    fleet = Fleet(stage_names=["features"])
+    fleet.pipeline("plant", "a1").stages.append(_Boom())
+    status, report = run_forensics([str(tmp_path / "rec.mcap")], tmp_path / "out", fleet=fleet)
+    assert status == 0
+    assert report["processing_errors"] == 1
+    a1 = report["actuators"]["plant/a1"]
+    assert a1["frames"] == 40
+    assert len(a1["series"]["t_ns"]) == 3  # the window the stage raised on is lost, the others kept
+    assert json.loads((tmp_path / "out" / "report.json").read_text())["processing_errors"] == 1
