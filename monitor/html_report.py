@@ -37,8 +37,9 @@ def _ns(t: int | None) -> str:
 
 
 def _table(head: list[str], rows: list[list[str]]) -> str:
-    out = ["<table><tr>" + "".join(f"<th>{h}</th>" for h in head) + "</tr>"]
-    out += ["<tr>" + "".join(rows_cell for rows_cell in r) + "</tr>" for r in rows]
+    # head is text (event keys come from the stages); rows are cells already escaped
+    out = ["<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head) + "</tr>"]
+    out += ["<tr>" + "".join(r) + "</tr>" for r in rows]
     return "".join(out) + "</table>"
 
 

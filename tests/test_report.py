@@ -14,3 +14,13 @@ def test_event_with_arrays_and_nan_is_kept_as_json():
     text = json.dumps(r.events, allow_nan=False)
     assert json.loads(text) == [{"kind": "impact", "t_ns": 5, "peak_a": 0.25,
                                  "trace_a": [0.1, None, 0.3], "window": [1.5, None]}]
+
+
+def test_html_report_escapes_event_keys():
+    from piezowatch.monitor.html_report import render
+    rep = {"inputs": [], "actuators": {"s/a": {
+        "frames": 1, "bad_frames": 0, "bad_by_reason": {}, "series": {"t_ns": [10**18]}, "alerts": [],
+        "events": [{"kind": "impact", "t_ns": 10**18, "<script>x</script>": 1.5}]}}}
+    page = render(rep)
+    assert "<script>" not in page and "&lt;script&gt;x&lt;/script&gt;" in page
+    assert "<td>1.500</td>" in page
