@@ -4,7 +4,9 @@
 set -euo pipefail
 need=()
 for pkg in ${PIEZOWATCH_DEBIAN_PACKAGES:-prometheus-alertmanager chromium}; do
-  dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
+  # "install ok installed" only: dpkg -s also succeeds for a removed package whose
+  # config files remain (Status: deinstall ok config-files), binary gone
+  [[ "$(dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null)" == "install ok installed" ]] || need+=("$pkg")
 done
 if ((${#need[@]})) && command -v apt-get >/dev/null; then
   export DEBIAN_FRONTEND=noninteractive
