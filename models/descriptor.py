@@ -70,6 +70,8 @@ _FIELD_NAMES = tuple(f.name for f in dataclasses.fields(Descriptor) if f.name !=
 
 def _coerce(name: str, value: Any) -> Any:
     if name in FLOAT_FIELDS:
+        if isinstance(value, bool):  # float(True) is 1.0: a JSON true is not a limit of 1 degC
+            raise ValueError(f"descriptor field {name!r} must be a number, got {value!r}")
         try:
             number = float(value)
         except (TypeError, ValueError):

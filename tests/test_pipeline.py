@@ -100,3 +100,13 @@ def test_frame_with_an_unrepresentable_span_is_counted_not_a_crash():
     c = fleet.actuators["site/a1"].counters()
     assert c["bad_by_reason"] == {"sample_rate": 1}
     assert sum(r["n_samples"] for r in records) == 4000
+
+
+@pytest.mark.parametrize("bad", [{"max_temp_c": True}, {"curie_c": float("nan")}, {"capacitance_f": float("inf")},
+                                 {"kind": 3}])
+def test_meta_with_a_non_number_or_non_finite_field_is_bad_meta(bad):
+    fleet = Fleet(actuator_defaults={"site/a1": {"max_temp_c": 70}})
+    assert not fleet.on_meta("site", "a1", {"actuator": "a1", **bad})
+    d = fleet.pipeline("site", "a1").descriptor
+    assert d.max_temp_c == 70.0 and d.curie_c is None and d.capacitance_f is None and d.kind == "stack"
+    assert fleet.bad_meta == 1
