@@ -586,7 +586,7 @@ def test_fault_onset_spec_and_ageing():
 
 def test_bad_simulator_arguments_are_clear_errors():
     for kw in ({"truth_window_s": 0.0}, {"truth_window_s": float("nan")}, {"sample_rate_hz": -1.0},
-               {"frame_samples": 0}):
+               {"sample_rate_hz": 0.0}, {"frame_samples": 0}):
         with pytest.raises(ValueError):
             Simulator(quiet(), **kw)
 

@@ -517,7 +517,8 @@ class Simulator:
                                                                    params.default_drive_hz)
         self.faults = list(faults)
         self.t0_ns = int(t0_ns)
-        self.fs = float(sample_rate_hz or params.default_sample_rate_hz)
+        # None (not 0) means the preset's rate: 0 is an error below, not a silent 20 kHz
+        self.fs = float(params.default_sample_rate_hz if sample_rate_hz is None else sample_rate_hz)
         self.n = int(frame_samples)
         if not (math.isfinite(self.fs) and self.fs > 0) or self.n < 1:
             raise ValueError(f"need sample_rate_hz > 0 and frame_samples >= 1, got {self.fs!r}, {self.n!r}")
