@@ -30,6 +30,7 @@ soak: setup
 
 bench: setup
 	$(BIN)/python bench/run.py
+	$(BIN)/python bench/bench_estimator.py
 	$(BIN)/python bench/bench_alerts.py
 
 clean:
