@@ -46,20 +46,20 @@ def measure(kind: str, path: str) -> dict:
             importlib.import_module(spec.partition(":")[0])
     import_s = time.perf_counter() - start
     start = time.perf_counter()
-    samples = 0
+    samples = rejected = 0
     if kind == "floor":
         for m in mcap_io.read_messages(path):
             if m.encoding == "pziv1":
                 try:
                     samples += decode(m.data).n
                 except FrameError:
-                    pass
+                    rejected += 1  # the simulator writes none; counted so a codec change shows
     else:
         with tempfile.TemporaryDirectory() as out:
             _, report = run_forensics([path], out)
         samples = sum(a["samples"] for a in report["actuators"].values())
     seconds = time.perf_counter() - start
-    return {"samples": samples, "seconds": seconds, "import_s": import_s,
+    return {"samples": samples, "rejected_frames": rejected, "seconds": seconds, "import_s": import_s,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
@@ -88,7 +88,8 @@ def main() -> None:
     rate_floor = floor["samples"] / floor["seconds"]
     rate_pipe = pipe["samples"] / pipe["seconds"]
     print(f"recording: {args.actuators} actuators x {args.seconds:g} s at 20 kHz, {floor['samples']:,} samples per channel")
-    print(f"floor (read MCAP + decode):  {rate_floor / 1e6:8.2f} M samples/s")
+    print(f"floor (read MCAP + decode):  {rate_floor / 1e6:8.2f} M samples/s"
+          + (f"  ({floor['rejected_frames']} frames rejected!)" if floor["rejected_frames"] else ""))
     print(f"forensics pipeline:          {rate_pipe / 1e6:8.2f} M samples/s")
     print(f"(stage modules imported first, in {pipe['import_s']:.2f} s, not counted)")
     print(f"slowdown vs floor:           {rate_floor / rate_pipe:8.2f} x   (budget 3x)")
