@@ -471,7 +471,7 @@ class SimState:
     rng: dict = field(default_factory=dict)         # name -> bit generator state
 
     def to_dict(self) -> dict[str, Any]:
-        return copy.deepcopy(dataclasses.asdict(self))
+        return dataclasses.asdict(self)  # asdict already deep-copies lists and dicts
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SimState":
