@@ -65,7 +65,8 @@ class Forensics:
             for a in out.alerts:
                 rep.add_alert(a)
 
-    def on_message(self, key: str, encoding: str, data: bytes) -> None:
+    def on_message(self, key: str, data: bytes) -> None:
+        """One recorded message; the topic decides what it is (the channel encoding is not needed)."""
         where = split_topic(key)
         if where is None:
             self.other_topics += 1
@@ -114,7 +115,7 @@ def run_forensics(paths: list[str], out_dir: str | os.PathLike, progress: bool =
     reports: list[mcap_io.ReadReport] = []
     # Merged by log time across files, so one actuator split over several files stays in order.
     for msg in mcap_io.read_many(files, reports):
-        job.on_message(msg.key, msg.encoding, msg.data)
+        job.on_message(msg.key, msg.data)
         bar.advance(reports)
     for r in reports:
         inputs.append({"path": r.path, "messages": r.messages, "corrupt_records": r.corrupt_records,
