@@ -16,7 +16,6 @@ import queue
 import socket
 import sys
 import tempfile
-import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any

@@ -23,7 +23,7 @@ from typing import Any, Iterable
 import click
 
 from piezowatch.ingest import mcap_io
-from piezowatch.ingest.keys import actuator_id, valid_name
+from piezowatch.ingest.keys import valid_name
 from piezowatch.monitor import html_report
 from piezowatch.monitor.pipeline import Fleet, Output, parse_meta
 from piezowatch.monitor.report import ActuatorReport
