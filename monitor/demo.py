@@ -54,6 +54,7 @@ class Watcher:
 
     def __init__(self, session):
         self.views: dict[str, ActuatorView] = {}
+        self.skipped = 0  # messages on piezowatch/** that are not a state or alert object
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.sub = session.declare_subscriber(
             "piezowatch/**", lambda s: self.inbox.put((str(s.key_expr), s.payload.to_bytes())))
@@ -66,21 +67,24 @@ class Watcher:
                 return
             try:
                 msg = json.loads(payload)
-            except ValueError:
-                continue
-            if key.endswith("/state"):
-                v = self.views.setdefault(f"{msg['site']}/{msg['actuator']}", ActuatorView())
-                v.record = msg.get("record") or v.record
-                v.counters = msg.get("counters") or v.counters
-                v.events += msg.get("events") or []
-            elif key.endswith("/alerts"):
-                labels = msg.get("labels", {})
-                v = self.views.setdefault(f"{labels.get('site')}/{labels.get('actuator')}", ActuatorView())
-                if msg.get("status") == "firing":
-                    v.firing[msg["fingerprint"]] = msg
-                    v.alerts_seen.append(msg)
-                elif msg.get("status") == "resolved":
-                    v.firing.pop(msg["fingerprint"], None)
+                self._take(key, msg)
+            except (ValueError, KeyError, TypeError, AttributeError):
+                self.skipped += 1  # not ours, or not an object: the table goes on
+
+    def _take(self, key: str, msg: dict[str, Any]) -> None:
+        if key.endswith("/state"):
+            v = self.views.setdefault(f"{msg['site']}/{msg['actuator']}", ActuatorView())
+            v.record = msg.get("record") or v.record
+            v.counters = msg.get("counters") or v.counters
+            v.events += msg.get("events") or []
+        elif key.endswith("/alerts"):
+            fp, labels = msg["fingerprint"], msg["labels"]  # checked before a view is made for it
+            v = self.views.setdefault(f"{labels['site']}/{labels['actuator']}", ActuatorView())
+            if msg.get("status") == "firing":
+                v.firing[fp] = msg
+                v.alerts_seen.append(msg)
+            elif msg.get("status") == "resolved":
+                v.firing.pop(fp, None)
 
 
 def _num(v: Any, fmt: str) -> str:
