@@ -254,7 +254,14 @@ class Fleet:
                 stage_names: list[str] | None = None, compensation_config: dict | None = None) -> "Fleet":
         """Resume from :meth:`checkpoint`; the configuration given now wins over the saved one."""
         fleet = cls(actuator_defaults, models_config, rules_config, d["window_s"], stage_names, compensation_config)
-        fleet.meta, fleet.bad_meta = d["meta"], d["bad_meta"]
+        fleet.meta, fleet.bad_meta = {}, d["bad_meta"]
+        for aid, meta in d["meta"].items():
+            try:
+                Descriptor.merge(meta)  # saved by a version that took NaN: dropped, not the whole checkpoint
+            except ValueError:
+                fleet.bad_meta += 1
+                continue
+            fleet.meta[aid] = meta
         for aid, pd in d["actuators"].items():
             p = ActuatorPipeline.from_dict(pd, config=fleet.config,
                                            stage_names=DEFAULT_STAGES if stage_names is None else stage_names)

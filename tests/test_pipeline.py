@@ -110,3 +110,16 @@ def test_meta_with_a_non_number_or_non_finite_field_is_bad_meta(bad):
     d = fleet.pipeline("site", "a1").descriptor
     assert d.max_temp_c == 70.0 and d.curie_c is None and d.capacitance_f is None and d.kind == "stack"
     assert fleet.bad_meta == 1
+
+
+def test_restore_drops_a_saved_meta_that_no_longer_validates():
+    # A checkpoint written before descriptors refused NaN: that meta goes, the estimator state stays.
+    v, i = capacitor_run(1.0)
+    fleet, _ = run(frames_of(v, i, [1000]))
+    assert fleet.on_meta("site", "a1", {"actuator": "a1", "max_temp_c": 85})
+    saved = json.loads(json.dumps(fleet.checkpoint()))
+    saved["meta"]["site/a1"]["curie_c"] = float("nan")
+    resumed = Fleet.restore(saved)
+    p = resumed.actuators["site/a1"]
+    assert p.frames == 20 and p.descriptor.max_temp_c is None and p.descriptor.curie_c is None
+    assert resumed.bad_meta == 1
