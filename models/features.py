@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from piezowatch.models.cycles import Cycles, _median3, per_cycle_range, segment_cycles
+from piezowatch.models.cycles import Cycles, per_cycle_range, segment_cycles
 from piezowatch.models.window import Window
 
 FEATURE_KEYS = ("drive_on", "drive_steady", "drive_hz", "n_cycles", "vpp_v", "shape_factor", "ipp_a",
@@ -154,6 +154,10 @@ def solve_normal(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray | None = N
         scale[scale == 0] = 1.0
     s = 1.0 / scale
     g = gram * s[:, None] * s
+    if not (np.isfinite(g).all() and np.isfinite(rhs).all()):
+        # Overflowed sums (absurd sample rates or values): no answer, and LAPACK's lstsq can
+        # loop for ever on NaN input.
+        return np.full(rhs.shape, np.nan)
     try:
         x = np.linalg.solve(g, rhs * s)
     except np.linalg.LinAlgError:
@@ -337,8 +341,18 @@ def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[flo
     stages of the same window may reuse instead of recomputing: ``dvdt_v_per_s``
     (:func:`dvdt` of the whole window), and when the cycle fit ran ``fit_span`` (first
     and end sample of the complete cycles it covered) and ``mains_wave_a`` (the fitted
-    mains pickup over that span).
+    mains pickup over that span). A value that overflowed (absurd sample rate or
+    samples) is None, never NaN or inf.
     """
+    out = _window_features(v, i, fs, mains_hz, min_vpp_v, steady_tol, derived)
+    for k, x in out.items():
+        if x is not None and not math.isfinite(x):
+            out[k] = None
+    return out
+
+
+def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[float, ...], min_vpp_v: float,
+                     steady_tol: float, derived: dict[str, Any] | None) -> dict[str, Any]:
     v = np.asarray(v, dtype=np.float64)
     i = np.asarray(i, dtype=np.float64)
     # The sums give the means and, being finite, tell that every sample is (an overflow of
