@@ -317,8 +317,11 @@ def _saturated_frac(x: np.ndarray) -> float:
 
 
 def _bin_key(vpp: float, w_eff: float) -> str:
-    # Large-signal C depends on amplitude and frequency: compare like with like.
-    return f"{round(math.log2(max(vpp, 1e-9)) * 4)}:{round(math.log2(max(w_eff, 1e-9)) * 2)}"
+    # Large-signal C depends on amplitude and frequency: compare like with like. A value
+    # that overflowed (NaN, inf) takes the floor's bin rather than crashing round().
+    def lg(x: float) -> float:
+        return math.log2(x if math.isfinite(x) and x > 1e-9 else 1e-9)
+    return f"{round(lg(vpp) * 4)}:{round(lg(w_eff) * 2)}"
 
 
 def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
@@ -353,7 +356,9 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     if not finite.all():
         code |= 4
     if finite.sum() < 16:
-        out["sensor_fault"] = float(code | (4 if n else 0))
+        # Too short to tell anything (a window cut short by a gap): a sensor fault only when
+        # samples were not finite, not for being short.
+        out["sensor_fault"] = float(code)
         return _finish(out, st, t_mid, cfg), st
     if not finite.all():
         idx = np.flatnonzero(finite)
@@ -388,7 +393,7 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     fit = fit_capacitor(v, i, fs, tuple(cfg["mains_hz"]), st.i_offset_a)
     c_fit, g, noise = fit["c_f"], fit["g_s"], fit["noise_a"]
     dv, vac, ic = fit["dv"], fit["vac"], fit["i_clean"]
-    vcol = fit["vcol"]  # the column G multiplies (V - V̄, or V when the offset is not fitted)
+    vcol = fit["vcol"]  # the column G multiplies: the smoothed V - V̄ (also when I0 is not fitted)
     out.update(diag_capacitance_f=c_fit, diag_conductance_s=g, current_noise_a=noise)
     rms_dv, rms_vac = _rms(dv[2:-2]), _rms(vac)
     w_eff = rms_dv / rms_vac if rms_vac > 0 else 0.0
@@ -601,6 +606,9 @@ def _finish(out: dict[str, Any], st: DiagState, t_mid: int, cfg: dict[str, Any])
                                  default=None)
     out["wear_onset_ns"] = float(st.wear_onset_ns) if st.wear_onset_ns is not None else None
     out["wear_remaining_life_s"] = _remaining_life_s(st, t_mid, cfg["wear_end_of_life_frac"])
+    for k, x in out.items():   # an overflowed fit (absurd sample rate or samples): None, not NaN
+        if isinstance(x, float) and not math.isfinite(x):
+            out[k] = None
     return out
 
 

@@ -376,3 +376,17 @@ def test_stage_state_round_trips_through_json():
     a.process(ws[8], ra, ctx)
     b.process(ws[8], rb, ctx)
     assert ra == rb and ra["current_ratio"] == pytest.approx(1.0, abs=0.02)
+
+
+def test_short_and_overflowing_windows_are_counted_not_crashed():
+    # A finite window cut short by a gap (10 samples) is too short to judge: no sensor fault;
+    # a short one with NaN samples is one (code 4).
+    s, _ = window_signals(np.linspace(0.0, 90.0, 10), np.full(10, 1e-3), 20_000.0, DiagState())
+    assert s["sensor_fault"] == 0.0
+    s, _ = window_signals(np.full(10, np.nan), np.full(10, 1e-3), 20_000.0, DiagState())
+    assert s["sensor_fault"] == 4.0
+    # Samples so large that the fit's sums overflow: the window is still answered, without NaN.
+    t = np.arange(10_000) / 20_000.0
+    v = 1e200 * np.sin(2 * np.pi * 100 * t)
+    s, _ = window_signals(v, 1e-3 * v, 20_000.0, DiagState(), c_nominal_f=1e-6)
+    assert s["drive_present"] == 1.0 and s["diag_capacitance_f"] is None and s["current_ratio"] is None
