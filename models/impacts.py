@@ -297,9 +297,14 @@ def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     # slow triangle's current. Where they disagree the baseline is uncertain by that much;
     # the detector's threshold is raised by it (``uncertainty``).
     # scipy.signal and scipy.ndimage take ~1 s to import: only when a slow drive needs them.
+    width = _slow_width(fs)
+    reach = _slow_reach(fs)
+    if 2 * reach >= n:
+        # The ends' mask covers every sample (a window shorter than the filters, or an absurd
+        # sample rate whose 20 ms filters would need GiB): nothing to search, no filtering.
+        return np.zeros(n), np.ones(n, dtype=bool), None, np.zeros(n)
     from scipy.ndimage import median_filter
     from scipy.signal import savgol_filter
-    width = _slow_width(fs)
     b0 = median_filter(i, size=width, mode="nearest")
     if i.size > 2 * width:
         b1 = savgol_filter(i, width, 3, mode="interp")
@@ -309,7 +314,6 @@ def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     else:
         b2 = b0
     r = i - b2
-    reach = _slow_reach(fs)
     mask = _dilate(_kinks(v), reach)
     mask[:reach] = mask[-reach:] = True  # the window's ends: one-sided filters
     return r, mask, None, np.abs(b2 - b0)
@@ -354,7 +358,8 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     sigma = max(_mad_sigma(r[good]), float(cfg["min_sigma_a"]), 1e-18)
     st.noise_a = sigma
     # The noise is local: a drive stopping or changing inside the span changes it.
-    block = max(int(0.025 * fs), 4 * int(period or 0), 64)
+    # At most the whole span (one block): the same medians, no huge padding at absurd rates.
+    block = min(max(int(0.025 * fs), 4 * int(period or 0), 64), m)
     local = _block_sigma(r, good, block, sigma)
     local = np.maximum(local, max(float(cfg["min_sigma_a"]), 1e-18))
     over = good & (np.abs(r) > cfg["k_sigma"] * local + unc)

@@ -88,3 +88,14 @@ def test_drive_period_estimate():
     v = 80 * np.sin(2 * np.pi * 137.0 * t) + 0.05 * np.random.default_rng(0).standard_normal(t.size)
     assert drive_period_samples(v) == pytest.approx(fs / 137.0, rel=1e-3)
     assert drive_period_samples(np.zeros(100)) is None
+
+
+def test_absurd_sample_rates_are_answered_without_huge_buffers():
+    # A frame may carry any finite rate > 0 (CONTRACT 2): 25 ms blocks and 20 ms filters at
+    # 1 THz would be tens of GiB; the detector answers from the window it has.
+    from piezowatch.models.impacts import ImpactState, detect
+    t = np.arange(10_000) / 20_000.0
+    for hz in (100.0, 1.0):                          # template branch, slow branch
+        v = 100 + 100 * np.sin(2 * np.pi * hz * t)
+        ev, st = detect(v, 1e-3 * np.gradient(v), 1e12, ImpactState())
+        assert ev == [] and len(st.tail_v) <= v.size
