@@ -95,7 +95,8 @@ def test_absurd_sample_rates_are_answered_without_huge_buffers():
     # 1 THz would be tens of GiB; the detector answers from the window it has.
     from piezowatch.models.impacts import ImpactState, detect
     t = np.arange(10_000) / 20_000.0
+    noise = 1e-5 * np.random.default_rng(0).standard_normal(t.size)   # ADC noise: sigma > 0
     for hz in (100.0, 1.0):                          # template branch, slow branch
         v = 100 + 100 * np.sin(2 * np.pi * hz * t)
-        ev, st = detect(v, 1e-3 * np.gradient(v), 1e12, ImpactState())
+        ev, st = detect(v, 1e-3 * np.gradient(v) + noise, 1e12, ImpactState())
         assert ev == [] and len(st.tail_v) <= v.size
