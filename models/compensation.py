@@ -96,11 +96,12 @@ with ``enabled``.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 
+from piezowatch.models.features import _section as _models_section
 from piezowatch.rules.alert import AlertEvent
 
 MODES = ("ipp", "model")
@@ -342,8 +343,11 @@ class CompensationStage:
 
     # -- measured variable ------------------------------------------------------
     def _alpha(self, ctx: Any) -> float:
-        tcfg = (getattr(ctx, "config", None) or {}).get("temperature") or {}
-        return float(tcfg.get("cap_temp_coeff_per_c", ctx.descriptor.ipp_temp_coeff_per_c))
+        """The capacitance's temperature coefficient exactly as the temperature stage takes it
+        (its config section ``models.temperature``, else the descriptor's, 0 meaning default)."""
+        tcfg = {**((getattr(ctx, "config", None) or {}).get("temperature") or {}), **_models_section(ctx, "temperature")}
+        k = float(ctx.descriptor.ipp_temp_coeff_per_c or 0.0049)
+        return float(tcfg.get("cap_temp_coeff_per_c", k))
 
     def disp_coeff(self, ctx: Any) -> tuple[float, str]:
         fit = self.coeff_fit.coeff_per_c()
