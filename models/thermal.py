@@ -23,7 +23,7 @@ steady state stays below it).
 
 >>> st = ThermalState()
 >>> tau, rth, p = 300.0, 50.0, 0.8          # s, °C/W, W: steady rise 40 °C
->>> for k in range(120):                    # 10 min of 0.5 s windows
+>>> for k in range(120):                    # 10 min of 5 s windows
 ...     t = (k + 1) * 5.0
 ...     st = observe(st, t_s=t, rise_c=rth * p * (1 - np.exp(-t / tau)), power_w=p, dt_s=5.0)
 >>> round(st.tau_s), round(st.rth_c_per_w, 1), round(steady_rise(st, p), 1)
