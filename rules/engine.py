@@ -469,7 +469,7 @@ def evaluate(rules: list[Rule], states: dict[str, dict[str, Any]], record: dict[
         value = _num(value)
 
         def emit(status: str, starts: int, ends: int | None = None) -> None:
-            vals = {**env, **{k: v for k, v in record.items()}, **params, "value": value,
+            vals = {**env, **record, **params, "value": value,
                     "threshold": rule.expr.right_value(lookup), "rule": rule.name,
                     "severity": rule.severity, "for_s": rule.for_ns / 1e9}
             labels = {"alertname": rule.name, "site": str(env.get("site", "")),
@@ -564,6 +564,8 @@ class RuleEngineStage:
         aid = ctx.actuator_id if ctx is not None else None
         self.rules = compile_rules(rule_tables(cfg, aid, defaults))
         self.states: dict[str, dict[str, Any]] = {}
+        self._env: dict[str, Any] = {}
+        self._env_for: Any = None         # the descriptor _env was built from
 
     def process(self, window: Any, record: dict[str, Any], ctx: Any) -> None:
         if "t_ns" not in record:
@@ -571,7 +573,7 @@ class RuleEngineStage:
         # The descriptor is frozen and replaced (not changed) on a meta message: its dict is
         # built once per descriptor, not per window (evaluate only reads env).
         d = ctx.descriptor
-        if getattr(self, "_env_for", None) is not d:
+        if self._env_for is not d:
             self._env = {**d.to_dict(), "site": ctx.site, "actuator": ctx.actuator}
             self._env_for = d
         env = self._env
