@@ -83,9 +83,8 @@ from typing import Any
 
 import numpy as np
 
-from piezowatch.models.features import solve_normal
-
-_K3 = np.array([1 / 6, 2 / 3, 1 / 6])  # matches the central difference's response on V (2nd order)
+# _smooth3: the 3-tap kernel matching the central difference's response on V (2nd order).
+from piezowatch.models.features import _smooth3, solve_normal
 
 DEFAULTS: dict[str, Any] = {
     "drive_min_vpp_v": 1.0, "snr_min": 5.0, "silent_frac": 0.2, "dropout_min_s": 0.005,
@@ -145,12 +144,6 @@ class DiagState:
         return cls(**{k: v for k, v in (d or {}).items() if k in names})
 
 
-def _smooth3(x: np.ndarray) -> np.ndarray:
-    y = np.convolve(x, _K3, mode="same")
-    y[0], y[-1] = x[0], x[-1]
-    return y
-
-
 def _rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(x * x))) if x.size else 0.0
 
@@ -159,16 +152,6 @@ def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Start and end (exclusive) indices of the runs of True in ``mask``."""
     d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
     return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
-
-
-def _lsq(a: np.ndarray, y: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Least squares on the masked rows by the normal equations (columns pre-scaled; a few columns)."""
-    am = a * mask[:, None]
-    g = am.T @ a
-    try:
-        return np.linalg.solve(g, am.T @ y)
-    except np.linalg.LinAlgError:
-        return np.linalg.lstsq(g, am.T @ y, rcond=None)[0]
 
 
 _MAINS_ROWS: dict[tuple, tuple[np.ndarray, float]] = {}
@@ -385,7 +368,8 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     out["drive_present"] = 1.0 if present else 0.0
     if not present:
         # Drive off: learn the current sensor's offset for the DC leakage.
-        st.i_offset_a = float(np.median(i)) if st.i_offset_a is None else 0.9 * st.i_offset_a + 0.1 * float(np.median(i))
+        med_i = _median(i)
+        st.i_offset_a = med_i if st.i_offset_a is None else 0.9 * st.i_offset_a + 0.1 * med_i
         st.ended_silent = False
         out["current_noise_a"] = 1.4826 * _mad(np.diff(i)) / math.sqrt(2)   # only needed here
         return _finish(out, st, t_mid, cfg), st
