@@ -230,7 +230,10 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
         rise_pred = thermal.predict_rise(th, st.rise_c, st.power_w if heating else 0.0, since_s,
                                          p.tau_fallback_s)
     c, ipp, vpp = feat.get("capacitance_f"), feat.get("ipp_a"), feat.get("vpp_v")
-    on = bool(feat.get("drive_on")) and c is not None and c > 0 and ipp is not None and ipp > 0 and vpp
+    # Every input must be a positive number (NaN fails every comparison): a slow drive has no
+    # drive_hz, and a zero or missing one would divide by zero below.
+    on = (bool(feat.get("drive_on")) and c is not None and c > 0 and ipp is not None and ipp > 0
+          and bool(vpp) and vpp > 0 and (feat.get("drive_hz") or 0.0) > 0)
     if on and p.capacitance_nom_f and not 0.3 * p.capacitance_nom_f < c < 3.0 * p.capacitance_nom_f:
         on = False   # no capacitor on the wire (broken, shorted): nothing to read a temperature from
     power = float(feat.get("loss_power_w") or 0.0)
