@@ -26,7 +26,7 @@ from piezowatch.ingest import mcap_io
 from piezowatch.ingest.keys import valid_name
 from piezowatch.monitor import html_report
 from piezowatch.monitor.pipeline import Fleet, Output, parse_meta
-from piezowatch.monitor.report import ActuatorReport
+from piezowatch.monitor.report import ActuatorReport, write_atomic
 
 EXIT_OK, EXIT_NOTHING_READ, EXIT_PARTIAL = 0, 2, 3
 
@@ -124,8 +124,8 @@ def run_forensics(paths: list[str], out_dir: str | os.PathLike, progress: bool =
     report = job.finish(inputs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    _write_atomic(out / "report.json", json.dumps(report, allow_nan=False, separators=(",", ":")))
-    _write_atomic(out / "report.html", html_report.render(report))
+    write_atomic(out / "report.json", json.dumps(report, allow_nan=False, separators=(",", ":")).encode())
+    write_atomic(out / "report.html", html_report.render(report).encode())
     return exit_status(inputs), report
 
 
@@ -136,12 +136,6 @@ def exit_status(inputs: list[dict[str, Any]]) -> int:
     if any(i["error"] or i["cut_short"] or i["corrupt_records"] for i in inputs):
         return EXIT_PARTIAL
     return EXIT_OK
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 class _progress:

@@ -43,6 +43,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from piezowatch.ingest.keys import actuator_id
 from piezowatch.monitor import metrics
+from piezowatch.monitor.report import jsonable
 
 NAME = r"^[A-Za-z0-9_.-]{1,64}$"
 DASHBOARD = pathlib.Path(__file__).with_name("static") / "dashboard.html"
@@ -230,8 +231,7 @@ def create_app(monitor: Any, token: str | None = None) -> FastAPI:
 
 def monitor_json(obj: Any) -> Any:
     """Records may hold NaN; JSON has no NaN: they go out as null."""
-    from piezowatch.monitor.service import _finite
-    return _finite(obj)
+    return jsonable(obj)
 
 
 class HttpServer:

@@ -20,6 +20,8 @@ entry per alert instance: it starts when it fired and ends when it resolved
 from __future__ import annotations
 
 import math
+import os
+from pathlib import Path
 from typing import Any
 
 from piezowatch.rules.alert import AlertEvent
@@ -27,21 +29,21 @@ from piezowatch.rules.alert import AlertEvent
 SERIES_FIRST = ("t_ns", "temp_rise_c", "ipp_a", "vpp_v", "drive_hz")
 
 
-def _jsonable(v: Any) -> Any:
+def jsonable(v: Any) -> Any:
     """``v`` as report.json can hold it (``allow_nan=False``): NaN/Inf -> None, numpy -> Python.
 
     >>> import numpy as np
-    >>> _jsonable(np.float32("nan")), _jsonable(np.array([1.5, np.inf])), _jsonable({"a": (np.int64(2), float("nan"))})
+    >>> jsonable(np.float32("nan")), jsonable(np.array([1.5, np.inf])), jsonable({"a": (np.int64(2), float("nan"))})
     (None, [1.5, None], {'a': [2, None]})
     """
     if isinstance(v, float) and not math.isfinite(v):
         return None  # JSON has no NaN; a missing estimate is null
     if isinstance(v, dict):
-        return {k: _jsonable(x) for k, x in v.items()}
+        return {k: jsonable(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
+        return [jsonable(x) for x in v]
     if hasattr(v, "tolist"):  # numpy scalar or array (.item() raised on an array of several values)
-        return _jsonable(v.tolist())
+        return jsonable(v.tolist())
     return v
 
 
@@ -62,7 +64,7 @@ class ActuatorReport:
             elif t in (dict, list, tuple) or isinstance(value, (dict, list, tuple)):
                 continue  # series hold scalars; structured values go to the state topic only
             elif value is not None:
-                value = _jsonable(value)
+                value = jsonable(value)
             col = self._columns.get(key)
             if col is None:
                 col = self._columns[key] = [None] * self._points
@@ -75,14 +77,14 @@ class ActuatorReport:
                     col.append(None)
 
     def add_event(self, event: dict[str, Any]) -> None:
-        self.events.append({k: _jsonable(v) for k, v in event.items()})
+        self.events.append({k: jsonable(v) for k, v in event.items()})
 
     def add_alert(self, event: AlertEvent) -> None:
         fp = event.fingerprint
         if event.status == "firing" and fp not in self._open:
             entry = {"rule": event.rule, "severity": event.severity, "starts_at_ns": event.starts_at_ns,
                      "ends_at_ns": None, "fired_at_ns": event.t_ns, "labels": dict(event.labels),
-                     "annotations": dict(event.annotations), "value": _jsonable(event.value)}
+                     "annotations": dict(event.annotations), "value": jsonable(event.value)}
             self.alerts.append(entry)
             self._open[fp] = entry
         elif event.status == "resolved" and fp in self._open:
@@ -90,3 +92,21 @@ class ActuatorReport:
 
     def series(self) -> dict[str, list[Any]]:
         return {k: v for k, v in self._columns.items() if k in SERIES_FIRST or any(x is not None for x in v)}
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` so a crash leaves the old file or the new one, never half of one."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    try:
+        dfd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:
+        pass  # directories cannot be fsynced everywhere

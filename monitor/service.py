@@ -49,6 +49,7 @@ import click
 from piezowatch.ingest import keys
 from piezowatch.ingest import zenoh_io
 from piezowatch.monitor.config import Config, ConfigError, load_config
+from piezowatch.monitor.report import jsonable, write_atomic
 from piezowatch.rules.alert import AlertEvent
 
 log = logging.getLogger("piezowatch.monitor")
@@ -122,37 +123,7 @@ def _json_default(obj: Any) -> Any:
 
 def dumps(obj: Any) -> bytes:
     """JSON bytes; NaN/Inf become null so every consumer can parse them."""
-    return json.dumps(_finite(obj), default=_json_default, separators=(",", ":"), allow_nan=False).encode()
-
-
-def _finite(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return obj if obj == obj and obj not in (float("inf"), float("-inf")) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    if hasattr(obj, "tolist"):
-        return _finite(obj.tolist())
-    return obj
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` so a crash leaves the old file or the new one, never half of one."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    try:
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass  # directories cannot be fsynced everywhere
+    return json.dumps(jsonable(obj), default=_json_default, separators=(",", ":"), allow_nan=False).encode()
 
 
 WATCHDOG_S = 0.5  # wall-clock period of the silence watchdog
