@@ -516,6 +516,17 @@ def _dropouts(i: np.ndarray, i_exp: np.ndarray, noise: float, fs: float, cfg: di
     return int(real.sum())
 
 
+def _session_drift(base: dict, key: str, cold: float | None, drift: float | None) -> float | None:
+    """Drift of a session's cold reference from the commissioning baseline of its drive bin;
+    the first session in a bin becomes that bin's baseline (drift so far kept, else 0)."""
+    if cold is None:
+        return drift
+    if key in base:
+        return cold / base[key] - 1.0
+    base[key] = cold
+    return 0.0 if drift is None else drift
+
+
 def _wear_update(st: DiagState, t_ns: int, c_f: float | None, spv: float | None, vpp: float, w_eff: float,
                  temp_c: float | None, ambient_c: float, alpha: float, cfg: dict[str, Any]) -> None:
     gap_ns = int(cfg["idle_gap_s"] * 1e9)
@@ -534,18 +545,8 @@ def _wear_update(st: DiagState, t_ns: int, c_f: float | None, spv: float | None,
     key = st.session_bin or _bin_key(vpp, w_eff)
     c_cold = float(np.median(st.session_c)) if st.session_c else None
     s_cold = float(np.median(st.session_s)) if st.session_s else None
-    if c_cold is not None:
-        if key in st.cap_base:
-            st.cap_drift = c_cold / st.cap_base[key] - 1.0
-        else:
-            st.cap_base[key] = c_cold
-            st.cap_drift = 0.0 if st.cap_drift is None else st.cap_drift
-    if s_cold is not None:
-        if key in st.stroke_base:
-            st.stroke_drift = s_cold / st.stroke_base[key] - 1.0
-        else:
-            st.stroke_base[key] = s_cold
-            st.stroke_drift = 0.0 if st.stroke_drift is None else st.stroke_drift
+    st.cap_drift = _session_drift(st.cap_base, key, c_cold, st.cap_drift)
+    st.stroke_drift = _session_drift(st.stroke_base, key, s_cold, st.stroke_drift)
     drift = max((x for x in (st.cap_drift, st.stroke_drift) if x is not None), key=abs, default=None)
     if drift is None:
         return
