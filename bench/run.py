@@ -1,14 +1,17 @@
 """Forensics throughput and memory, as ratios against a floor measured in the same run.
 
-floor    = read the MCAP and decode every frame, nothing else;
-pipeline = `piezowatch forensics` on the same recording (every stage).
+floor    = read the MCAP and decode every frame, nothing else (one process);
+pipeline = `piezowatch forensics` on the same recording (every stage), in one
+           process (``--jobs 1``) and as the CLI runs it by default, one worker
+           process per core sharing the actuators (``--jobs N``).
 
 Each measurement runs in its own process so peak RSS is its own. The stage
 modules (numpy, scipy) are imported before the clock starts and their import
 time is printed apart: a fixed start-up cost, not throughput. Memory is
 compared between a recording and one 4x as long: streaming means the peak
 does not grow with the length (the report's series grow by a few bytes per
-window and are the only thing that may).
+window and are the only thing that may). With workers, the peak is that of
+the parent or of the largest worker, whichever is larger.
 
     python bench/run.py [--actuators 6] [--seconds 60]
 """
@@ -38,7 +41,7 @@ def measure(kind: str, path: str) -> dict:
     import importlib
     from piezowatch.ingest import mcap_io
     from piezowatch.ingest.frame import FrameError, decode
-    from piezowatch.monitor.forensics import run_forensics
+    from piezowatch.monitor.forensics import default_jobs, run_forensics
     from piezowatch.monitor.pipeline import STAGE_REGISTRY
     start = time.perf_counter()
     if kind != "floor":
@@ -55,12 +58,15 @@ def measure(kind: str, path: str) -> dict:
                 except FrameError:
                     rejected += 1  # the simulator writes none; counted so a codec change shows
     else:
+        jobs = 1 if kind == "pipeline" else default_jobs()
         with tempfile.TemporaryDirectory() as out:
-            _, report = run_forensics([path], out)
+            _, report = run_forensics([path], out, jobs=jobs)
         samples = sum(a["samples"] for a in report["actuators"].values())
     seconds = time.perf_counter() - start
     return {"samples": samples, "rejected_frames": rejected, "seconds": seconds, "import_s": import_s,
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+            "peak_rss_mb": max(resource.getrusage(who).ru_maxrss
+                               for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)) / 1024,
+            "jobs": 1 if kind == "floor" else jobs}
 
 
 def run_child(kind: str, path: Path) -> dict:
@@ -84,18 +90,23 @@ def main() -> None:
         make_recording(long_, args.actuators, 4 * args.seconds)
         floor = run_child("floor", short)
         pipe = run_child("pipeline", short)
+        par = run_child("parallel", short)
         pipe_long = run_child("pipeline", long_)
+        par_long = run_child("parallel", long_)
     rate_floor = floor["samples"] / floor["seconds"]
     rate_pipe = pipe["samples"] / pipe["seconds"]
+    rate_par = par["samples"] / par["seconds"]
     print(f"recording: {args.actuators} actuators x {args.seconds:g} s at 20 kHz, {floor['samples']:,} samples per channel")
     print(f"floor (read MCAP + decode):  {rate_floor / 1e6:8.2f} M samples/s"
           + (f"  ({floor['rejected_frames']} frames rejected!)" if floor["rejected_frames"] else ""))
-    print(f"forensics pipeline:          {rate_pipe / 1e6:8.2f} M samples/s")
+    print(f"forensics, one process:      {rate_pipe / 1e6:8.2f} M samples/s   "
+          f"{rate_floor / rate_pipe:6.2f} x the floor")
+    print(f"forensics, {par['jobs']} worker(s):      {rate_par / 1e6:8.2f} M samples/s   "
+          f"{rate_floor / rate_par:6.2f} x the floor   (budget 3x; the CLI's default)")
     print(f"(stage modules imported first, in {pipe['import_s']:.2f} s, not counted)")
-    print(f"slowdown vs floor:           {rate_floor / rate_pipe:8.2f} x   (budget 3x)")
-    print(f"peak RSS {args.seconds:g} s / {4 * args.seconds:g} s recording: {pipe['peak_rss_mb']:.0f} / "
-          f"{pipe_long['peak_rss_mb']:.0f} MB, ratio {pipe_long['peak_rss_mb'] / pipe['peak_rss_mb']:.2f} "
-          f"(4x the data)")
+    for name, a, b in (("one process", pipe, pipe_long), (f"{par['jobs']} worker(s)", par, par_long)):
+        print(f"peak RSS, {name}, {args.seconds:g} s / {4 * args.seconds:g} s recording: {a['peak_rss_mb']:.0f} / "
+              f"{b['peak_rss_mb']:.0f} MB, ratio {b['peak_rss_mb'] / a['peak_rss_mb']:.2f} (4x the data)")
 
 
 if __name__ == "__main__":

@@ -61,7 +61,7 @@ def main() -> None:
                 decode(m.data)
         floor_s = time.perf_counter() - t
         t = time.perf_counter()
-        run_forensics([str(rec)], Path(tmp) / "out")
+        run_forensics([str(rec)], Path(tmp) / "out", jobs=1)
         total_s = time.perf_counter() - t
     floor = floor_s / windows
     print(f"{args.actuators} actuators x {args.seconds:g} s, {windows} windows, one process")

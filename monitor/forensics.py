@@ -8,6 +8,13 @@ Exit status: 0 when every input was read (bad frames are reported, not
 fatal), 3 when some input was cut short or unreadable in part, 2 when no
 input could be read at all. A message a stage raises on is skipped, counted
 in ``processing_errors`` and logged, as in the live monitor.
+
+Actuators are independent, so ``jobs`` worker processes share them: every
+worker streams all inputs in the same merged order and keeps the actuators
+dealt to it (the k-th actuator to appear goes to worker k mod jobs: every
+worker deals the same way without talking to the others). Each actuator
+sees exactly the messages, in exactly the order, of a single-process run,
+so the report is the same; the CLI uses one worker per available core.
 """
 
 from __future__ import annotations
@@ -15,8 +22,11 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import multiprocessing
 import os
 import sys
+import traceback
+from multiprocessing.connection import wait as wait_for
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -50,11 +60,22 @@ def split_topic(key: str) -> tuple[str, str, str] | None:
 class Forensics:
     """Feeds recorded messages to a fleet and collects the report."""
 
-    def __init__(self, fleet: Fleet | None = None):
+    def __init__(self, fleet: Fleet | None = None, worker: int = 0, workers: int = 1):
         self.fleet = fleet or Fleet()
         self.reports: dict[str, ActuatorReport] = {}
         self.other_topics = 0
         self.processing_errors = 0  # messages a stage raised on (the live monitor counts them the same)
+        # This worker's share: actuators dealt round-robin in order of first appearance;
+        # messages of no actuator are counted by worker 0 only.
+        self.worker, self.workers = worker, workers
+        self._dealt: dict[tuple[str, str], bool] = {}
+
+    def _mine(self, site: str, actuator: str) -> bool:
+        key = (site, actuator)
+        mine = self._dealt.get(key)
+        if mine is None:
+            mine = self._dealt[key] = len(self._dealt) % self.workers == self.worker
+        return mine
 
     def collect(self, outputs: Iterable[Output]) -> None:
         for out in outputs:
@@ -69,9 +90,11 @@ class Forensics:
         """One recorded message; the topic decides what it is (the channel encoding is not needed)."""
         where = split_topic(key)
         if where is None:
-            self.other_topics += 1
+            self.other_topics += self.worker == 0
             return
         site, actuator, kind = where
+        if self.workers > 1 and not self._mine(site, actuator):
+            return
         if kind == "iv":
             try:
                 outputs = self.fleet.on_iv(site, actuator, data)
@@ -104,29 +127,111 @@ class Forensics:
 
 
 def run_forensics(paths: list[str], out_dir: str | os.PathLike, progress: bool = False,
-                  fleet: Fleet | None = None) -> tuple[int, dict[str, Any]]:
-    """Analyse the recordings; write the reports; return (exit status, report)."""
+                  fleet: Fleet | None = None, jobs: int = 1) -> tuple[int, dict[str, Any]]:
+    """Analyse the recordings; write the reports; return (exit status, report).
+
+    ``jobs`` > 1 shares the actuators among that many worker processes (module
+    docstring); the report is the same as with one.
+    """
     files, missing = mcap_io.expand_inputs(paths)
     inputs: list[dict[str, Any]] = [{"path": str(p), "messages": 0, "corrupt_records": 0,
                                      "cut_short": False, "error": err} for p, err in missing]
-    job = Forensics(fleet)
-    total_bytes = sum(f.stat().st_size for f in files)
-    bar = _progress(progress, total_bytes)
-    reports: list[mcap_io.ReadReport] = []
-    # Merged by log time across files, so one actuator split over several files stays in order.
-    for msg in mcap_io.read_many(files, reports):
-        job.on_message(msg.key, msg.data)
-        bar.advance(reports)
-    for r in reports:
-        inputs.append({"path": r.path, "messages": r.messages, "corrupt_records": r.corrupt_records,
-                       "cut_short": r.cut_short, "error": r.error})
+    bar = _progress(progress, sum(f.stat().st_size for f in files))
+    if jobs > 1 and files and "fork" in multiprocessing.get_all_start_methods():
+        read, report = _run_workers(files, fleet, jobs, bar)
+    else:
+        read, report = _analyse(files, fleet, 0, 1, bar.advance)
     bar.close()
-    report = job.finish(inputs)
+    inputs += read
+    report["inputs"] = inputs
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "report.json", json.dumps(report, allow_nan=False, separators=(",", ":")).encode())
     write_atomic(out / "report.html", html_report.render(report).encode())
     return exit_status(inputs), report
+
+
+def _analyse(files: list[Path], fleet: Fleet | None, worker: int, workers: int,
+             advance: Any) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """One worker's share of the recordings: (what reading each file found, partial report)."""
+    job = Forensics(fleet, worker, workers)
+    reports: list[mcap_io.ReadReport] = []
+    # Merged by log time across files, so one actuator split over several files stays in order.
+    for msg in mcap_io.read_many(files, reports):
+        job.on_message(msg.key, msg.data)
+        advance(reports)
+    read = [{"path": r.path, "messages": r.messages, "corrupt_records": r.corrupt_records,
+             "cut_short": r.cut_short, "error": r.error} for r in reports]
+    return read, job.finish([])
+
+
+def _worker(conn: Any, files: list[Path], fleet: Fleet | None, worker: int, workers: int,
+            bytes_read: Any) -> None:
+    """A forked worker: its share's result (or the error) back through ``conn``."""
+    calls = 0
+
+    def advance(reports: list[mcap_io.ReadReport]) -> None:
+        nonlocal calls
+        calls += 1
+        if worker == 0 and calls % 256 == 0:   # every worker reads every byte: one reports it
+            bytes_read.value = sum(r.bytes_read for r in reports)
+
+    try:
+        conn.send(("ok", _analyse(files, fleet, worker, workers, advance)))
+    except BaseException:  # noqa: BLE001 - reported to the parent, which raises it
+        conn.send(("error", traceback.format_exc()))
+    finally:
+        conn.close()
+
+
+def _run_workers(files: list[Path], fleet: Fleet | None, jobs: int,
+                 bar: "_progress") -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    ctx = multiprocessing.get_context("fork")   # the fleet (config, defaults) is inherited, not pickled
+    bytes_read = ctx.Value("q", 0, lock=False)
+    procs, conns = [], []
+    for k in range(jobs):
+        parent_end, child_end = ctx.Pipe(duplex=False)
+        p = ctx.Process(target=_worker, args=(child_end, files, fleet, k, jobs, bytes_read), daemon=True)
+        p.start()
+        child_end.close()
+        procs.append(p)
+        conns.append(parent_end)
+    results: dict[int, Any] = {}
+    try:
+        while len(results) < jobs:
+            # Results are received as they come (a worker blocks until its result is read).
+            for c in wait_for([c for k, c in enumerate(conns) if k not in results], timeout=0.2):
+                k = conns.index(c)
+                try:
+                    results[k] = c.recv()
+                except EOFError:
+                    results[k] = ("error", f"forensics worker {k} died (exit code {procs[k].exitcode})")
+            bar.set_completed(bytes_read.value)
+    finally:
+        for p in procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.kill()
+    errors = [r[1] for r in results.values() if r[0] != "ok"]
+    if errors:
+        raise RuntimeError("forensics worker failed:\n" + errors[0])
+    parts = [results[k][1] for k in range(jobs)]
+    read, report = parts[0]
+    for _, part in parts[1:]:
+        report["actuators"].update(part["actuators"])
+        report["bad_meta"] += part["bad_meta"]
+        report["processing_errors"] += part["processing_errors"]
+    report["actuators"] = dict(sorted(report["actuators"].items()))
+    return read, report
+
+
+def default_jobs() -> int:
+    """One worker per core this process may run on, at most 8."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, 8))
 
 
 def exit_status(inputs: list[dict[str, Any]]) -> int:
@@ -157,6 +262,10 @@ class _progress:
             if self._calls % 256 == 0:  # a refresh per message would cost more than the decode
                 self.bar.update(self.task, completed=sum(r.bytes_read for r in reports))
 
+    def set_completed(self, done: int) -> None:
+        if self.bar is not None:
+            self.bar.update(self.task, completed=done)
+
     def close(self) -> None:
         if self.bar is not None:
             self.bar.stop()
@@ -168,7 +277,10 @@ class _progress:
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
               help="Monitor configuration (actuator defaults, models and rules sections).")
 @click.option("--progress/--no-progress", default=None, help="Progress bar (default: when stderr is a terminal).")
-def forensics_cmd(paths: tuple[str, ...], out_dir: str, config_path: str | None, progress: bool | None) -> None:
+@click.option("--jobs", "-j", type=click.IntRange(min=1), default=None,
+              help="Worker processes sharing the actuators (default: one per available core, at most 8).")
+def forensics_cmd(paths: tuple[str, ...], out_dir: str, config_path: str | None, progress: bool | None,
+                  jobs: int | None) -> None:
     """Analyse MCAP recordings (files, globs, folders) offline."""
     fleet = None
     if config_path is not None:
@@ -179,7 +291,8 @@ def forensics_cmd(paths: tuple[str, ...], out_dir: str, config_path: str | None,
             click.echo(f"piezowatch: {err}", err=True)
             sys.exit(EXIT_NOTHING_READ)
         fleet = Fleet(cfg.actuator_defaults(), cfg.models_config(), cfg.rules)
-    status, report = run_forensics(list(paths), out_dir, sys.stderr.isatty() if progress is None else progress, fleet)
+    status, report = run_forensics(list(paths), out_dir, sys.stderr.isatty() if progress is None else progress, fleet,
+                                   default_jobs() if jobs is None else jobs)
     n_act = len(report["actuators"])
     frames = sum(a["frames"] for a in report["actuators"].values())
     bad = sum(a["bad_frames"] for a in report["actuators"].values())

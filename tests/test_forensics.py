@@ -164,3 +164,43 @@ def test_a_stage_raising_is_counted_and_the_run_goes_on(tmp_path):
     assert a1["frames"] == 40
     assert len(a1["series"]["t_ns"]) == 3  # the window the stage raised on is lost, the others kept
     assert json.loads((tmp_path / "out" / "report.json").read_text())["processing_errors"] == 1
+
+
+def test_worker_processes_give_the_single_process_report(tmp_path):
+    """--jobs shares the actuators among processes; each still sees all its messages in order,
+    so the report (series, events, alerts, counters) is the one a single process writes."""
+    from piezowatch.ingest.mcap_io import RecordingWriter
+    from piezowatch.models.sim.fleet import Fleet as SimFleet
+
+    sim = SimFleet(5, seed=4, duration_s=6.0, site="plant", sample_rate_hz=20_000.0, frame_samples=1000,
+                   faults=["breakdown", "broken_wire"])
+    sim.members[-1].sim.impact_rate_hz = 2.0
+    with RecordingWriter(tmp_path / "a.mcap") as w:
+        sim.write_to(w, 6.0)
+        w.write_json("piezo/plant/a9/meta", {"capacitance_f": "junk"}, T0, T0)  # bad meta, own actuator
+        w.write_json("elsewhere/x", {"other": 1}, T0, T0)                      # not an actuator's topic
+        for buf, _ in bad_vectors():
+            w.write_iv("piezo/plant/a0/iv", buf, T0, T0)
+    independent_recording(tmp_path / "b.mcap", actuators=("b1", "b2", "b3"))
+    data = (tmp_path / "b.mcap").read_bytes()
+    (tmp_path / "b.mcap").write_bytes(data[: len(data) * 2 // 3])            # cut short
+    paths = [str(tmp_path / "a.mcap"), str(tmp_path / "b.mcap"), str(tmp_path / "missing*.mcap")]
+    one = run_forensics(paths, tmp_path / "one", jobs=1)
+    two = run_forensics(paths, tmp_path / "two", jobs=2)
+    three = run_forensics(paths, tmp_path / "three", jobs=3)
+    assert one[0] == 3
+    rep = one[1]
+    assert len(rep["actuators"]) == 9 and rep["bad_meta"] == 1 and rep["other_messages"] == 1
+    assert sum(len(a["events"]) for a in rep["actuators"].values()) > 0
+    assert sum(len(a["alerts"]) for a in rep["actuators"].values()) >= 1
+    assert sum(a["bad_frames"] for a in rep["actuators"].values()) == len(bad_vectors())
+    assert two == one and three == one
+    assert (tmp_path / "two" / "report.json").read_bytes() == (tmp_path / "one" / "report.json").read_bytes()
+    # Each worker's share: disjoint, together everything; messages of no actuator counted once.
+    from pathlib import Path as P
+    from piezowatch.monitor.forensics import _analyse
+    files = [P(p) for p in paths[:2]]
+    shares = [_analyse(files, None, k, 2, lambda reports: None)[1] for k in range(2)]
+    a0, a1 = set(shares[0]["actuators"]), set(shares[1]["actuators"])
+    assert a0 and a1 and not a0 & a1 and a0 | a1 == set(rep["actuators"])
+    assert (shares[0]["other_messages"], shares[1]["other_messages"]) == (1, 0)
