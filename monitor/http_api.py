@@ -150,8 +150,7 @@ def create_app(monitor: Any, token: str | None = None) -> FastAPI:
             return monitor_json(svc.active_alerts())
         if state in ("pending", "firing"):
             return monitor_json([a for a in svc.active_alerts() if a["status"] == state])
-        with svc._lock:  # AlertService has no public query of resolved alerts yet
-            return monitor_json(svc.store.alerts(None if state == "all" else (state,)))
+        return monitor_json(svc.alerts(None if state == "all" else (state,)))
 
     @app.get("/api/v1/alerts/history")
     def history(fingerprint: str | None = Query(None, max_length=64),

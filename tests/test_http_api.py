@@ -121,6 +121,12 @@ def test_mutating_calls_need_the_token(api, monitor):
     kinds = [h["kind"] for h in api.get("/api/v1/alerts/history", params={"fingerprint": fp}).json()]
     assert "ack" in kinds and "transition" in kinds
     assert api.get("/api/v1/actuators/s1/a1").json()["alerts"][0]["fingerprint"] == fp
+    monitor.alerts.submit(AlertEvent("overheating", "warning", "resolved", T0_NS + 5 * 10**9, T0_NS + 10**9,
+                                     T0_NS + 5 * 10**9, labels=LABELS))
+    resolved = api.get("/api/v1/alerts", params={"state": "resolved"}).json()
+    assert [(a["fingerprint"], a["status"], a["ends_at_ns"]) for a in resolved] == [(fp, "resolved", T0_NS + 5 * 10**9)]
+    assert [a["fingerprint"] for a in api.get("/api/v1/alerts", params={"state": "all"}).json()] == [fp]
+    assert api.get("/api/v1/alerts").json() == []
 
 
 def test_silences_round_trip(api):

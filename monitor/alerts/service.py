@@ -258,6 +258,11 @@ class AlertService:
         with self._lock:
             return self.store.active_alerts()
 
+    def alerts(self, status: tuple[str, ...] | None = None) -> list[dict[str, Any]]:
+        """Stored alerts in these states (None: all), oldest first."""
+        with self._lock:
+            return self.store.alerts(status)
+
     def alert(self, fingerprint: str) -> dict[str, Any] | None:
         with self._lock:
             return self.store.get_alert(fingerprint)
