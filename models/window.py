@@ -124,6 +124,57 @@ def _sample_ns(t0_ns: int, k: int, fs: float) -> int:
     return t0_ns + round(k * (1e9 / fs))
 
 
+#: A frame spanning at most this many cell boundaries is split by a search per boundary;
+#: more (a slow rate) goes over the samples instead (see :func:`_bounds_by_samples`).
+_FEW_BOUNDARIES = 8
+
+
+def _bounds_by_samples(t0_ns: int, n: int, fs: float, wn: int) -> list[int]:
+    """Index of the first sample of every grid cell that starts inside the frame, with 0 and n.
+
+    Where the cell of the sample times (rounded as Frame.t_ns) changes. Over samples, not
+    cells: a slow rate would make a loop over the cells a frame spans run for millions of
+    empty ones.
+    """
+    offs_ns = np.round(np.arange(n) * (1e9 / fs)).astype(np.int64)
+    t0_rem = t0_ns % wn
+    cells = offs_ns // wn + (t0_rem + offs_ns % wn) // wn  # split so t0 + offset never overflows int64
+    return [0, *(np.flatnonzero(np.diff(cells)) + 1).tolist(), n]
+
+
+def _first_at_or_after(t0_ns: int, step: float, n: int, boundary_ns: int) -> int:
+    """Smallest k in [1, n-1] with ``t0_ns + round(k * step) >= boundary_ns``.
+
+    The caller guarantees sample 0 is before the boundary and sample n-1 at or after it.
+    The estimate is exact but for float error; the walks fix that with the rounding of
+    :func:`_sample_ns`, so the split is where the sample-wise rule puts it.
+    """
+    d = boundary_ns - t0_ns  # > 0
+    k = min(max(int((d - 0.5) / step), 1), n - 1)
+    while k > 1 and round((k - 1) * step) >= d:
+        k -= 1
+    while round(k * step) < d:
+        k += 1
+    return k
+
+
+def _bounds(t0_ns: int, n: int, fs: float, wn: int) -> list[int] | tuple[int, int]:
+    """Piece bounds of a frame: ``[0, first sample of each cell starting in it..., n]``."""
+    step = 1e9 / fs
+    last_off = (n - 1) * step
+    if not last_off < 2.0**62:  # absurd spans: the sample-wise rule as is
+        return _bounds_by_samples(t0_ns, n, fs, wn)
+    c0 = t0_ns // wn
+    crossed = (t0_ns + round(last_off)) // wn - c0  # cells are monotone in the sample index
+    if crossed == 0:
+        return (0, n)  # the common case: the whole frame in one cell
+    if crossed > _FEW_BOUNDARIES:
+        return _bounds_by_samples(t0_ns, n, fs, wn)
+    # Boundaries with no sample between them give the same index twice: an empty piece,
+    # skipped by push like the sample-wise rule never producing it.
+    return [0, *(_first_at_or_after(t0_ns, step, n, (c0 + j) * wn) for j in range(1, crossed + 1)), n]
+
+
 def push(state: WindowerState, frame: Frame, discontinuity: bool) -> tuple[WindowerState, list[Window]]:
     """Append an accepted frame; return the windows it completes.
 
@@ -137,24 +188,22 @@ def push(state: WindowerState, frame: Frame, discontinuity: bool) -> tuple[Windo
         state.after_discontinuity = True
     wn = state.window_ns
     n = frame.n
-    # Index of the first sample of every grid cell that starts inside the frame: where the
-    # cell of the sample times (rounded as Frame.t_ns) changes. Over samples, not cells: a
-    # slow rate would make a loop over the cells a frame spans run for millions of empty ones.
-    offs_ns = np.round(np.arange(n) * (1e9 / fs)).astype(np.int64)
-    t0_rem = frame.t0_ns % wn
-    cells = offs_ns // wn + (t0_rem + offs_ns % wn) // wn  # split so t0 + offset never overflows int64
-    bounds = [0, *(np.flatnonzero(np.diff(cells)) + 1).tolist(), n]
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        if b <= a:
-            continue
-        t_a = _sample_ns(frame.t0_ns, a, fs)
+    t0 = frame.t0_ns
+    bounds = _bounds(t0, n, fs, wn)
+    if len(bounds) == 2:
+        pieces = [(0, bounds[1], dict(frame.channels))]  # whole frame: no slicing
+    else:
+        pieces = [(a, b, {name: v[a:b] for name, v in frame.channels.items()})
+                  for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    for a, _b, piece in pieces:
+        t_a = _sample_ns(t0, a, fs)
         if state.t0_ns is not None and state.t0_ns // wn != t_a // wn:
             out.append(_emit(state, complete=True))
         if state.t0_ns is None:
             state.t0_ns, state.sample_rate_hz = t_a, fs
-        state.pieces.append({name: v[a:b] for name, v in frame.channels.items()})
+        state.pieces.append(piece)
     # A window whose last sample is the last of its grid cell is complete now.
-    next_t = _sample_ns(frame.t0_ns, n, fs)
+    next_t = _sample_ns(t0, n, fs)
     if state.t0_ns is not None and next_t // wn != state.t0_ns // wn:
         out.append(_emit(state, complete=True))
     return state, out

@@ -1,6 +1,7 @@
 """Event-time windows: every sample in the grid cell of its own event time, whatever the framing."""
 
 import numpy as np
+import pytest
 from hypothesis import given, settings, strategies as st
 
 from piezowatch.ingest.frame import make_frame
@@ -46,3 +47,93 @@ def test_slow_rate_frame_spanning_many_cells():
     out = windows_of([f], 0.5)
     assert [(w.t0_ns, w.n) for w in out] == [(0, 1), (10_000 * 10**9, 1), (20_000 * 10**9, 1)]
     assert [w.complete for w in out] == [True, True, True]  # the next sample would be in another cell
+
+
+# --- the boundary search of push against the sample-wise rule it replaced --------------------
+
+from piezowatch.models import window as windowing  # noqa: E402
+
+
+def reference_push(state, frame, discontinuity):
+    """push as it was before the boundary search: every sample's cell, then the changes."""
+    out = []
+    fs = frame.sample_rate_hz
+    if discontinuity or (state.sample_rate_hz is not None and fs != state.sample_rate_hz):
+        state, out = flush(state)
+        state.after_discontinuity = True
+    wn = state.window_ns
+    n = frame.n
+    offs_ns = np.round(np.arange(n) * (1e9 / fs)).astype(np.int64)
+    t0_rem = frame.t0_ns % wn
+    cells = offs_ns // wn + (t0_rem + offs_ns % wn) // wn
+    bounds = [0, *(np.flatnonzero(np.diff(cells)) + 1).tolist(), n]
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if b <= a:
+            continue
+        t_a = windowing._sample_ns(frame.t0_ns, a, fs)
+        if state.t0_ns is not None and state.t0_ns // wn != t_a // wn:
+            out.append(windowing._emit(state, complete=True))
+        if state.t0_ns is None:
+            state.t0_ns, state.sample_rate_hz = t_a, fs
+        state.pieces.append({name: v[a:b] for name, v in frame.channels.items()})
+    next_t = windowing._sample_ns(frame.t0_ns, n, fs)
+    if state.t0_ns is not None and next_t // wn != state.t0_ns // wn:
+        out.append(windowing._emit(state, complete=True))
+    return state, out
+
+
+def _run(push_fn, frames, window_s):
+    state, out = WindowerState(window_s=window_s), []
+    for f, disc in frames:
+        state, done = push_fn(state, f, disc)
+        out += done
+    state, done = flush(state)
+    return out + done, state
+
+
+def _key(w):
+    return (w.t0_ns, w.n, w.grid_start_ns, w.sample_rate_hz, w.complete, w.after_discontinuity,
+            sorted(w.channels), [w.channels[k].tolist() for k in sorted(w.channels)])
+
+
+# Steps of x.5 ns (4e8 Hz: 2.5 ns, 2e9 Hz: 0.5 ns) put sample times on exact halves, where
+# rounding is half to even; 3e8 Hz gives thirds; 20 kHz is the bench's rate.
+RATES = st.one_of(st.sampled_from([20_000.0, 4e8, 2e9, 3e8, 1e9 / 1.5, 1e9 / 7.5, 1e4 / 3, 1.0]),
+                  st.floats(0.5, 2e9))
+
+
+@settings(max_examples=400, deadline=None)
+@given(data=st.data(), window_s=st.sampled_from([1e-7, 2.5e-7, 1e-6, 1e-5, 0.0333, 0.1, 0.5, 1.0]),
+       cell=st.integers(-2**30, 2**30))
+def test_push_equals_the_sample_wise_rule(data, window_s, cell):
+    wn = int(round(window_s * 1e9))
+    frames, t = [], None
+    for k in range(data.draw(st.integers(1, 6))):
+        fs = data.draw(RATES)
+        n = data.draw(st.integers(1, 300))
+        span = int(n * 1e9 / fs) + 2
+        if t is None or data.draw(st.booleans()):  # a jump: t0 near a cell boundary, before or after it
+            t = cell * wn + data.draw(st.integers(-min(span, 10 * wn), min(span, 10 * wn)))
+        disc = data.draw(st.booleans()) if k else False
+        chans = {"voltage": np.arange(n, dtype=np.float32) + 1000 * k, "current": np.full(n, k, np.float32)}
+        if data.draw(st.booleans()):
+            chans["temperature"] = np.ones(n, np.float32)
+        frames.append((make_frame(k, t, fs, **chans), disc))
+        t = frames[-1][0].end_ns + data.draw(st.sampled_from([0, 0, 1, -1, wn // 3]))
+    got, st_got = _run(push, frames, window_s)
+    want, st_want = _run(reference_push, frames, window_s)
+    assert [_key(w) for w in got] == [_key(w) for w in want]
+    assert st_got.to_dict() == st_want.to_dict()
+
+
+@pytest.mark.parametrize("fs,t0", [(4e8, 499_999_999), (4e8, 499_999_998), (2e9, 499_999_999),
+                                   (1e9 / 7.5, 499_999_000), (20_000.0, 499_990_000), (20_000.0, 0)])
+def test_push_splits_at_half_ns_sample_times_like_the_sample_wise_rule(fs, t0):
+    # Sample k at t0 + round(k * step) with step x.5 ns lands on a boundary (0.5 s) or a ns
+    # before it depending on half-to-even: the split index must follow it exactly.
+    n = 1000
+    f = make_frame(0, t0, fs, voltage=np.arange(n, dtype=np.float32), current=np.zeros(n, np.float32))
+    for window_s in (0.5, 1e-6):
+        got, _ = _run(push, [(f, False)], window_s)
+        want, _ = _run(reference_push, [(f, False)], window_s)
+        assert [_key(w) for w in got] == [_key(w) for w in want]
