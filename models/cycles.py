@@ -62,6 +62,7 @@ class Cycles:
 
 
 _EMPTY = np.zeros(0, dtype=np.int64)
+_OFFS = np.arange(4)
 
 
 def _median3(v: np.ndarray) -> np.ndarray:
@@ -72,6 +73,17 @@ def _median3(v: np.ndarray) -> np.ndarray:
     return out
 
 
+def _med3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    return np.maximum(np.minimum(a, b), np.minimum(np.maximum(a, b), c))
+
+
+def _majority(x: np.ndarray) -> np.ndarray:
+    """Of a boolean array padded by its end values, whether 2 of each 3 neighbours are set:
+    ``median3(v) > t`` is ``majority(v > t)``, so the thresholds need no filtered copy of v."""
+    a, b, c = x[:-2], x[1:-1], x[2:]
+    return (a & b) | (c & (a | b))
+
+
 def segment_cycles(voltage_v: np.ndarray, sample_rate_hz: float, hysteresis_frac: float = 0.1,
                    min_vpp_v: float = 1.0) -> Cycles:
     """Cut ``voltage_v`` into complete cycles at its rising mid-level crossings (vectorised)."""
@@ -79,36 +91,59 @@ def segment_cycles(voltage_v: np.ndarray, sample_rate_hz: float, hysteresis_frac
     # A finite sum means finite samples (an overflow of huge samples falls back to the exact test).
     if v.size < 8 or not (np.isfinite(v.sum()) or np.all(np.isfinite(v))):
         return Cycles(_EMPTY, np.zeros(0), float("nan"), 0.0)
-    vf = _median3(v)                             # isolated spikes cannot cross both thresholds
-    sub = vf[:: max(1, vf.size // 4096)]          # levels from a subsample: same answer, 4x cheaper
+    return _segment(v, sample_rate_hz, hysteresis_frac, min_vpp_v)
+
+
+def _segment(v: np.ndarray, sample_rate_hz: float, hysteresis_frac: float, min_vpp_v: float) -> Cycles:
+    """:func:`segment_cycles` of a float64 array known finite, of at least 8 samples."""
+    n = v.size
+    # The 3-sample median (isolated spikes cannot cross both thresholds) is never formed
+    # whole: the levels take it at a subsample, the thresholds by majority of 3 booleans,
+    # the interpolation at the few crossing samples. v padded by its end values keeps the
+    # ends (the median of (a, a, b) is a).
+    vp = np.empty(n + 2)
+    vp[1:-1] = v
+    vp[0], vp[-1] = v[0], v[-1]
+    st = max(1, n // 4096)                       # levels from a subsample: same answer, 4x cheaper
+    sub = _med3(vp[0:n:st], vp[1:n + 1:st], vp[2:n + 2:st])
     k_lo, k_hi = int(0.005 * (sub.size - 1)), int(0.995 * (sub.size - 1))
     part = np.partition(sub, [k_lo, k_hi])
     lo, hi = float(part[k_lo]), float(part[k_hi])
     if hi - lo < min_vpp_v:
         return Cycles(_EMPTY, np.zeros(0), float((hi + lo) / 2), float((hi - lo) / 2))
     mid, half = (hi + lo) / 2, (hi - lo) / 2
-    x = vf
-    x -= mid                                     # vf is a fresh array: centre it in place
+    # Rounding is monotonic, so median3(v) - mid is median3(v - mid): the same comparisons.
+    x = vp - mid
     h = hysteresis_frac * half
-    # Hysteresis without a loop: among the samples beyond a threshold, a rise is a high one
-    # following a low one; the state before the first such sample is unknown (no crossing).
-    high = x > h
-    d = np.flatnonzero(high | (x < -h))
-    if d.size < 2:
-        return Cycles(_EMPTY, np.zeros(0), float(mid), float(half))
-    up = high[d]
-    edges = d[np.flatnonzero(~up[:-1] & up[1:]) + 1]     # first sample above +h after being low
+    high = _majority(x > h)
+    low = _majority(x < -h)
+    # Hysteresis without a loop: among the ends of low runs and the starts of high runs (in
+    # sample order), an edge is a high start right after a low end: the last sample beyond a
+    # threshold before it was low. The state before the first such sample is unknown.
+    ev = np.empty(n, dtype=bool)
+    np.greater(high[1:], high[:-1], out=ev[1:])          # starts of high runs
+    ev[0] = False
+    ev[:-1] |= low[:-1] > low[1:]                        # ends of low runs
+    at = np.flatnonzero(ev)
+    up = high[at]
+    edges = at[1:][up[1:] > up[:-1]]                     # first sample above +h after being low
     if edges.size < 2:
         return Cycles(_EMPTY, np.zeros(0), float(mid), float(half))
-    z = np.flatnonzero(x <= 0)
-    # The last sample at or below mid before each edge: one exists (a low sample precedes
-    # every edge), and the sample after it is above mid, so x1 > x0 and 0 <= frac < 1.
-    j = z[np.searchsorted(z, edges) - 1]
-    x0, x1 = x[j], x[j + 1]
+    # The last sample at or below mid before each edge, the end of a run at or below mid: one
+    # exists (a low sample precedes every edge), and the sample after it is above mid, so
+    # x1 > x0 and 0 <= frac < 1.
+    neg = _majority(x <= 0)
+    r = np.flatnonzero(neg[:-1] > neg[1:])
+    j = r[np.searchsorted(r, edges) - 1]
+    w = vp[j[:, None] + _OFFS]                   # the filtered x at j and j + 1
+    x01 = _med3(w[:, :2], w[:, 1:3], w[:, 2:]) - mid
+    x0, x1 = x01[:, 0], x01[:, 1]
     frac = np.minimum(np.maximum(-x0 / (x1 - x0), 0.0), 1.0)
     cross = (j + frac) / sample_rate_hz
     bounds = j + 1                               # the cycle starts at the first sample above mid
-    keep = np.concatenate(([True], np.diff(bounds) > 1))
+    keep = np.empty(bounds.size, dtype=bool)
+    keep[0] = True
+    np.greater(bounds[1:] - bounds[:-1], 1, out=keep[1:])
     return Cycles(bounds[keep].astype(np.int64), cross[keep], float(mid), float(half))
 
 
