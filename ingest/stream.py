@@ -127,6 +127,10 @@ def _rate_changed(a: float, b: float) -> bool:
     return abs(a - b) > 1e-9 * max(abs(a), abs(b))
 
 
+#: The verdict of a frame continuing the stream exactly (the common case); frozen, so shared.
+_CONTINUES = Verdict(True, (), False, 0)
+
+
 def check_frame(state: StreamState, frame) -> tuple[StreamState, Verdict]:
     """Check one frame against the stream so far; pure (``state`` is not modified).
 
@@ -139,41 +143,52 @@ def check_frame(state: StreamState, frame) -> tuple[StreamState, Verdict]:
     rate = float(frame.sample_rate_hz)
     end = int(frame.end_ns)
 
-    if state.last_seq is None:
+    last_seq = state.last_seq
+    if last_seq is None:
         new = _replace(state, accepted=state.accepted + 1, last_seq=seq, last_t0_ns=t0,
                       last_end_ns=end, sample_rate_hz=rate, recent=[[seq, t0]])
         return new, Verdict(True, (), True, 0)
 
     gap_ns = t0 - state.last_end_ns
-    if [seq, t0] in state.recent:
-        return _replace(state, duplicates=state.duplicates + 1), Verdict(False, ("duplicate",), False, gap_ns)
-    # Half a sample of the previous stream: driver clock jitter, rounding of t0.
-    tol_ns = 0.5e9 / state.sample_rate_hz
+    # Accepted t0s strictly increase and the last is last_t0_ns, so a frame starting after it
+    # cannot repeat a recent one: the list is scanned only for frames that go back.
     if t0 <= state.last_t0_ns:
+        if [seq, t0] in state.recent:
+            return _replace(state, duplicates=state.duplicates + 1), Verdict(False, ("duplicate",), False, gap_ns)
         return _replace(state, backwards=state.backwards + 1), Verdict(False, ("backwards",), False, gap_ns)
+    # Half a sample of the previous stream: driver clock jitter, rounding of t0.
+    last_rate = state.sample_rate_hz
+    tol_ns = 0.5e9 / last_rate
     if gap_ns < -tol_ns:
         return _replace(state, overlaps=state.overlaps + 1), Verdict(False, ("overlap",), False, gap_ns)
+
+    recent = state.recent[-(RECENT - 1):]
+    recent.append([seq, t0])
+    if seq == last_seq + 1 and gap_ns <= tol_ns and (rate == last_rate or not _rate_changed(rate, last_rate)):
+        # The next frame of a continuous stream: nothing to count but the frame.
+        new = _replace(state, accepted=state.accepted + 1, last_seq=seq, last_t0_ns=t0, last_end_ns=end,
+                       sample_rate_hz=rate, recent=recent)
+        return new, (_CONTINUES if gap_ns == 0 else Verdict(True, (), False, gap_ns))
 
     events: list[str] = []
     changes: dict[str, int] = {}
     discontinuity = False
-    if seq <= state.last_seq:
+    if seq <= last_seq:
         events.append("restart")
         changes["restarts"] = state.restarts + 1
         discontinuity = True
-    elif seq > state.last_seq + 1:
+    elif seq > last_seq + 1:
         events.append("seq_gap")
         changes["seq_gaps"] = state.seq_gaps + 1
-        changes["missing_frames"] = state.missing_frames + (seq - state.last_seq - 1)
+        changes["missing_frames"] = state.missing_frames + (seq - last_seq - 1)
     if gap_ns > tol_ns:
         events.append("time_gap")
         changes["time_gaps"] = state.time_gaps + 1
         discontinuity = True
-    if _rate_changed(rate, state.sample_rate_hz):
+    if _rate_changed(rate, last_rate):
         events.append("rate_change")
         changes["rate_changes"] = state.rate_changes + 1
         discontinuity = True
-    recent = state.recent[-(RECENT - 1):] + [[seq, t0]]
     new = _replace(state, accepted=state.accepted + 1, last_seq=seq, last_t0_ns=t0, last_end_ns=end,
                   sample_rate_hz=rate, recent=recent, **changes)
     return new, Verdict(True, tuple(events), discontinuity, gap_ns)

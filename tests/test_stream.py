@@ -187,3 +187,74 @@ def test_any_shuffle_or_duplication_keeps_accepted_time_increasing(order, jitter
         assert b.t0_ns > a.t_ns()[-1]
     total = s.accepted + s.duplicates + s.backwards + s.overlaps
     assert total == len(order)
+
+
+# --- the in-order shortcut of check_frame against the rule-by-rule version it replaced -------
+
+from piezowatch.ingest import stream as stream_mod  # noqa: E402
+
+
+def reference_check_frame(state, frame):
+    """check_frame as it was before the shortcuts (recent list always scanned, events built)."""
+    _replace, _rate_changed = stream_mod._replace, stream_mod._rate_changed
+    seq, t0, rate, end = int(frame.seq), int(frame.t0_ns), float(frame.sample_rate_hz), int(frame.end_ns)
+    if state.last_seq is None:
+        new = _replace(state, accepted=state.accepted + 1, last_seq=seq, last_t0_ns=t0,
+                       last_end_ns=end, sample_rate_hz=rate, recent=[[seq, t0]])
+        return new, Verdict(True, (), True, 0)
+    gap_ns = t0 - state.last_end_ns
+    if [seq, t0] in state.recent:
+        return _replace(state, duplicates=state.duplicates + 1), Verdict(False, ("duplicate",), False, gap_ns)
+    tol_ns = 0.5e9 / state.sample_rate_hz
+    if t0 <= state.last_t0_ns:
+        return _replace(state, backwards=state.backwards + 1), Verdict(False, ("backwards",), False, gap_ns)
+    if gap_ns < -tol_ns:
+        return _replace(state, overlaps=state.overlaps + 1), Verdict(False, ("overlap",), False, gap_ns)
+    events, changes, discontinuity = [], {}, False
+    if seq <= state.last_seq:
+        events.append("restart")
+        changes["restarts"] = state.restarts + 1
+        discontinuity = True
+    elif seq > state.last_seq + 1:
+        events.append("seq_gap")
+        changes["seq_gaps"] = state.seq_gaps + 1
+        changes["missing_frames"] = state.missing_frames + (seq - state.last_seq - 1)
+    if gap_ns > tol_ns:
+        events.append("time_gap")
+        changes["time_gaps"] = state.time_gaps + 1
+        discontinuity = True
+    if _rate_changed(rate, state.sample_rate_hz):
+        events.append("rate_change")
+        changes["rate_changes"] = state.rate_changes + 1
+        discontinuity = True
+    recent = state.recent[-(RECENT - 1):] + [[seq, t0]]
+    new = _replace(state, accepted=state.accepted + 1, last_seq=seq, last_t0_ns=t0, last_end_ns=end,
+                   sample_rate_hz=rate, recent=recent, **changes)
+    return new, Verdict(True, tuple(events), discontinuity, gap_ns)
+
+
+STEPS = st.sampled_from([1, 1, 1, 1, 0, 2, 5, -1, -4])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(STEPS,                                     # seq step
+                          STEPS,                                     # time step, in frames
+                          st.sampled_from([0, 0, 0, 1, -1, 49_999, 50_001, -50_001, 3_000_000]),  # ns off the slot
+                          st.sampled_from([FS, FS, FS, FS * (1 + 1e-12), FS * (1 + 1e-6), 20_000.0]),
+                          st.sampled_from([N, N, N, 1, 250]),
+                          st.booleans()),                            # a driver restart (seq 0)
+                min_size=1, max_size=60))
+def test_check_frame_equals_the_rule_by_rule_version(spec):
+    # Mostly in order (the shortcut), with duplicates, re-orders, jitter, gaps, rate changes.
+    frames, seq, slot = [], 0, 0
+    for dseq, dslot, off, fs, n, restart in spec:
+        seq, slot = (0 if restart else max(0, seq + dseq)), slot + dslot
+        frames.append(frame(seq, t0_ns=T0 + slot * FRAME_NS + off, fs=fs, n=n))
+    frames += [frame(seq + 1 + k, slot + 1 + k) for k in range(RECENT + 3)]  # a clean tail fills the recent list
+    s, r = StreamState(), StreamState()
+    for f in frames:
+        s, v = check_frame(s, f)
+        r, w = reference_check_frame(r, f)
+        assert v == w
+        assert s.to_dict() == r.to_dict()
+        s = StreamState.from_dict(json.loads(json.dumps(s.to_dict())))  # and the same after a resume
