@@ -48,6 +48,10 @@ KNOWN_MASK = sum(CHANNEL_BITS)
 # Longest frame span in ns event time can carry (int64).
 _MAX_SPAN_NS = float(2**63 - 1)
 
+# Channel names of every mask, in payload order (decode looks them up per frame).
+_NAMES_OF_MASK: dict[int, tuple[str, ...]] = {
+    m: tuple(name for bit, name in CHANNEL_BITS.items() if m & bit) for m in range(KNOWN_MASK + 1)}
+
 REASONS = ("magic", "version", "length", "n", "sample_rate", "channels", "non_finite")
 
 
@@ -69,7 +73,7 @@ class SampleBlock:
 
     @property
     def n(self) -> int:
-        return int(len(self.channels["voltage"]))
+        return len(self.channels["voltage"])
 
     @property
     def voltage_v(self) -> np.ndarray:
@@ -131,17 +135,23 @@ def decode(buf: bytes | bytearray | memoryview) -> Frame:
     if not span_ns < _MAX_SPAN_NS:
         raise FrameError("sample_rate", f"sample rate {rate!r} Hz makes {n} samples span {span_ns:.3g} ns, "
                                         "beyond int64 event time")
-    names = [name for bit, name in CHANNEL_BITS.items() if mask & bit]
-    expected = HEADER_BYTES + 4 * n * len(names)
+    names = _NAMES_OF_MASK[mask]
+    k = len(names)
+    expected = HEADER_BYTES + 4 * n * k
     if size != expected:
         raise FrameError("length", f"frame is {size} bytes, header says {expected}")
-    data = np.frombuffer(buf, dtype="<f4", count=n * len(names), offset=HEADER_BYTES)
+    data = np.frombuffer(buf, dtype="<f4", count=n * k, offset=HEADER_BYTES)
     if not np.isfinite(data).all():
         bad = int(np.count_nonzero(~np.isfinite(data)))
         raise FrameError("non_finite", f"{bad} NaN or Inf samples")
-    block = data.astype(np.float32).reshape(len(names), n)  # native-endian copy, detached from buf
-    return Frame(seq=int(seq), t0_ns=int(t0_ns), sample_rate_hz=float(rate),
-                 channels={name: block[k] for k, name in enumerate(names)})
+    block = data.astype(np.float32).reshape(k, n)  # native-endian copy, detached from buf
+    frame = _new_frame(Frame)  # the frozen dataclass's __init__ sets each field through object.__setattr__
+    frame.__dict__.update(seq=int(seq), t0_ns=int(t0_ns), sample_rate_hz=float(rate),
+                          channels={name: block[j] for j, name in enumerate(names)})
+    return frame
+
+
+_new_frame = object.__new__
 
 
 def encode(frame: Frame) -> bytes:

@@ -101,3 +101,23 @@ def test_slow_but_representable_rate_still_decodes():
     v = np.zeros(100, np.float32)
     frame = decode(encode(make_frame(0, 0, 1e-3, voltage=v, current=v)))
     assert frame.end_ns == 100_000 * 10**9  # 100 samples at 1 mHz: 1e5 s
+
+
+@pytest.mark.parametrize("mask", [m for m in range(32) if m & 3 == 3])
+def test_decoded_frame_is_a_whole_frozen_frame_for_every_mask(mask):
+    # decode builds the Frame without its __init__ and takes the channel names from a table:
+    # the result must be the same dataclass instance a constructor gives, channels in mask order.
+    import dataclasses
+    from piezowatch.ingest.frame import CHANNEL_BITS, Frame
+    names = [name for bit, name in CHANNEL_BITS.items() if mask & bit]
+    chans = {name: np.arange(5, dtype=np.float32) + 10 * k for k, name in enumerate(names)}
+    f = decode(encode(Frame(seq=3, t0_ns=-7, sample_rate_hz=1e3, channels=dict(reversed(chans.items())))))
+    assert type(f) is Frame and f.mask == mask and list(f.channels) == names
+    assert (f.seq, f.t0_ns, f.sample_rate_hz, f.n, f.end_ns) == (3, -7, 1e3, 5, -7 + 5_000_000)
+    assert all(type(v) is int for v in (f.seq, f.t0_ns)) and type(f.sample_rate_hz) is float
+    for name in names:
+        np.testing.assert_array_equal(f.channels[name], chans[name])
+        assert f.channels[name].dtype == np.float32 and f.channels[name].flags.writeable
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        f.seq = 4
+    assert dataclasses.replace(f, seq=4).seq == 4 and "seq=3" in repr(f)
