@@ -67,14 +67,21 @@ class ImpactState:
     # The last samples, as context for the template (two cycles each side); the
     # last ``tail_unreported`` of them were not searched yet (their right-hand
     # neighbours were still to come).
+    # ``tail_i_clean``: the same current less its mains pickup (the template's input; empty
+    # when the window had no mains wave), so the context needs no refit. The tails are lists
+    # or, between windows, numpy arrays (to_dict gives lists).
     tail_v: list = field(default_factory=list)
     tail_i: list = field(default_factory=list)
+    tail_i_clean: list = field(default_factory=list)
     tail_end_ns: int | None = None
     tail_fs: float | None = None
     tail_unreported: int = 0
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        for k in ("tail_v", "tail_i", "tail_i_clean"):
+            d[k] = np.asarray(d[k], dtype=np.float64).tolist()
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ImpactState":
@@ -92,21 +99,24 @@ def _mad_sigma(x: np.ndarray) -> float:
     return 1.4826 * _median(np.abs(x - _median(x)))
 
 
-def drive_period_samples(v: np.ndarray) -> float | None:
-    """Mean drive period [samples] from the upward crossings of V - mean (interpolated), or None."""
-    x = v - float(np.mean(v))
-    amp = float(np.ptp(v))
-    if amp <= 0:
+def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | None:
+    """Mean drive period [samples] from the upward crossings of V - mean (interpolated), or None.
+    ``ptp``: V's peak-to-peak when the caller has it already."""
+    n = v.size
+    if n < 2:
         return None
+    amp = float(v.max()) - float(v.min()) if ptp is None else float(ptp)
+    if not amp > 0:
+        return None
+    x = v - float(v.sum()) / n                   # np.mean's value
     # Hysteresis against noise: a crossing counts only after the signal went below -10 % of the swing.
-    lo = x < -0.1 * amp / 2
-    hi = x > 0.1 * amp / 2
-    state = np.where(lo, -1, np.where(hi, 1, 0))
+    # State -1 (low), 0, +1 (high) as int8 from the two masks' bytes: no np.where passes.
+    state = (x > 0.1 * amp / 2).view(np.int8) - (x < -0.1 * amp / 2).view(np.int8)
     nz = np.flatnonzero(state)
     if nz.size < 2:
         return None
     s = state[nz]
-    up = nz[1:][(s[1:] == 1) & (s[:-1] == -1)]   # first "high" sample after a "low" one
+    up = nz[1:][(s[1:] - s[:-1]) == 2]           # first "high" sample after a "low" one
     if up.size < 3:
         return None
     # Interpolate the zero crossing just before each of those samples.
@@ -117,7 +127,9 @@ def drive_period_samples(v: np.ndarray) -> float | None:
     frac = np.where(x1 != x0, -x0 / np.where(x1 != x0, x1 - x0, 1.0), 0.0)
     tc = k + frac
     per = np.diff(tc)
-    med = float(np.sort(per)[per.size // 2]) if per.size % 2 else float(np.median(per))
+    srt = np.sort(per)
+    h = per.size // 2
+    med = float(srt[h]) if per.size % 2 else float((srt[h - 1] + srt[h]) / 2)   # np.median's value
     return med if np.all(np.abs(per - med) < 0.05 * med + 2) else None
 
 
@@ -128,92 +140,110 @@ def _shift_range(n: int, d: float) -> tuple[int, int, int, float]:
     return max(0, -fl), min(n, n - fl - (1 if f > 0 else 0)), fl, f
 
 
-def _shift(x: np.ndarray, d: float, fill: float = np.nan) -> np.ndarray:
-    """x(t + d) by linear interpolation, ``fill`` (NaN) outside; a constant shift is two slices."""
-    n = x.size
-    a, b, fl, f = _shift_range(n, d)
-    out = np.full(n, fill)
-    # Output sample j reads x[j + fl] and x[j + fl + 1] with weights 1 - f and f.
-    if b > a:
-        lo = x[a + fl:b + fl]
-        if f > 0:
-            hi = x[a + fl + 1:b + fl + 1]
-            np.subtract(hi, lo, out=out[a:b])
-            out[a:b] *= f
-            out[a:b] += lo
-        else:
-            out[a:b] = lo
-    return out
+def _shifted(x: np.ndarray, dx: np.ndarray, s0: int, s1: int, fl: int, f: float) -> np.ndarray:
+    """x(t + fl + f) for output samples [s0, s1) (inside x), by linear interpolation;
+    ``dx`` = np.diff(x), shared by the shifts. A view of x when f == 0: not to be written."""
+    lo = x[s0 + fl:s1 + fl]
+    if f > 0:
+        out = np.multiply(dx[s0 + fl:s1 + fl], f)   # (x[j+1] - x[j])·f + x[j]
+        out += lo
+        return out
+    return lo
 
 
-def _median_cols(stack: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per column of a column-sorted stack (+inf for missing, sorted last): the median of the
-    finite values (np.nanmedian's value; NaN when none) and the spread of the middle two
-    (0 unless the column is full)."""
-    k = stack.shape[0]
-    cnt = np.isfinite(stack).sum(axis=0)
-    j = np.arange(stack.shape[1])
-    lo_i, hi_i = np.maximum((cnt - 1) // 2, 0), np.minimum(np.maximum(cnt // 2, 0), k - 1)
-    tmpl = np.where(cnt > 0, (stack[lo_i, j] + stack[hi_i, j]) / 2, np.nan)
-    with np.errstate(invalid="ignore"):   # inf - inf where a column is not full: not used
-        spread = np.where(cnt == k, stack[2] - stack[1], 0.0) if k > 2 else np.zeros(stack.shape[1])
-    return tmpl, spread
+def _median_rows(rows: list[np.ndarray], k: int, spread: bool) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Elementwise median of the rows (np.nanmedian's value over the neighbours present) and,
+    when all ``k`` are present, the spread of the middle two (else None: zero)."""
+    c = len(rows)
+    if c == 0:
+        return None, None
+    if c == 1:
+        return rows[0], None
+    if c == 2:
+        t = np.add(rows[0], rows[1])
+        t *= 0.5
+        return t, None
+    if c == 3:
+        a, b, d = rows
+        t = np.minimum(a, b)
+        u = np.maximum(a, b)
+        np.minimum(u, d, out=u)
+        return np.maximum(t, u, out=t), None
+    if c == 4:
+        # The middle two of four: max of the pairs' minima, min of their maxima (6 elementwise
+        # ops, no sort): the median is their mean, the spread their distance.
+        a, b, d, e = rows
+        p, q = np.minimum(a, b), np.minimum(d, e)
+        pp, qq = np.maximum(a, b), np.maximum(d, e)
+        np.maximum(p, q, out=p)
+        np.minimum(pp, qq, out=pp)
+        sp = None
+        if spread and c == k:
+            sp = np.subtract(pp, p, out=q)
+            np.abs(sp, out=sp)
+        t = np.add(p, pp, out=p)
+        t *= 0.5
+        return t, sp
+    srt = np.sort(np.vstack(rows), axis=0)
+    t = (srt[(c - 1) // 2] + srt[c // 2]) / 2
+    return t, (srt[2] - srt[1] if spread and c == k and k > 2 else None)
 
 
-def _template_residual(x: np.ndarray, period: float, cycles=(-2, -1, 1, 2)) -> tuple[np.ndarray, np.ndarray]:
+def _template_residual(x: np.ndarray, period: float, cycles=(-2, -1, 1, 2), spread: bool = True,
+                       dx: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None, bool]:
     """x less the median of its neighbouring cycles at the same phase (a cycle-synchronous
-    template, robust to an impact in one of them), and the spread of the two middle
-    neighbours (large where the template cannot be trusted: a current jump smeared by a
-    fractional shift, a changing drive)."""
+    template, robust to an impact in one of them), the spread of the two middle neighbours
+    (large where the template cannot be trusted: a current jump smeared by a fractional
+    shift, a changing drive; zero where not all neighbours exist; None unless ``spread``),
+    and whether every sample had a neighbour (else NaN there).
+
+    The span is cut where a neighbour enters or leaves it: each piece takes the neighbours
+    it has as slices (no fill values, no NaN handling), the interior all of them."""
     n = x.size
-    rows = [_shift(x, k * period, np.inf) for k in cycles]   # outside: +inf, sorts last
-    if len(rows) != 4:
-        tmpl, spread = _median_cols(np.sort(np.vstack(rows), axis=0))
-        return x - tmpl, spread
-    # A 4-input sorting network (5 compare-exchanges), elementwise: far cheaper than
-    # np.sort along the short axis and np.nanmedian's masked path.
-    a, b, c, d = rows
-    a, b = np.minimum(a, b), np.maximum(a, b)
-    c, d = np.minimum(c, d), np.maximum(c, d)
-    a, c = np.minimum(a, c), np.maximum(a, c)
-    b, d = np.minimum(b, d), np.maximum(b, d)
-    b, c = np.minimum(b, c), np.maximum(b, c)
-    # Columns where every neighbour exists (all but the ends): median (b + c)/2, spread c - b.
     ranges = [_shift_range(n, k * period) for k in cycles]
-    f0, f1 = max(r[0] for r in ranges), min(r[1] for r in ranges)
-    f1 = max(f0, f1)
-    tmpl = np.add(b, c)
-    tmpl *= 0.5
-    spread = np.zeros(n)
-    np.subtract(c[f0:f1], b[f0:f1], out=spread[f0:f1])
-    for s0, s1 in ((0, f0), (f1, n)):            # the ends: fewer neighbours
-        if s1 > s0:
-            t, sp = _median_cols(np.vstack([a[s0:s1], b[s0:s1], c[s0:s1], d[s0:s1]]))
-            tmpl[s0:s1], spread[s0:s1] = t, sp
-    tmpl = np.subtract(x, tmpl, out=tmpl)
-    return tmpl, spread
+    if dx is None and any(r[3] > 0 for r in ranges):
+        dx = np.diff(x)
+    cuts = sorted({0, n, *(min(max(r[j], 0), n) for r in ranges for j in (0, 1))})
+    res = np.empty(n)
+    sp = np.zeros(n) if spread else None
+    full = True
+    for s0, s1 in zip(cuts[:-1], cuts[1:]):
+        if s1 <= s0:
+            continue
+        rows = [_shifted(x, dx, s0, s1, fl, f) for a, b, fl, f in ranges if a <= s0 and s1 <= b]
+        tmpl, spr = _median_rows(rows, len(cycles), spread)
+        if tmpl is None:
+            res[s0:s1] = np.nan
+            full = False
+            continue
+        np.subtract(x[s0:s1], tmpl, out=res[s0:s1])
+        if spr is not None:
+            sp[s0:s1] = spr
+    return res, sp, full
 
 
-def _block_sigma(r: np.ndarray, good: np.ndarray, block: int, fallback: float) -> np.ndarray:
-    """Robust σ per block of samples (masked samples ignored), one value per sample."""
+def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float) -> np.ndarray:
+    """Robust σ per block of samples (``mask``ed samples ignored), one value per block."""
     m = r.size
     nb = -(-m // block)
     x = np.full(nb * block, np.inf)
-    x[:m] = np.where(good, r, np.inf)
+    x[:m] = r
+    np.copyto(x[:m], np.inf, where=mask)
     x = x.reshape(nb, block)
-    # Per-row medians of the finite (kept) samples, as np.nanmedian but by one sort per row
-    # (masked samples are +inf: they sort last).
-    cnt = np.sum(np.isfinite(x), axis=1)
+    # Kept samples per block, from the mask (r is finite).
+    starts = np.arange(0, m, block)
+    cnt = np.diff(np.append(starts, m)) - np.add.reduceat(mask.view(np.uint8), starts, dtype=np.int64)
+    # Per-row medians of the kept samples, as np.nanmedian but by one sort per row
+    # (masked samples are +inf: they sort last, and stay +inf as deviations).
     med = _row_median(np.sort(x, axis=1), cnt)
-    dev = np.abs(x - med[:, None])
-    dev[~np.isfinite(x)] = np.inf
+    dev = np.subtract(x, med[:, None], out=x)
+    np.abs(dev, out=dev)
     sig = 1.4826 * _row_median(np.sort(dev, axis=1), cnt)
     sig = np.where((cnt >= 32) & np.isfinite(sig), sig, fallback)
     # A block's σ is the largest of it and its neighbours: at the edge between a quiet and a
     # busy stretch (drive stopping), the busy one's noise is not judged by the quiet one's.
     padded = np.concatenate(([sig[0]], sig, [sig[-1]]))
-    sig = np.maximum.reduce([padded[:-2], padded[1:-1], padded[2:]])
-    return np.repeat(sig, block)[:m]
+    return np.maximum(np.maximum(padded[:-2], padded[1:-1]), padded[2:])
 
 
 def _row_median(sorted_rows: np.ndarray, cnt: np.ndarray) -> np.ndarray:
@@ -234,75 +264,80 @@ def _slow_reach(fs: float) -> int:
 
 
 def _dilate(mask: np.ndarray, reach: int) -> np.ndarray:
-    """True within ``reach`` samples of a True (running count by a cumulative sum, by slices)."""
-    n = mask.size
-    c = np.empty(n + 1, dtype=np.int64)
-    c[0] = 0
-    np.cumsum(mask, out=c[1:])
-    r = max(int(reach), 0)
-    hi = np.full(n, c[n])                        # c[min(j + r + 1, n)]
-    k = max(n - r - 1, 0)
-    hi[:k] = c[r + 1:r + 1 + k]
-    lo = np.zeros(n, dtype=np.int64)             # c[max(j - r, 0)]
-    if n > r:
-        lo[r:] = c[:n - r]
-    return (hi - lo) > 0
+    """True within ``reach`` samples of a True: the mask OR-ed with copies of itself shifted
+    both ways, the reach growing to up to three times per step (log(reach) passes over bytes)."""
+    out = mask.copy()
+    r, n = max(int(reach), 0), mask.size
+    done = 0
+    while done < r and done < n:
+        s = min(2 * done + 1, r - done)         # a reach-`done` mask shifted by <= 2·done+1 leaves no gap
+        prev = out.copy()
+        out[s:] |= prev[:n - s]
+        out[:n - s] |= prev[s:]
+        done += s
+    return out
 
 
-def _kinks(v: np.ndarray) -> np.ndarray:
-    """Kinks of V (corners, steps, drive start/stop): outliers of its second difference."""
-    d2 = np.abs(np.diff(v, 2))
+def _kinks(v: np.ndarray, dv: np.ndarray | None = None) -> np.ndarray:
+    """Kinks of V (corners, steps, drive start/stop): outliers of its second difference
+    (``dv`` = np.diff(v) when the caller has it)."""
+    d2 = np.diff(np.diff(v) if dv is None else dv)
+    np.abs(d2, out=d2)
     kink = np.zeros(v.size, dtype=bool)
     if d2.size:
         sub = d2[::max(1, d2.size // 4096)]     # the levels from a subsample (see _mad_sigma)
         med = _median(sub)
-        kink[1:-1] = d2 > med + 10 * 1.4826 * _median(np.abs(sub - med)) + 1e-12
+        np.greater(d2, med + 10 * 1.4826 * _median(np.abs(sub - med)) + 1e-12, out=kink[1:-1])
     return kink
 
 
-def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
-             ) -> tuple[np.ndarray, np.ndarray, float | None, np.ndarray]:
-    """The current the drive does not explain, the mask of samples not to trust, the period
-    used (None: slow branch) and the baseline's uncertainty per sample [A].
+def _template_period(v: np.ndarray, ptp: float) -> float | None:
+    """The drive period [samples] when the template branch applies (>= 5 cycles, >= 8 samples each)."""
+    period = drive_period_samples(v, ptp) if ptp > 0 else None
+    return period if period is not None and 5 * period <= v.size and period >= 8 else None
 
-    A periodic drive with >= 5 cycles in the window: cycle-synchronous
-    template (the measured voltage's derivative is too noisy at high sample
-    rates to explain the current sample by sample); drive changes show as a
-    template mismatch of V itself and are masked. Otherwise (slow drives, no
-    drive): a robust 20 ms cubic Savitzky-Golay baseline of the current,
-    kinks of V masked, and the baseline's uncertainty (its disagreement
-    with a running median).
-    """
-    n = v.size
-    period = drive_period_samples(v) if float(np.ptp(v)) > 0 else None
-    if period is not None and 5 * period <= n and period >= 8:
-        # Mains pickup is not cycle-synchronous with the drive: remove it first.
-        fit = fit_capacitor(v, i, fs, mains_hz, noise=False)   # only its mains wave is used
-        r, spread = _template_residual(i - fit["mains_wave_a"], period)
-        rv, _ = _template_residual(v, period)
+
+def _template_branch(v: np.ndarray, i_clean: np.ndarray, period: float, ptp: float
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Residual and mask of the periodic-drive branch (``i_clean``: the current less mains)."""
+    dv = np.diff(v)
+    r, spread, full_i = _template_residual(i_clean, period)
+    rv, _, full_v = _template_residual(v, period, spread=False, dx=dv)
+    if full_i and full_v:
+        # Every sample has a neighbour cycle (always, with 5 cycles in the span): all finite.
+        sv, si = _mad_sigma(rv), _mad_sigma(r)
+        bad = np.abs(rv, out=rv) > 6 * sv + 1e-9 * ptp
+    else:
         ok = np.isfinite(rv) & np.isfinite(r)
         sv = _mad_sigma(rv[ok]) if ok.any() else 0.0
         si = _mad_sigma(r[ok]) if ok.any() else 0.0
-        bad = ~ok | (np.abs(np.nan_to_num(rv)) > 6 * sv + 1e-9 * float(np.ptp(v)))
-        # A drive change anywhere in the template's reach (two cycles) spoils it.
-        mask = _dilate(bad, int(2 * period) + 3)
-        mask |= _dilate(spread > 4 * si, 3)
-        # Kinks of V (waveform corners): the current jumps there and a fractional
-        # cycle shift smears the jump.
-        mask |= _dilate(_kinks(v), 3)
-        return np.nan_to_num(r), mask, period, np.zeros(r.size)
+        bad = ~ok | (np.abs(np.nan_to_num(rv)) > 6 * sv + 1e-9 * ptp)
+        r = np.nan_to_num(r)
+    # A drive change anywhere in the template's reach (two cycles) spoils it. The three
+    # masks' common 3-sample dilation is taken once (dilations compose and distribute over OR).
+    core = _dilate(bad, int(2 * period)) if bad.any() else bad
+    core |= spread > 4 * si
+    # Kinks of V (waveform corners): the current jumps there and a fractional
+    # cycle shift smears the jump.
+    core |= _kinks(v, dv)
+    return r, _dilate(core, 3)
+
+
+def _slow_branch(v: np.ndarray, i: np.ndarray, fs: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Residual, mask and baseline uncertainty of the slow-drive (or no drive) branch."""
     # Slow drive (or none): the drive's current changes little within 20 ms, an impact
     # lasts a few ms. Two baselines: a robust (outlier-reweighted) cubic Savitzky-Golay
     # fit, unbiased on smooth currents, and a running median, exact at the jumps of a
     # slow triangle's current. Where they disagree the baseline is uncertain by that much;
     # the detector's threshold is raised by it (``uncertainty``).
     # scipy.signal and scipy.ndimage take ~1 s to import: only when a slow drive needs them.
+    n = v.size
     width = _slow_width(fs)
     reach = _slow_reach(fs)
     if 2 * reach >= n:
         # The ends' mask covers every sample (a window shorter than the filters, or an absurd
         # sample rate whose 20 ms filters would need GiB): nothing to search, no filtering.
-        return np.zeros(n), np.ones(n, dtype=bool), None, np.zeros(n)
+        return np.zeros(n), np.ones(n, dtype=bool), np.zeros(n)
     from scipy.ndimage import median_filter
     from scipy.signal import savgol_filter
     b0 = median_filter(i, size=width, mode="nearest")
@@ -316,28 +351,94 @@ def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     r = i - b2
     mask = _dilate(_kinks(v), reach)
     mask[:reach] = mask[-reach:] = True  # the window's ends: one-sided filters
-    return r, mask, None, np.abs(b2 - b0)
+    return r, mask, np.abs(b2 - b0)
+
+
+def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0), *,
+             i_clean: np.ndarray | None = None
+             ) -> tuple[np.ndarray, np.ndarray, float | None, np.ndarray]:
+    """The current the drive does not explain, the mask of samples not to trust, the period
+    used (None: slow branch) and the baseline's uncertainty per sample [A].
+
+    A periodic drive with >= 5 cycles in the window: cycle-synchronous
+    template (the measured voltage's derivative is too noisy at high sample
+    rates to explain the current sample by sample) of the current less its
+    mains pickup (``i_clean`` when given, else the capacitor fit's mains wave
+    is subtracted); drive changes show as a template mismatch of V itself and
+    are masked. Otherwise (slow drives, no drive): a robust 20 ms cubic
+    Savitzky-Golay baseline of the current, kinks of V masked, and the
+    baseline's uncertainty (its disagreement with a running median).
+    """
+    ptp = float(v.max()) - float(v.min()) if v.size else 0.0
+    period = _template_period(v, ptp)
+    if period is not None:
+        if i_clean is None:
+            # Mains pickup is not cycle-synchronous with the drive: remove it first.
+            i_clean = i - fit_capacitor(v, i, fs, mains_hz, noise=False)["mains_wave_a"]
+        r, mask = _template_branch(v, i_clean, period, ptp)
+        return r, mask, period, np.zeros(v.size)
+    r, mask, unc = _slow_branch(v, i, fs)
+    return r, mask, None, unc
+
+
+def _mains_of(mains_a: Any, n: int) -> np.ndarray | None:
+    """The window's mains pickup from an earlier stage, if it is one (float64, n samples, finite)."""
+    if (isinstance(mains_a, np.ndarray) and mains_a.dtype == np.float64 and mains_a.shape == (n,)
+            and math.isfinite(float(mains_a.sum()))):   # a finite sum: finite samples
+        return mains_a
+    return None
+
+
+_EMPTY = np.zeros(0)
 
 
 def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns: int = 0,
-           d_eff_c_per_n: float | None = None, config: dict[str, Any] | None = None
-           ) -> tuple[list[dict[str, Any]], ImpactState]:
-    """Impact events in one window (module docstring); returns (events, new state)."""
+           d_eff_c_per_n: float | None = None, config: dict[str, Any] | None = None,
+           mains_a: np.ndarray | None = None) -> tuple[list[dict[str, Any]], ImpactState]:
+    """Impact events in one window (module docstring); returns (events, new state).
+
+    ``mains_a``: the window's mains pickup [A] as an earlier stage fitted it (the
+    diagnostics stage's ``window_mains_a``); without it the detector fits its own
+    where the template needs it."""
     cfg = {**DEFAULTS, **(config or {})}
     st = copy.copy(state)   # detect rebinds the tails, never mutates them: no deep copy per window
     st.noise_a = None
     v = np.asarray(v, dtype=np.float64)
     i = np.asarray(i, dtype=np.float64)
     n = v.size
-    if n < 32 or not (np.isfinite(v).all() and np.isfinite(i).all()):
-        st.tail_v, st.tail_i, st.tail_unreported, st.tail_end_ns = [], [], 0, None
+    # A finite sum: finite samples (an overflow of huge finite ones falls back to the exact test).
+    finite = (math.isfinite(float(v.sum())) and math.isfinite(float(i.sum()))) or (
+        bool(np.isfinite(v).all()) and bool(np.isfinite(i).all()))
+    if n < 32 or not finite:
+        st.tail_v, st.tail_i, st.tail_i_clean, st.tail_unreported, st.tail_end_ns = [], [], [], 0, None
         return [], st
-    contiguous = (st.tail_end_ns is not None and st.tail_fs == fs and st.tail_v
-                  and abs(st.tail_end_ns - t0_ns) <= 0.5e9 / fs)
+    contiguous = (st.tail_end_ns is not None and st.tail_fs == fs and len(st.tail_v)
+                  and len(st.tail_i) == len(st.tail_v) and abs(st.tail_end_ns - t0_ns) <= 0.5e9 / fs)
     nc = len(st.tail_v) if contiguous else 0
     xv = np.concatenate((np.asarray(st.tail_v, dtype=np.float64), v)) if nc else v
     xi = np.concatenate((np.asarray(st.tail_i, dtype=np.float64), i)) if nc else i
-    r, mask, period, unc = residual(xv, xi, fs, tuple(cfg["mains_hz"]))
+    # The context's current less mains, kept from the last window (none: an older checkpoint,
+    # or a last window that had no mains wave).
+    tail_clean = np.asarray(st.tail_i_clean, dtype=np.float64) if nc and len(st.tail_i_clean) == nc else None
+    clean_ok = nc == 0 or tail_clean is not None
+    mains = _mains_of(mains_a, n)
+    ptp = float(xv.max()) - float(xv.min())
+    period = _template_period(xv, ptp)
+    xic = None
+    if period is not None:
+        if clean_ok:
+            if mains is None:
+                # Mains pickup is not cycle-synchronous with the drive: remove it first.
+                mains = fit_capacitor(v, i, fs, tuple(cfg["mains_hz"]), noise=False)["mains_wave_a"]
+            xic = np.concatenate((tail_clean, i - mains)) if nc else i - mains
+        else:
+            xic = xi - fit_capacitor(xv, xi, fs, tuple(cfg["mains_hz"]), noise=False)["mains_wave_a"]
+        r, mask = _template_branch(xv, xic, period, ptp)
+        unc = None
+    else:
+        r, mask, unc = _slow_branch(xv, xi, fs)
+        if mains is not None and clean_ok:   # the next window's template context
+            xic = np.concatenate((tail_clean, i - mains)) if nc else i - mains
     m = xv.size
     # Samples whose right-hand context is still to come wait for the next window.
     hold = int(math.ceil(2 * period)) + 4 if period is not None else _slow_reach(fs)
@@ -346,23 +447,41 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     lo = nc - st.tail_unreported if nc else min(hold, m)
     hi = max(lo, m - hold)
     keep = min(m, 2 * hold)
-    st.tail_v, st.tail_i = (xv[m - keep:].tolist(), xi[m - keep:].tolist()) if keep else ([], [])
+    # Tails as arrays (copies, not views of the span); to_dict makes them lists.
+    st.tail_v, st.tail_i = xv[m - keep:].copy(), xi[m - keep:].copy()
+    st.tail_i_clean = xic[m - keep:].copy() if xic is not None else _EMPTY
     st.tail_unreported, st.tail_end_ns, st.tail_fs = m - hi, t0_ns + int(round(n * 1e9 / fs)), fs
 
     def t_of(j: int) -> int:
         return t0_ns + int(round((j - nc) * 1e9 / fs))
 
-    good = ~mask
-    if good.sum() < 16:
+    n_good = m - int(np.count_nonzero(mask))
+    if n_good < 16:
         return [], st
-    sigma = max(_mad_sigma(r[good]), float(cfg["min_sigma_a"]), 1e-18)
+    good = ~mask
+    # The span's σ from a regular subsample of its kept samples (see _mad_sigma).
+    step = max(1, n_good // 4096)
+    sub = r[::step][good[::step]]
+    floor = max(float(cfg["min_sigma_a"]), 1e-18)
+    sigma = max(_mad_sigma(sub), floor)
     st.noise_a = sigma
     # The noise is local: a drive stopping or changing inside the span changes it.
     # At most the whole span (one block): the same medians, no huge padding at absurd rates.
     block = min(max(int(0.025 * fs), 4 * int(period or 0), 64), m)
-    local = _block_sigma(r, good, block, sigma)
-    local = np.maximum(local, max(float(cfg["min_sigma_a"]), 1e-18))
-    over = good & (np.abs(r) > cfg["k_sigma"] * local + unc)
+    local = np.maximum(_block_sigma(r, mask, block, sigma), floor)   # per block
+    thr = cfg["k_sigma"] * local
+    absr = np.abs(r)
+    if unc is None:
+        # Compare block by block (no per-sample threshold array).
+        over = np.empty(m, dtype=bool)
+        nf = m // block
+        np.greater(absr[:nf * block].reshape(nf, block), thr[:nf, None],
+                   out=over[:nf * block].reshape(nf, block))
+        if nf * block < m:
+            np.greater(absr[nf * block:], thr[nf], out=over[nf * block:])
+    else:
+        over = absr > np.repeat(thr, block)[:m] + unc
+    over &= good
     idx = np.flatnonzero(over)
     events: list[dict[str, Any]] = []
     if idx.size == 0:
@@ -370,8 +489,8 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     gap = max(1, int(round(cfg["merge_s"] * fs)))
     splits = np.flatnonzero(np.diff(idx) > gap) + 1
     groups = np.split(idx, splits)
-    peaks = np.array([int(g[np.argmax(np.abs(r[g]))]) for g in groups])
-    amp = np.abs(r[peaks])
+    peaks = np.array([int(g[np.argmax(absr[g])]) for g in groups])
+    amp = absr[peaks]
     pad = int(round(0.002 * fs))
     q = np.cumsum(r) / fs
     echo_reach = (2 * period + gap) if period is not None else 0
@@ -391,11 +510,12 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
         s0, s1 = max(0, a - pad), min(m, b + pad + 1)
         seg = q[s0:s1] - (q[s0 - 1] if s0 > 0 else 0.0)
         charge = float(np.max(np.abs(seg)))
+        loc = float(local[k // block])
         events.append({"kind": "impact", "t_ns": t_on, "peak_t_ns": t_of(k),
                        "peak_a": float(r[k]), "charge_c": charge,
                        "force_n": charge / d_eff_c_per_n if d_eff_c_per_n else None,
-                       "duration_s": (b - a + 1) / fs, "snr": float(abs(r[k]) / max(local[k], 1e-18)),
-                       "noise_a": float(local[k])})
+                       "duration_s": (b - a + 1) / fs, "snr": float(abs(r[k]) / max(loc, 1e-18)),
+                       "noise_a": loc})
         st.last_end_ns = t_of(b)
         st.count += 1
     return events, st
@@ -421,10 +541,12 @@ class ImpactStage:
         if window.after_discontinuity:
             # No template context across a hole in the data.
             self.state.last_end_ns, self.state.tail_end_ns = None, None
-            self.state.tail_v, self.state.tail_i, self.state.tail_unreported = [], [], 0
+            self.state.tail_v, self.state.tail_i, self.state.tail_i_clean = [], [], []
+            self.state.tail_unreported = 0
+        derived = getattr(window, "derived", None) or {}
         ev, self.state = detect(window.voltage_v, window.current_a, window.sample_rate_hz, self.state,
                                 t0_ns=window.t0_ns, d_eff_c_per_n=ctx.descriptor.d_eff_c_per_n,
-                                config=self.config)
+                                config=self.config, mains_a=derived.get("window_mains_a"))
         ctx.events.extend(ev)
         record["impacts"] = float(len(ev))
         record["impact_noise_a"] = self.state.noise_a

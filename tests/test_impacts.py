@@ -100,3 +100,41 @@ def test_absurd_sample_rates_are_answered_without_huge_buffers():
         v = 100 + 100 * np.sin(2 * np.pi * hz * t)
         ev, st = detect(v, 1e-3 * np.gradient(v) + noise, 1e12, ImpactState())
         assert ev == [] and len(st.tail_v) <= v.size
+
+
+def test_a_mains_wave_from_the_diagnostics_stage_gives_the_same_events():
+    # The diagnostics stage hands its fitted mains pickup over in Window.derived
+    # ("window_mains_a"); with 10 mA of pickup (50x the noise) the events must be those of
+    # the detector's own fit: same count, onsets within a sample, forces within 1 %. A
+    # derived wave of zeros (pickup claimed absent) must change them: the wave is used
+    # (the pickup left in the residual raises the noise floor over the impacts).
+    from piezowatch.models.diagnostics import fit_capacitor
+
+    def events(derive):
+        rng = np.random.default_rng(6)
+        p = ActuatorParams.randomised(rng, "piezo1", mains_a=0.01)
+        sim = Simulator(p, None, [], seed=6, t0_ns=T0, impact_rate_hz=2.0, impact_force_n=(1.0, 100.0))
+        ctx = ActuatorContext("s", "a", Descriptor.merge(p.meta("s", "a")))
+        stage = ImpactStage(ctx)
+        ws = windowing.WindowerState(0.5)
+        for n in range(int(round(20.0 / sim.frame_s))):
+            ws, done = windowing.push(ws, sim.next_frame(), discontinuity=n == 0)
+            for w in done:
+                if derive == "fit":
+                    w.derived["window_mains_a"] = fit_capacitor(w.voltage_v, w.current_a,
+                                                                w.sample_rate_hz)["mains_wave_a"]
+                elif derive == "zeros":
+                    w.derived["window_mains_a"] = np.zeros(w.n)
+                stage.process(w, {}, ctx)
+        return ctx.events, sim.truth["impacts"], p, 1e9 / w.sample_rate_hz
+
+    own, truth, p, dt_ns = events(None)
+    derived, _, _, _ = events("fit")
+    n_strong, hits, false, _, _ = score(own, truth, p)
+    assert n_strong >= 20 and hits >= 0.95 * n_strong and false == []
+    assert len(derived) == len(own)
+    for a, b in zip(own, derived):
+        assert abs(a["t_ns"] - b["t_ns"]) <= dt_ns and abs(a["peak_t_ns"] - b["peak_t_ns"]) <= dt_ns
+        assert b["force_n"] == pytest.approx(a["force_n"], rel=0.01)
+    unmasked, _, _, _ = events("zeros")
+    assert score(unmasked, truth, p)[1] < 0.5 * n_strong
