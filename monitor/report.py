@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -96,17 +97,72 @@ class ActuatorReport:
 
 def write_atomic(path: Path, data: bytes) -> None:
     """Write ``data`` so a crash leaves the old file or the new one, never half of one."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    write_atomic_many([(path, data)])
+
+
+def write_atomic_many(files: list[tuple[Path, bytes]]) -> None:
+    """:func:`write_atomic` for several files at the cost of about one: each file is
+    old or new after a crash, never half of one; none is replaced unless all were written.
+
+    Every fsync here waits for a journal commit (~4 ms on the service hosts' ext4), so the
+    files' fsyncs run at once (the kernel commits them together) and each folder is synced
+    once after the renames, instead of a file and a folder sync per file in turn.
+    """
+    files = [(Path(p), d) for p, d in files]
+    if len({p.resolve() for p, _ in files}) != len(files):
+        raise ValueError("write_atomic_many: the same file twice")
+    tmps: list[Path] = []
     try:
-        dfd = os.open(path.parent, os.O_RDONLY)
+        handles = []
         try:
-            os.fsync(dfd)
+            for path, data in files:
+                tmp = path.with_name(path.name + ".tmp")
+                fh = open(tmp, "wb")
+                tmps.append(tmp)
+                handles.append(fh)
+                fh.write(data)
+                fh.flush()
+            _fsync_all([fh.fileno() for fh in handles])
         finally:
-            os.close(dfd)
-    except OSError:
-        pass  # directories cannot be fsynced everywhere
+            for fh in handles:
+                fh.close()
+    except BaseException:
+        for tmp in tmps:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+        raise
+    for (path, _), tmp in zip(files, tmps):
+        os.replace(tmp, path)
+    for folder in dict.fromkeys(path.parent for path, _ in files):
+        try:
+            dfd = os.open(folder, os.O_RDONLY)
+            try:
+                os.fsync(dfd)
+            finally:
+                os.close(dfd)
+        except OSError:
+            pass  # directories cannot be fsynced everywhere
+
+
+def _fsync_all(fds: list[int]) -> None:
+    """fsync every descriptor, concurrently when there are several (fsync releases the GIL)."""
+    if len(fds) == 1:
+        os.fsync(fds[0])
+        return
+    errors: list[BaseException] = []
+
+    def sync(fd: int) -> None:
+        try:
+            os.fsync(fd)
+        except BaseException as e:  # noqa: BLE001 - raised in the caller's thread below
+            errors.append(e)
+
+    threads = [threading.Thread(target=sync, args=(fd,), name="write_atomic_many-fsync") for fd in fds]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        raise errors[0]

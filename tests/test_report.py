@@ -24,3 +24,26 @@ def test_html_report_escapes_event_keys():
     page = render(rep)
     assert "<script>" not in page and "&lt;script&gt;x&lt;/script&gt;" in page
     assert "<td>1.500</td>" in page
+
+
+def test_write_atomic_many_replaces_all_files_and_leaves_no_temporaries(tmp_path):
+    from piezowatch.monitor.report import write_atomic, write_atomic_many
+    (tmp_path / "sub").mkdir()
+    write_atomic(tmp_path / "a.json", b"old a")
+    files = [(tmp_path / "a.json", b"new a"), (tmp_path / "b.html", b"<p>b</p>"), (tmp_path / "sub" / "c", b"")]
+    write_atomic_many(files)
+    assert [p.read_bytes() for p, _ in files] == [b"new a", b"<p>b</p>", b""]
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["a.json", "b.html", "c", "sub"]
+
+
+def test_write_atomic_many_replaces_none_when_one_cannot_be_written(tmp_path):
+    import pytest
+    from piezowatch.monitor.report import write_atomic, write_atomic_many
+    write_atomic(tmp_path / "a.json", b"old a")
+    with pytest.raises(OSError):
+        write_atomic_many([(tmp_path / "a.json", b"new a"), (tmp_path / "missing" / "b", b"b")])
+    assert (tmp_path / "a.json").read_bytes() == b"old a"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]
+    with pytest.raises(ValueError):
+        write_atomic_many([(tmp_path / "a.json", b"1"), (tmp_path / "." / "a.json", b"2")])
+    assert (tmp_path / "a.json").read_bytes() == b"old a"
