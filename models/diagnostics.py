@@ -134,9 +134,12 @@ class DiagState:
 
     def copy(self) -> "DiagState":
         # Lists and dicts are only ever replaced or appended to, never edited in place
-        # element-wise, so a one-level copy keeps the input state untouched (and is cheap).
-        return DiagState(**{f.name: (list(v) if isinstance(v, list) else dict(v) if isinstance(v, dict) else v)
-                            for f in dataclasses.fields(self) for v in (getattr(self, f.name),)})
+        # element-wise, so a one-level copy keeps the input state untouched. Built on the
+        # instance dict: __init__ with its default factories costs ~10x more, every window.
+        new = object.__new__(DiagState)
+        new.__dict__.update({k: (list(v) if type(v) is list else dict(v) if type(v) is dict else v)
+                             for k, v in self.__dict__.items()})
+        return new
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "DiagState":
@@ -145,7 +148,7 @@ class DiagState:
 
 
 def _rms(x: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(x * x))) if x.size else 0.0
+    return math.sqrt(float(x @ x) / x.size) if x.size else 0.0
 
 
 def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -154,19 +157,41 @@ def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
 
 
-_MAINS_ROWS: dict[tuple, tuple[np.ndarray, float]] = {}
+@dataclass(frozen=True)
+class _Mains:
+    """sin and cos rows of each mains frequency below Nyquist over n samples, and what the fit
+    needs of them that does not depend on the window's samples (read-only arrays)."""
+
+    rows: np.ndarray      # (k, n), contiguous
+    rms: np.ndarray       # (k,) over all n samples
+    gram_u: np.ndarray    # (k, k) rows @ rows.T over the fitted samples [2, n - 2)
+    sum_u: np.ndarray     # (k,) row sums over the fitted samples
+    ends: np.ndarray      # (k, <= 4) the samples outside them
 
 
-def _mains_row(n: int, fs: float, m: float, kind: int) -> tuple[np.ndarray, float]:
-    """sin (kind 0) or cos (1) of mains frequency m over n samples and its rms (cached: windows repeat sizes)."""
-    key = (n, fs, m, kind)
-    hit = _MAINS_ROWS.get(key)
+_MAINS_BLOCKS: dict[tuple, _Mains] = {}
+
+
+def _ends(n: int) -> np.ndarray:
+    """Indices of the samples outside the fitted span [2, n - 2) (one-sided differences)."""
+    return np.r_[np.arange(min(2, n)), np.arange(max(2, n - 2), n)]
+
+
+def _mains_block(n: int, fs: float, mains_hz: tuple) -> _Mains:
+    """The mains rows for n samples at fs (cached: windows repeat sizes)."""
+    key = (n, fs, mains_hz)
+    hit = _MAINS_BLOCKS.get(key)
     if hit is None:
-        ph = 2 * np.pi * m * (np.arange(n) / fs)
-        col = np.sin(ph) if kind == 0 else np.cos(ph)
-        if len(_MAINS_ROWS) > 256:
-            _MAINS_ROWS.clear()
-        hit = _MAINS_ROWS[key] = (col, math.sqrt(float(col @ col) / n))
+        ph = [2 * np.pi * m * (np.arange(n) / fs) for m in mains_hz if m < fs / 2]
+        rows = np.array([f(p) for p in ph for f in (np.sin, np.cos)]).reshape(-1, n)
+        rms = np.array([math.sqrt(float(r @ r) / n) if n else 0.0 for r in rows])
+        ru = rows[:, 2:n - 2]
+        hit = _Mains(rows, rms, ru @ ru.T, ru.sum(axis=1), rows[:, _ends(n)])
+        for x in (hit.rows, hit.rms, hit.gram_u, hit.sum_u, hit.ends):
+            x.flags.writeable = False
+        if len(_MAINS_BLOCKS) > 64:
+            _MAINS_BLOCKS.clear()
+        _MAINS_BLOCKS[key] = hit
     return hit
 
 
@@ -174,10 +199,12 @@ def _median(x: np.ndarray) -> float:
     """np.median's value by one partition (no dispatch overhead)."""
     n = x.size
     h = n // 2
+    p = np.partition(x, h)
     if n % 2:
-        return float(np.partition(x, h)[h])
-    p = np.partition(x, (h - 1, h))
-    return float((p[h - 1] + p[h]) / 2)
+        return float(p[h])
+    # The lower middle is the largest of the left part: partitioning at both middles at
+    # once is 5-10x slower on samples with many ties (an ADC's quantised current).
+    return float((p[:h].max() + p[h]) / 2)
 
 
 def _mad(x: np.ndarray) -> float:
@@ -187,8 +214,64 @@ def _mad(x: np.ndarray) -> float:
     return _median(np.abs(x - _median(x)))
 
 
+# Robust scales come from a regular subsample of >= _SUB_MIN samples: the same estimate
+# within its statistical error (~2 % at 2k samples, against ~1 % from all 10k of a 0.5 s
+# window, whose neighbouring differences are correlated anyway), at a quarter of the
+# partitions' cost. (models/impacts.py _mad_sigma does the same.)
+_SUB_MIN = 2048
+
+
+def _step(size: int) -> int:
+    return max(1, size // _SUB_MIN)
+
+
+def _mad_sub(x: np.ndarray) -> float:
+    """:func:`_mad` of a regular subsample of ``x`` (at least ``_SUB_MIN`` samples)."""
+    return _mad(x[::_step(x.size)])
+
+
+def _diff2_sub(x: np.ndarray) -> np.ndarray:
+    """``np.diff(x, 2)[::_step(x.size - 2)]``, without computing the samples left out."""
+    k = _step(x.size - 2)
+    return x[2::k] - 2 * x[1:-1:k] + x[:-2:k]
+
+
+def _small_median(xs: list[float]) -> float:
+    """np.median of a short list (same value) without numpy's dispatch overhead."""
+    s = sorted(xs)
+    if not s or not all(math.isfinite(x) for x in s):
+        return float(np.median(xs))   # NaN and empty: numpy's answer
+    h = len(s) // 2
+    return float(s[h]) if len(s) % 2 else float((s[h - 1] + s[h]) / 2)
+
+
+def _percentiles(x: np.ndarray, qs: tuple[float, ...]) -> list[float]:
+    """np.percentile(x, qs) of finite samples (its default linear method, the same values) from
+    one partition at all the ranks needed; np.percentile partitions once per call but with
+    much more overhead (~6x on 10k samples)."""
+    n = x.size
+    if n < 2:
+        return [float(v) for v in np.percentile(x, qs)]
+    pos = []
+    for q in qs:
+        q = q / 100
+        vi = n * q + (1 + q * (1 - 1 - 1)) - 1     # numpy's virtual index for alpha = beta = 1
+        lo = min(max(int(math.floor(vi)), 0), n - 1)
+        pos.append((vi, lo, lo if vi < 0 else min(lo + 1, n - 1)))
+    p = np.partition(x, sorted({k for _, lo, hi in pos for k in (lo, hi)}))
+    out = []
+    for vi, lo, hi in pos:
+        if vi >= n - 1:
+            lo = hi = n - 1
+        a, b = float(p[lo]), float(p[hi])
+        t = vi - math.floor(vi)
+        out.append(b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t)   # numpy's _lerp
+    return out
+
+
 def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0),
-                  offset_a: float | None = None, noise: bool = True) -> dict[str, Any]:
+                  offset_a: float | None = None, noise: bool = True,
+                  dvdt_v_per_s: np.ndarray | None = None) -> dict[str, Any]:
     """Least squares ``i = C·dV/dt + G·(V - V̄) + I0 (+ mains)``; thesis eq. 3.10 with ch. 3's losses.
 
     Mains columns are kept only where they are separable from the drive
@@ -199,8 +282,17 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     fitted but taken as ``offset_a`` (the drive-off current, else 0), or the
     offset would swallow the capacitive current. ``noise=False`` skips the noise
     estimate (``noise_a`` None) for a caller that needs the fit only. The normal equations come from
-    dot products of the columns (a handful), the robust refit drops its
-    outliers by a downdate.
+    one product of the columns (a handful), the robust refit drops its
+    outliers by a downdate; robust scales (outlier cut, noise) are MADs of a
+    regular subsample. ``dvdt_v_per_s``, when given, is ``np.gradient(v) * fs``
+    already computed (the features stage's ``dvdt_v_per_s``).
+
+    Returns ``c_f``, ``g_s``, ``i0_a``, ``i0_fitted``, ``noise_a``, ``dv``
+    (dV/dt), ``vac`` (the smoothed V - V̄, the column G multiplies; also
+    ``vcol``), ``i_clean`` (smoothed current less the mains wave),
+    ``mains_wave_a`` (the fitted mains pickup, zeros without a mains column),
+    ``residual_a`` (``i_clean - C·dv - G·vac - I0``), ``model_rms_a`` (rms of
+    ``C·dv + G·vac`` over the samples the fit uses) and ``v_mean_v``.
 
     >>> fs = 10_000.0; t = np.arange(5000) / fs
     >>> v = 80 * np.sin(2 * np.pi * 170 * t)
@@ -214,82 +306,133 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     (100.0, False)
     """
     n = v.size
-    dv = np.empty(n)                              # np.gradient(v) * fs
-    np.subtract(v[2:], v[:-2], out=dv[1:-1])
-    dv[1:-1] *= 0.5 * fs
-    dv[0], dv[-1] = (v[1] - v[0]) * fs, (v[-1] - v[-2]) * fs
-    vac = _smooth3(v)
-    vac -= float(v.sum()) / n
-    isf = _smooth3(i)
+    mains = _mains_block(n, fs, tuple(float(m) for m in mains_hz))
+    sum_v = float(v.sum())
     u = slice(2, n - 2)                          # one-sided differences at the ends: not used
     m_use = max(n - 4, 0)
-    dvu = dv[u]
-    ss_dv = float(dvu @ dvu)
+    # The two columns that depend on V, as rows of one array: dV/dt and the smoothed V - V̄.
+    b = np.empty((2, n))
+    dv, vac = b[0], b[1]
+    if dvdt_v_per_s is not None and dvdt_v_per_s.shape == (n,):
+        dv[:] = dvdt_v_per_s
+    else:                                        # np.gradient(v) * fs
+        np.subtract(v[2:], v[:-2], out=dv[1:-1])
+        dv[1:-1] *= 0.5 * fs
+        dv[0], dv[-1] = (v[1] - v[0]) * fs, (v[-1] - v[-2]) * fs
+    vac[:] = _smooth3(v)
+    vac -= sum_v / n
+    isf = _smooth3(i)
+    bu = b[:, u]
+    # The normal equations by blocks: the mains (and constant) columns' own products are
+    # fixed for a window size (cached), only those with dV/dt and V are computed.
+    g_bb = bu @ bu.T
+    s_b = bu.sum(axis=1)
+    ss_dv = float(g_bb[0, 0])
     rms_dv = math.sqrt(ss_dv / m_use) if m_use else 0.0
-    fit_i0 = rms_dv == 0 or abs(float(dvu.sum()) / m_use) / rms_dv < 0.5
+    fit_i0 = rms_dv == 0 or abs(float(s_b[0]) / m_use) / rms_dv < 0.5
     y = isf if fit_i0 else isf - (offset_a or 0.0)
     # (With a fixed offset a DC leakage G·V̄ leaks into C through the constant dV/dt;
     # the capacitive expectation still holds, and a breakdown's ramp current shows in G.)
-    vcol = vac
-    rows = [dv, vac] + ([np.ones(n)] if fit_i0 else [])
-    nb = len(rows)
-    rms_all = [math.sqrt(float(dv @ dv) / n), math.sqrt(float(vac @ vac) / n)]
+    nb = 3 if fit_i0 else 2
+    ends = _ends(n)
+    be = b[:, ends]
+    g_full = g_bb + be @ be.T                    # over all n samples
+    rms_all = [math.sqrt(max(float(g_full[0, 0]), 0.0) / n), math.sqrt(max(float(g_full[1, 1]), 0.0) / n)]
     bn0, bn1 = max(rms_all[0], 1e-300), max(rms_all[1], 1e-300)
-    scale = rms_all + ([1.0] if fit_i0 else [])
-    for mf in mains_hz:
-        if mf >= fs / 2:
-            continue
-        for kind in (0, 1):
-            col, rms_c = _mains_row(n, fs, mf, kind)
-            cn = max(rms_c, 1e-300)
-            if max(abs(float(col @ dv)) / bn0, abs(float(col @ vac)) / bn1) / (cn * n) < 0.3:
-                rows.append(col)
-                scale.append(rms_c)
-    a = np.vstack(rows)                          # columns as rows: contiguous dot products
-    sc = np.array(scale)
+    mu = mains.rows[:, u]
+    if mains.rows.shape[0]:
+        g_bm = bu @ mu.T                         # (2, k) over the fitted samples
+        # Mains columns separable from the drive only (correlation with dV/dt and V over
+        # the whole window below 0.3).
+        full = np.abs(g_bm + be @ mains.ends.T)
+        corr = np.maximum(full[0] / bn0, full[1] / bn1) / (np.maximum(mains.rms, 1e-300) * n)
+        kept = np.flatnonzero(corr < 0.3)
+    else:
+        g_bm, kept = np.zeros((2, 0)), np.zeros(0, dtype=np.intp)
+    nk = kept.size
+    k = nb + nk
+    gram = np.empty((k, k))
+    gram[:2, :2] = g_bb
+    gram[:2, nb:] = g_bm[:, kept]
+    gram[nb:, :2] = gram[:2, nb:].T
+    gram[nb:, nb:] = mains.gram_u[np.ix_(kept, kept)]
+    yu = y[u]
+    rhs = np.empty(k)
+    rhs[:2] = bu @ yu
+    mk = mains.rows[kept] if nk < mains.rows.shape[0] else mains.rows   # (nk, n)
+    if nk:
+        rhs[nb:] = mk[:, u] @ yu
+    if fit_i0:
+        gram[2, :2] = gram[:2, 2] = s_b
+        gram[2, nb:] = gram[nb:, 2] = mains.sum_u[kept]
+        gram[2, 2] = m_use
+        rhs[2] = float(yu.sum())
+    sc = np.array(rms_all + ([1.0] if fit_i0 else []) + mains.rms[kept].tolist())
     sc[sc == 0] = 1.0
-    au = a[:, u]
-    # einsum, not matmul: BLAS would spread these thin products over threads, which on a
-    # busy machine costs 10x more than it saves.
-    gram = np.einsum("ik,jk->ij", au, au)
-    rhs = np.einsum("ik,k->i", au, y[u])
+
+    def residual(coef: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        mw = coef[nb:] @ mk if nk else np.zeros(n)
+        r = y - coef[:2] @ b
+        r -= mw
+        if fit_i0:
+            r -= coef[2]
+        return r, mw
+
     coef = solve_normal(gram, rhs, sc)
-    res = y - np.einsum("i,ik->k", coef, a)
+    res, mains_wave = residual(coef)
     # Refit without samples beyond 6 robust sigmas: waveform corners, spikes, impacts.
     r = res[u]
-    sigma = 1.4826 * _mad(r) + 1e-9 * math.sqrt(float(isf @ isf) / n)
+    sigma = 1.4826 * _mad_sub(r) + 1e-9 * math.sqrt(float(isf @ isf) / n)
     out = np.flatnonzero(np.abs(r) >= 6 * sigma)
     if m_use - out.size > 0.5 * n:
         if out.size:
-            ao = au[:, out]
-            coef = solve_normal(gram - np.einsum("ik,jk->ij", ao, ao), rhs - np.einsum("ik,k->i", ao, y[u][out]), sc)
-            res = y - np.einsum("i,ik->k", coef, a)
+            oi = out + 2
+            ao = np.empty((k, out.size))          # the outliers' rows of the design matrix
+            ao[:2] = b[:, oi]
+            if fit_i0:
+                ao[2] = 1.0
+            if nk:
+                ao[nb:] = mk[:, oi]
+            coef = solve_normal(gram - ao @ ao.T, rhs - ao @ y[oi], sc)
+            res, mains_wave = residual(coef)
     # Current noise: the smaller of two upper bounds, the residual's differences (which
     # carry dV/dt noise on slow drives) and the raw current's second differences
-    # (which carry the waveform's curvature on fast ones).
+    # (which carry the waveform's curvature on fast ones). Both from regular subsamples
+    # of the differences, only those computed.
     noise_a = None
     if noise:
-        d = np.diff(res[u])
+        st = _step(m_use - 1)
+        d = res[3:n - 2:st] - res[2:n - 3:st]    # np.diff(res[u])[::st]
         noise_a = 1.4826 * _mad(d) / math.sqrt(2) if d.size else 0.0
         if n > 2:
-            d2 = i[2:] - 2 * i[1:-1] + i[:-2]
-            noise_a = min(noise_a, 1.4826 * _mad(d2) / math.sqrt(6))
-    mains_wave = np.einsum("i,ik->k", coef[nb:], a[nb:]) if a.shape[0] > nb else np.zeros(n)
+            noise_a = min(noise_a, 1.4826 * _mad(_diff2_sub(i)) / math.sqrt(6))
     i0 = float(coef[2]) if fit_i0 else float(offset_a or 0.0)
+    cb = coef[:2]
+    model_ms = float(cb @ g_bb @ cb) / m_use if m_use else 0.0
     return {"c_f": float(coef[0]), "g_s": float(coef[1]), "i0_a": i0, "i0_fitted": fit_i0, "dv": dv,
-            "vac": vac, "vcol": vcol, "i_clean": isf - mains_wave, "mains_wave_a": mains_wave, "noise_a": noise_a}
+            "vac": vac, "vcol": vac, "i_clean": isf - mains_wave, "mains_wave_a": mains_wave,
+            "noise_a": noise_a, "residual_a": res,
+            "model_rms_a": math.sqrt(max(model_ms, 0.0)) if math.isfinite(model_ms) else model_ms,
+            "v_mean_v": sum_v / n if n else 0.0}
 
 
-def _stuck(x: np.ndarray) -> bool:
-    return x.size >= 8 and float(np.ptp(x)) == 0.0
+def _stuck(x: np.ndarray, extremes: tuple[float, float] | None = None) -> bool:
+    if x.size < 8:
+        return False
+    hi, lo = extremes if extremes is not None else (float(x.max()), float(x.min()))
+    return hi - lo == 0.0
 
 
-def _saturated_frac(x: np.ndarray) -> float:
-    """Fraction of samples sitting exactly at the extreme in runs >= 3 (an ADC or amplifier rail)."""
-    if x.size < 8 or float(np.ptp(x)) == 0.0:
+def _saturated_frac(x: np.ndarray, extremes: tuple[float, float] | None = None) -> float:
+    """Fraction of samples sitting exactly at the extreme in runs >= 3 (an ADC or amplifier rail).
+    ``extremes``: (max, min) of ``x`` when the caller has them."""
+    if x.size < 8:
+        return 0.0
+    hi, lo = extremes if extremes is not None else (float(x.max()), float(x.min()))
+    if hi - lo == 0.0:
         return 0.0
     tot = 0
-    for ext in (x.max(), x.min()):
+    for ext in (hi, lo):
         at = x == ext
         if np.count_nonzero(at) < 3:
             continue  # no run of 3 possible (the usual case: one sample at the extreme)
@@ -311,8 +454,18 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
                    t0_ns: int = 0, c_nominal_f: float | None = None, temp_c: float | None = None,
                    ambient_c: float = 25.0, temp_coeff_per_c: float = 0.0049,
                    displacement: np.ndarray | None = None, config: dict[str, Any] | None = None,
-                   after_discontinuity: bool = False) -> tuple[dict[str, Any], DiagState]:
-    """The fault signals of one window (module docstring); returns (signals, new state)."""
+                   after_discontinuity: bool = False,
+                   derived: dict[str, Any] | None = None) -> tuple[dict[str, Any], DiagState]:
+    """The fault signals of one window (module docstring); returns (signals, new state).
+
+    ``derived`` (the stage passes ``Window.derived``): arrays earlier stages derived
+    from this window's samples. Its ``dvdt_v_per_s`` (``np.gradient(v) * fs``, the
+    features stage's) is used instead of computing it again when every sample is
+    finite; and when the capacitor fit ran, ``window_mains_a`` is set: the fitted
+    mains pickup over the whole window (float64, length n; zeros when no mains
+    column was separable), :func:`fit_capacitor`'s ``mains_wave_a`` with this
+    window's ``mains_hz`` and drive-off offset (the impacts stage subtracts it).
+    """
     cfg = {**DEFAULTS, **(config or {})}
     st = state.copy()
     v = np.asarray(v, dtype=np.float64)
@@ -329,41 +482,50 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
 
     # Sensor faults first: the other signals are computed on finite samples only.
     code = 0
-    chans = [v, i] + ([np.asarray(displacement, dtype=np.float64)] if displacement is not None else [])
-    if all(math.isfinite(float(x.sum())) for x in chans):   # finite sums: finite samples (the usual case)
-        finite = np.ones(n, dtype=bool)
-    else:
+    if displacement is not None:
+        displacement = np.asarray(displacement, dtype=np.float64)
+    chans = [v, i] + ([displacement] if displacement is not None else [])
+    sum_v = float(v.sum())
+    # Finite sums: finite samples (the usual case; an overflow of huge finite samples
+    # falls back to the exact test).
+    all_finite = all(math.isfinite(x) for x in (sum_v, *(float(x.sum()) for x in chans[1:])))
+    finite = None
+    if not all_finite:
         finite = np.ones(n, dtype=bool)
         for x in chans:
             finite &= np.isfinite(x)
-    if not finite.all():
+        all_finite = bool(finite.all())
+    if not all_finite:
         code |= 4
-    if finite.sum() < 16:
+    if (n if all_finite else int(finite.sum())) < 16:
         # Too short to tell anything (a window cut short by a gap): a sensor fault only when
         # samples were not finite, not for being short.
         out["sensor_fault"] = float(code)
         return _finish(out, st, t_mid, cfg), st
-    if not finite.all():
+    if not all_finite:
         idx = np.flatnonzero(finite)
         # Bridge masked samples so derivatives stay sane (they are flagged anyway).
         v = np.interp(np.arange(n), idx, v[idx])
         i = np.interp(np.arange(n), idx, i[idx])
         if displacement is not None:
-            displacement = np.interp(np.arange(n), idx, np.asarray(displacement, dtype=np.float64)[idx])
-    vpp = float(np.ptp(v))
+            displacement = np.interp(np.arange(n), idx, displacement[idx])
+    v_min = float(v.min())
+    vpp = float(v.max()) - v_min
     out["diag_vpp_v"] = vpp
     present = vpp >= cfg["drive_min_vpp_v"]
+    ext_i = (float(i.max()), float(i.min()))
+    ext_d = (float(displacement.max()), float(displacement.min())) if displacement is not None else None
     # A current channel reading a constant while the voltage swings is stuck. A
     # constant voltage is not flagged: a driver holding a DC level looks the same.
-    if present and _stuck(i):
+    if present and _stuck(i, ext_i):
         code |= 1
-    if _saturated_frac(i) > 0.01 or (displacement is not None and _saturated_frac(displacement) > 0.01):
+    if _saturated_frac(i, ext_i) > 0.01 or (displacement is not None and _saturated_frac(displacement, ext_d) > 0.01):
         code |= 2
-    if displacement is not None and _stuck(displacement) and vpp >= cfg["drive_min_vpp_v"]:
+    if displacement is not None and _stuck(displacement, ext_d) and vpp >= cfg["drive_min_vpp_v"]:
         code |= 1
     out["sensor_fault"] = float(code)
     if cfg.get("coercive_voltage_v"):
-        out["reverse_field_ratio"] = max(0.0, -float(np.min(v))) / float(cfg["coercive_voltage_v"])
+        out["reverse_field_ratio"] = max(0.0, -v_min) / float(cfg["coercive_voltage_v"])
 
     out["drive_present"] = 1.0 if present else 0.0
     if not present:
@@ -371,10 +533,15 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
         med_i = _median(i)
         st.i_offset_a = med_i if st.i_offset_a is None else 0.9 * st.i_offset_a + 0.1 * med_i
         st.ended_silent = False
-        out["current_noise_a"] = 1.4826 * _mad(np.diff(i)) / math.sqrt(2)   # only needed here
+        k = _step(n - 1)
+        out["current_noise_a"] = 1.4826 * _mad(i[1::k] - i[:-1:k]) / math.sqrt(2)   # np.diff(i)[::k]
         return _finish(out, st, t_mid, cfg), st
 
-    fit = fit_capacitor(v, i, fs, tuple(cfg["mains_hz"]), st.i_offset_a)
+    dvdt = derived.get("dvdt_v_per_s") if derived is not None and all_finite else None
+    fit = fit_capacitor(v, i, fs, tuple(cfg["mains_hz"]), st.i_offset_a,
+                        dvdt_v_per_s=dvdt if isinstance(dvdt, np.ndarray) and dvdt.dtype == np.float64 else None)
+    if derived is not None:
+        derived["window_mains_a"] = fit["mains_wave_a"]
     c_fit, g, noise = fit["c_f"], fit["g_s"], fit["noise_a"]
     dv, vac, ic = fit["dv"], fit["vac"], fit["i_clean"]
     vcol = fit["vcol"]  # the column G multiplies: the smoothed V - V̄ (also when I0 is not fitted)
@@ -382,24 +549,22 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     rms_dv, rms_vac = _rms(dv[2:-2]), _rms(vac)
     w_eff = rms_dv / rms_vac if rms_vac > 0 else 0.0
     c_ref = st.c_ref_f if st.c_ref_f is not None else c_nominal_f
-    i_model = c_fit * dv + g * vcol
     if c_ref and c_ref > 0:
-        i_exp = c_ref * dv
-        exp_rms = _rms(i_exp[2:-2])
+        exp_rms = c_ref * rms_dv                 # rms of the expectation C_ref·dV/dt
         if exp_rms >= cfg["snr_min"] * max(noise, 1e-18):
             # The measured current (offset and mains removed, noise power subtracted)
             # against the expectation: no fit involved, so a window holding a fraction
             # of a slow cycle (where C and G are ill-conditioned) is not biased.
-            i_meas = (ic - fit["i0_a"])[2:-2]
-            ms = max(float(np.mean(i_meas * i_meas)) - noise * noise, 0.0)
+            i_meas = ic[2:-2] - fit["i0_a"]
+            ms = max(float(i_meas @ i_meas) / i_meas.size - noise * noise, 0.0)
             out["current_ratio"] = math.sqrt(ms) / exp_rms
-            out["resistive_ratio"] = abs(g) * _rms(vcol) / exp_rms
+            out["resistive_ratio"] = abs(g) * rms_vac / exp_rms
             off = st.i_offset_a or 0.0
             if 0.5 < out["current_ratio"] < 2.0:
                 # Drop-outs of tens of ms barely move the window's current; a window where
                 # it mostly vanished is a broken wire's onset, not a drop-out. The
                 # expectation is the healthy C·dV/dt: no fit to be fooled.
-                out["dropout_count"] = float(_dropouts(ic - off, i_exp + fit["i0_a"] - off, noise, fs, cfg, st))
+                out["dropout_count"] = float(_dropouts(ic - off, c_ref * dv + (fit["i0_a"] - off), noise, fs, cfg, st))
             else:
                 st.ended_silent = False
         else:
@@ -407,7 +572,8 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     # Learn the healthy C from the first windows that fit well (a broken actuator at
     # commissioning does not become the reference: its fit has C ~ 0 or a poor residual).
     good = c_fit > 0 and (c_nominal_f is None or 0.3 * c_nominal_f < c_fit < 3 * c_nominal_f)
-    resid_ok = _rms((ic - i_model - fit["i0_a"])[2:-2]) < 0.3 * max(_rms(i_model[2:-2]), 1e-300)
+    # The fit's residual against its model C·dV/dt + G·(V - V̄), both over the samples it used.
+    resid_ok = _rms(fit["residual_a"][2:-2]) < 0.3 * max(fit["model_rms_a"], 1e-300)
     if st.c_ref_f is None and good and resid_ok and not after_discontinuity:
         st.c_learn.append(c_fit)
         if len(st.c_learn) >= cfg["learn_windows"]:
@@ -427,10 +593,10 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
                 st.tan_base = float(max(np.median(st.tan_learn), 1e-4))
                 st.tan_learn = []
         if st.tan_base is not None:
-            ac_dec = math.log10(max(float(np.median(st.tan_hist)), 1e-6) / st.tan_base)
+            ac_dec = math.log10(max(_small_median(st.tan_hist), 1e-6) / st.tan_base)
     # Insulation, DC: with a DC bias (unipolar drive, the field case of humidity plus
     # DC bias) the leakage current G·V̄ shows in the mean current over the drive-off offset.
-    vbar = float(np.mean(v))
+    vbar = fit["v_mean_v"]
     if fit["i0_fitted"] and abs(vbar) > 0.2 * vpp and good:
         g_dc = (fit["i0_a"] - (st.i_offset_a or 0.0)) / vbar
         sig = 3.0 * noise / math.sqrt(n) / abs(vbar)   # 3 sigma of this window's estimate
@@ -442,7 +608,7 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
                 st.gdc_base = float(max(np.median(st.gdc_learn), sig, 1e-15))
                 st.gdc_learn = []
         if st.gdc_base is not None:
-            med = float(np.median(st.gdc_hist))
+            med = _small_median(st.gdc_hist)
             # Only a significant leakage counts: a smaller DC bias widens the noise, not the leak.
             dc_dec = math.log10(max(med, st.gdc_base) / st.gdc_base) if med > sig else 0.0
     out["insulation_ac_decades"], out["insulation_dc_decades"] = ac_dec, dc_dec
@@ -462,8 +628,7 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     # Displacement: stroke per charge (depolarisation) and per volt (wear).
     spv = None
     if displacement is not None and c_fit > 0:
-        d = np.asarray(displacement, dtype=np.float64)
-        p_lo, p_hi = np.percentile(d, [0.5, 99.5])   # one partition for both
+        p_lo, p_hi = _percentiles(displacement, (0.5, 99.5))
         stroke = float(p_hi - p_lo)
         q_pp = c_fit * vpp
         spc = stroke / q_pp if q_pp > 0 else None
@@ -496,7 +661,7 @@ def _dropouts(i: np.ndarray, i_exp: np.ndarray, noise: float, fs: float, cfg: di
         return 0  # the fit says there is no current at all: a broken wire, not drop-outs
     # "Large" must be large against the expectation's own noise too (dV/dt of a noisy
     # voltage near a slow waveform's peak is mostly noise).
-    d2 = np.diff(i_exp, 2)
+    d2 = _diff2_sub(i_exp)
     e_noise = 1.4826 * _mad(d2) / math.sqrt(6) if d2.size else 0.0
     large = np.abs(i_exp) > max(exp_rms, 5 * e_noise, 5 * noise)
     idx = np.flatnonzero(large)
@@ -634,7 +799,7 @@ class DiagnosticsStage:
             window.voltage_v, window.current_a, window.sample_rate_hz, self.state, t0_ns=window.t0_ns,
             c_nominal_f=d.capacitance_f, temp_c=record.get("temp_c"), ambient_c=d.ambient_c,
             temp_coeff_per_c=d.ipp_temp_coeff_per_c, displacement=window.channels.get("displacement"),
-            config=cfg, after_discontinuity=window.after_discontinuity)
+            config=cfg, after_discontinuity=window.after_discontinuity, derived=getattr(window, "derived", None))
         record.update(sig)
 
     def to_dict(self) -> dict[str, Any]:
