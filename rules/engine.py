@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import copy
 import math
+import operator
 import re
 import string
 import tomllib
@@ -115,6 +116,14 @@ class Expr:
         if self._i != len(self._toks):
             raise RuleError(f"unexpected {self._toks[self._i][1]!r} in {self.src!r}")
         del self._toks
+        # The tree compiled once to nested closures: a window's evaluation is then a few
+        # calls, not a walk dispatching on node kinds (the rules run on every window).
+        self._fn = _compile(self._tree)
+        node = self._tree
+        while node[0] in ("and", "or"):
+            node = node[1]
+        self._left = _compile(node[2] if node[0] == "cmp" else node)
+        self._right = _compile(node[3]) if node[0] == "cmp" else None
 
     # recursive descent; the tree is nested tuples
     def _peek(self) -> tuple[str, str] | None:
@@ -188,30 +197,24 @@ class Expr:
         raise RuleError(f"unexpected {tok[1]!r} in {self.src!r}")
 
     def evaluate(self, lookup: Lookup) -> Any:
-        return _eval(self._tree, lookup)
+        return self._fn(lookup)
 
     def left_value(self, lookup: Lookup) -> float | None:
         """The left operand of a top-level comparison (the alert's ``value``)."""
-        node = self._tree
-        while node[0] in ("and", "or"):
-            node = node[1]
-        if node[0] == "cmp":
-            node = node[2]
-        v = _eval(node, lookup)
+        v = self._left(lookup)
         return None if v is None else float(v)
 
     def right_value(self, lookup: Lookup) -> float | None:
         """The right operand of a top-level comparison (the alert's ``threshold``)."""
-        node = self._tree
-        while node[0] in ("and", "or"):
-            node = node[1]
-        if node[0] != "cmp":
+        if self._right is None:
             return None
-        v = _eval(node[3], lookup)
+        v = self._right(lookup)
         return None if v is None else float(v)
 
 
 def _num(v: Any) -> float | None:
+    if type(v) is float:                 # the common case first
+        return None if v != v else v
     if v is None or isinstance(v, str):
         return None
     try:
@@ -261,6 +264,76 @@ def _eval(node, lookup: Lookup):
 
 def _truth(v: Any) -> bool | None:
     return None if v is None else bool(v)
+
+
+_ARITH: dict[str, Callable[[float, float], float]] = {"+": operator.add, "-": operator.sub, "*": operator.mul}
+_CMP_OP: dict[str, Callable[[float, float], bool]] = {
+    ">": operator.gt, ">=": operator.ge, "<": operator.lt, "<=": operator.le, "==": operator.eq, "!=": operator.ne}
+
+
+def _compile(node) -> Callable[[Lookup], Any]:
+    """The tree as a closure of ``lookup`` with exactly :func:`_eval`'s values (three-valued)."""
+    kind = node[0]
+    if kind == "num":
+        c = node[1]
+        return lambda lookup: c
+    if kind == "name":
+        name = node[1]
+
+        def fname(lookup):
+            v = lookup(name)
+            if type(v) is float:
+                return None if v != v else v
+            return _num(v)
+        return fname
+    if kind == "neg":
+        fa = _compile(node[1])
+
+        def fneg(lookup):
+            v = fa(lookup)
+            return None if v is None else -v
+        return fneg
+    if kind in ("arith", "cmp"):
+        fa, fb = _compile(node[2]), _compile(node[3])
+        if node[1] == "/":
+            def fdiv(lookup):
+                a, b = fa(lookup), fb(lookup)
+                return None if a is None or b is None or b == 0 else a / b
+            return fdiv
+        op = _ARITH[node[1]] if kind == "arith" else _CMP_OP[node[1]]
+
+        def fbin(lookup):
+            a, b = fa(lookup), fb(lookup)
+            return None if a is None or b is None else op(a, b)
+        return fbin
+    if kind == "not":
+        fa = _compile(node[1])
+
+        def fnot(lookup):
+            v = fa(lookup)
+            return None if v is None else not v
+        return fnot
+    fa, fb = _compile(node[1]), _compile(node[2])
+    if kind == "and":
+        def fand(lookup):
+            a = fa(lookup)
+            a = None if a is None else bool(a)
+            if a is False:
+                return False
+            b = fb(lookup)
+            b = None if b is None else bool(b)
+            return False if b is False else (None if a is None or b is None else True)
+        return fand
+
+    def f_or(lookup):  # "or"
+        a = fa(lookup)
+        a = None if a is None else bool(a)
+        if a is True:
+            return True
+        b = fb(lookup)
+        b = None if b is None else bool(b)
+        return True if b is True else (None if a is None or b is None else False)
+    return f_or
 
 
 # ---------------------------------------------------------------------------
@@ -452,21 +525,33 @@ def evaluate(rules: list[Rule], states: dict[str, dict[str, Any]], record: dict[
     t = int(record["t_ns"])
     new_states: dict[str, dict[str, Any]] = {}
     events: list[AlertEvent] = []
+    params: dict[str, Any] = {}
+
+    # One lookup for all rules (the rule's params are swapped in below): record, then
+    # descriptor, then params.
+    def lookup(name: str) -> Any:
+        if name in record:
+            return record[name]
+        if name in env:
+            return env[name]
+        return params.get(name)
+
     for rule in rules:
-        st = dict(states.get(rule.name) or _new_state())
+        prev = states.get(rule.name)
+        st = dict(prev) if prev else _new_state()
         params = rule.params
-
-        def lookup(name: str, _r=record, _p=params) -> Any:
-            if name in _r:
-                return _r[name]
-            if name in env:
-                return env[name]
-            return _p.get(name)
-
-        active = _truth(rule.expr.evaluate(lookup))
+        # The guard first: while it is not true the condition is not needed; the alert's
+        # value only when an event is emitted or the alert is not inactive (evaluation is pure,
+        # so the order and the skipping change nothing).
         guard = True if rule.when is None else _truth(rule.when.evaluate(lookup))
-        value = (rule.value.evaluate(lookup) if rule.value else rule.expr.left_value(lookup))
-        value = _num(value)
+        active = _truth(rule.expr.evaluate(lookup)) if guard is True else None
+        state = st["state"]
+        if state == "inactive" and not active:
+            # The common case: nothing held, nothing starts (guard false or unknown included).
+            st["last_t_ns"] = t
+            new_states[rule.name] = st
+            continue
+        value = _num(rule.value.evaluate(lookup) if rule.value else rule.expr.left_value(lookup))
 
         def emit(status: str, starts: int, ends: int | None = None) -> None:
             vals = {**env, **record, **params, "value": value,
@@ -479,7 +564,6 @@ def evaluate(rules: list[Rule], states: dict[str, dict[str, Any]], record: dict[
                                      annotations={k: render(v, vals) for k, v in rule.annotations.items()},
                                      value=value))
 
-        state = st["state"]
         if guard is True and state == "firing":
             # Unknown counts as not active here: a separate clear condition may
             # still resolve the alert (e.g. no time-to-limit once cooling).
