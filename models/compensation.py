@@ -250,6 +250,8 @@ def disp_pp_m(d: np.ndarray) -> float | None:
 # --------------------------------------------------------------------------- the stage
 
 def _num(v: Any) -> float | None:
+    if type(v) is float:                 # the common case first
+        return v if math.isfinite(v) else None
     if v is None:
         return None
     try:
@@ -257,6 +259,17 @@ def _num(v: Any) -> float | None:
     except (TypeError, ValueError):
         return None
     return f if math.isfinite(f) else None
+
+
+def _engine():
+    global _ENGINE
+    if _ENGINE is None:
+        from piezowatch.rules import engine   # late: rules import nothing from models
+        _ENGINE = engine
+    return _ENGINE
+
+
+_ENGINE = None
 
 
 def _section(ctx: Any) -> dict[str, Any]:
@@ -297,6 +310,8 @@ class CompensationStage:
         self.keepalive_ns = int(float(cfg.get("keepalive_s", 5.0)) * 1e9)
         self.fault_rule_names = tuple(cfg.get("fault_rules", DEFAULT_FAULT_RULES))
         self._fault_rules = None
+        self._env: dict[str, Any] = {}
+        self._env_for: Any = None         # the descriptor _env was built from
         self.fault_states: dict[str, dict[str, Any]] = {}
         self.pi = PIState()
         self.seq = 0
@@ -331,12 +346,18 @@ class CompensationStage:
             firing.append("fault_active")
         if not self.fault_rule_names:
             return firing
-        from piezowatch.rules import engine   # late: rules import nothing from models
+        engine = _engine()
         if self._fault_rules is None:
             tables = engine.rule_tables((getattr(ctx, "config", None) or {}).get("rules"),
                                         getattr(ctx, "actuator_id", None))
             self._fault_rules = engine.compile_rules({n: t for n, t in tables.items() if n in self.fault_rule_names})
-        env = {**ctx.descriptor.to_dict(), "site": ctx.site, "actuator": ctx.actuator}
+        # The descriptor is frozen and replaced (not changed) on a meta message: its dict is
+        # built once per descriptor, not per window (evaluate only reads env).
+        d = ctx.descriptor
+        if self._env_for is not d:
+            self._env = {**d.to_dict(), "site": ctx.site, "actuator": ctx.actuator}
+            self._env_for = d
+        env = self._env
         # The rule engine runs after this stage; a mirror of the fault rules sees the same record.
         self.fault_states, _ = engine.evaluate(self._fault_rules, self.fault_states, record, env, True)
         return firing + sorted(n for n, s in self.fault_states.items() if s.get("state") == "firing")
@@ -363,11 +384,11 @@ class CompensationStage:
             return None, None, "drive_off"
         s = self.pi.scale
         if self.mode == "ipp":
-            ipp, vpp, hz = (_num(record.get(k)) for k in ("ipp_a", "vpp_v", "drive_hz"))
+            ipp, vpp, hz = _num(record.get("ipp_a")), _num(record.get("vpp_v")), _num(record.get("drive_hz"))
             if not ipp or not vpp or not hz or ipp <= 0 or vpp <= 0 or hz <= 0:
                 return None, None, "bad_data"
             return _shape_key(_num(record.get("shape_factor"))), ipp * s / (vpp * hz), None
-        c, vpp, rise = (_num(record.get(k)) for k in ("capacitance_f", "vpp_v", "temp_rise_c"))
+        c, vpp, rise = _num(record.get("capacitance_f")), _num(record.get("vpp_v")), _num(record.get("temp_rise_c"))
         if not c or c <= 0 or rise is None or not vpp or vpp <= 0:
             return None, None, "bad_data"
         alpha = self._alpha(ctx)
