@@ -395,9 +395,16 @@ class TemperatureStage:
     def __init__(self, ctx: Any = None):
         self.state = TempState()
         self._cfg = _section(ctx, "temperature")
+        self._params: Params | None = None
+        self._params_for: Any = None      # the descriptor _params were built from
 
     def process(self, window: Window, record: dict[str, Any], ctx: Any) -> None:
-        p = Params.from_descriptor(ctx.descriptor, self._cfg)
+        # The descriptor is frozen and replaced (not changed) on a meta message: the
+        # parameters are built once per descriptor, not per window.
+        d = ctx.descriptor
+        if self._params_for is not d or self._params is None:
+            self._params, self._params_for = Params.from_descriptor(d, self._cfg), d
+        p = self._params
         self.state, out = update(self.state, record, window.t0_ns, window.end_ns, p,
                                  discontinuity=window.after_discontinuity)
         record.update(out)
