@@ -96,7 +96,20 @@ def _mad_sigma(x: np.ndarray) -> float:
     if not x.size:
         return 0.0
     x = x[::max(1, x.size // 4096)]
-    return 1.4826 * _median(np.abs(x - _median(x)))
+    return 1.4826 * _abs_dev_median(x, _median(x))
+
+
+def _abs_dev_median(x: np.ndarray, c: float) -> float:
+    """The median of |x - c|, partitioned in its own scratch array (one allocation)."""
+    d = np.subtract(x, c)
+    np.abs(d, out=d)
+    n = d.size
+    h = n // 2
+    if n % 2:
+        d.partition(h)
+        return float(d[h])
+    d.partition((h - 1, h))
+    return float((d[h - 1] + d[h]) / 2)
 
 
 def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | None:
@@ -109,19 +122,33 @@ def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | Non
     if not amp > 0:
         return None
     x = v - float(v.sum()) / n                   # np.mean's value
-    # Hysteresis against noise: a crossing counts only after the signal went below -10 % of the swing.
-    # State -1 (low), 0, +1 (high) as int8 from the two masks' bytes: no np.where passes.
-    state = (x > 0.1 * amp / 2).view(np.int8) - (x < -0.1 * amp / 2).view(np.int8)
-    nz = np.flatnonzero(state)
-    if nz.size < 2:
+    # Hysteresis against noise: a crossing counts only after the signal went below -10 % of
+    # the swing: a rising edge of "high" whose last run before it was "low", not "high".
+    # Found from the runs' edges (sparse), not by indexing every sample.
+    hi = x > 0.1 * amp / 2
+    lo = x < -0.1 * amp / 2
+    rise = np.nonzero(hi[1:] & ~hi[:-1])[0] + 1
+    if rise.size < 3:
         return None
-    s = state[nz]
-    up = nz[1:][(s[1:] - s[:-1]) == 2]           # first "high" sample after a "low" one
+    hi_end = np.nonzero(hi[:-1] & ~hi[1:])[0]    # the last sample of each run
+    lo_end = np.nonzero(lo[:-1] & ~lo[1:])[0]
+    if not lo_end.size:
+        return None
+    il = np.searchsorted(lo_end, rise) - 1       # the last run end before the edge
+    last_lo = np.where(il >= 0, lo_end[np.maximum(il, 0)], -1)
+    if hi_end.size:
+        ih = np.searchsorted(hi_end, rise) - 1
+        last_hi = np.where(ih >= 0, hi_end[np.maximum(ih, 0)], -1)
+        up = rise[last_lo > last_hi]
+    else:
+        up = rise[last_lo >= 0]
     if up.size < 3:
         return None
-    # Interpolate the zero crossing just before each of those samples.
-    z = np.flatnonzero(x <= 0)
-    pos = np.searchsorted(z, up, side="right") - 1      # the last sample <= 0 at or before u
+    # Interpolate the zero crossing just before each of those samples: the last sample <= 0
+    # before u, the end of a run of them.
+    le = x <= 0
+    z = np.nonzero(le[:-1] & ~le[1:])[0]
+    pos = np.searchsorted(z, up) - 1
     k = np.where(pos >= 0, z[np.maximum(pos, 0)], up)
     x0, x1 = x[k], x[np.minimum(k + 1, x.size - 1)]
     frac = np.where(x1 != x0, -x0 / np.where(x1 != x0, x1 - x0, 1.0), 0.0)
@@ -140,20 +167,22 @@ def _shift_range(n: int, d: float) -> tuple[int, int, int, float]:
     return max(0, -fl), min(n, n - fl - (1 if f > 0 else 0)), fl, f
 
 
-def _shifted(x: np.ndarray, dx: np.ndarray, s0: int, s1: int, fl: int, f: float) -> np.ndarray:
-    """x(t + fl + f) for output samples [s0, s1) (inside x), by linear interpolation;
-    ``dx`` = np.diff(x), shared by the shifts. A view of x when f == 0: not to be written."""
-    lo = x[s0 + fl:s1 + fl]
+def _shifted(x: np.ndarray, dx: np.ndarray, s0: int, s1: int, fl: int, f: float, step: int = 1) -> np.ndarray:
+    """x(t + fl + f) for output samples s0, s0 + step, ... < s1 (inside x), by linear
+    interpolation; ``dx`` = np.diff(x), shared by the shifts. A new array (the caller may
+    write it)."""
+    lo = x[s0 + fl:s1 + fl:step]
     if f > 0:
-        out = np.multiply(dx[s0 + fl:s1 + fl], f)   # (x[j+1] - x[j])·f + x[j]
+        out = np.multiply(dx[s0 + fl:s1 + fl:step], f)   # (x[j+1] - x[j])·f + x[j]
         out += lo
         return out
-    return lo
+    return lo.copy()
 
 
 def _median_rows(rows: list[np.ndarray], k: int, spread: bool) -> tuple[np.ndarray | None, np.ndarray | None]:
     """Elementwise median of the rows (np.nanmedian's value over the neighbours present) and,
-    when all ``k`` are present, the spread of the middle two (else None: zero)."""
+    when all ``k`` are present, the spread of the middle two (else None: zero). The rows
+    are scratch: overwritten."""
     c = len(rows)
     if c == 0:
         return None, None
@@ -172,16 +201,19 @@ def _median_rows(rows: list[np.ndarray], k: int, spread: bool) -> tuple[np.ndarr
     if c == 4:
         # The middle two of four: max of the pairs' minima, min of their maxima (6 elementwise
         # ops, no sort): the median is their mean, the spread their distance.
+        # In the rows' own buffers, one more array.
         a, b, d, e = rows
-        p, q = np.minimum(a, b), np.minimum(d, e)
-        pp, qq = np.maximum(a, b), np.maximum(d, e)
-        np.maximum(p, q, out=p)
-        np.minimum(pp, qq, out=pp)
+        p = np.minimum(a, b)
+        np.maximum(a, b, out=a)                  # a: max(a, b)
+        np.minimum(d, e, out=b)                  # b: min(d, e)
+        np.maximum(d, e, out=d)                  # d: max(d, e)
+        np.maximum(p, b, out=p)                  # the middle two: p ...
+        np.minimum(a, d, out=a)                  # ... and a
         sp = None
         if spread and c == k:
-            sp = np.subtract(pp, p, out=q)
+            sp = np.subtract(a, p, out=b)
             np.abs(sp, out=sp)
-        t = np.add(p, pp, out=p)
+        t = np.add(p, a, out=p)
         t *= 0.5
         return t, sp
     srt = np.sort(np.vstack(rows), axis=0)
@@ -190,12 +222,15 @@ def _median_rows(rows: list[np.ndarray], k: int, spread: bool) -> tuple[np.ndarr
 
 
 def _template_residual(x: np.ndarray, period: float, cycles=(-2, -1, 1, 2), spread: bool = True,
-                       dx: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None, bool]:
+                       dx: np.ndarray | None = None, step: int = 1
+                       ) -> tuple[np.ndarray, tuple[int, np.ndarray] | None, bool]:
     """x less the median of its neighbouring cycles at the same phase (a cycle-synchronous
     template, robust to an impact in one of them), the spread of the two middle neighbours
     (large where the template cannot be trusted: a current jump smeared by a fractional
-    shift, a changing drive; zero where not all neighbours exist; None unless ``spread``),
-    and whether every sample had a neighbour (else NaN there).
+    shift, a changing drive) where all neighbours exist, as (first output sample, values)
+    (zero elsewhere; None unless ``spread``), and whether every sample had a neighbour
+    (else NaN there). ``step``: only at samples 0, step, 2·step, ... (the output has
+    ceil(n / step) of them).
 
     The span is cut where a neighbour enters or leaves it: each piece takes the neighbours
     it has as slices (no fill values, no NaN handling), the interior all of them."""
@@ -204,21 +239,24 @@ def _template_residual(x: np.ndarray, period: float, cycles=(-2, -1, 1, 2), spre
     if dx is None and any(r[3] > 0 for r in ranges):
         dx = np.diff(x)
     cuts = sorted({0, n, *(min(max(r[j], 0), n) for r in ranges for j in (0, 1))})
-    res = np.empty(n)
-    sp = np.zeros(n) if spread else None
+    ns = -(-n // step)
+    res = np.empty(ns)
+    sp = (0, np.zeros(0)) if spread else None
     full = True
     for s0, s1 in zip(cuts[:-1], cuts[1:]):
+        s0 = -(-s0 // step) * step               # the first output sample of the piece
         if s1 <= s0:
             continue
-        rows = [_shifted(x, dx, s0, s1, fl, f) for a, b, fl, f in ranges if a <= s0 and s1 <= b]
+        q0, q1 = s0 // step, (s1 - 1) // step + 1
+        rows = [_shifted(x, dx, s0, s1, fl, f, step) for a, b, fl, f in ranges if a <= s0 and s1 <= b]
         tmpl, spr = _median_rows(rows, len(cycles), spread)
         if tmpl is None:
-            res[s0:s1] = np.nan
+            res[q0:q1] = np.nan
             full = False
             continue
-        np.subtract(x[s0:s1], tmpl, out=res[s0:s1])
+        np.subtract(x[s0:s1:step], tmpl, out=res[q0:q1])
         if spr is not None:
-            sp[s0:s1] = spr
+            sp = (q0, spr)
     return res, sp, full
 
 
@@ -235,10 +273,13 @@ def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float) -
     cnt = np.diff(np.append(starts, m)) - np.add.reduceat(mask.view(np.uint8), starts, dtype=np.int64)
     # Per-row medians of the kept samples, as np.nanmedian but by one sort per row
     # (masked samples are +inf: they sort last, and stay +inf as deviations).
-    med = _row_median(np.sort(x, axis=1), cnt)
+    # Sorted in place: the deviations need no order, one buffer serves both medians.
+    x.sort(axis=1)
+    med = _row_median(x, cnt)
     dev = np.subtract(x, med[:, None], out=x)
     np.abs(dev, out=dev)
-    sig = 1.4826 * _row_median(np.sort(dev, axis=1), cnt)
+    dev.sort(axis=1)
+    sig = 1.4826 * _row_median(dev, cnt)
     sig = np.where((cnt >= 32) & np.isfinite(sig), sig, fallback)
     # A block's σ is the largest of it and its neighbours: at the edge between a quiet and a
     # busy stretch (drive stopping), the busy one's noise is not judged by the quiet one's.
@@ -287,7 +328,7 @@ def _kinks(v: np.ndarray, dv: np.ndarray | None = None) -> np.ndarray:
     if d2.size:
         sub = d2[::max(1, d2.size // 4096)]     # the levels from a subsample (see _mad_sigma)
         med = _median(sub)
-        np.greater(d2, med + 10 * 1.4826 * _median(np.abs(sub - med)) + 1e-12, out=kink[1:-1])
+        np.greater(d2, med + 10 * 1.4826 * _abs_dev_median(sub, med) + 1e-12, out=kink[1:-1])
     return kink
 
 
@@ -297,26 +338,38 @@ def _template_period(v: np.ndarray, ptp: float) -> float | None:
     return period if period is not None and 5 * period <= v.size and period >= 8 else None
 
 
+# V's template mismatch is looked for at every _V_STEP-th sample: a drive change lasts
+# longer, and its mask reaches two cycles around it anyway (widened by the step).
+_V_STEP = 4
+
+
 def _template_branch(v: np.ndarray, i_clean: np.ndarray, period: float, ptp: float
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Residual and mask of the periodic-drive branch (``i_clean``: the current less mains)."""
+    n = v.size
     dv = np.diff(v)
     r, spread, full_i = _template_residual(i_clean, period)
-    rv, _, full_v = _template_residual(v, period, spread=False, dx=dv)
+    rv, _, full_v = _template_residual(v, period, spread=False, dx=dv, step=_V_STEP)
+    # A drive change anywhere in the template's reach (two cycles) spoils it. The three
+    # masks' common 3-sample dilation is taken once (dilations compose and distribute over OR).
     if full_i and full_v:
         # Every sample has a neighbour cycle (always, with 5 cycles in the span): all finite.
         sv, si = _mad_sigma(rv), _mad_sigma(r)
-        bad = np.abs(rv, out=rv) > 6 * sv + 1e-9 * ptp
+        bad_s = np.abs(rv, out=rv) > 6 * sv + 1e-9 * ptp
+        core = np.zeros(n, dtype=bool)
+        if bad_s.any():
+            core[::_V_STEP] = bad_s
+            core = _dilate(core, int(2 * period) + _V_STEP - 1)
     else:
+        rv, _, _ = _template_residual(v, period, spread=False, dx=dv)
         ok = np.isfinite(rv) & np.isfinite(r)
         sv = _mad_sigma(rv[ok]) if ok.any() else 0.0
         si = _mad_sigma(r[ok]) if ok.any() else 0.0
         bad = ~ok | (np.abs(np.nan_to_num(rv)) > 6 * sv + 1e-9 * ptp)
         r = np.nan_to_num(r)
-    # A drive change anywhere in the template's reach (two cycles) spoils it. The three
-    # masks' common 3-sample dilation is taken once (dilations compose and distribute over OR).
-    core = _dilate(bad, int(2 * period)) if bad.any() else bad
-    core |= spread > 4 * si
+        core = _dilate(bad, int(2 * period))
+    s0, spr = spread
+    core[s0:s0 + spr.size] |= spr > 4 * si
     # Kinks of V (waveform corners): the current jumps there and a fractional
     # cycle shift smears the jump.
     core |= _kinks(v, dv)
@@ -416,7 +469,8 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
                   and len(st.tail_i) == len(st.tail_v) and abs(st.tail_end_ns - t0_ns) <= 0.5e9 / fs)
     nc = len(st.tail_v) if contiguous else 0
     xv = np.concatenate((np.asarray(st.tail_v, dtype=np.float64), v)) if nc else v
-    xi = np.concatenate((np.asarray(st.tail_i, dtype=np.float64), i)) if nc else i
+    # The raw current over the span: only the slow branch (or a refit) needs it whole.
+    xi = None if nc else i
     # The context's current less mains, kept from the last window (none: an older checkpoint,
     # or a last window that had no mains wave).
     tail_clean = np.asarray(st.tail_i_clean, dtype=np.float64) if nc and len(st.tail_i_clean) == nc else None
@@ -424,22 +478,34 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     mains = _mains_of(mains_a, n)
     ptp = float(xv.max()) - float(xv.min())
     period = _template_period(xv, ptp)
+    m = xv.size
+
+    def raw_span() -> np.ndarray:
+        return np.concatenate((np.asarray(st.tail_i, dtype=np.float64), i)) if nc else i
+
+    def clean_span() -> np.ndarray:   # the context as kept, the window less its mains wave
+        out = np.empty(m)
+        out[:nc] = tail_clean if nc else 0.0
+        np.subtract(i, mains, out=out[nc:])
+        return out
+
     xic = None
     if period is not None:
         if clean_ok:
             if mains is None:
                 # Mains pickup is not cycle-synchronous with the drive: remove it first.
                 mains = fit_capacitor(v, i, fs, tuple(cfg["mains_hz"]), noise=False)["mains_wave_a"]
-            xic = np.concatenate((tail_clean, i - mains)) if nc else i - mains
+            xic = clean_span()
         else:
+            xi = raw_span()
             xic = xi - fit_capacitor(xv, xi, fs, tuple(cfg["mains_hz"]), noise=False)["mains_wave_a"]
         r, mask = _template_branch(xv, xic, period, ptp)
         unc = None
     else:
+        xi = raw_span()
         r, mask, unc = _slow_branch(xv, xi, fs)
         if mains is not None and clean_ok:   # the next window's template context
-            xic = np.concatenate((tail_clean, i - mains)) if nc else i - mains
-    m = xv.size
+            xic = clean_span()
     # Samples whose right-hand context is still to come wait for the next window.
     hold = int(math.ceil(2 * period)) + 4 if period is not None else _slow_reach(fs)
     # Without context the template (or the median) has no left-hand side: those samples
@@ -448,7 +514,10 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     hi = max(lo, m - hold)
     keep = min(m, 2 * hold)
     # Tails as arrays (copies, not views of the span); to_dict makes them lists.
-    st.tail_v, st.tail_i = xv[m - keep:].copy(), xi[m - keep:].copy()
+    if xi is None and keep > n:
+        xi = raw_span()
+    st.tail_v = xv[m - keep:].copy()
+    st.tail_i = xi[m - keep:].copy() if xi is not None else i[n - keep:].copy()
     st.tail_i_clean = xic[m - keep:].copy() if xic is not None else _EMPTY
     st.tail_unreported, st.tail_end_ns, st.tail_fs = m - hi, t0_ns + int(round(n * 1e9 / fs)), fs
 
@@ -470,17 +539,18 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     block = min(max(int(0.025 * fs), 4 * int(period or 0), 64), m)
     local = np.maximum(_block_sigma(r, mask, block, sigma), floor)   # per block
     thr = cfg["k_sigma"] * local
-    absr = np.abs(r)
     if unc is None:
-        # Compare block by block (no per-sample threshold array).
-        over = np.empty(m, dtype=bool)
+        # |r| > threshold block by block, as two comparisons of r (no |r| or per-sample
+        # threshold arrays).
+        over, below = np.empty(m, dtype=bool), np.empty(m, dtype=bool)
         nf = m // block
-        np.greater(absr[:nf * block].reshape(nf, block), thr[:nf, None],
-                   out=over[:nf * block].reshape(nf, block))
-        if nf * block < m:
-            np.greater(absr[nf * block:], thr[nf], out=over[nf * block:])
+        for th, part in ((thr[:nf, None], slice(0, nf * block)), (thr[nf:nf + 1], slice(nf * block, m))):
+            rp = r[part].reshape(-1, block) if th.ndim == 2 else r[part]
+            np.greater(rp, th, out=over[part].reshape(rp.shape))
+            np.less(rp, -th, out=below[part].reshape(rp.shape))
+        over |= below
     else:
-        over = absr > np.repeat(thr, block)[:m] + unc
+        over = np.abs(r) > np.repeat(thr, block)[:m] + unc
     over &= good
     idx = np.flatnonzero(over)
     events: list[dict[str, Any]] = []
@@ -489,8 +559,8 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     gap = max(1, int(round(cfg["merge_s"] * fs)))
     splits = np.flatnonzero(np.diff(idx) > gap) + 1
     groups = np.split(idx, splits)
-    peaks = np.array([int(g[np.argmax(absr[g])]) for g in groups])
-    amp = absr[peaks]
+    peaks = np.array([int(g[np.argmax(np.abs(r[g]))]) for g in groups])
+    amp = np.abs(r[peaks])
     pad = int(round(0.002 * fs))
     q = np.cumsum(r) / fs
     echo_reach = (2 * period + gap) if period is not None else 0
