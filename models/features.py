@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from piezowatch.models.cycles import Cycles, per_cycle_range, segment_cycles
+from piezowatch.models.cycles import Cycles, _segment, per_cycle_range, segment_cycles
 from piezowatch.models.window import Window
 
 FEATURE_KEYS = ("drive_on", "drive_steady", "drive_hz", "n_cycles", "vpp_v", "shape_factor", "ipp_a",
@@ -67,7 +67,9 @@ def _smooth3(x: np.ndarray) -> np.ndarray:
     return y
 
 
-def _moving_average(x: np.ndarray, n: int) -> np.ndarray:
+def _moving_average(x: np.ndarray, n: int, pad: bool = True) -> np.ndarray:
+    """Mean of each n samples; ``pad``: as long as x, the ends padded by the first and last
+    mean (else the n - 1 shorter "valid" part)."""
     if n <= 1:
         return x
     if n <= 8:                                   # a short kernel: one pass, no cumulative sum
@@ -75,6 +77,8 @@ def _moving_average(x: np.ndarray, n: int) -> np.ndarray:
     else:
         c = np.cumsum(np.concatenate(([0.0], x)))
         y = (c[n:] - c[:-n]) / n
+    if not pad:
+        return y
     pad = n - 1
     return np.concatenate((np.full(pad // 2, y[0]), y, np.full(pad - pad // 2, y[-1])))
 
@@ -91,7 +95,7 @@ def _mains_terms(drive_hz: float, mains_hz: tuple[float, ...], span_s: float, fs
 
 
 def _std(x: np.ndarray) -> float:
-    m = float(np.mean(x))
+    m = float(x.sum()) / x.size
     return math.sqrt(max(float(np.dot(x, x)) / x.size - m * m, 0.0))
 
 
@@ -153,16 +157,34 @@ def solve_normal(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray | None = N
         scale = np.sqrt(gram.diagonal())
         scale[scale == 0] = 1.0
     s = 1.0 / scale
-    g = gram * s[:, None] * s
-    if not (np.isfinite(g).all() and np.isfinite(rhs).all()):
+    g = gram * np.multiply.outer(s, s)
+    # A finite sum means finite entries (an overflowed sum of finite ones takes the exact test).
+    if not (math.isfinite(float(g.sum()) + float(rhs.sum()))
+            or (np.isfinite(g).all() and np.isfinite(rhs).all())):
         # Overflowed sums (absurd sample rates or values): no answer, and LAPACK's lstsq can
         # loop for ever on NaN input.
         return np.full(rhs.shape, np.nan)
-    try:
-        x = np.linalg.solve(g, rhs * s)
-    except np.linalg.LinAlgError:
-        x = np.linalg.lstsq(g, rhs * s, rcond=None)[0]
+    b = rhs * s
+    # LAPACK's gesv (LU with partial pivoting) as np.linalg.solve calls it, without the ~10 µs
+    # of its wrapper; info > 0 is the exactly singular matrix np.linalg.solve raises on.
+    _, _, x, info = _dgesv(g, b)
+    if info != 0:
+        x = np.linalg.lstsq(g, b, rcond=None)[0]
     return x * s
+
+
+_GESV: Any = None
+
+
+def _dgesv(g: np.ndarray, b: np.ndarray):
+    global _GESV
+    if _GESV is None:
+        from scipy.linalg.lapack import dgesv   # late: scipy.linalg takes ~0.1 s to import
+        _GESV = dgesv
+    return _GESV(g, b)
+
+
+_PERM: dict[int, np.ndarray] = {}
 
 
 def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
@@ -170,7 +192,9 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
                       dvdt_v_per_s: np.ndarray | None = None) -> dict[str, Any]:
     """Fit ``i = C·dV/dt + G·(V - V̄) + I0 + mains`` by robust least squares (see module doc).
 
-    Returns C, G, I0, the fitted mains waveform (to subtract), the rms residual.
+    Returns C, G, I0, the fitted mains waveform (to subtract), the rms residual, and
+    ``step99_v``: the 99th percentile of the half two-sample step |v[k+1] - v[k-1]|/2
+    (every 4th sample), the largest step of the waveform but for spikes.
     ``dvdt_v_per_s``, when given, is the central-difference dV/dt of ``v`` (as
     :func:`dvdt` computes it), so a derivative taken once per window is reused.
 
@@ -184,42 +208,43 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     n = v.size
     m = n - 4
     mains = tuple(_mains_terms(drive_hz, mains_hz, n / fs, fs))
-    # The regressors and the target as the rows of one array, samples 2..n-3 (central
-    # differences at the window's ends would be one-sided: left out), so the normal equations
-    # come from one matrix product (3..7 unknowns, far cheaper than an SVD of the design
-    # matrix); the cached mains columns enter by blocks.
-    a = np.empty((3, m))
-    dvi, vci, yi = a[0], a[1], a[2]
+    # The regressors, the constant and the target as the rows of one array, samples 2..n-3
+    # (central differences at the window's ends would be one-sided: left out), so the normal
+    # equations come from one matrix product (3..7 unknowns, far cheaper than an SVD of the
+    # design matrix); the cached mains columns enter by blocks. Without the offset (a single
+    # ramp: dV/dt constant, an offset indistinguishable from C·dV/dt) the constant row is 0
+    # and its equation pinned.
+    a = np.empty((4, m))
+    dvi, vci, one, yi = a[0], a[1], a[2], a[3]
     if dvdt_v_per_s is not None:
         dvi[:] = dvdt_v_per_s[2:-2]
     else:
         np.subtract(v[3:-1], v[1:-3], out=dvi)
         dvi *= 0.5 * fs
     vs = _smooth3(v)
-    v_mean = float(vs.mean())
+    v_mean = float(vs.sum()) / n
     np.subtract(vs[2:-2], v_mean, out=vci)
-    yi[:] = _smooth3(i)[2:-2]
-    # Without the offset (a single ramp: dV/dt constant, an offset indistinguishable from
-    # C·dV/dt) its equation is pinned.
     off = 1.0 if offset else 0.0
+    one.fill(off)
+    yi[:] = _smooth3(i)[2:-2]
     k = 3 + 2 * len(mains)
-    vv = float(vci @ vci)
-    sums = a.sum(axis=1)
+    # a[:3] @ a.T: a product of two different shapes runs as a general product; a @ a.T
+    # would be BLAS's symmetric rank-k update, 5x slower on a thin matrix.
+    g3 = a[:3] @ a.T                             # (dV/dt, V, 1) x (dV/dt, V, 1, i)
+    vv = float(g3[1, 1])
+    yy = float(yi @ yi)
     gram = np.empty((k, k))
-    gram[:2, :2] = [[dvi @ dvi, dvi @ vci], [0.0, vv]]
-    gram[1, 0] = gram[0, 1]
-    gram[:2, 2] = gram[2, :2] = sums[:2] * off
-    gram[2, 2] = m if offset else 1.0
     rhs = np.empty(k)
-    rhs[:3] = dvi @ yi, vci @ yi, sums[2] * off
+    gram[:3, :3] = g3[:, :3]
+    gram[2, 2] = m if offset else 1.0
+    rhs[:3] = g3[:, 3]
     if mains:
-        bt, bb, bsum = _mains_block(n, fs, mains)
-        ab = bt @ a.T                            # (mains columns) x (dV/dt, V, i)
+        bt, bb = _mains_block(n, fs, mains)[:2]
+        ab = bt @ a.T                            # (mains columns) x (dV/dt, V, 1, i)
         gram[3:, 3:] = bb
-        gram[3:, :2] = ab[:, :2]
-        gram[3:, 2] = bsum * off
-        gram[:3, 3:] = gram[3:, :3].T
-        rhs[3:] = ab[:, 2]
+        gram[3:, :3] = ab[:, :3]
+        gram[:3, 3:] = ab[:, :3].T
+        rhs[3:] = ab[:, 3]
     else:
         bt = None
 
@@ -227,7 +252,10 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     # waveform's corners and steps are not. They (and the 2 neighbours the smoothing spreads them
     # to) leave the normal equations by a low-rank downdate.
     ip, ic, inx = i[1:-3], i[2:-2], i[3:-1]
-    med = np.maximum(np.minimum(ip, ic), np.minimum(np.maximum(ip, ic), inx))
+    med = np.minimum(ip, ic)
+    hi_ = np.maximum(ip, ic)
+    np.minimum(hi_, inx, out=hi_)
+    np.maximum(med, hi_, out=med)
     dev = np.abs(np.subtract(ic, med, out=med), out=med)
     sub = dev[::4]
     mad = float(np.partition(sub, sub.size // 2)[sub.size // 2])
@@ -251,18 +279,17 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     grown[2:] |= bad[:-2]
     grown[:-2] |= bad[2:]
     out = np.flatnonzero(grown)
-    yy = float(yi @ yi)
     if out.size and m - out.size > k * 4:
         xo = np.empty((k + 1, out.size))        # the left-out rows: dV/dt, V, 1, mains..., i
-        xo[:2] = a[:2, out]
-        xo[2] = off
+        np.take(a[:3], out, axis=1, out=xo[:3])
         if bt is not None:
-            xo[3:k] = bt[:, out]
-        xo[k] = yi[out]
-        p = xo @ xo.T
-        gram -= p[:k, :k]
-        rhs -= p[:k, k]
-        yy -= float(p[k, k])
+            # From the basis as rows of samples: one cache line per left-out sample, not four.
+            xo[3:k] = np.take(_mains_basis(n, fs, mains)[2:-2], out, axis=0).T
+        np.take(yi, out, out=xo[k])
+        p = xo[:k] @ xo.T                        # two shapes again: a general product
+        gram -= p[:, :k]
+        rhs -= p[:, k]
+        yy -= float(xo[k] @ xo[k])
     else:
         out = out[:0]
     coef = solve_normal(gram, rhs)
@@ -272,11 +299,23 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     mains_wave = coef[3:] @ _mains_rows(n, fs, mains) if mains else np.zeros(n)
     rms_i = math.sqrt(yy / max(n_keep, 1)) or 1.0
     # Variance of the smoothed V over all n samples (the ends included).
-    ends = vs[[0, 1, -2, -1]] - v_mean
-    var_v = (vv + float(ends @ ends)) / n
+    e0, e1, e2, e3 = vs[0] - v_mean, vs[1] - v_mean, vs[-2] - v_mean, vs[-1] - v_mean
+    var_v = (vv + float(e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3)) / n
     return {"capacitance_f": float(coef[0]), "conductance_s": float(coef[1]), "i_offset_a": float(coef[2]),
             "mains_wave_a": mains_wave, "mains_hz": list(mains), "var_v": var_v,
-            "fit_residual_rel": math.sqrt(rss / max(n_keep, 1)) / rms_i}
+            "fit_residual_rel": math.sqrt(rss / max(n_keep, 1)) / rms_i, "step99_v": step99}
+
+
+def _ranges_padded(y: np.ndarray, pad: int, bounds: np.ndarray) -> np.ndarray:
+    """:func:`per_cycle_range` of ``y`` padded by ``pad`` copies of y[0] in front and of
+    y[-1] behind, without forming the padded copy: an index t of it is y[clip(t - pad)]."""
+    if bounds.size < 2:
+        return np.zeros(0)
+    lo = min(max(int(bounds[0]) - pad, 0), y.size - 1)
+    hi = min(max(int(bounds[-1]) - 1 - pad, 0), y.size - 1) + 1
+    seg = y[lo:hi]
+    starts = np.clip(bounds[:-1] - pad, 0, y.size - 1) - lo
+    return np.maximum.reduceat(seg, starts) - np.minimum.reduceat(seg, starts)
 
 
 def cycle_features(v: np.ndarray, i: np.ndarray, fs: float, cycles: Cycles | None = None,
@@ -295,9 +334,13 @@ def cycle_features(v: np.ndarray, i: np.ndarray, fs: float, cycles: Cycles | Non
         return {"t_s": z, "period_s": z, "vpp_v": z, "ipp_a": z}
     spc = fs / max(cyc.drive_hz, 1e-9)
     ic = i if i_clean is None else i_clean
-    ic = _moving_average(ic, max(1, int(round(spc / 40))))
-    return {"t_s": cyc.crossings_s[:-1], "period_s": cyc.periods_s,
-            "vpp_v": per_cycle_range(v, cyc.bounds), "ipp_a": per_cycle_range(ic, cyc.bounds)}
+    # The moving average's ends are padded with its first and last values (as
+    # _moving_average does), read in place.
+    nav = min(max(1, int(round(spc / 40))), ic.size)
+    y = _moving_average(ic, nav, pad=False)
+    cr = cyc.crossings_s
+    return {"t_s": cr[:-1], "period_s": cr[1:] - cr[:-1],
+            "vpp_v": per_cycle_range(v, cyc.bounds), "ipp_a": _ranges_padded(y, (nav - 1) // 2, cyc.bounds)}
 
 
 def _none_features(v: np.ndarray, i: np.ndarray) -> dict[str, Any]:
@@ -361,7 +404,7 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
     finite = math.isfinite(sv + si) or (bool(np.all(np.isfinite(v))) and bool(np.all(np.isfinite(i))))
     if v.size != i.size or v.size < 16 or not finite:
         return _none_features(v[np.isfinite(v)], i[np.isfinite(i)])
-    cyc = segment_cycles(v, fs, min_vpp_v=min_vpp_v)
+    cyc = _segment(v, fs, 0.1, min_vpp_v)       # v is float64 and finite (above)
     if cyc.n_cycles < 2:
         return _slow_features(v, i, fs, mains_hz, min_vpp_v, cyc)
     b0, b1 = int(cyc.bounds[0]), int(cyc.bounds[-1])
@@ -386,9 +429,10 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
     ipp = _median(per["ipp_a"])
     lo, hi = _q(vs_sorted, 0.02), _q(vs_sorted, 0.98)
     plo, phi, pmed = _q(ps, 0.02), _q(ps, 0.98), _q(ps, 0.5)
-    # Sampling misses a sharp peak by up to half a sample's slope: allow for it.
-    step = np.abs(np.diff(vs[::2]))   # two-sample steps: twice a one-sample step, the allowance wanted
-    slack_v = float(np.partition(step, int(0.99 * (step.size - 1)))[int(0.99 * (step.size - 1))])
+    # Sampling misses a sharp peak by up to half a sample's slope: allow for it. The fit's
+    # 99th percentile of the half two-sample step |v[k+1] - v[k-1]|/2, doubled: a two-sample
+    # step, twice a one-sample step, the allowance wanted.
+    slack_v = 2.0 * fit["step99_v"]
     steady = (hi - lo) <= steady_tol * vpp + slack_v and (phi - plo) <= max(steady_tol * pmed, 1.5 / fs)
     c, g = fit["capacitance_f"], fit["conductance_s"]
     vrms = math.sqrt(fit["var_v"])

@@ -166,3 +166,75 @@ def test_slow_drive_still_gets_the_capacitance_fit():
     v, i = actuator("triangle", 1.0, 100.0, c_f=120e-9, noise_a=1e-8, noise_v=0.01, seed=2)
     f = window_features(v, i, FS)
     assert f["capacitance_f"] == pytest.approx(120e-9, rel=0.01) and f["fit_residual_rel"] < 0.01
+
+
+def _median3_reference(v):
+    out = v.copy()
+    out[1:-1] = np.median(np.stack([v[:-2], v[1:-1], v[2:]]), axis=0)
+    return out
+
+
+def test_segmentation_matches_the_filtered_signal_reference():
+    # segment_cycles never forms the 3-sample median whole (majority of thresholds, median at
+    # the crossings only): its cycles must be those of the filtered signal, crossing by crossing.
+    rng = np.random.default_rng(7)
+    for kind, hz in (("sine", 100.0), ("triangle", 333.0), ("trapezoid", 17.0)):
+        v, _ = actuator(kind, hz, 200.0)
+        v = v + 3.0 * rng.standard_normal(v.size)
+        v[rng.choice(v.size, 30, replace=False)] += rng.choice([-150.0, 150.0], 30)
+        seg = segment_cycles(v, FS)
+        vf = _median3_reference(v)
+        sub = vf[::2]
+        lo, hi = np.sort(sub)[int(0.005 * (sub.size - 1))], np.sort(sub)[int(0.995 * (sub.size - 1))]
+        mid, h = (hi + lo) / 2, 0.1 * (hi - lo) / 2
+        x = vf - mid
+        state, edges = None, []
+        for k in range(x.size):                     # the hysteresis as a plain state machine
+            if x[k] > h:
+                if state is False:
+                    edges.append(k)
+                state = True
+            elif x[k] < -h:
+                state = False
+        j = [max(np.flatnonzero(x[:e] <= 0)) for e in edges]
+        bounds = [b + 1 for b in j]
+        keep = [0] + [n for n in range(1, len(bounds)) if bounds[n] - bounds[n - 1] > 1]
+        assert seg.bounds.tolist() == [bounds[n] for n in keep]
+        cross = [(jj + min(max(-x[jj] / (x[jj + 1] - x[jj]), 0.0), 1.0)) / FS for jj in j]
+        assert np.allclose(seg.crossings_s, [cross[n] for n in keep], rtol=0, atol=1e-12)
+
+
+def test_cycle_ipp_is_the_range_of_the_padded_moving_average():
+    from piezowatch.models.features import _moving_average
+    v, i = actuator("triangle", 150.0, 180.0, c_f=1e-6, noise_a=1e-3, seed=4)
+    seg = segment_cycles(v, FS)
+    c = cycle_features(v, i, FS, seg)
+    n = max(1, int(round(FS / seg.drive_hz / 40)))
+    assert n > 1
+    assert np.array_equal(c["ipp_a"], per_cycle_range(_moving_average(i, n), seg.bounds))
+    # A cycle boundary at the very start and end of the array (the padded samples).
+    span = i[seg.bounds[0]:seg.bounds[-1]]
+    sub = type(seg)(seg.bounds - seg.bounds[0], seg.crossings_s, seg.mid_v, seg.half_amp_v)
+    c2 = cycle_features(v[seg.bounds[0]:seg.bounds[-1]], span, FS, sub)
+    assert np.array_equal(c2["ipp_a"], per_cycle_range(_moving_average(span, n), sub.bounds))
+
+
+def test_solve_normal_matches_numpy_and_falls_back():
+    from piezowatch.models.features import solve_normal
+    rng = np.random.default_rng(1)
+    x = rng.standard_normal((500, 6)) * np.array([1e6, 1.0, 1e-3, 1.0, 1.0, 1.0])
+    g, r = x.T @ x, x.T @ rng.standard_normal(500)
+    s = np.sqrt(g.diagonal())
+    want = np.linalg.solve(g / np.outer(s, s), r / s) / s
+    assert np.allclose(solve_normal(g, r), want, rtol=1e-9)
+    sing = np.ones((3, 3))                           # exactly singular: least squares
+    assert np.allclose(solve_normal(sing, np.array([3.0, 3.0, 3.0])), [1.0, 1.0, 1.0])
+    assert np.isnan(solve_normal(np.eye(2), np.array([np.nan, 1.0]))).all()   # no LAPACK on NaN
+
+
+def test_fit_step99_is_the_half_two_sample_step_percentile():
+    from piezowatch.models.features import fit_current_model
+    v, i = actuator("sine", 120.0, 200.0, noise_v=0.05, seed=2)
+    fit = fit_current_model(v, i, FS, 120.0)
+    step = np.abs(v[3:-1] - v[1:-3])[::4] / 2
+    assert fit["step99_v"] == pytest.approx(np.sort(step)[int(0.99 * (step.size - 1))], rel=1e-12)
