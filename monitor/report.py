@@ -48,34 +48,92 @@ def jsonable(v: Any) -> Any:
     return v
 
 
+# Value types a record's value is kept as is (a non-finite float becomes None in series()).
+_AS_IS = frozenset({float, int, str, bool, type(None)})
+_SKIP = object()  # a structured value: no point in that key's series
+
+
+def _cell(value: Any) -> Any:
+    """A record value as a series point; :data:`_SKIP` for structured values."""
+    if type(value) is float:
+        return value
+    if isinstance(value, (dict, list, tuple)):
+        return _SKIP  # series hold scalars; structured values go to the state topic only
+    return None if value is None else jsonable(value)
+
+
+def _finite(column: tuple[Any, ...] | list[Any]) -> list[Any] | None:
+    """The points of one key, non-finite floats and skipped values as None; None if all are."""
+    try:
+        # The numbers but None and zeros: a finite sum proves no NaN or Inf among them (an
+        # overflow, a str or a skipped value raises or is not finite and takes the long way).
+        total = sum(filter(None, column))
+        if total - total == 0:
+            if total == 0 and column.count(None) == len(column):
+                return None
+            return list(column)
+    except (TypeError, OverflowError):
+        pass
+    points = [None if v is _SKIP or (type(v) is float and not math.isfinite(v)) else v for v in column]
+    return points if any(v is not None for v in points) else None
+
+
 class ActuatorReport:
     def __init__(self) -> None:
-        self._columns: dict[str, list[Any]] = {k: [] for k in SERIES_FIRST}
-        self._points = 0
+        # Runs of records with the same keys in the same order (a pipeline's records all have
+        # the same, bar a stage changing its output): the points are stored as the record's
+        # value tuple and turned into columns once, in series(). The same references a
+        # column per key would hold, at a few C calls per record instead of a Python step
+        # per key.
+        self._runs: list[tuple[tuple[str, ...], list[tuple[Any, ...]], list[bool]]] = []
+        self._keys: tuple[str, ...] | None = None
         self.events: list[dict[str, Any]] = []
         self.alerts: list[dict[str, Any]] = []
         self._open: dict[str, dict[str, Any]] = {}  # fingerprint -> alert entry still firing
 
     def add_record(self, record: dict[str, Any]) -> None:
-        appended = 0
-        for key, value in record.items():
-            t = type(value)
-            if t is float:
-                value = value if math.isfinite(value) else None  # the common case, inline
-            elif t in (dict, list, tuple) or isinstance(value, (dict, list, tuple)):
-                continue  # series hold scalars; structured values go to the state topic only
-            elif value is not None:
-                value = jsonable(value)
-            col = self._columns.get(key)
-            if col is None:
-                col = self._columns[key] = [None] * self._points
-            col.append(value)
-            appended += 1
-        self._points += 1
-        if appended < len(self._columns):  # keys this record lacks (a key repeated is one column)
-            for col in self._columns.values():
-                if len(col) < self._points:
-                    col.append(None)
+        keys = tuple(record)
+        values = tuple(record.values())
+        skips = False
+        if not _AS_IS.issuperset(map(type, values)):
+            values = tuple(map(_cell, values))
+            skips = _SKIP in values
+        if keys != self._keys:
+            self._keys = keys
+            self._runs.append((keys, [], [False]))
+        run = self._runs[-1]
+        run[1].append(values)
+        if skips:
+            run[2][0] = True
+
+    def series(self) -> dict[str, list[Any]]:
+        # Column order: SERIES_FIRST, then every key in the order it first had a point.
+        order = dict.fromkeys(SERIES_FIRST)
+        for keys, rows, skips in self._runs:
+            if skips[0]:
+                for row in rows:
+                    for k, v in zip(keys, row):
+                        if v is not _SKIP:
+                            order.setdefault(k)
+            else:
+                order.update(dict.fromkeys(k for k in keys if k not in order))
+        columns: dict[str, list[Any]] = {k: [] for k in order}
+        for keys, rows, _ in self._runs:
+            for k, points in zip(keys, zip(*rows)):
+                col = columns.get(k)
+                if col is not None:  # None: a key whose every point was skipped
+                    col.extend(points)
+            missing = [None] * len(rows)
+            for k in columns.keys() - set(keys):
+                columns[k].extend(missing)
+        out = {}
+        for k, col in columns.items():
+            points = _finite(col)
+            if points is not None:
+                out[k] = points
+            elif k in SERIES_FIRST:
+                out[k] = [None] * len(col)
+        return out
 
     def add_event(self, event: dict[str, Any]) -> None:
         self.events.append({k: jsonable(v) for k, v in event.items()})
@@ -91,8 +149,6 @@ class ActuatorReport:
         elif event.status == "resolved" and fp in self._open:
             self._open.pop(fp)["ends_at_ns"] = event.ends_at_ns if event.ends_at_ns is not None else event.t_ns
 
-    def series(self) -> dict[str, list[Any]]:
-        return {k: v for k, v in self._columns.items() if k in SERIES_FIRST or any(x is not None for x in v)}
 
 
 def write_atomic(path: Path, data: bytes) -> None:
