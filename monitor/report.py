@@ -1,7 +1,8 @@
 """Collect the pipeline's outputs into the forensics report (CONTRACT section 6).
 
-The series are kept columnar (one list per key), one point per window, so a
-report of hours of data stays a few MB. Alert transitions are folded into one
+The series hold one point per window and only scalars (a tuple of the record's
+values per window, columns built once at the end), so a report of hours of
+data stays a few MB. Alert transitions are folded into one
 entry per alert instance: it starts when it fired and ends when it resolved
 (``ends_at_ns`` null while it was still firing at the end of the data).
 
