@@ -45,14 +45,13 @@ Parameters (``ctx.config["models"]["impacts"]``): ``k_sigma`` (6.0),
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
-from piezowatch.models.diagnostics import _median, fit_capacitor
+from piezowatch.models.diagnostics import fit_capacitor
 
 DEFAULTS = {"k_sigma": 6.0, "merge_s": 0.004, "min_sigma_a": 0.0, "mains_hz": [50.0, 60.0]}
 
@@ -99,17 +98,28 @@ def _mad_sigma(x: np.ndarray) -> float:
     return 1.4826 * _abs_dev_median(x, _median(x))
 
 
+def _median_of_scratch(d: np.ndarray) -> float:
+    """np.median's value, partitioning ``d`` in place. One pivot: numpy's partition at two
+    is several times slower than at one; the lower middle of an even count is the
+    largest value left of the upper one."""
+    n = d.size
+    h = n // 2
+    d.partition(h)
+    if n % 2:
+        return float(d[h])
+    return float((d[:h].max() + d[h]) / 2)
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median's value by one partition (of a copy)."""
+    return _median_of_scratch(np.array(x, dtype=np.float64))
+
+
 def _abs_dev_median(x: np.ndarray, c: float) -> float:
     """The median of |x - c|, partitioned in its own scratch array (one allocation)."""
     d = np.subtract(x, c)
     np.abs(d, out=d)
-    n = d.size
-    h = n // 2
-    if n % 2:
-        d.partition(h)
-        return float(d[h])
-    d.partition((h - 1, h))
-    return float((d[h - 1] + d[h]) / 2)
+    return _median_of_scratch(d)
 
 
 def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | None:
@@ -121,12 +131,12 @@ def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | Non
     amp = float(v.max()) - float(v.min()) if ptp is None else float(ptp)
     if not amp > 0:
         return None
-    x = v - float(v.sum()) / n                   # np.mean's value
+    mean = float(v.sum()) / n                    # np.mean's value
     # Hysteresis against noise: a crossing counts only after the signal went below -10 % of
     # the swing: a rising edge of "high" whose last run before it was "low", not "high".
     # Found from the runs' edges (sparse), not by indexing every sample.
-    hi = x > 0.1 * amp / 2
-    lo = x < -0.1 * amp / 2
+    hi = v > mean + 0.1 * amp / 2
+    lo = v < mean - 0.1 * amp / 2
     rise = np.nonzero(hi[1:] & ~hi[:-1])[0] + 1
     if rise.size < 3:
         return None
@@ -146,11 +156,11 @@ def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | Non
         return None
     # Interpolate the zero crossing just before each of those samples: the last sample <= 0
     # before u, the end of a run of them.
-    le = x <= 0
+    le = v <= mean                               # V - mean <= 0, exactly
     z = np.nonzero(le[:-1] & ~le[1:])[0]
     pos = np.searchsorted(z, up) - 1
     k = np.where(pos >= 0, z[np.maximum(pos, 0)], up)
-    x0, x1 = x[k], x[np.minimum(k + 1, x.size - 1)]
+    x0, x1 = v[k] - mean, v[np.minimum(k + 1, n - 1)] - mean
     frac = np.where(x1 != x0, -x0 / np.where(x1 != x0, x1 - x0, 1.0), 0.0)
     tc = k + frac
     per = np.diff(tc)
@@ -264,8 +274,9 @@ def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float) -
     """Robust σ per block of samples (``mask``ed samples ignored), one value per block."""
     m = r.size
     nb = -(-m // block)
-    x = np.full(nb * block, np.inf)
+    x = np.empty(nb * block)
     x[:m] = r
+    x[m:] = np.inf
     np.copyto(x[:m], np.inf, where=mask)
     x = x.reshape(nb, block)
     # Kept samples per block, from the mask (r is finite).
@@ -454,7 +465,10 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     diagnostics stage's ``window_mains_a``); without it the detector fits its own
     where the template needs it."""
     cfg = {**DEFAULTS, **(config or {})}
-    st = copy.copy(state)   # detect rebinds the tails, never mutates them: no deep copy per window
+    # A shallow copy (detect rebinds the tails, never mutates them), without copy.copy's
+    # reduce protocol.
+    st = object.__new__(ImpactState)
+    st.__dict__.update(state.__dict__)
     st.noise_a = None
     v = np.asarray(v, dtype=np.float64)
     i = np.asarray(i, dtype=np.float64)
