@@ -153,8 +153,17 @@ def _rms(x: np.ndarray) -> float:
 
 def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Start and end (exclusive) indices of the runs of True in ``mask``."""
-    d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
-    return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+    m = np.asarray(mask, dtype=bool)
+    if not m.size:
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+    ch = np.flatnonzero(m[1:] != m[:-1]) + 1    # where the value changes: one pass, one nonzero
+    up = m[ch]
+    s, e = ch[up], ch[~up]
+    if m[0]:
+        s = np.concatenate(([0], s))
+    if m[-1]:
+        e = np.concatenate((e, [m.size]))
+    return s, e
 
 
 @dataclass(frozen=True)
@@ -163,18 +172,15 @@ class _Mains:
     needs of them that does not depend on the window's samples (read-only arrays)."""
 
     rows: np.ndarray      # (k, n), contiguous
+    rows_u: np.ndarray    # (k, n - 4) the fitted samples [2, n - 2), contiguous
     rms: np.ndarray       # (k,) over all n samples
-    gram_u: np.ndarray    # (k, k) rows @ rows.T over the fitted samples [2, n - 2)
-    sum_u: np.ndarray     # (k,) row sums over the fitted samples
-    ends: np.ndarray      # (k, <= 4) the samples outside them
+    gram_u: np.ndarray    # (k, k) rows_u @ rows_u.T
+    sum_u: np.ndarray     # (k,) row sums of rows_u
+    ends_idx: np.ndarray  # (<= 4,) the samples outside the fitted span (one-sided differences)
+    ends: np.ndarray      # (k, <= 4) the rows there
 
 
 _MAINS_BLOCKS: dict[tuple, _Mains] = {}
-
-
-def _ends(n: int) -> np.ndarray:
-    """Indices of the samples outside the fitted span [2, n - 2) (one-sided differences)."""
-    return np.r_[np.arange(min(2, n)), np.arange(max(2, n - 2), n)]
 
 
 def _mains_block(n: int, fs: float, mains_hz: tuple) -> _Mains:
@@ -185,10 +191,11 @@ def _mains_block(n: int, fs: float, mains_hz: tuple) -> _Mains:
         ph = [2 * np.pi * m * (np.arange(n) / fs) for m in mains_hz if m < fs / 2]
         rows = np.array([f(p) for p in ph for f in (np.sin, np.cos)]).reshape(-1, n)
         rms = np.array([math.sqrt(float(r @ r) / n) if n else 0.0 for r in rows])
-        ru = rows[:, 2:n - 2]
-        hit = _Mains(rows, rms, ru @ ru.T, ru.sum(axis=1), rows[:, _ends(n)])
-        for x in (hit.rows, hit.rms, hit.gram_u, hit.sum_u, hit.ends):
-            x.flags.writeable = False
+        ru = np.ascontiguousarray(rows[:, 2:n - 2])
+        ends_idx = np.r_[np.arange(min(2, n)), np.arange(max(2, n - 2), n)]
+        hit = _Mains(rows, ru, rms, ru @ ru.T, ru.sum(axis=1), ends_idx, rows[:, ends_idx])
+        for f in dataclasses.fields(hit):
+            getattr(hit, f.name).flags.writeable = False
         if len(_MAINS_BLOCKS) > 64:
             _MAINS_BLOCKS.clear()
         _MAINS_BLOCKS[key] = hit
@@ -246,25 +253,30 @@ def _small_median(xs: list[float]) -> float:
 
 
 def _percentiles(x: np.ndarray, qs: tuple[float, ...]) -> list[float]:
-    """np.percentile(x, qs) of finite samples (its default linear method, the same values) from
-    one partition at all the ranks needed; np.percentile partitions once per call but with
-    much more overhead (~6x on 10k samples)."""
+    """np.percentile(x, qs) of finite samples (its default linear method, the same values)
+    without its overhead: each neighbouring pair of order statistics by one single-rank
+    partition (ranks at once cost the sum of their partitions and more, ~2x here) and the
+    extreme of the short side."""
     n = x.size
     if n < 2:
         return [float(v) for v in np.percentile(x, qs)]
-    pos = []
-    for q in qs:
-        q = q / 100
-        vi = n * q + (1 + q * (1 - 1 - 1)) - 1     # numpy's virtual index for alpha = beta = 1
-        lo = min(max(int(math.floor(vi)), 0), n - 1)
-        pos.append((vi, lo, lo if vi < 0 else min(lo + 1, n - 1)))
-    p = np.partition(x, sorted({k for _, lo, hi in pos for k in (lo, hi)}))
     out = []
-    for vi, lo, hi in pos:
+    for q in qs:
+        vi = (n - 1) * (q / 100)                   # numpy's virtual index (method "linear")
         if vi >= n - 1:
-            lo = hi = n - 1
-        a, b = float(p[lo]), float(p[hi])
-        t = vi - math.floor(vi)
+            out.append(float(np.max(x)))
+            continue
+        if vi < 0:
+            out.append(float(np.min(x)))
+            continue
+        lo = int(math.floor(vi))
+        if lo < n // 2:                           # x_(lo) is the largest below x_(lo + 1)
+            p = np.partition(x, lo + 1)
+            a, b = float(p[:lo + 1].max()), float(p[lo + 1])
+        else:                                     # x_(lo + 1) is the smallest above x_(lo)
+            p = np.partition(x, lo)
+            a, b = float(p[lo]), float(p[lo + 1:].min())
+        t = vi - lo
         out.append(b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t)   # numpy's _lerp
     return out
 
@@ -322,64 +334,66 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     vac[:] = _smooth3(v)
     vac -= sum_v / n
     isf = _smooth3(i)
-    bu = b[:, u]
     # The normal equations by blocks: the mains (and constant) columns' own products are
-    # fixed for a window size (cached), only those with dV/dt and V are computed.
-    g_bb = bu @ bu.T
-    s_b = bu.sum(axis=1)
-    ss_dv = float(g_bb[0, 0])
+    # fixed for a window size (cached), only those with dV/dt and V are computed, as dot
+    # products of contiguous rows (faster than a matmul of strided views).
+    dvu, vacu = dv[u], vac[u]
+    ss_dv = float(dvu @ dvu)
+    g_bb = np.array([[ss_dv, float(dvu @ vacu)], [0.0, float(vacu @ vacu)]])
+    g_bb[1, 0] = g_bb[0, 1]
+    s_dv = float(dvu.sum())
     rms_dv = math.sqrt(ss_dv / m_use) if m_use else 0.0
-    fit_i0 = rms_dv == 0 or abs(float(s_b[0]) / m_use) / rms_dv < 0.5
+    fit_i0 = rms_dv == 0 or abs(s_dv / m_use) / rms_dv < 0.5
     y = isf if fit_i0 else isf - (offset_a or 0.0)
+    yu = y[u]
     # (With a fixed offset a DC leakage G·V̄ leaks into C through the constant dV/dt;
     # the capacitive expectation still holds, and a breakdown's ramp current shows in G.)
     nb = 3 if fit_i0 else 2
-    ends = _ends(n)
-    be = b[:, ends]
+    be = b[:, mains.ends_idx]
     g_full = g_bb + be @ be.T                    # over all n samples
     rms_all = [math.sqrt(max(float(g_full[0, 0]), 0.0) / n), math.sqrt(max(float(g_full[1, 1]), 0.0) / n)]
     bn0, bn1 = max(rms_all[0], 1e-300), max(rms_all[1], 1e-300)
-    mu = mains.rows[:, u]
-    if mains.rows.shape[0]:
-        g_bm = bu @ mu.T                         # (2, k) over the fitted samples
+    km = mains.rows.shape[0]
+    if km:
+        mu = mains.rows_u
+        g_bm = np.array([mu @ dvu, mu @ vacu])   # (2, k) over the fitted samples
         # Mains columns separable from the drive only (correlation with dV/dt and V over
         # the whole window below 0.3).
         full = np.abs(g_bm + be @ mains.ends.T)
         corr = np.maximum(full[0] / bn0, full[1] / bn1) / (np.maximum(mains.rms, 1e-300) * n)
-        kept = np.flatnonzero(corr < 0.3)
+        keep = corr < 0.3
+        all_kept = bool(keep.all())
+        kept = slice(None) if all_kept else np.flatnonzero(keep)
     else:
-        g_bm, kept = np.zeros((2, 0)), np.zeros(0, dtype=np.intp)
-    nk = kept.size
+        g_bm, all_kept, kept = np.zeros((2, 0)), True, slice(None)
+    mk = mains.rows if all_kept else mains.rows[kept]    # (nk, n)
+    nk = mk.shape[0]
     k = nb + nk
     gram = np.empty((k, k))
     gram[:2, :2] = g_bb
     gram[:2, nb:] = g_bm[:, kept]
     gram[nb:, :2] = gram[:2, nb:].T
-    gram[nb:, nb:] = mains.gram_u[np.ix_(kept, kept)]
-    yu = y[u]
+    gram[nb:, nb:] = mains.gram_u if all_kept else mains.gram_u[np.ix_(kept, kept)]
     rhs = np.empty(k)
-    rhs[:2] = bu @ yu
-    mk = mains.rows[kept] if nk < mains.rows.shape[0] else mains.rows   # (nk, n)
+    rhs[0], rhs[1] = dvu @ yu, vacu @ yu
     if nk:
-        rhs[nb:] = mk[:, u] @ yu
+        rhs[nb:] = (mains.rows_u if all_kept else mains.rows_u[kept]) @ yu
     if fit_i0:
-        gram[2, :2] = gram[:2, 2] = s_b
+        gram[2, 0] = gram[0, 2] = s_dv
+        gram[2, 1] = gram[1, 2] = float(vacu.sum())
         gram[2, nb:] = gram[nb:, 2] = mains.sum_u[kept]
         gram[2, 2] = m_use
         rhs[2] = float(yu.sum())
     sc = np.array(rms_all + ([1.0] if fit_i0 else []) + mains.rms[kept].tolist())
     sc[sc == 0] = 1.0
 
-    def residual(coef: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        mw = coef[nb:] @ mk if nk else np.zeros(n)
-        r = y - coef[:2] @ b
-        r -= mw
-        if fit_i0:
-            r -= coef[2]
-        return r, mw
-
     coef = solve_normal(gram, rhs, sc)
-    res, mains_wave = residual(coef)
+    mains_wave = coef[nb:] @ mk if nk else np.zeros(n)
+    res = y - mains_wave
+    res -= coef[0] * dv
+    res -= coef[1] * vac
+    if fit_i0:
+        res -= coef[2]
     # Refit without samples beyond 6 robust sigmas: waveform corners, spikes, impacts.
     r = res[u]
     sigma = 1.4826 * _mad_sub(r) + 1e-9 * math.sqrt(float(isf @ isf) / n)
@@ -394,7 +408,8 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
             if nk:
                 ao[nb:] = mk[:, oi]
             coef = solve_normal(gram - ao @ ao.T, rhs - ao @ y[oi], sc)
-            res, mains_wave = residual(coef)
+            res = None                           # only needed where the noise takes it
+            mains_wave = coef[nb:] @ mk if nk else np.zeros(n)
     # Current noise: the smaller of two upper bounds, the residual's differences (which
     # carry dV/dt noise on slow drives) and the raw current's second differences
     # (which carry the waveform's curvature on fast ones). Both from regular subsamples
@@ -402,18 +417,31 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     noise_a = None
     if noise:
         st = _step(m_use - 1)
-        d = res[3:n - 2:st] - res[2:n - 3:st]    # np.diff(res[u])[::st]
+        a0, a1 = slice(2, n - 3, st), slice(3, n - 2, st)   # np.diff(res[u])[::st] = res[a1] - res[a0]
+        if res is not None:
+            d = res[a1] - res[a0]
+        else:                                    # the refit's residual there only (the constant cancels)
+            d = (y[a1] - y[a0]) - (mains_wave[a1] - mains_wave[a0])
+            d -= coef[0] * (dv[a1] - dv[a0])
+            d -= coef[1] * (vac[a1] - vac[a0])
         noise_a = 1.4826 * _mad(d) / math.sqrt(2) if d.size else 0.0
         if n > 2:
             noise_a = min(noise_a, 1.4826 * _mad(_diff2_sub(i)) / math.sqrt(6))
     i0 = float(coef[2]) if fit_i0 else float(offset_a or 0.0)
+    # Mean squares over the fitted samples from the normal equations (no pass over the
+    # samples): the model C·dV/dt + G·(V - V̄), and the residual |y - A·coef|² expanded.
     cb = coef[:2]
     model_ms = float(cb @ g_bb @ cb) / m_use if m_use else 0.0
+    res_ms = (float(yu @ yu) - 2 * float(coef @ rhs) + float(coef @ gram @ coef)) / m_use if m_use else 0.0
     return {"c_f": float(coef[0]), "g_s": float(coef[1]), "i0_a": i0, "i0_fitted": fit_i0, "dv": dv,
             "vac": vac, "vcol": vac, "i_clean": isf - mains_wave, "mains_wave_a": mains_wave,
-            "noise_a": noise_a, "residual_a": res,
-            "model_rms_a": math.sqrt(max(model_ms, 0.0)) if math.isfinite(model_ms) else model_ms,
+            "noise_a": noise_a, "model_rms_a": _sqrt0(model_ms), "residual_rms_a": _sqrt0(res_ms),
             "v_mean_v": sum_v / n if n else 0.0}
+
+
+def _sqrt0(ms: float) -> float:
+    """Root of a mean square computed by expansion (rounding may leave it just below 0); NaN stays."""
+    return math.sqrt(max(ms, 0.0)) if math.isfinite(ms) else ms
 
 
 def _stuck(x: np.ndarray, extremes: tuple[float, float] | None = None) -> bool:
@@ -564,7 +592,7 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
                 # Drop-outs of tens of ms barely move the window's current; a window where
                 # it mostly vanished is a broken wire's onset, not a drop-out. The
                 # expectation is the healthy C·dV/dt: no fit to be fooled.
-                out["dropout_count"] = float(_dropouts(ic - off, c_ref * dv + (fit["i0_a"] - off), noise, fs, cfg, st))
+                out["dropout_count"] = float(_dropouts(ic, off, c_ref * dv + (fit["i0_a"] - off), noise, fs, cfg, st))
             else:
                 st.ended_silent = False
         else:
@@ -573,7 +601,7 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     # commissioning does not become the reference: its fit has C ~ 0 or a poor residual).
     good = c_fit > 0 and (c_nominal_f is None or 0.3 * c_nominal_f < c_fit < 3 * c_nominal_f)
     # The fit's residual against its model C·dV/dt + G·(V - V̄), both over the samples it used.
-    resid_ok = _rms(fit["residual_a"][2:-2]) < 0.3 * max(fit["model_rms_a"], 1e-300)
+    resid_ok = fit["residual_rms_a"] < 0.3 * max(fit["model_rms_a"], 1e-300)
     if st.c_ref_f is None and good and resid_ok and not after_discontinuity:
         st.c_learn.append(c_fit)
         if len(st.c_learn) >= cfg["learn_windows"]:
@@ -652,9 +680,10 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     return _finish(out, st, t_mid, cfg), st
 
 
-def _dropouts(i: np.ndarray, i_exp: np.ndarray, noise: float, fs: float, cfg: dict[str, Any],
+def _dropouts(i: np.ndarray, off: float, i_exp: np.ndarray, noise: float, fs: float, cfg: dict[str, Any],
               st: DiagState) -> int:
-    """Count current drop-outs: runs of large expected, near-zero measured current."""
+    """Count current drop-outs: runs of large expected, near-zero measured current ``i - off``
+    (``i_exp`` is already less the offset)."""
     exp_rms = _rms(i_exp)
     if exp_rms < cfg["snr_min"] * max(noise, 1e-18):
         st.ended_silent = False
@@ -663,11 +692,16 @@ def _dropouts(i: np.ndarray, i_exp: np.ndarray, noise: float, fs: float, cfg: di
     # voltage near a slow waveform's peak is mostly noise).
     d2 = _diff2_sub(i_exp)
     e_noise = 1.4826 * _mad(d2) / math.sqrt(6) if d2.size else 0.0
-    large = np.abs(i_exp) > max(exp_rms, 5 * e_noise, 5 * noise)
-    idx = np.flatnonzero(large)
+    a_exp = np.abs(i_exp)
+    idx = np.flatnonzero(a_exp > max(exp_rms, 5 * e_noise, 5 * noise))
     if idx.size < 3:
         return 0
-    silent = np.abs(i[idx]) < np.maximum(cfg["silent_frac"] * np.abs(i_exp[idx]), 3 * noise)
+    lim = a_exp[idx]
+    lim *= cfg["silent_frac"]
+    np.maximum(lim, 3 * noise, out=lim)
+    i_l = i[idx]
+    i_l -= off
+    silent = np.abs(i_l) < lim
     s, e = _runs(silent)
     if s.size == 0:
         st.ended_silent = False
