@@ -218,7 +218,8 @@ def _mad(x: np.ndarray) -> float:
     """Median absolute deviation from the median (unscaled)."""
     if not x.size:
         return 0.0
-    return _median(np.abs(x - _median(x)))
+    a = x - _median(x)
+    return _median(np.abs(a, out=a))
 
 
 # Robust scales come from a regular subsample of >= _SUB_MIN samples: the same estimate
@@ -322,9 +323,10 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     sum_v = float(v.sum())
     u = slice(2, n - 2)                          # one-sided differences at the ends: not used
     m_use = max(n - 4, 0)
-    # The two columns that depend on V, as rows of one array: dV/dt and the smoothed V - V̄.
-    b = np.empty((2, n))
-    dv, vac = b[0], b[1]
+    # The columns that depend on the samples, as rows of one array: dV/dt, the smoothed
+    # V - V̄ and the current fitted (so the mains products of all three are one matmul).
+    b = np.empty((3, n))
+    dv, vac, y = b[0], b[1], b[2]
     if dvdt_v_per_s is not None and dvdt_v_per_s.shape == (n,):
         dv[:] = dvdt_v_per_s
     else:                                        # np.gradient(v) * fs
@@ -334,6 +336,7 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     vac[:] = _smooth3(v)
     vac -= sum_v / n
     isf = _smooth3(i)
+    y[:] = isf
     # The normal equations by blocks: the mains (and constant) columns' own products are
     # fixed for a window size (cached), only those with dV/dt and V are computed, as dot
     # products of contiguous rows (faster than a matmul of strided views).
@@ -344,19 +347,20 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     s_dv = float(dvu.sum())
     rms_dv = math.sqrt(ss_dv / m_use) if m_use else 0.0
     fit_i0 = rms_dv == 0 or abs(s_dv / m_use) / rms_dv < 0.5
-    y = isf if fit_i0 else isf - (offset_a or 0.0)
+    if not fit_i0:
+        y -= offset_a or 0.0
     yu = y[u]
     # (With a fixed offset a DC leakage G·V̄ leaks into C through the constant dV/dt;
     # the capacitive expectation still holds, and a breakdown's ramp current shows in G.)
     nb = 3 if fit_i0 else 2
-    be = b[:, mains.ends_idx]
+    be = b[:2, mains.ends_idx]
     g_full = g_bb + be @ be.T                    # over all n samples
     rms_all = [math.sqrt(max(float(g_full[0, 0]), 0.0) / n), math.sqrt(max(float(g_full[1, 1]), 0.0) / n)]
     bn0, bn1 = max(rms_all[0], 1e-300), max(rms_all[1], 1e-300)
     km = mains.rows.shape[0]
     if km:
-        mu = mains.rows_u
-        g_bm = np.array([mu @ dvu, mu @ vacu])   # (2, k) over the fitted samples
+        g_bm3 = mains.rows_u @ b[:, u].T         # (k, 3) over the fitted samples
+        g_bm = g_bm3[:, :2].T
         # Mains columns separable from the drive only (correlation with dV/dt and V over
         # the whole window below 0.3).
         full = np.abs(g_bm + be @ mains.ends.T)
@@ -365,7 +369,7 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
         all_kept = bool(keep.all())
         kept = slice(None) if all_kept else np.flatnonzero(keep)
     else:
-        g_bm, all_kept, kept = np.zeros((2, 0)), True, slice(None)
+        g_bm3, g_bm, all_kept, kept = np.zeros((0, 3)), np.zeros((2, 0)), True, slice(None)
     mk = mains.rows if all_kept else mains.rows[kept]    # (nk, n)
     nk = mk.shape[0]
     k = nb + nk
@@ -376,8 +380,7 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     gram[nb:, nb:] = mains.gram_u if all_kept else mains.gram_u[np.ix_(kept, kept)]
     rhs = np.empty(k)
     rhs[0], rhs[1] = dvu @ yu, vacu @ yu
-    if nk:
-        rhs[nb:] = (mains.rows_u if all_kept else mains.rows_u[kept]) @ yu
+    rhs[nb:] = g_bm3[kept, 2]
     if fit_i0:
         gram[2, 0] = gram[0, 2] = s_dv
         gram[2, 1] = gram[1, 2] = float(vacu.sum())
@@ -402,7 +405,7 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
         if out.size:
             oi = out + 2
             ao = np.empty((k, out.size))          # the outliers' rows of the design matrix
-            ao[:2] = b[:, oi]
+            ao[:2] = b[:2, oi]
             if fit_i0:
                 ao[2] = 1.0
             if nk:
@@ -691,9 +694,17 @@ def _dropouts(i: np.ndarray, off: float, i_exp: np.ndarray, noise: float, fs: fl
     # "Large" must be large against the expectation's own noise too (dV/dt of a noisy
     # voltage near a slow waveform's peak is mostly noise).
     d2 = _diff2_sub(i_exp)
-    e_noise = 1.4826 * _mad(d2) / math.sqrt(6) if d2.size else 0.0
+    floor = max(exp_rms, 5 * noise)
+    e_noise = 0.0
+    if d2.size:
+        # 5·e_noise matters only above the other floors, i.e. for a MAD above t. When more
+        # than half the samples have |d2| <= t/2, the median is within t/2 of 0 and so more
+        # than half lie within t of it: MAD <= t, and its partitions are skipped.
+        t = floor * math.sqrt(6) / (5 * 1.4826) * (1 - 1e-9)
+        if not np.count_nonzero(np.abs(d2) <= t / 2) > d2.size // 2:
+            e_noise = 1.4826 * _mad(d2) / math.sqrt(6)
     a_exp = np.abs(i_exp)
-    idx = np.flatnonzero(a_exp > max(exp_rms, 5 * e_noise, 5 * noise))
+    idx = np.flatnonzero(a_exp > max(floor, 5 * e_noise))
     if idx.size < 3:
         return 0
     lim = a_exp[idx]

@@ -390,3 +390,78 @@ def test_short_and_overflowing_windows_are_counted_not_crashed():
     v = 1e200 * np.sin(2 * np.pi * 100 * t)
     s, _ = window_signals(v, 1e-3 * v, 20_000.0, DiagState(), c_nominal_f=1e-6)
     assert s["drive_present"] == 1.0 and s["diag_capacitance_f"] is None and s["current_ratio"] is None
+
+
+def test_window_mains_for_the_impacts_stage_is_the_fits_mains_wave():
+    # The diagnostics stage leaves its fitted mains pickup in Window.derived for the impacts
+    # stage: exactly fit_capacitor's mains wave of that window (same mains list and offset).
+    t, v, i, _ = actuator(0.5, hz=137.0, mains_a=0.004)
+    derived = {}
+    _, st = window_signals(v, i, FS, DiagState(), c_nominal_f=1e-6, derived=derived)
+    ref = fit_capacitor(v, i, FS, (50.0, 60.0), None)["mains_wave_a"]
+    got = derived["window_mains_a"]
+    assert got.dtype == np.float64 and got.shape == (v.size,)
+    np.testing.assert_array_equal(got, ref)
+    assert np.sqrt(2 * np.mean(got ** 2)) == pytest.approx(0.004, rel=0.05)   # the pickup's amplitude
+    # Through the stage, with a learned drive-off offset (a ramp-less window still fits I0).
+    ctx = ActuatorContext("s", "a", Descriptor.merge({"capacitance_f": 1e-6}),
+                          config={"models": {"diagnostics": {"mains_hz": [50.0]}}})
+    stage = DiagnosticsStage(ctx)
+    stage.state.i_offset_a = 2e-5
+    w = windows(t, v, i)[0]
+    stage.process(w, {}, ctx)
+    np.testing.assert_array_equal(w.derived["window_mains_a"],
+                                  fit_capacitor(v, i, FS, (50.0,), 2e-5)["mains_wave_a"])
+    # No mains column kept (none configured): zeros; drive off: no fit, no key.
+    derived = {}
+    window_signals(v, i, FS, DiagState(), c_nominal_f=1e-6, config={"mains_hz": []}, derived=derived)
+    assert derived["window_mains_a"].shape == (v.size,) and not derived["window_mains_a"].any()
+    derived = {}
+    window_signals(np.zeros(v.size), i, FS, DiagState(), c_nominal_f=1e-6, derived=derived)
+    assert "window_mains_a" not in derived
+
+
+def test_the_features_stages_dvdt_gives_the_same_signals():
+    from piezowatch.models.features import window_features
+    t, v, i, q = actuator(3.0, mains_a=0.002)
+    d = 16.0 * q
+    st_a = st_b = DiagState()
+    for k in range(0, v.size, int(WIN_S * FS)):
+        sl = slice(k, k + int(WIN_S * FS))
+        derived = {}
+        window_features(v[sl], i[sl], FS, derived=derived)
+        assert "dvdt_v_per_s" in derived
+        a, st_a = window_signals(v[sl], i[sl], FS, st_a, c_nominal_f=1e-6, displacement=d[sl], derived=derived)
+        b, st_b = window_signals(v[sl], i[sl], FS, st_b, c_nominal_f=1e-6, displacement=d[sl])
+        assert a == b
+    # It is used: a wrong one shows (twice the dV/dt: half the capacitance) ...
+    wrong = {"dvdt_v_per_s": 2 * np.gradient(v[sl]) * FS}
+    s, _ = window_signals(v[sl], i[sl], FS, DiagState(), c_nominal_f=1e-6, derived=wrong)
+    assert s["diag_capacitance_f"] == pytest.approx(0.5e-6, rel=0.02)
+    # ... but not for a window whose non-finite samples were bridged (its V is not the one
+    # the derivative was taken of), nor when it does not fit the window.
+    vn = v[sl].copy()
+    vn[100] = np.nan
+    ref, _ = window_signals(vn, i[sl], FS, DiagState(), c_nominal_f=1e-6)
+    for bad in (wrong, {"dvdt_v_per_s": np.ones(7)}):
+        s, _ = window_signals(vn, i[sl], FS, DiagState(), c_nominal_f=1e-6, derived=dict(bad))
+        assert s == ref and s["sensor_fault"] == 4.0
+
+
+def test_order_statistics_helpers_match_numpy():
+    from piezowatch.models import diagnostics as dg
+    rng = np.random.default_rng(7)
+    for n in (1, 2, 3, 4, 5, 10, 199, 1000, 10_000, 10_001):
+        for step in (None, 0.5):           # continuous, and quantised (many ties)
+            x = rng.standard_normal(n)
+            if step:
+                x = np.round(x / step) * step
+            assert dg._median(x) == float(np.median(x))
+            assert dg._mad(x) == float(np.median(np.abs(x - np.median(x))))
+            for qs in ((0.5, 99.5), (0.0, 100.0), (50.0,), (1.0, 25.0, 99.99)):
+                assert dg._percentiles(x, qs) == [float(p) for p in np.percentile(x, qs)]
+            mask = rng.random(n) < 0.6
+            d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
+            s, e = dg._runs(mask)
+            np.testing.assert_array_equal(s, np.flatnonzero(d == 1))
+            np.testing.assert_array_equal(e, np.flatnonzero(d == -1))
