@@ -516,10 +516,10 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     if displacement is not None:
         displacement = np.asarray(displacement, dtype=np.float64)
     chans = [v, i] + ([displacement] if displacement is not None else [])
-    sum_v = float(v.sum())
-    # Finite sums: finite samples (the usual case; an overflow of huge finite samples
-    # falls back to the exact test).
-    all_finite = all(math.isfinite(x) for x in (sum_v, *(float(x.sum()) for x in chans[1:])))
+    # Each channel's (max, min), wanted anyway: both finite exactly when every sample is
+    # (NaN propagates through max and min, an infinity is one of them).
+    ext = [(float(x.max()), float(x.min())) if x.size else (0.0, 0.0) for x in chans]
+    all_finite = all(math.isfinite(hi) and math.isfinite(lo) for hi, lo in ext)
     finite = None
     if not all_finite:
         finite = np.ones(n, dtype=bool)
@@ -540,12 +540,14 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
         i = np.interp(np.arange(n), idx, i[idx])
         if displacement is not None:
             displacement = np.interp(np.arange(n), idx, displacement[idx])
-    v_min = float(v.min())
-    vpp = float(v.max()) - v_min
+        chans = [v, i] + ([displacement] if displacement is not None else [])
+        ext = [(float(x.max()), float(x.min())) for x in chans]
+    v_min = ext[0][1]
+    vpp = ext[0][0] - v_min
     out["diag_vpp_v"] = vpp
     present = vpp >= cfg["drive_min_vpp_v"]
-    ext_i = (float(i.max()), float(i.min()))
-    ext_d = (float(displacement.max()), float(displacement.min())) if displacement is not None else None
+    ext_i = ext[1]
+    ext_d = ext[2] if displacement is not None else None
     # A current channel reading a constant while the voltage swings is stuck. A
     # constant voltage is not flagged: a driver holding a DC level looks the same.
     if present and _stuck(i, ext_i):
