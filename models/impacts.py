@@ -250,8 +250,8 @@ def _template_residual(x: np.ndarray, period: float, cycles=(-2, -1, 1, 2), spre
         dx = np.diff(x)
     cuts = sorted({0, n, *(min(max(r[j], 0), n) for r in ranges for j in (0, 1))})
     ns = -(-n // step)
-    res = np.empty(ns)
-    sp = (0, np.zeros(0)) if spread else None
+    res = np.empty(ns, dtype=x.dtype)
+    sp = (0, np.zeros(0, dtype=x.dtype)) if spread else None
     full = True
     for s0, s1 in zip(cuts[:-1], cuts[1:]):
         s0 = -(-s0 // step) * step               # the first output sample of the piece
@@ -276,7 +276,7 @@ def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float) -
     nb = -(-m // block)
     # In float32 (for residuals within its range): its sort is twice as fast, and σ comes
     # out within ~1e-7 (relative) of the float64 one.
-    dtype = np.float32 if max(-float(r.min()), float(r.max())) < 1e30 else np.float64
+    dtype = np.float32 if r.dtype == np.float32 or max(-float(r.min()), float(r.max())) < 1e30 else np.float64
     x = np.empty(nb * block, dtype=dtype)
     x[:m] = r
     x[m:] = np.inf
@@ -289,11 +289,12 @@ def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float) -
     # (masked samples are +inf: they sort last, and stay +inf as deviations).
     # Sorted in place: the deviations need no order, one buffer serves both medians.
     x.sort(axis=1)
-    med = _row_median(x, cnt)
+    at = _median_at(cnt, block)
+    med = _row_median(x, cnt, at)
     dev = np.subtract(x, med[:, None].astype(dtype), out=x)
     np.abs(dev, out=dev)
     dev.sort(axis=1)
-    sig = 1.4826 * _row_median(dev, cnt)
+    sig = 1.4826 * _row_median(dev, cnt, at)
     sig = np.where((cnt >= 32) & np.isfinite(sig), sig, fallback)
     # A block's σ is the largest of it and its neighbours: at the edge between a quiet and a
     # busy stretch (drive stopping), the busy one's noise is not judged by the quiet one's.
@@ -301,11 +302,16 @@ def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float) -
     return np.maximum(np.maximum(padded[:-2], padded[1:-1]), padded[2:])
 
 
-def _row_median(sorted_rows: np.ndarray, cnt: np.ndarray) -> np.ndarray:
-    """Median of the first ``cnt[k]`` values of each sorted row (NaN for an empty row)."""
-    rows = np.arange(sorted_rows.shape[0])
+def _median_at(cnt: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row numbers and the two middle positions of rows holding ``cnt`` values first."""
     lo, hi = np.maximum((cnt - 1) // 2, 0), np.maximum(cnt // 2, 0)
-    hi = np.minimum(hi, sorted_rows.shape[1] - 1)
+    return np.arange(cnt.size), lo, np.minimum(hi, width - 1)
+
+
+def _row_median(sorted_rows: np.ndarray, cnt: np.ndarray, at=None) -> np.ndarray:
+    """Median of the first ``cnt[k]`` values of each sorted row (NaN for an empty row);
+    ``at``: :func:`_median_at` of them, when the caller has it."""
+    rows, lo, hi = at if at is not None else _median_at(cnt, sorted_rows.shape[1])
     med = (sorted_rows[rows, lo].astype(np.float64) + sorted_rows[rows, hi]) / 2
     return np.where(cnt > 0, med, np.nan)
 
@@ -493,15 +499,22 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     tail_clean = np.asarray(st.tail_i_clean, dtype=np.float64) if nc and len(st.tail_i_clean) == nc else None
     clean_ok = nc == 0 or tail_clean is not None
     mains = _mains_of(mains_a, n)
-    ptp = float(xv.max()) - float(xv.min())
+    v_hi, v_lo = float(xv.max()), float(xv.min())
+    ptp = v_hi - v_lo
     period = _template_period(xv, ptp)
     m = xv.size
 
     def raw_span() -> np.ndarray:
         return np.concatenate((np.asarray(st.tail_i, dtype=np.float64), i)) if nc else i
 
+    # The template works in float32 when the samples fit it: they came as float32 (the frame
+    # codec's samples), so it holds them exactly, and half the bytes make every pass over
+    # them cheaper. (The mains wave subtracted rounds to ~1e-7 of the current's scale, far
+    # below its noise.)
+    work = np.float32 if max(-v_lo, v_hi, -float(i.min()), float(i.max())) < 1e30 else np.float64
+
     def clean_span() -> np.ndarray:   # the context as kept, the window less its mains wave
-        out = np.empty(m)
+        out = np.empty(m, dtype=work)
         out[:nc] = tail_clean if nc else 0.0
         np.subtract(i, mains, out=out[nc:])
         return out
@@ -515,8 +528,8 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
             xic = clean_span()
         else:
             xi = raw_span()
-            xic = xi - fit_capacitor(xv, xi, fs, tuple(cfg["mains_hz"]), noise=False)["mains_wave_a"]
-        r, mask = _template_branch(xv, xic, period, ptp)
+            xic = (xi - fit_capacitor(xv, xi, fs, tuple(cfg["mains_hz"]), noise=False)["mains_wave_a"]).astype(work)
+        r, mask = _template_branch(xv.astype(work), xic, period, ptp)
         unc = None
     else:
         xi = raw_span()
@@ -558,7 +571,8 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     thr = cfg["k_sigma"] * local
     if unc is None:
         # |r| > threshold block by block, as two comparisons of r (no |r| or per-sample
-        # threshold arrays).
+        # threshold arrays), in r's type.
+        thr = thr.astype(r.dtype)
         over, below = np.empty(m, dtype=bool), np.empty(m, dtype=bool)
         nf = m // block
         for th, part in ((thr[:nf, None], slice(0, nf * block)), (thr[nf:nf + 1], slice(nf * block, m))):
@@ -579,7 +593,7 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     peaks = np.array([int(g[np.argmax(np.abs(r[g]))]) for g in groups])
     amp = np.abs(r[peaks])
     pad = int(round(0.002 * fs))
-    q = np.cumsum(r) / fs
+    q = np.cumsum(r, dtype=np.float64) / fs
     echo_reach = (2 * period + gap) if period is not None else 0
     for grp, k in zip(groups, peaks):   # one iteration per event, not per sample
         a, b = int(grp[0]), int(grp[-1])
