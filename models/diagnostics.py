@@ -196,7 +196,7 @@ def _mains_block(n: int, fs: float, mains_hz: tuple) -> _Mains:
         hit = _Mains(rows, ru, rms, ru @ ru.T, ru.sum(axis=1), ends_idx, rows[:, ends_idx])
         for f in dataclasses.fields(hit):
             getattr(hit, f.name).flags.writeable = False
-        if len(_MAINS_BLOCKS) > 64:
+        if len(_MAINS_BLOCKS) > 16:           # ~0.6 MB each at 10k samples
             _MAINS_BLOCKS.clear()
         _MAINS_BLOCKS[key] = hit
     return hit
@@ -294,18 +294,20 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     constant (a bender's 1 Hz triangle: one ramp per 0.5 s window), I0 is not
     fitted but taken as ``offset_a`` (the drive-off current, else 0), or the
     offset would swallow the capacitive current. ``noise=False`` skips the noise
-    estimate (``noise_a`` None) for a caller that needs the fit only. The normal equations come from
-    one product of the columns (a handful), the robust refit drops its
-    outliers by a downdate; robust scales (outlier cut, noise) are MADs of a
-    regular subsample. ``dvdt_v_per_s``, when given, is ``np.gradient(v) * fs``
-    already computed (the features stage's ``dvdt_v_per_s``).
+    estimate (``noise_a`` None) for a caller that needs the fit only. The normal
+    equations are built by blocks (the mains columns' own products cached per
+    window size), the robust refit drops its outliers by a downdate; robust
+    scales (outlier cut, noise) are MADs of a regular subsample of >= 2048
+    samples. ``dvdt_v_per_s``, when given, is ``np.gradient(v) * fs`` already
+    computed (the features stage's ``dvdt_v_per_s``).
 
     Returns ``c_f``, ``g_s``, ``i0_a``, ``i0_fitted``, ``noise_a``, ``dv``
     (dV/dt), ``vac`` (the smoothed V - V̄, the column G multiplies; also
     ``vcol``), ``i_clean`` (smoothed current less the mains wave),
     ``mains_wave_a`` (the fitted mains pickup, zeros without a mains column),
-    ``residual_a`` (``i_clean - C·dv - G·vac - I0``), ``model_rms_a`` (rms of
-    ``C·dv + G·vac`` over the samples the fit uses) and ``v_mean_v``.
+    ``model_rms_a`` and ``residual_rms_a`` (rms of ``C·dv + G·vac`` and of
+    ``i_clean - C·dv - G·vac - I0`` over the samples the fit uses) and
+    ``v_mean_v``.
 
     >>> fs = 10_000.0; t = np.arange(5000) / fs
     >>> v = 80 * np.sin(2 * np.pi * 170 * t)
@@ -338,8 +340,8 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     isf = _smooth3(i)
     y[:] = isf
     # The normal equations by blocks: the mains (and constant) columns' own products are
-    # fixed for a window size (cached), only those with dV/dt and V are computed, as dot
-    # products of contiguous rows (faster than a matmul of strided views).
+    # fixed for a window size (cached); those of dV/dt and V with each other are dot
+    # products of contiguous rows (a matmul of the strided views costs 2-3x more).
     dvu, vacu = dv[u], vac[u]
     ss_dv = float(dvu @ dvu)
     g_bb = np.array([[ss_dv, float(dvu @ vacu)], [0.0, float(vacu @ vacu)]])
