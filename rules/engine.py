@@ -439,10 +439,17 @@ def compile_rules(tables: dict[str, dict[str, Any]]) -> list[Rule]:
     return out
 
 
+_DEFAULTS: dict[str, dict[str, Any]] | None = None
+
+
 def load_defaults() -> dict[str, dict[str, Any]]:
-    """The built-in rule tables of ``rules/defaults.toml``."""
-    text = resources.files("piezowatch.rules").joinpath("defaults.toml").read_text()
-    return tomllib.loads(text).get("rules", {})
+    """The built-in rule tables of ``rules/defaults.toml`` (a fresh copy each call)."""
+    global _DEFAULTS
+    if _DEFAULTS is None:
+        # Parsed once per process (~10 ms of TOML per actuator's rule stage and fault mirror).
+        text = resources.files("piezowatch.rules").joinpath("defaults.toml").read_text()
+        _DEFAULTS = tomllib.loads(text).get("rules", {})
+    return copy.deepcopy(_DEFAULTS)
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

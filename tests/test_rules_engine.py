@@ -187,3 +187,28 @@ def test_stage_healthy_record_stream_raises_nothing():
                "predicted_steady_temp_c": 45.0, "reverse_field_ratio": 0.0}
         stage.process(None, rec, ctx)
     assert ctx.alerts == []
+
+
+def test_compiled_expressions_match_the_tree_walk():
+    # Expr compiles its tree to closures; the values (three-valued, None for unknown) must be
+    # exactly the tree walk's, the reference semantics, for every operator and unknown input.
+    import itertools
+    from piezowatch.rules.engine import _eval
+    srcs = ["a > b", "a >= 1 and b < 2", "not a or b == 0", "a / b > 1", "-a + b * 2 - 1", "a != b",
+            "(a > 0 or b > 0) and not (a <= b)", "a - b / 0", "true and a", "false or b", "a",
+            "(a < b) < 3", "a + 1 > b and b > 0 or a == 2"]
+    vals = [None, float("nan"), 0.0, 1.0, -2.5, 3, True, "x"]
+    for src in srcs:
+        e = Expr(src)
+        for a, b in itertools.product(vals, vals):
+            look = {"a": a, "b": b}.get
+            assert e.evaluate(look) == _eval(e._tree, look) or (e.evaluate(look) is None and _eval(e._tree, look) is None)
+            assert type(e.evaluate(look)) is type(_eval(e._tree, look))
+
+
+def test_load_defaults_is_a_fresh_copy():
+    t = load_defaults()
+    t["overheating"]["expr"] = "changed"
+    t.pop("wear")
+    again = load_defaults()
+    assert again["overheating"]["expr"] == "temp_c > max_temp_c" and "wear" in again
