@@ -36,7 +36,7 @@ from piezowatch.ingest import mcap_io
 from piezowatch.ingest.keys import valid_name
 from piezowatch.monitor import html_report
 from piezowatch.monitor.pipeline import Fleet, Output, parse_meta
-from piezowatch.monitor.report import ActuatorReport, write_atomic
+from piezowatch.monitor.report import ActuatorReport, write_atomic_many
 
 EXIT_OK, EXIT_NOTHING_READ, EXIT_PARTIAL = 0, 2, 3
 
@@ -146,8 +146,8 @@ def run_forensics(paths: list[str], out_dir: str | os.PathLike, progress: bool =
     report["inputs"] = inputs
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "report.json", json.dumps(report, allow_nan=False, separators=(",", ":")).encode())
-    write_atomic(out / "report.html", html_report.render(report).encode())
+    write_atomic_many([(out / "report.json", json.dumps(report, allow_nan=False, separators=(",", ":")).encode()),
+                       (out / "report.html", html_report.render(report).encode())])
     return exit_status(inputs), report
 
 
