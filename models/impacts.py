@@ -7,12 +7,14 @@ detector subtracts what the drive explains and looks for what is left:
 
 - periodic drive with >= 5 cycles per window: a cycle-synchronous template,
   the median of the current two and one cycles before and after at the same
-  phase (mains pickup removed first with the capacitor fit of
-  :func:`piezowatch.models.diagnostics.fit_capacitor`); the measured
-  voltage's derivative is too noisy at 20 kHz to explain the current sample
-  by sample. Drive changes (amplitude, frequency, waveform, start, stop)
-  show as a template mismatch of V itself and are masked two cycles around;
-  the last two cycles of a window wait for the next window's context;
+  phase (mains pickup removed first: the diagnostics stage's capacitor fit
+  of the window, ``Window.derived["window_mains_a"]``, or without it our own
+  :func:`piezowatch.models.diagnostics.fit_capacitor`; the context from the
+  last window is kept cleaned); the measured voltage's derivative is too
+  noisy at 20 kHz to explain the current sample by sample. Drive changes
+  (amplitude, frequency, waveform, start, stop) show as a template mismatch
+  of V itself (checked at every 4th sample) and are masked two cycles
+  around; the last two cycles of a window wait for the next window's context;
 - slow drive (a bender's 1 Hz) or none: a robust cubic Savitzky-Golay
   baseline over 20 ms (impacts last a few ms), its disagreement with a
   running median (large at a slow triangle's current jumps) added to the
@@ -455,8 +457,8 @@ def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0), *,
 
 
 def _mains_of(mains_a: Any, n: int) -> np.ndarray | None:
-    """The window's mains pickup from an earlier stage, if it is one (float64, n samples, finite)."""
-    if (isinstance(mains_a, np.ndarray) and mains_a.dtype == np.float64 and mains_a.shape == (n,)
+    """The window's mains pickup from an earlier stage, if it is one (floats, n samples, finite)."""
+    if (isinstance(mains_a, np.ndarray) and mains_a.dtype.kind == "f" and mains_a.shape == (n,)
             and math.isfinite(float(mains_a.sum()))):   # a finite sum: finite samples
         return mains_a
     return None

@@ -138,3 +138,45 @@ def test_a_mains_wave_from_the_diagnostics_stage_gives_the_same_events():
         assert b["force_n"] == pytest.approx(a["force_n"], rel=0.01)
     unmasked, _, _, _ = events("zeros")
     assert score(unmasked, truth, p)[1] < 0.5 * n_strong
+
+
+def test_a_checkpoint_without_the_cleaned_context_resumes_with_the_same_events():
+    # A checkpoint of an older version has the raw context but no tail_i_clean: the next
+    # window refits mains over context and window, and the events stay those of an
+    # uninterrupted run (onsets within a sample).
+    rng = np.random.default_rng(7)
+    p = ActuatorParams.randomised(rng, "piezo1", mains_a=0.005)
+    runs = []
+    for strip in (False, True):
+        sim = Simulator(p, None, [], seed=7, t0_ns=T0, impact_rate_hz=4.0, impact_force_n=(10.0, 100.0))
+        ctx = ActuatorContext("s", "a", Descriptor.merge(p.meta("s", "a")))
+        stage = ImpactStage(ctx)
+        ws = windowing.WindowerState(0.5)
+        for n in range(int(round(6.0 / sim.frame_s))):
+            ws, done = windowing.push(ws, sim.next_frame(), discontinuity=n == 0)
+            for w in done:
+                stage.process(w, {}, ctx)
+                if strip:                       # every window restored from an old checkpoint
+                    d = json.loads(json.dumps(stage.to_dict()))
+                    assert len(d.pop("tail_i_clean")) == len(d["tail_v"]) > 0
+                    stage = ImpactStage(ctx)
+                    stage.load(d)
+        runs.append(ctx.events)
+    assert len(runs[0]) == len(runs[1]) >= 15
+    assert all(abs(a["t_ns"] - b["t_ns"]) <= 50_000 for a, b in zip(*runs))
+
+
+def test_samples_beyond_float32_range_take_the_float64_path():
+    # The template works in float32 (the frames' sample type); samples too large for it
+    # (only a direct call can pass them) are worked in float64: the same events, scaled.
+    from piezowatch.models.impacts import ImpactState, detect
+    fs = 20_000.0
+    t = np.arange(10_000) / fs
+    v = 100 + 100 * np.sin(2 * np.pi * 100 * t)
+    i = 1e-6 * 100 * 2 * np.pi * 100 * np.cos(2 * np.pi * 100 * t) + 2e-4 * np.random.default_rng(0).standard_normal(t.size)
+    i = i + 9.5e-8 * np.gradient(np.where((t >= 0.2) & (t < 0.201), 50 * np.sin(np.pi * (t - 0.2) / 0.001), 0.0), 1 / fs)
+    ev, _ = detect(v, i, fs, ImpactState(), d_eff_c_per_n=9.5e-8)
+    big, _ = detect(v * 1e35, i * 1e35, fs, ImpactState(), d_eff_c_per_n=9.5e-8 * 1e35)
+    assert len(ev) == len(big) == 1 and ev[0]["t_ns"] == big[0]["t_ns"]
+    assert big[0]["force_n"] == pytest.approx(ev[0]["force_n"], rel=1e-3)
+    assert big[0]["peak_a"] == pytest.approx(ev[0]["peak_a"] * 1e35, rel=1e-3)
