@@ -189,6 +189,15 @@ def push(state: WindowerState, frame: Frame, discontinuity: bool) -> tuple[Windo
     wn = state.window_ns
     n = frame.n
     t0 = frame.t0_ns
+    step = 1e9 / fs
+    last_off = (n - 1) * step
+    # The common case inline (this runs per frame): the whole frame in the open window's cell.
+    if (state.t0_ns is not None and last_off < 2.0**62 and t0 // wn == state.t0_ns // wn
+            and (t0 + round(last_off)) // wn == state.t0_ns // wn):
+        state.pieces.append(dict(frame.channels))
+        if (t0 + round(n * step)) // wn != state.t0_ns // wn:
+            out.append(_emit(state, complete=True))
+        return state, out
     bounds = _bounds(t0, n, fs, wn)
     if len(bounds) == 2:
         pieces = [(0, bounds[1], dict(frame.channels))]  # whole frame: no slicing

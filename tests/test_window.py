@@ -83,17 +83,20 @@ def reference_push(state, frame, discontinuity):
 
 
 def _run(push_fn, frames, window_s):
-    state, out = WindowerState(window_s=window_s), []
+    """The windows each push (and the final flush) returned, and the state's checkpoint after each."""
+    state, out, states = WindowerState(window_s=window_s), [], []
     for f, disc in frames:
         state, done = push_fn(state, f, disc)
-        out += done
+        out.append([_key(w) for w in done])
+        states.append(state.to_dict())
     state, done = flush(state)
-    return out + done, state
+    return out + [[_key(w) for w in done]], states
 
 
 def _key(w):
+    assert all(v.dtype == np.float64 for v in w.channels.values())
     return (w.t0_ns, w.n, w.grid_start_ns, w.sample_rate_hz, w.complete, w.after_discontinuity,
-            sorted(w.channels), [w.channels[k].tolist() for k in sorted(w.channels)])
+            list(w.channels), [v.tolist() for v in w.channels.values()])
 
 
 # Steps of x.5 ns (4e8 Hz: 2.5 ns, 2e9 Hz: 0.5 ns) put sample times on exact halves, where
@@ -122,8 +125,8 @@ def test_push_equals_the_sample_wise_rule(data, window_s, cell):
         t = frames[-1][0].end_ns + data.draw(st.sampled_from([0, 0, 1, -1, wn // 3]))
     got, st_got = _run(push, frames, window_s)
     want, st_want = _run(reference_push, frames, window_s)
-    assert [_key(w) for w in got] == [_key(w) for w in want]
-    assert st_got.to_dict() == st_want.to_dict()
+    assert got == want  # the same windows, from the same push
+    assert st_got == st_want
 
 
 @pytest.mark.parametrize("fs,t0", [(4e8, 499_999_999), (4e8, 499_999_998), (2e9, 499_999_999),
@@ -134,6 +137,24 @@ def test_push_splits_at_half_ns_sample_times_like_the_sample_wise_rule(fs, t0):
     n = 1000
     f = make_frame(0, t0, fs, voltage=np.arange(n, dtype=np.float32), current=np.zeros(n, np.float32))
     for window_s in (0.5, 1e-6):
-        got, _ = _run(push, [(f, False)], window_s)
-        want, _ = _run(reference_push, [(f, False)], window_s)
-        assert [_key(w) for w in got] == [_key(w) for w in want]
+        assert _run(push, [(f, False)], window_s) == _run(reference_push, [(f, False)], window_s)
+
+
+@pytest.mark.parametrize("fs,n,window_s,t0", [
+    (20_000.0, 1000, 0.5, 0), (20_000.0, 1000, 0.5, 1_700_000_000_000_000_000), (20_000.0, 400, 0.5, -10**12),
+    (20_000.0, 10_000, 0.5, 0), (20_000.0, 1000, 0.5, 25_000), (20_000.0, 1000, 0.5, 24_999),
+    (4e8, 100, 1e-6, 0), (4e8, 100, 1e-6, 1), (4e8, 100, 1e-6, -1), (4e8, 150, 1e-6, 0),
+    (1e9 / 7.5, 40, 1e-5, 7), (3e8, 100, 1e-6, 0)])
+def test_push_returns_each_window_from_the_frame_that_completes_it(fs, n, window_s, t0):
+    # Gap-free frames tiling the grid (the bench's 20 kHz x 1000 samples into 0.5 s): the
+    # frame whose last sample is the last of a cell returns that window, complete, at once.
+    frames, t = [], t0
+    for k in range(45):
+        f = make_frame(k, t, fs, voltage=np.arange(n, dtype=np.float32) + k * n, current=np.zeros(n, np.float32))
+        frames.append((f, False))
+        t = f.end_ns
+    got, st_got = _run(push, frames, window_s)
+    assert (got, st_got) == _run(reference_push, frames, window_s)
+    if (fs, n, window_s, t0) == (20_000.0, 1000, 0.5, 0):
+        assert [len(done) for done in got[:-1]] == [0] * 9 + [1] + [0] * 9 + [1] + [0] * 9 + [1] + [0] * 9 + [1] + [0] * 5
+        assert all(w[4] for done in got[:-1] for w in done)  # complete
