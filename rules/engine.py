@@ -384,6 +384,22 @@ class Rule:
     params: dict[str, Any] = field(default_factory=dict)
 
 
+_EXPRS: dict[str, Expr] = {}
+
+
+def _expr(src: Any) -> Expr:
+    """:class:`Expr` of ``src``, compiled once per process: an Expr is not changed after it is
+    built, so every actuator's rule stage and fault mirror share the same one."""
+    key = str(src)
+    e = _EXPRS.get(key)
+    if e is None:
+        e = Expr(key)
+        if len(_EXPRS) > 4096:          # per-actuator overrides are few; bound it anyway
+            _EXPRS.clear()
+        _EXPRS[key] = e
+    return e
+
+
 def compile_rule(name: str, d: dict[str, Any]) -> Rule:
     """Compile one TOML rule table; raises :class:`RuleError` naming the rule and key."""
     unknown = set(d) - RULE_KEYS
@@ -391,14 +407,14 @@ def compile_rule(name: str, d: dict[str, Any]) -> Rule:
         raise RuleError(f"rule {name!r}: unknown key(s) {sorted(unknown)}")
     try:
         if "expr" in d:
-            expr = Expr(d["expr"])
+            expr = _expr(d["expr"])
         elif "signal" in d:
             op = d.get("op", ">")
             if op not in _CMP:
                 raise RuleError(f"op must be one of {sorted(_CMP)}, got {op!r}")
             if "threshold" not in d:
                 raise RuleError("signal without threshold")
-            expr = Expr(f"{d['signal']} {op} ({d['threshold']})")
+            expr = _expr(f"{d['signal']} {op} ({d['threshold']})")
         else:
             raise RuleError("needs 'expr' or 'signal'/'op'/'threshold'")
         severity = d.get("severity", "warning")
@@ -412,9 +428,9 @@ def compile_rule(name: str, d: dict[str, Any]) -> Rule:
                 raise RuleError(f"{key} must be a table")
         return Rule(
             name=name, expr=expr, severity=severity,
-            when=Expr(d["when"]) if d.get("when") else None,
-            clear=Expr(d["clear"]) if d.get("clear") else None,
-            value=Expr(d["value"]) if d.get("value") else None,
+            when=_expr(d["when"]) if d.get("when") else None,
+            clear=_expr(d["clear"]) if d.get("clear") else None,
+            value=_expr(d["value"]) if d.get("value") else None,
             for_ns=parse_duration_ns(d.get("for", d.get("for_s", 0)), "for"),
             keep_firing_for_ns=parse_duration_ns(d.get("keep_firing_for", d.get("keep_firing_for_s", 0)),
                                                  "keep_firing_for"),
@@ -670,8 +686,12 @@ class RuleEngineStage:
         env = self._env
         self.states, events = evaluate(self.rules, self.states, record, env, self.emit_pending)
         ctx.alerts.extend(events)
-        record["alerts_firing"] = float(sum(s["state"] == "firing" for s in self.states.values()))
-        record["alerts_pending"] = float(sum(s["state"] == "pending" for s in self.states.values()))
+        firing = pending = 0
+        for s in self.states.values():
+            state = s["state"]
+            firing += state == "firing"
+            pending += state == "pending"
+        record["alerts_firing"], record["alerts_pending"] = float(firing), float(pending)
 
     def firing(self) -> list[str]:
         return sorted(n for n, s in self.states.items() if s["state"] == "firing")
