@@ -112,11 +112,10 @@ def _segment(v: np.ndarray, sample_rate_hz: float, hysteresis_frac: float, min_v
     if hi - lo < min_vpp_v:
         return Cycles(_EMPTY, np.zeros(0), float((hi + lo) / 2), float((hi - lo) / 2))
     mid, half = (hi + lo) / 2, (hi - lo) / 2
-    # Rounding is monotonic, so median3(v) - mid is median3(v - mid): the same comparisons.
-    x = vp - mid
+    # Thresholds on v itself (no centred copy): median3(v) > t is majority(v > t).
     h = hysteresis_frac * half
-    high = _majority(x > h)
-    low = _majority(x < -h)
+    high = _majority(vp > mid + h)
+    low = _majority(vp < mid - h)
     # Hysteresis without a loop: among the ends of low runs and the starts of high runs (in
     # sample order), an edge is a high start right after a low end: the last sample beyond a
     # threshold before it was low. The state before the first such sample is unknown.
@@ -132,7 +131,7 @@ def _segment(v: np.ndarray, sample_rate_hz: float, hysteresis_frac: float, min_v
     # The last sample at or below mid before each edge, the end of a run at or below mid: one
     # exists (a low sample precedes every edge), and the sample after it is above mid, so
     # x1 > x0 and 0 <= frac < 1.
-    neg = _majority(x <= 0)
+    neg = _majority(vp <= mid)
     r = np.flatnonzero(neg[:-1] > neg[1:])
     j = r[np.searchsorted(r, edges) - 1]
     w = vp[j[:, None] + _OFFS]                   # the filtered x at j and j + 1
