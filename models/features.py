@@ -382,7 +382,8 @@ def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[flo
 
     ``derived``, when given (the stage passes ``Window.derived``), receives arrays later
     stages of the same window may reuse instead of recomputing: ``dvdt_v_per_s``
-    (:func:`dvdt` of the whole window), and when the cycle fit ran ``fit_span`` (first
+    (:func:`dvdt` of the whole window), ``cycles`` (the window's
+    :class:`~piezowatch.models.cycles.Cycles`, once segmented), and when the cycle fit ran ``fit_span`` (first
     and end sample of the complete cycles it covered) and ``mains_wave_a`` (the fitted
     mains pickup over that span). A value that overflowed (absurd sample rate or
     samples) is None, never NaN or inf.
@@ -405,6 +406,8 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
     if v.size != i.size or v.size < 16 or not finite:
         return _none_features(v[np.isfinite(v)], i[np.isfinite(i)])
     cyc = _segment(v, fs, 0.1, min_vpp_v)       # v is float64 and finite (above)
+    if derived is not None:
+        derived["cycles"] = cyc
     if cyc.n_cycles < 2:
         return _slow_features(v, i, fs, mains_hz, min_vpp_v, cyc)
     b0, b1 = int(cyc.bounds[0]), int(cyc.bounds[-1])
