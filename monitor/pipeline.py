@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
@@ -52,6 +53,8 @@ try:
     _threadpool_limits(1, user_api="blas")
 except ImportError:  # pragma: no cover - a dependency; without it only speed suffers
     pass
+# scipy ships its own OpenBLAS, loaded later (lazily, by the stages): it reads this when it loads.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 # Stage order: each reads what the ones before it wrote (monitor/stages.py).
 STAGE_REGISTRY: dict[str, str] = {

@@ -123,3 +123,20 @@ def test_restore_drops_a_saved_meta_that_no_longer_validates():
     p = resumed.actuators["site/a1"]
     assert p.frames == 20 and p.descriptor.max_temp_c is None and p.descriptor.curie_c is None
     assert resumed.bad_meta == 1
+
+
+def test_every_blas_the_stages_load_runs_one_thread():
+    """numpy's and scipy's own OpenBLAS (loaded later, by the stages) both run one thread:
+    the stages' thin products gain nothing from threads and lose much on a busy host."""
+    import subprocess
+    import sys
+    code = ("import json, numpy as np; import piezowatch.monitor.pipeline as pl;"
+            "import piezowatch.models.features as f; f.solve_normal(np.eye(3), np.ones(3));"
+            "import scipy.signal, scipy.ndimage;"
+            "from threadpoolctl import threadpool_info;"
+            "print(json.dumps([(i['filepath'], i['num_threads']) for i in threadpool_info() if i['user_api'] == 'blas']))")
+    env = {k: v for k, v in __import__("os").environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
+    libs = __import__("json").loads(out.stdout)
+    assert len(libs) >= 2, libs            # numpy's and scipy's
+    assert all(n == 1 for _, n in libs), libs
