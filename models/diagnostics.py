@@ -419,19 +419,7 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     # carry dV/dt noise on slow drives) and the raw current's second differences
     # (which carry the waveform's curvature on fast ones). Both from regular subsamples
     # of the differences, only those computed.
-    noise_a = None
-    if noise:
-        st = _step(m_use - 1)
-        a0, a1 = slice(2, n - 3, st), slice(3, n - 2, st)   # np.diff(res[u])[::st] = res[a1] - res[a0]
-        if res is not None:
-            d = res[a1] - res[a0]
-        else:                                    # the refit's residual there only (the constant cancels)
-            d = (y[a1] - y[a0]) - (mains_wave[a1] - mains_wave[a0])
-            d -= coef[0] * (dv[a1] - dv[a0])
-            d -= coef[1] * (vac[a1] - vac[a0])
-        noise_a = 1.4826 * _mad(d) / math.sqrt(2) if d.size else 0.0
-        if n > 2:
-            noise_a = min(noise_a, 1.4826 * _mad(_diff2_sub(i)) / math.sqrt(6))
+    noise_a = _noise(i, y, mains_wave, dv, vac, float(coef[0]), float(coef[1]), res) if noise else None
     i0 = float(coef[2]) if fit_i0 else float(offset_a or 0.0)
     # Mean squares over the fitted samples from the normal equations (no pass over the
     # samples): the model C·dV/dt + G·(V - V̄), and the residual |y - A·coef|² expanded.
@@ -442,6 +430,87 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
             "vac": vac, "vcol": vac, "i_clean": isf - mains_wave, "mains_wave_a": mains_wave,
             "noise_a": noise_a, "model_rms_a": _sqrt0(model_ms), "residual_rms_a": _sqrt0(res_ms),
             "v_mean_v": sum_v / n if n else 0.0}
+
+
+def _noise(i: np.ndarray, y: np.ndarray, mains_wave: np.ndarray, dv: np.ndarray, vac: np.ndarray,
+           c: float, g: float, res: np.ndarray | None = None) -> float:
+    """Current noise: the smaller of two upper bounds, the differences of the residual
+    ``y - mains - c·dv - g·vac`` (which carry dV/dt noise on slow drives) and the raw
+    current's second differences (which carry the waveform's curvature on fast ones), over
+    samples [2, n - 2). Both from regular subsamples of the differences, only those computed;
+    ``res``: the residual when the caller has it (a constant in it cancels)."""
+    n = i.size
+    st = _step(n - 5)
+    a0, a1 = slice(2, n - 3, st), slice(3, n - 2, st)   # np.diff(res[u])[::st] = res[a1] - res[a0]
+    if res is not None:
+        d = res[a1] - res[a0]
+    else:
+        d = (y[a1] - y[a0]) - (mains_wave[a1] - mains_wave[a0])
+        d -= c * (dv[a1] - dv[a0])
+        d -= g * (vac[a1] - vac[a0])
+    noise_a = 1.4826 * _mad(d) / math.sqrt(2) if d.size else 0.0
+    if n > 2:
+        noise_a = min(noise_a, 1.4826 * _mad(_diff2_sub(i)) / math.sqrt(6))
+    return noise_a
+
+
+def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, Any], mains_hz=(50.0, 60.0),
+                      dvdt_v_per_s: np.ndarray | None = None) -> dict[str, Any] | None:
+    """:func:`fit_capacitor`'s answer from the features stage's fit of the same window
+    (``Window.derived["current_fit"]``, :func:`piezowatch.models.features.window_features`),
+    for a periodic drive: C, G and I0 fitted over the window's complete cycles (isolated
+    spikes and waveform corners left out), mains by the drive's harmonic distance; the same
+    model, so no second fit. Carried over the whole window: the mains sinusoids (their phase
+    moved to the window's start), I0 to this window's V̄ (``G·(V̄_window - V̄_cycles)``), and
+    the noise estimate taken here as :func:`fit_capacitor` takes it. ``model_rms_a`` and
+    ``residual_rms_a`` are the features fit's (over its kept samples).
+
+    None (the caller fits) when the fit is not this window's (size, rate, mains candidates),
+    not finite, or the window is one ramp (I0 pinned: :func:`fit_capacitor`).
+    """
+    n = v.size
+    mains_hz = tuple(float(m) for m in mains_hz)
+    coef = fit.get("coef")
+    if (fit.get("n") != n or fit.get("fs") != fs or tuple(fit.get("mains_considered_hz", ())) != mains_hz
+            or coef is None or not all(math.isfinite(float(x)) for x in coef) or n < 16):
+        return None
+    dv = dvdt_v_per_s
+    if dv is None or dv.shape != (n,):
+        return None
+    m_use = n - 4
+    dvu = dv[2:n - 2]
+    ss_dv = float(dvu @ dvu)
+    rms_dv = math.sqrt(ss_dv / m_use)
+    if not (rms_dv == 0 or abs(float(dvu.sum()) / m_use) / rms_dv < 0.5):
+        return None                              # one ramp: fit_capacitor pins I0
+    c, g, i0 = float(coef[0]), float(coef[1]), float(coef[2])
+    v_mean = fit["v_sum"] / n
+    vac = fit["v_smooth"] - v_mean
+    isf = fit["i_smooth"]
+    # The features' mains columns start at the span's first sample b0: a sin(w(t - t0)) +
+    # b cos(w(t - t0)) is (a cos wt0 + b sin wt0) sin wt + (b cos wt0 - a sin wt0) cos wt.
+    used = fit["mains_hz"]
+    if used:
+        rows_hz = [m for m in mains_hz if m < fs / 2]
+        mains = _mains_block(n, fs, mains_hz)
+        idx, rot = [], []
+        t0 = fit["span"][0] / fs
+        for k, m in enumerate(used):
+            j = rows_hz.index(m)
+            a, b = float(coef[3 + 2 * k]), float(coef[4 + 2 * k])
+            cw, sw = math.cos(2 * math.pi * m * t0), math.sin(2 * math.pi * m * t0)
+            idx += [2 * j, 2 * j + 1]
+            rot += [a * cw + b * sw, b * cw - a * sw]
+        rows = mains.rows if len(idx) == mains.rows.shape[0] else mains.rows[idx]
+        mains_wave = np.array(rot) @ rows
+    else:
+        mains_wave = np.zeros(n)
+    i0 += g * (v_mean - fit["v_mean_span_v"])    # the model's V̄ was the span's smoothed mean
+    return {"c_f": c, "g_s": g, "i0_a": i0, "i0_fitted": True, "dv": dv, "vac": vac, "vcol": vac,
+            "i_clean": isf - mains_wave, "mains_wave_a": mains_wave,
+            "noise_a": _noise(i, isf, mains_wave, dv, vac, c, g),
+            "model_rms_a": fit["model_rms_a"], "residual_rms_a": fit["residual_rms_a"], "v_mean_v": v_mean,
+            "rms_dv": rms_dv}
 
 
 def _sqrt0(ms: float) -> float:
@@ -488,7 +557,8 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
                    ambient_c: float = 25.0, temp_coeff_per_c: float = 0.0049,
                    displacement: np.ndarray | None = None, config: dict[str, Any] | None = None,
                    after_discontinuity: bool = False,
-                   derived: dict[str, Any] | None = None) -> tuple[dict[str, Any], DiagState]:
+                   derived: dict[str, Any] | None = None,
+                   features_fit: dict[str, Any] | None = None) -> tuple[dict[str, Any], DiagState]:
     """The fault signals of one window (module docstring); returns (signals, new state).
 
     ``derived`` (the stage passes ``Window.derived``): arrays earlier stages derived
@@ -498,6 +568,10 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     mains pickup over the whole window (float64, length n; zeros when no mains
     column was separable), :func:`fit_capacitor`'s ``mains_wave_a`` with this
     window's ``mains_hz`` and drive-off offset (the impacts stage subtracts it).
+    ``features_fit`` (the stage passes ``Window.derived["current_fit"]``): the features
+    stage's fit of the same model to this window, used instead of :func:`fit_capacitor`
+    where :func:`fit_from_features` takes it (a periodic drive, every sample finite);
+    ``window_mains_a`` is then its mains wave over the whole window.
     """
     cfg = {**DEFAULTS, **(config or {})}
     st = state.copy()
@@ -573,15 +647,21 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
         return _finish(out, st, t_mid, cfg), st
 
     dvdt = derived.get("dvdt_v_per_s") if derived is not None and all_finite else None
-    fit = fit_capacitor(v, i, fs, tuple(cfg["mains_hz"]), st.i_offset_a,
-                        dvdt_v_per_s=dvdt if isinstance(dvdt, np.ndarray) and dvdt.dtype == np.float64 else None)
+    if not (isinstance(dvdt, np.ndarray) and dvdt.dtype == np.float64):
+        dvdt = None
+    fit = None
+    if features_fit is not None and all_finite and dvdt is not None:
+        fit = fit_from_features(v, i, fs, features_fit, cfg["mains_hz"], dvdt)
+    if fit is None:
+        fit = fit_capacitor(v, i, fs, tuple(cfg["mains_hz"]), st.i_offset_a, dvdt_v_per_s=dvdt)
     if derived is not None:
         derived["window_mains_a"] = fit["mains_wave_a"]
     c_fit, g, noise = fit["c_f"], fit["g_s"], fit["noise_a"]
     dv, vac, ic = fit["dv"], fit["vac"], fit["i_clean"]
     vcol = fit["vcol"]  # the column G multiplies: the smoothed V - V̄ (also when I0 is not fitted)
     out.update(diag_capacitance_f=c_fit, diag_conductance_s=g, current_noise_a=noise)
-    rms_dv, rms_vac = _rms(dv[2:-2]), _rms(vac)
+    rms_dv = fit["rms_dv"] if "rms_dv" in fit else _rms(dv[2:-2])
+    rms_vac = _rms(vac)
     w_eff = rms_dv / rms_vac if rms_vac > 0 else 0.0
     c_ref = st.c_ref_f if st.c_ref_f is not None else c_nominal_f
     if c_ref and c_ref > 0:
@@ -844,11 +924,13 @@ class DiagnosticsStage:
         for key in ("coercive_voltage_v", "driver_current_limit_a"):
             if cfg.get(key) is None and d.extra.get(key) is not None:
                 cfg[key] = float(d.extra[key])
+        derived = getattr(window, "derived", None)
         sig, self.state = window_signals(
             window.voltage_v, window.current_a, window.sample_rate_hz, self.state, t0_ns=window.t0_ns,
             c_nominal_f=d.capacitance_f, temp_c=record.get("temp_c"), ambient_c=d.ambient_c,
             temp_coeff_per_c=d.ipp_temp_coeff_per_c, displacement=window.channels.get("displacement"),
-            config=cfg, after_discontinuity=window.after_discontinuity, derived=getattr(window, "derived", None))
+            config=cfg, after_discontinuity=window.after_discontinuity, derived=derived,
+            features_fit=derived.get("current_fit") if derived is not None else None)
         record.update(sig)
 
     def to_dict(self) -> dict[str, Any]:

@@ -189,14 +189,19 @@ _PERM: dict[int, np.ndarray] = {}
 
 def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
                       mains_hz: tuple[float, ...] = (50.0, 60.0), offset: bool = True,
-                      dvdt_v_per_s: np.ndarray | None = None) -> dict[str, Any]:
+                      dvdt_v_per_s: np.ndarray | None = None,
+                      smoothed: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
     """Fit ``i = C·dV/dt + G·(V - V̄) + I0 + mains`` by robust least squares (see module doc).
 
     Returns C, G, I0, the fitted mains waveform (to subtract), the rms residual, and
     ``step99_v``: the 99th percentile of the half two-sample step |v[k+1] - v[k-1]|/2
-    (every 4th sample), the largest step of the waveform but for spikes.
+    (every 4th sample), the largest step of the waveform but for spikes; for reuse, ``coef``
+    (C, G, I0, then sin and cos per fitted mains frequency, phase 0 at sample 0),
+    ``v_mean_v`` (the V̄ of the model: the smoothed V's mean), ``model_rms_a`` and
+    ``residual_rms_a`` (rms of C·dV/dt + G·(V - V̄) and of the residual over the kept samples).
     ``dvdt_v_per_s``, when given, is the central-difference dV/dt of ``v`` (as
-    :func:`dvdt` computes it), so a derivative taken once per window is reused.
+    :func:`dvdt` computes it), so a derivative taken once per window is reused;
+    ``smoothed``, when given, is ``(_smooth3(v), _smooth3(i))`` already computed.
 
     >>> fs = 20_000.0; t = np.arange(4000) / fs
     >>> v = 100 * np.sin(2 * np.pi * 200 * t)
@@ -221,12 +226,12 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     else:
         np.subtract(v[3:-1], v[1:-3], out=dvi)
         dvi *= 0.5 * fs
-    vs = _smooth3(v)
+    vs, is3 = smoothed if smoothed is not None else (_smooth3(v), None)
     v_mean = float(vs.sum()) / n
     np.subtract(vs[2:-2], v_mean, out=vci)
     off = 1.0 if offset else 0.0
     one.fill(off)
-    yi[:] = _smooth3(i)[2:-2]
+    yi[:] = (_smooth3(i) if is3 is None else is3)[2:-2]
     k = 3 + 2 * len(mains)
     # a[:3] @ a.T: a product of two different shapes runs as a general product; a @ a.T
     # would be BLAS's symmetric rank-k update, 5x slower on a thin matrix.
@@ -301,9 +306,13 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     # Variance of the smoothed V over all n samples (the ends included).
     e0, e1, e2, e3 = vs[0] - v_mean, vs[1] - v_mean, vs[-2] - v_mean, vs[-1] - v_mean
     var_v = (vv + float(e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3)) / n
+    cb = coef[:2]
+    model_ms = max(float(cb @ gram[:2, :2] @ cb), 0.0) / max(n_keep, 1)
     return {"capacitance_f": float(coef[0]), "conductance_s": float(coef[1]), "i_offset_a": float(coef[2]),
             "mains_wave_a": mains_wave, "mains_hz": list(mains), "var_v": var_v,
-            "fit_residual_rel": math.sqrt(rss / max(n_keep, 1)) / rms_i, "step99_v": step99}
+            "fit_residual_rel": math.sqrt(rss / max(n_keep, 1)) / rms_i, "step99_v": step99,
+            "coef": coef, "v_mean_v": v_mean, "model_rms_a": math.sqrt(model_ms),
+            "residual_rms_a": math.sqrt(rss / max(n_keep, 1))}
 
 
 def _ranges_padded(y: np.ndarray, pad: int, bounds: np.ndarray) -> np.ndarray:
@@ -414,13 +423,25 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
     bounds = cyc.bounds - b0
     vs, is_ = v[b0:b1], i[b0:b1]
     hz = cyc.drive_hz
-    dv = None
+    dv = smoothed = None
     if derived is not None:
         dv = derived["dvdt_v_per_s"] = dvdt(v, fs)
+        # V and i smoothed over the whole window, for the diagnostics stage too; the span's
+        # smoothing is the same inside it (a 3-tap kernel), its end samples kept unsmoothed.
+        sv3, si3 = _smooth3(v), _smooth3(i)
+        smoothed = (sv3[b0:b1].copy(), si3[b0:b1].copy())
+        for x, raw in zip(smoothed, (vs, is_)):
+            x[0], x[-1] = raw[0], raw[-1]
     # The span's central differences at its ends reach into the window: the same numbers.
-    fit = fit_current_model(vs, is_, fs, hz, mains_hz, dvdt_v_per_s=None if dv is None else dv[b0:b1])
+    fit = fit_current_model(vs, is_, fs, hz, mains_hz, dvdt_v_per_s=None if dv is None else dv[b0:b1],
+                            smoothed=smoothed)
     if derived is not None:
         derived["fit_span"], derived["mains_wave_a"] = (b0, b1), fit["mains_wave_a"]
+        derived["current_fit"] = {
+            "n": v.size, "fs": fs, "span": (b0, b1), "mains_considered_hz": tuple(mains_hz),
+            "mains_hz": tuple(fit["mains_hz"]), "coef": fit["coef"], "v_mean_span_v": fit["v_mean_v"],
+            "v_sum": sv, "v_smooth": sv3, "i_smooth": si3,
+            "model_rms_a": fit["model_rms_a"], "residual_rms_a": fit["residual_rms_a"]}
     i_clean = is_ - fit["mains_wave_a"]
     sub = Cycles(bounds, cyc.crossings_s - b0 / fs, cyc.mid_v, cyc.half_amp_v)
     per = cycle_features(vs, is_, fs, sub, i_clean=i_clean)
