@@ -245,7 +245,9 @@ def _template_residual(x: np.ndarray, period: float, cycles=(-2, -1, 1, 2), spre
     ceil(n / step) of them).
 
     The span is cut where a neighbour enters or leaves it: each piece takes the neighbours
-    it has as slices (no fill values, no NaN handling), the interior all of them."""
+    it has as slices (no fill values, no NaN handling), the interior all of them. Each
+    neighbour is interpolated once over all the samples it covers; a piece takes views of
+    them (pieces are disjoint, so the median may overwrite its views)."""
     n = x.size
     ranges = [_shift_range(n, k * period) for k in cycles]
     if dx is None and any(r[3] > 0 for r in ranges):
@@ -255,12 +257,17 @@ def _template_residual(x: np.ndarray, period: float, cycles=(-2, -1, 1, 2), spre
     res = np.empty(ns, dtype=x.dtype)
     sp = (0, np.zeros(0, dtype=x.dtype)) if spread else None
     full = True
+    nbrs = []                                    # (first output index, values) per neighbour
+    for a, b, fl, f in ranges:
+        a0 = -(-a // step) * step
+        if a0 < b:
+            nbrs.append((a, b, a0 // step, _shifted(x, dx, a0, b, fl, f, step)))
     for s0, s1 in zip(cuts[:-1], cuts[1:]):
         s0 = -(-s0 // step) * step               # the first output sample of the piece
         if s1 <= s0:
             continue
         q0, q1 = s0 // step, (s1 - 1) // step + 1
-        rows = [_shifted(x, dx, s0, s1, fl, f, step) for a, b, fl, f in ranges if a <= s0 and s1 <= b]
+        rows = [y[q0 - qa:q1 - qa] for a, b, qa, y in nbrs if a <= s0 and s1 <= b]
         tmpl, spr = _median_rows(rows, len(cycles), spread)
         if tmpl is None:
             res[q0:q1] = np.nan
@@ -354,10 +361,35 @@ def _kinks(v: np.ndarray, dv: np.ndarray | None = None) -> np.ndarray:
     return kink
 
 
-def _template_period(v: np.ndarray, ptp: float) -> float | None:
-    """The drive period [samples] when the template branch applies (>= 5 cycles, >= 8 samples each)."""
-    period = drive_period_samples(v, ptp) if ptp > 0 else None
+def _template_period(v: np.ndarray, ptp: float, cycles: Any = None, fs: float | None = None) -> float | None:
+    """The drive period [samples] when the template branch applies (>= 5 cycles, >= 8 samples each).
+    ``cycles``: the window's :class:`~piezowatch.models.cycles.Cycles` (rising mid-level crossings
+    with hysteresis, as ours) when an earlier stage segmented it, sampled at ``fs``."""
+    period = _cycles_period(cycles, fs)
+    if period is None:
+        period = drive_period_samples(v, ptp) if ptp > 0 else None
+    elif period < 0:
+        period = None                            # the crossings disagree: no steady drive
     return period if period is not None and 5 * period <= v.size and period >= 8 else None
+
+
+def _cycles_period(cycles: Any, fs: float | None) -> float | None:
+    """The median period [samples] of a Cycles' crossings, -1 when they disagree (the acceptance
+    rule of :func:`drive_period_samples`), None when it has fewer than 3 (or is no Cycles): the
+    caller looks for its own. The context's crossings were checked by the last window; a drive
+    change at the window's edge shows in V's template mismatch."""
+    cr = getattr(cycles, "crossings_s", None)
+    if not isinstance(cr, np.ndarray) or cr.ndim != 1 or cr.size < 3 or not fs or not math.isfinite(fs):
+        return None
+    per = np.diff(cr) * fs
+    srt = np.sort(per)
+    h = per.size // 2
+    med = float(srt[h]) if per.size % 2 else float((srt[h - 1] + srt[h]) / 2)
+    if not math.isfinite(med):
+        return None
+    # All within 5 % + 2 samples of the median: the extremes are.
+    tol = 0.05 * med + 2
+    return med if float(srt[-1]) - med < tol and med - float(srt[0]) < tol else -1.0
 
 
 # V's template mismatch is looked for at every _V_STEP-th sample: a drive change lasts
@@ -469,12 +501,15 @@ _EMPTY = np.zeros(0)
 
 def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns: int = 0,
            d_eff_c_per_n: float | None = None, config: dict[str, Any] | None = None,
-           mains_a: np.ndarray | None = None) -> tuple[list[dict[str, Any]], ImpactState]:
+           mains_a: np.ndarray | None = None, cycles: Any = None
+           ) -> tuple[list[dict[str, Any]], ImpactState]:
     """Impact events in one window (module docstring); returns (events, new state).
 
     ``mains_a``: the window's mains pickup [A] as an earlier stage fitted it (the
     diagnostics stage's ``window_mains_a``); without it the detector fits its own
-    where the template needs it."""
+    where the template needs it. ``cycles``: the window's drive cycles as the features
+    stage segmented them (``Window.derived["cycles"]``); their crossings give the drive
+    period (without them, or with fewer than 3, the detector finds its own)."""
     cfg = {**DEFAULTS, **(config or {})}
     # A shallow copy (detect rebinds the tails, never mutates them), without copy.copy's
     # reduce protocol.
@@ -503,7 +538,7 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     mains = _mains_of(mains_a, n)
     v_hi, v_lo = float(xv.max()), float(xv.min())
     ptp = v_hi - v_lo
-    period = _template_period(xv, ptp)
+    period = _template_period(xv, ptp, cycles, fs)
     m = xv.size
 
     def raw_span() -> np.ndarray:
@@ -649,7 +684,8 @@ class ImpactStage:
         derived = getattr(window, "derived", None) or {}
         ev, self.state = detect(window.voltage_v, window.current_a, window.sample_rate_hz, self.state,
                                 t0_ns=window.t0_ns, d_eff_c_per_n=ctx.descriptor.d_eff_c_per_n,
-                                config=self.config, mains_a=derived.get("window_mains_a"))
+                                config=self.config, mains_a=derived.get("window_mains_a"),
+                                cycles=derived.get("cycles"))
         ctx.events.extend(ev)
         record["impacts"] = float(len(ev))
         record["impact_noise_a"] = self.state.noise_a
