@@ -454,6 +454,11 @@ def _noise(i: np.ndarray, y: np.ndarray, mains_wave: np.ndarray, dv: np.ndarray,
     return noise_a
 
 
+# A healthy periodic drive's fit leaves 0.5-3 % of the model's rms; a drop-out, a broken
+# wire, a breakdown's onset or a drive step inside the window leave 8-100 %.
+_SHARED_MAX_RESIDUAL = 0.05
+
+
 def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, Any], mains_hz=(50.0, 60.0),
                       dvdt_v_per_s: np.ndarray | None = None) -> dict[str, Any] | None:
     """:func:`fit_capacitor`'s answer from the features stage's fit of the same window
@@ -466,13 +471,16 @@ def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, An
     ``residual_rms_a`` are the features fit's (over its kept samples).
 
     None (the caller fits) when the fit is not this window's (size, rate, mains candidates),
-    not finite, or the window is one ramp (I0 pinned: :func:`fit_capacitor`).
+    not finite, does not explain the window (rms residual above ``_SHARED_MAX_RESIDUAL`` of
+    the model's: a fault or drive change, where the robust refit of :func:`fit_capacitor`
+    decides), or the window is one ramp (I0 pinned: :func:`fit_capacitor`).
     """
     n = v.size
     mains_hz = tuple(float(m) for m in mains_hz)
     coef = fit.get("coef")
     if (fit.get("n") != n or fit.get("fs") != fs or tuple(fit.get("mains_considered_hz", ())) != mains_hz
-            or coef is None or not all(math.isfinite(float(x)) for x in coef) or n < 16):
+            or coef is None or not all(math.isfinite(float(x)) for x in coef) or n < 16
+            or not fit["residual_rms_a"] <= _SHARED_MAX_RESIDUAL * fit["model_rms_a"]):
         return None
     dv = dvdt_v_per_s
     if dv is None or dv.shape != (n,):

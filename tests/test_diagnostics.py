@@ -465,3 +465,139 @@ def test_order_statistics_helpers_match_numpy():
             s, e = dg._runs(mask)
             np.testing.assert_array_equal(s, np.flatnonzero(d == 1))
             np.testing.assert_array_equal(e, np.flatnonzero(d == -1))
+
+
+def _sim_windows(preset, faults, seconds, seed):
+    """The physical simulator's 0.5 s windows (models/sim), a randomised actuator of ``preset``."""
+    from piezowatch.models import window as windowing
+    from piezowatch.models.sim.physics import ActuatorParams, Simulator
+    p = ActuatorParams.randomised(np.random.default_rng(seed), preset)
+    sim = Simulator(p, None, faults, seed=seed, t0_ns=0)
+    ws, out = windowing.WindowerState(0.5), []
+    for k in range(int(round(seconds / sim.frame_s))):
+        ws, done = windowing.push(ws, sim.next_frame(), discontinuity=k == 0)
+        out += done
+    return p, out
+
+
+SHARED_SCENARIOS = [("healthy", []), ("broken_wire", [("broken_wire", 3.2, {})]),
+                    ("breakdown", [("breakdown", 3.2, {})]),
+                    ("insulation_decay", [("insulation_decay", 1.0, {"g_start_s": 1e-7, "decade_s": 1.0})]),
+                    ("intermittent_wire", [("intermittent_wire", 1.0, {"rate_hz": 3.0})])]
+
+
+@pytest.mark.parametrize("name,faults", SHARED_SCENARIOS, ids=[s[0] for s in SHARED_SCENARIOS])
+@pytest.mark.parametrize("preset", ["piezo1", "piezo3"])
+def test_the_features_fit_and_the_own_fit_give_the_same_signals(name, faults, preset):
+    # The features stage's fit of the same model (derived["current_fit"]) replaces the
+    # diagnostics' own fit_capacitor on periodic drives: both must tell the same story.
+    from piezowatch.models import diagnostics as dg
+    from piezowatch.models.features import window_features
+    from piezowatch.models.sim.physics import Fault
+    p, wins = _sim_windows(preset, [Fault(k, t, **kw) for k, t, kw in faults], 6.0, 3)
+    c_nom = Descriptor.merge(p.meta("s", "a")).capacitance_f
+    st, shared = DiagState(), 0
+    for w in wins:
+        v, i, fs = w.voltage_v, w.current_a, w.sample_rate_hz
+        derived = {}
+        window_features(v, i, fs, derived=derived)
+        ff = derived["current_fit"]
+        fa = dg.fit_from_features(v, i, fs, ff, (50.0, 60.0), derived["dvdt_v_per_s"])
+        fb = fit_capacitor(v, i, fs, (50.0, 60.0), st.i_offset_a)
+        taken = fa is not None
+        shared += taken
+        da, db = dict(derived), dict(derived)
+        a, _ = window_signals(v, i, fs, st, c_nominal_f=c_nom, derived=da, features_fit=ff)
+        b, st = window_signals(v, i, fs, st, c_nominal_f=c_nom, derived=db)
+        if not taken:       # the fallback: the same numbers exactly
+            assert a == b
+            np.testing.assert_array_equal(da["window_mains_a"], db["window_mains_a"])
+            continue
+        assert a["diag_capacitance_f"] == pytest.approx(b["diag_capacitance_f"], rel=0.03)
+        assert a["current_ratio"] == pytest.approx(b["current_ratio"], abs=0.02)
+        assert a["resistive_ratio"] == pytest.approx(b["resistive_ratio"], rel=0.05, abs=1e-3)
+        assert a["loss_tangent"] == pytest.approx(b["loss_tangent"], rel=0.05, abs=1e-3)
+        assert a["current_noise_a"] == pytest.approx(b["current_noise_a"], rel=0.05)
+        assert a["dropout_count"] == b["dropout_count"]
+        assert a["sensor_fault"] == b["sensor_fault"] and a["drive_present"] == b["drive_present"]
+        for k in ("insulation_ac_decades", "insulation_dc_decades"):
+            assert (a[k] is None) == (b[k] is None)
+        if a["dc_conductance_s"] is not None:
+            # Within 3 sigma of one window's I0 (the fits' rms residual / sqrt(n), over |V̄|) or
+            # 5 % (the rule counts decades; the cycles' span and the window average a
+            # fast-rising leak apart).
+            res = max(fa["residual_rms_a"], fb["residual_rms_a"])
+            sig = res / np.sqrt(v.size) / abs(float(np.mean(v)))
+            assert abs(a["dc_conductance_s"] - b["dc_conductance_s"]) <= max(3 * sig, 0.05 * abs(b["dc_conductance_s"]))
+        # The mains pickup handed to the impacts stage: the simulator's (amplitude mains_a; a
+        # leak rising 3x within the window or a drop-out at its edge bends either fit's by
+        # up to ~20 %), and the own fit's wave.
+        ma, mb = da["window_mains_a"], db["window_mains_a"]
+        assert ma.shape == (v.size,) and ma.dtype == np.float64
+        assert np.sqrt(2 * np.mean(ma ** 2)) == pytest.approx(p.mains_a, rel=0.2)
+        assert np.corrcoef(ma, mb)[0, 1] > 0.9
+    # The shared path is taken where the model explains the window (healthy: all of them),
+    # the own fit where it does not (a broken wire's, a drop-out's windows).
+    assert shared >= (len(wins) if name in ("healthy", "insulation_decay") else 4)
+    if name in ("broken_wire", "intermittent_wire"):
+        assert shared < len(wins)
+
+
+def test_the_pipeline_takes_the_features_fit(monkeypatch):
+    # Through the stages as the pipeline chains them (features before diagnostics, sharing
+    # Window.derived): a periodic drive never calls fit_capacitor, a slow bender does, and the
+    # records are window_signals' with the features fit.
+    from piezowatch.models import diagnostics as dg
+    from piezowatch.models.features import FeatureStage
+    calls = []
+    real = dg.fit_capacitor
+    monkeypatch.setattr(dg, "fit_capacitor", lambda *a, **k: calls.append(1) or real(*a, **k))
+    for preset, want_calls in (("piezo1", False), ("bender", True)):
+        p, wins = _sim_windows(preset, [], 3.0, 5)
+        ctx = ActuatorContext("s", "a", Descriptor.merge(p.meta("s", "a")))
+        feat, diag = FeatureStage(ctx), DiagnosticsStage(ctx)
+        st = DiagState()
+        calls.clear()
+        for w in wins:
+            rec = {}
+            feat.process(w, rec, ctx)
+            assert "current_fit" in w.derived or preset == "bender"
+            diag.process(w, rec, ctx)
+            ref, st = window_signals(w.voltage_v, w.current_a, w.sample_rate_hz, st, t0_ns=w.t0_ns,
+                                     c_nominal_f=ctx.descriptor.capacitance_f, ambient_c=ctx.descriptor.ambient_c,
+                                     temp_coeff_per_c=ctx.descriptor.ipp_temp_coeff_per_c,
+                                     displacement=w.channels.get("displacement"),
+                                     after_discontinuity=w.after_discontinuity, derived=dict(w.derived),
+                                     features_fit=w.derived.get("current_fit"))
+            assert {k: rec[k] for k in ref} == ref
+        assert bool(calls) == want_calls, preset
+
+
+def test_fit_from_features_is_fit_capacitors_answer_on_a_clean_window():
+    # A clean lossy capacitor with a DC leak, mains pickup and a window holding 18.65 cycles
+    # (its V̄ is not the complete cycles' V̄, so I0 must be carried over): the features fit
+    # carried over to the whole window is the diagnostics' own fit.
+    from piezowatch.models.diagnostics import fit_from_features
+    from piezowatch.models.features import window_features
+    t, v, i, _ = actuator(0.5, hz=37.3, tan_delta=0.0, g_leak_s=2e-4, noise_a=1e-6, mains_a=0.001, seed=3)
+    derived = {}
+    window_features(v, i, FS, derived=derived)
+    fa = fit_from_features(v, i, FS, derived["current_fit"], (50.0, 60.0), derived["dvdt_v_per_s"])
+    fb = fit_capacitor(v, i, FS)
+    assert fa is not None and fa["i0_fitted"]
+    assert abs(fa["v_mean_v"] - derived["current_fit"]["v_mean_span_v"]) > 0.5   # the test means something
+    assert fa["c_f"] == pytest.approx(1e-6, rel=2e-3) and fa["c_f"] == pytest.approx(fb["c_f"], rel=2e-3)
+    assert fa["g_s"] == pytest.approx(2e-4, rel=0.01)
+    assert fa["i0_a"] == pytest.approx(2e-4 * float(np.mean(v)), rel=2e-3)
+    assert fa["i0_a"] == pytest.approx(fb["i0_a"], rel=2e-3)
+    assert derived["current_fit"]["mains_hz"] == (50.0, 60.0)
+    np.testing.assert_allclose(fa["mains_wave_a"], 0.001 * np.sin(2 * np.pi * 50 * t), rtol=0, atol=2e-5)
+    np.testing.assert_allclose(fa["i_clean"], fb["i_clean"], rtol=0, atol=1e-4)
+    np.testing.assert_array_equal(fa["dv"], derived["dvdt_v_per_s"])
+    assert fa["noise_a"] == pytest.approx(fb["noise_a"], rel=0.05)
+    # Not this window's fit, other mains candidates, a poor fit: None (the caller fits).
+    ff = derived["current_fit"]
+    assert fit_from_features(v[:-1], i[:-1], FS, ff, (50.0, 60.0), derived["dvdt_v_per_s"][:-1]) is None
+    assert fit_from_features(v, i, FS, ff, (50.0,), derived["dvdt_v_per_s"]) is None
+    assert fit_from_features(v, i, FS, {**ff, "residual_rms_a": ff["model_rms_a"]}, (50.0, 60.0),
+                             derived["dvdt_v_per_s"]) is None
