@@ -100,6 +100,16 @@ def _mad_sigma(x: np.ndarray) -> float:
     return 1.4826 * _abs_dev_median(x, _median(x))
 
 
+def _zero_sigma(x: np.ndarray) -> float:
+    """:func:`_mad_sigma` of a residual zero-centred by construction (a cycle template or a
+    baseline subtracted): 1.4826 median |x|, its MAD about zero rather than about its median
+    (~1e-4 apart on a bench window; the window σ moved by < 1 % with the masks built from
+    it), one partition instead of two, in x's type (a float32 order statistic is exact)."""
+    if not x.size:
+        return 0.0
+    return 1.4826 * _median_of_scratch(np.abs(x[::max(1, x.size // 4096)]))   # a new array: scratch
+
+
 def _median_of_scratch(d: np.ndarray) -> float:
     """np.median's value, partitioning ``d`` in place. One pivot: numpy's partition at two
     is several times slower than at one; the lower middle of an even count is the
@@ -293,7 +303,7 @@ def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float) -
     x = x.reshape(nb, block)
     # Kept samples per block, from the mask (r is finite).
     starts = np.arange(0, m, block)
-    cnt = np.diff(np.append(starts, m)) - np.add.reduceat(mask.view(np.uint8), starts, dtype=np.int64)
+    cnt = np.diff(np.append(starts, m)) - np.add.reduceat(mask.view(np.uint8), starts, dtype=np.int32)
     # Per-row medians of the kept samples, as np.nanmedian but by one sort per row
     # (masked samples are +inf: they sort last, and stay +inf as deviations).
     # Sorted in place: the deviations need no order, one buffer serves both medians.
@@ -356,7 +366,7 @@ def _kinks(v: np.ndarray, dv: np.ndarray | None = None) -> np.ndarray:
     kink = np.zeros(v.size, dtype=bool)
     if d2.size:
         sub = d2[::max(1, d2.size // 4096)]     # the levels from a subsample (see _mad_sigma)
-        med = _median(sub)
+        med = _median_of_scratch(sub.copy())     # in d2's type (float32 from the template branch)
         np.greater(d2, med + 10 * 1.4826 * _abs_dev_median(sub, med) + 1e-12, out=kink[1:-1])
     return kink
 
@@ -408,7 +418,7 @@ def _template_branch(v: np.ndarray, i_clean: np.ndarray, period: float, ptp: flo
     # masks' common 3-sample dilation is taken once (dilations compose and distribute over OR).
     if full_i and full_v:
         # Every sample has a neighbour cycle (always, with 5 cycles in the span): all finite.
-        sv, si = _mad_sigma(rv), _mad_sigma(r)
+        sv, si = _zero_sigma(rv), _zero_sigma(r)
         bad_s = np.abs(rv, out=rv) > 6 * sv + 1e-9 * ptp
         core = np.zeros(n, dtype=bool)
         if bad_s.any():
@@ -417,8 +427,8 @@ def _template_branch(v: np.ndarray, i_clean: np.ndarray, period: float, ptp: flo
     else:
         rv, _, _ = _template_residual(v, period, spread=False, dx=dv)
         ok = np.isfinite(rv) & np.isfinite(r)
-        sv = _mad_sigma(rv[ok]) if ok.any() else 0.0
-        si = _mad_sigma(r[ok]) if ok.any() else 0.0
+        sv = _zero_sigma(rv[ok]) if ok.any() else 0.0
+        si = _zero_sigma(r[ok]) if ok.any() else 0.0
         bad = ~ok | (np.abs(np.nan_to_num(rv)) > 6 * sv + 1e-9 * ptp)
         r = np.nan_to_num(r)
         core = _dilate(bad, int(2 * period))
@@ -599,7 +609,7 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     step = max(1, n_good // 4096)
     sub = r[::step][good[::step]]
     floor = max(float(cfg["min_sigma_a"]), 1e-18)
-    sigma = max(_mad_sigma(sub), floor)
+    sigma = max(_zero_sigma(sub), floor)
     st.noise_a = sigma
     # The noise is local: a drive stopping or changing inside the span changes it.
     # At most the whole span (one block): the same medians, no huge padding at absurd rates.
