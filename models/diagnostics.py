@@ -796,25 +796,34 @@ def _dropouts(i: np.ndarray, off: float, i_exp: np.ndarray, noise: float, fs: fl
         if not np.count_nonzero(np.abs(d2) <= t / 2) > d2.size // 2:
             e_noise = 1.4826 * _mad(d2) / math.sqrt(6)
     a_exp = np.abs(i_exp)
-    idx = np.flatnonzero(a_exp > max(floor, 5 * e_noise))
-    if idx.size < 3:
+    big = a_exp > max(floor, 5 * e_noise)        # the samples looked at
+    n_big = int(np.count_nonzero(big))
+    if n_big < 3:
         return 0
-    lim = a_exp[idx]
-    lim *= cfg["silent_frac"]
-    np.maximum(lim, 3 * noise, out=lim)
-    i_l = i[idx]
-    i_l -= off
-    silent = np.abs(i_l) < lim
-    s, e = _runs(silent)
-    if s.size == 0:
+    # Silent: the measured current under silent_frac of a large expectation. Found by
+    # whole-array passes; only the (few) silent samples are gathered: a run of silent
+    # samples among those looked at is one of consecutive ranks among them.
+    q = np.multiply(a_exp, cfg["silent_frac"])
+    np.maximum(q, 3 * noise, out=q)
+    x = np.subtract(i, off)
+    np.abs(x, out=x)
+    quiet = np.less(x, q)
+    quiet &= big
+    p = np.flatnonzero(quiet)
+    if p.size == 0:
         st.ended_silent = False
         return 0
-    span_s = (idx[e - 1] - idx[s]) / fs
+    rank = np.searchsorted(np.flatnonzero(big), p)   # p's rank among the samples looked at
+    cut = np.flatnonzero(rank[1:] != rank[:-1] + 1) + 1
+    first = np.concatenate(([0], cut))            # each run's first and last silent sample
+    last = np.concatenate((cut, [p.size])) - 1
+    s, e = rank[first], rank[last] + 1            # the runs in ranks (e exclusive)
+    span_s = (p[last] - p[first]) / fs
     whole = span_s >= 0.8 * i.size / fs  # the whole window silent: a broken wire, not a drop-out
     real = (span_s >= cfg["dropout_min_s"]) & ((e - s) >= 5) & ~whole
     if st.ended_silent and s[0] == 0:
         real[0] = False  # continues the previous window's drop-out
-    st.ended_silent = bool(e[-1] == idx.size)
+    st.ended_silent = bool(e[-1] == n_big)
     return int(real.sum())
 
 

@@ -601,3 +601,54 @@ def test_fit_from_features_is_fit_capacitors_answer_on_a_clean_window():
     assert fit_from_features(v, i, FS, ff, (50.0,), derived["dvdt_v_per_s"]) is None
     assert fit_from_features(v, i, FS, {**ff, "residual_rms_a": ff["model_rms_a"]}, (50.0, 60.0),
                              derived["dvdt_v_per_s"]) is None
+
+
+def _dropouts_by_gathering(i, off, i_exp, noise, fs, cfg, st):
+    """The drop-out count as first written: the samples looked at gathered, runs among them."""
+    from piezowatch.models import diagnostics as dg
+    exp_rms = dg._rms(i_exp)
+    if exp_rms < cfg["snr_min"] * max(noise, 1e-18):
+        st.ended_silent = False
+        return 0
+    d2 = np.diff(i_exp, 2)[::dg._step(i_exp.size - 2)]
+    floor = max(exp_rms, 5 * noise)
+    e_noise = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / np.sqrt(6) if d2.size else 0.0
+    a_exp = np.abs(i_exp)
+    idx = np.flatnonzero(a_exp > max(floor, 5 * e_noise))
+    if idx.size < 3:
+        return 0
+    silent = np.abs(i[idx] - off) < np.maximum(cfg["silent_frac"] * a_exp[idx], 3 * noise)
+    d = np.diff(np.concatenate(([0], silent.astype(np.int8), [0])))
+    s, e = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+    if s.size == 0:
+        st.ended_silent = False
+        return 0
+    span_s = (idx[e - 1] - idx[s]) / fs
+    real = (span_s >= cfg["dropout_min_s"]) & ((e - s) >= 5) & ~(span_s >= 0.8 * i.size / fs)
+    if st.ended_silent and s[0] == 0:
+        real[0] = False
+    st.ended_silent = bool(e[-1] == idx.size)
+    return int(real.sum())
+
+
+def test_dropout_count_matches_the_gathering_rule():
+    # Drop-outs of every length at random places (the window's start and end included), gaps
+    # in the expectation (near its zero crossings) inside and between them, a continued one.
+    from piezowatch.models import diagnostics as dg
+    rng = np.random.default_rng(11)
+    cfg = dict(dg.DEFAULTS)
+    fs, n = 20_000.0, 10_000
+    t = np.arange(n) / fs
+    for trial in range(300):
+        i_exp = 0.01 * np.sin(2 * np.pi * rng.uniform(20, 400) * t + rng.uniform(0, 6))
+        i = i_exp + 1e-5 * rng.standard_normal(n)
+        for _ in range(rng.integers(0, 6)):
+            a = int(rng.integers(-200, n))
+            i[max(a, 0):max(a + int(rng.integers(1, 2000)), 0)] = 1e-5 * rng.standard_normal()
+        if trial % 7 == 0:
+            i[:] = 1e-5 * rng.standard_normal(n)            # all silent: a broken wire
+        for ended in (False, True):
+            sa, sb = DiagState(ended_silent=ended), DiagState(ended_silent=ended)
+            off = float(rng.choice([0.0, 3e-6]))
+            assert dg._dropouts(i, off, i_exp, 1e-5, fs, cfg, sa) == _dropouts_by_gathering(i, off, i_exp, 1e-5, fs, cfg, sb)
+            assert sa.ended_silent == sb.ended_silent
