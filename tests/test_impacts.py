@@ -7,6 +7,7 @@ import pytest
 
 from piezowatch.models import window as windowing
 from piezowatch.models.descriptor import Descriptor
+from piezowatch.models.features import FeatureStage
 from piezowatch.models.impacts import ImpactStage, drive_period_samples
 from piezowatch.models.sim.physics import ActuatorParams, Drive, Segment, Simulator
 from piezowatch.monitor.stages import ActuatorContext
@@ -14,17 +15,22 @@ from piezowatch.monitor.stages import ActuatorContext
 T0 = 1_700_000_000_000_000_000
 
 
-def run(preset, drive, duration_s, seed, restore_every=None, **kw):
+def run(preset, drive, duration_s, seed, restore_every=None, features=False, **kw):
+    """``features``: the features stage runs first, handing its Cycles over in Window.derived."""
     rng = np.random.default_rng(seed)
     p = ActuatorParams.randomised(rng, preset)
     sim = Simulator(p, drive, [], seed=seed, t0_ns=T0, **kw)
     ctx = ActuatorContext("s", "a", Descriptor.merge(p.meta("s", "a")))
     stage = ImpactStage(ctx)
+    feat = FeatureStage(ctx) if features else None
     ws = windowing.WindowerState(0.5)
     k = 0
     for n in range(int(round(duration_s / sim.frame_s))):
         ws, done = windowing.push(ws, sim.next_frame(), discontinuity=n == 0)
         for w in done:
+            if feat is not None:
+                feat.process(w, {}, ctx)
+                assert "cycles" in w.derived
             stage.process(w, {}, ctx)
             k += 1
             if restore_every and k % restore_every == 0:   # a monitor restart: state through JSON
@@ -180,3 +186,76 @@ def test_samples_beyond_float32_range_take_the_float64_path():
     assert len(ev) == len(big) == 1 and ev[0]["t_ns"] == big[0]["t_ns"]
     assert big[0]["force_n"] == pytest.approx(ev[0]["force_n"], rel=1e-3)
     assert big[0]["peak_a"] == pytest.approx(ev[0]["peak_a"] * 1e35, rel=1e-3)
+
+
+@pytest.mark.parametrize("preset,force,seed", [("piezo1", (1.0, 100.0), 1), ("piezo3", (1.0, 100.0), 2)])
+def test_the_features_stages_cycles_give_the_same_events(preset, force, seed):
+    # With the features stage first, the drive period comes from its Cycles (the same rising
+    # mid-level crossings, levels from percentiles rather than the mean): the events must be
+    # those of the detector's own crossings, onsets within a sample, forces within 1 %.
+    own, truth, p = run(preset, None, 20.0, seed, impact_rate_hz=1.0, impact_force_n=force)
+    derived, _, _ = run(preset, None, 20.0, seed, impact_rate_hz=1.0, impact_force_n=force, features=True)
+    # (The last window's final cycles wait for a next window that does not come.)
+    n_strong, hits, false, _, _ = score(derived, [t for t in truth if t["t_ns"] < T0 + 19_900_000_000], p)
+    assert n_strong >= 12 and hits >= 0.95 * n_strong and false == []
+    assert len(derived) == len(own)
+    for a, b in zip(own, derived):
+        assert abs(a["t_ns"] - b["t_ns"]) <= 50_000 and abs(a["peak_t_ns"] - b["peak_t_ns"]) <= 50_000
+        assert b["force_n"] == pytest.approx(a["force_n"], rel=0.01)
+
+
+def test_no_impacts_under_drive_changes_with_the_features_stages_cycles():
+    # The period from the window's Cycles alone (the context's checked by the last window):
+    # a drive change at a window edge is caught by V's template mismatch, not the period.
+    drive = Drive([Segment("triangle", 200.0, 100.0, 3.0), Segment("off", duration_s=1.0),
+                   Segment("sine", 120.0, 100.0, 3.0), Segment("sine", 160.0, 180.0, 3.0),
+                   Segment("trapezoid", 150.0, 60.0, 3.0), Segment("off", duration_s=0.7),
+                   Segment("triangle", 100.0, 100.0, 3.0, vpp_end_v=200.0),
+                   Segment("sine", 100.0, 40.0, 3.0, offset_v=0.0),
+                   Segment("triangle", 200.0, 150.0, 3.0, drive_hz_end=80.0)], repeat=True)
+    events, truth, _ = run("piezo1", drive, 50.0, 4, features=True)
+    assert truth == [] and events == []
+
+
+def test_period_from_cycles_follows_the_acceptance_rule():
+    from types import SimpleNamespace
+
+    from piezowatch.models.cycles import segment_cycles
+    from piezowatch.models.impacts import _cycles_period, _template_period
+    fs = 20_000.0
+    t = np.arange(10_000) / fs
+    v = 80 * np.sin(2 * np.pi * 137.0 * t)
+    cyc = segment_cycles(v, fs)
+    assert _cycles_period(cyc, fs) == pytest.approx(fs / 137.0, rel=1e-4)
+    assert _template_period(v, float(np.ptp(v)), cyc, fs) == pytest.approx(drive_period_samples(v), rel=1e-4)
+    # A period 10 % off among them: no steady drive (not a fallback to the own crossings).
+    cr = np.arange(20) * 0.01
+    cr[10:] += 0.001
+    assert _cycles_period(SimpleNamespace(crossings_s=cr), fs) == -1.0
+    assert _template_period(v, float(np.ptp(v)), SimpleNamespace(crossings_s=cr), fs) is None
+    # Fewer than 3 crossings, or no Cycles: the detector's own crossings.
+    assert _cycles_period(SimpleNamespace(crossings_s=cr[:2]), fs) is None
+    assert _template_period(v, float(np.ptp(v)), None, fs) == drive_period_samples(v)
+
+
+def test_detect_takes_the_period_from_the_cycles_given():
+    # The stage hands Window.derived["cycles"] to detect: a Cycles whose crossings disagree
+    # (no steady drive) sends the window to the slow branch, whose context is its 20 ms
+    # filters' reach rather than two drive cycles; the window's own Cycles keep the template.
+    from types import SimpleNamespace
+
+    from piezowatch.models.cycles import segment_cycles
+    from piezowatch.models.impacts import ImpactState, _slow_reach, detect
+    fs = 20_000.0
+    t = np.arange(10_000) / fs
+    v = 100 + 100 * np.sin(2 * np.pi * 100 * t)
+    i = 1e-4 * 2 * np.pi * 100 * np.cos(2 * np.pi * 100 * t) + 2e-4 * np.random.default_rng(0).standard_normal(t.size)
+    _, own = detect(v, i, fs, ImpactState())
+    _, given = detect(v, i, fs, ImpactState(), cycles=segment_cycles(v, fs))
+    cr = np.arange(40) * 0.01
+    cr[20:] += 0.001
+    _, bad = detect(v, i, fs, ImpactState(), cycles=SimpleNamespace(crossings_s=cr))
+    for st in (own, given):                      # 2 · (ceil(2 · period) + 4), period ~200 samples
+        assert abs(len(st.tail_v) - 2 * (2 * 200 + 4)) <= 2
+    assert len(bad.tail_v) == 2 * _slow_reach(fs)
+    assert given.noise_a == pytest.approx(own.noise_a, rel=0.02)
