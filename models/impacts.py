@@ -5,9 +5,11 @@ with the impact strength; under voltage drive the direct piezoelectric
 effect moves a charge ``q ≈ d_eff·F`` through the driver (DOMAIN.md). The
 detector subtracts what the drive explains and looks for what is left:
 
-- periodic drive with >= 5 cycles per window: a cycle-synchronous template,
-  the median of the current two and one cycles before and after at the same
-  phase (mains pickup removed first: the diagnostics stage's capacitor fit
+- periodic drive with >= 5 cycles per window (the period from the window's
+  rising mid-level crossings, the features stage's ``Window.derived["cycles"]``
+  or our own, all within 5 % + 2 samples of their median): a cycle-synchronous
+  template, the median of the current two and one cycles before and after at
+  the same phase (mains pickup removed first: the diagnostics stage's capacitor fit
   of the window, ``Window.derived["window_mains_a"]``, or without it our own
   :func:`piezowatch.models.diagnostics.fit_capacitor`; the context from the
   last window is kept cleaned); the measured voltage's derivative is too
@@ -22,7 +24,8 @@ detector subtracts what the drive explains and looks for what is left:
 - waveform corners (outliers of V's second difference) are masked too; an
   impact under voltage drive leaves V alone;
 - noise ``σ``: 1.4826·MAD of the residual per 25 ms block (the larger of a
-  block and its neighbours); samples beyond ``k_sigma`` (6) σ are impact
+  block and its neighbours; the window's, and the masks' levels, as 1.4826·
+  median |residual|: it is zero-centred by construction); samples beyond ``k_sigma`` (6) σ are impact
   candidates, grouped when closer than ``merge_s`` (4 ms).
 
 Each event: ``t_ns`` (first sample over the threshold: the pulse's onset,
