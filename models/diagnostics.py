@@ -438,14 +438,17 @@ def _noise(i: np.ndarray, y: np.ndarray, mains_wave: np.ndarray, dv: np.ndarray,
     ``y - mains - c·dv - g·vac`` (which carry dV/dt noise on slow drives) and the raw
     current's second differences (which carry the waveform's curvature on fast ones), over
     samples [2, n - 2). Both from regular subsamples of the differences, only those computed;
-    ``res``: the residual when the caller has it (a constant in it cancels)."""
+    ``res``: the residual when the caller has it (a constant in it cancels); ``mains_wave``
+    empty: ``y`` is already less the mains."""
     n = i.size
     st = _step(n - 5)
     a0, a1 = slice(2, n - 3, st), slice(3, n - 2, st)   # np.diff(res[u])[::st] = res[a1] - res[a0]
     if res is not None:
         d = res[a1] - res[a0]
     else:
-        d = (y[a1] - y[a0]) - (mains_wave[a1] - mains_wave[a0])
+        d = y[a1] - y[a0]
+        if mains_wave.size:                      # (empty: y is already less the mains)
+            d -= mains_wave[a1] - mains_wave[a0]
         d -= c * (dv[a1] - dv[a0])
         d -= g * (vac[a1] - vac[a0])
     noise_a = 1.4826 * _mad(d) / math.sqrt(2) if d.size else 0.0
@@ -468,7 +471,8 @@ def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, An
     model, so no second fit. Carried over the whole window: the mains sinusoids (their phase
     moved to the window's start), I0 to this window's V̄ (``G·(V̄_window - V̄_cycles)``), and
     the noise estimate taken here as :func:`fit_capacitor` takes it. ``model_rms_a`` and
-    ``residual_rms_a`` are the features fit's (over its kept samples).
+    ``residual_rms_a`` are the features fit's (over its kept samples); ``vac`` is not formed
+    (None), its rms is ``rms_vac``, and ``rms_dv`` that of ``dv`` over the fitted samples.
 
     None (the caller fits) when the fit is not this window's (size, rate, mains candidates),
     not finite, does not explain the window (rms residual above ``_SHARED_MAX_RESIDUAL`` of
@@ -489,11 +493,17 @@ def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, An
     dvu = dv[2:n - 2]
     ss_dv = float(dvu @ dvu)
     rms_dv = math.sqrt(ss_dv / m_use)
-    if not (rms_dv == 0 or abs(float(dvu.sum()) / m_use) / rms_dv < 0.5):
+    # The central differences' sum telescopes: (v[n-2] + v[n-3] - v[1] - v[2])·fs/2.
+    s_dv = (float(v[n - 2]) + float(v[n - 3]) - float(v[1]) - float(v[2])) * 0.5 * fs
+    if not (rms_dv == 0 or abs(s_dv / m_use) / rms_dv < 0.5):
         return None                              # one ramp: fit_capacitor pins I0
     c, g, i0 = float(coef[0]), float(coef[1]), float(coef[2])
     v_mean = fit["v_sum"] / n
-    vac = fit["v_smooth"] - v_mean
+    vs = fit["v_smooth"]
+    # rms of the smoothed V - V̄ without forming it: the smoothed samples' sum is the raw
+    # one but for the ends' (3-tap kernel, ends kept), their squares one dot product.
+    s_vs = fit["v_sum"] + (float(v[0]) + float(v[-1]) - float(v[1]) - float(v[-2])) / 6.0
+    ms_vac = float(vs @ vs) / n - 2.0 * v_mean * s_vs / n + v_mean * v_mean
     isf = fit["i_smooth"]
     # The features' mains columns start at the span's first sample b0: a sin(w(t - t0)) +
     # b cos(w(t - t0)) is (a cos wt0 + b sin wt0) sin wt + (b cos wt0 - a sin wt0) cos wt.
@@ -514,11 +524,13 @@ def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, An
     else:
         mains_wave = np.zeros(n)
     i0 += g * (v_mean - fit["v_mean_span_v"])    # the model's V̄ was the span's smoothed mean
-    return {"c_f": c, "g_s": g, "i0_a": i0, "i0_fitted": True, "dv": dv, "vac": vac, "vcol": vac,
-            "i_clean": isf - mains_wave, "mains_wave_a": mains_wave,
-            "noise_a": _noise(i, isf, mains_wave, dv, vac, c, g),
+    ic = isf - mains_wave
+    # The noise from the residual's differences, in which V̄ and the mains' split cancel.
+    return {"c_f": c, "g_s": g, "i0_a": i0, "i0_fitted": True, "dv": dv, "vac": None,
+            "i_clean": ic, "mains_wave_a": mains_wave,
+            "noise_a": _noise(i, ic, np.zeros(0), dv, vs, c, g),
             "model_rms_a": fit["model_rms_a"], "residual_rms_a": fit["residual_rms_a"], "v_mean_v": v_mean,
-            "rms_dv": rms_dv}
+            "rms_dv": rms_dv, "rms_vac": _sqrt0(ms_vac)}
 
 
 def _sqrt0(ms: float) -> float:
@@ -665,11 +677,11 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     if derived is not None:
         derived["window_mains_a"] = fit["mains_wave_a"]
     c_fit, g, noise = fit["c_f"], fit["g_s"], fit["noise_a"]
-    dv, vac, ic = fit["dv"], fit["vac"], fit["i_clean"]
-    vcol = fit["vcol"]  # the column G multiplies: the smoothed V - V̄ (also when I0 is not fitted)
+    dv, ic = fit["dv"], fit["i_clean"]
     out.update(diag_capacitance_f=c_fit, diag_conductance_s=g, current_noise_a=noise)
+    # rms of dV/dt over the fitted samples and of the column G multiplies (the smoothed V - V̄).
     rms_dv = fit["rms_dv"] if "rms_dv" in fit else _rms(dv[2:-2])
-    rms_vac = _rms(vac)
+    rms_vac = fit["rms_vac"] if "rms_vac" in fit else _rms(fit["vac"])
     w_eff = rms_dv / rms_vac if rms_vac > 0 else 0.0
     c_ref = st.c_ref_f if st.c_ref_f is not None else c_nominal_f
     if c_ref and c_ref > 0:
