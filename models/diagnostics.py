@@ -451,10 +451,18 @@ def _noise(i: np.ndarray, y: np.ndarray, mains_wave: np.ndarray, dv: np.ndarray,
             d -= mains_wave[a1] - mains_wave[a0]
         d -= c * (dv[a1] - dv[a0])
         d -= g * (vac[a1] - vac[a0])
-    noise_a = 1.4826 * _mad(d) / math.sqrt(2) if d.size else 0.0
-    if n > 2:
-        noise_a = min(noise_a, 1.4826 * _mad(_diff2_sub(i)) / math.sqrt(6))
-    return noise_a
+    if n <= 2 or not d.size:
+        return 1.4826 * _mad(d) / math.sqrt(2) if d.size else 0.0
+    noise_2 = 1.4826 * _mad(_diff2_sub(i)) / math.sqrt(6)
+    # The residual's bound matters only below noise_2, i.e. for a MAD below t. When no more
+    # than half the deviations from the median lie below t, both middle ones are >= t: the
+    # MAD is, and its second partition is skipped (the usual case: V's noise in dV/dt).
+    t = noise_2 * math.sqrt(2) / 1.4826 * (1 + 1e-9)
+    a = d - _median(d)
+    np.abs(a, out=a)
+    if np.count_nonzero(a < t) <= (a.size - 1) // 2:
+        return noise_2
+    return min(1.4826 * _median(a) / math.sqrt(2), noise_2)
 
 
 # A healthy periodic drive's fit leaves 0.5-3 % of the model's rms; a drop-out, a broken

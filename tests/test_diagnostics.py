@@ -652,3 +652,29 @@ def test_dropout_count_matches_the_gathering_rule():
             off = float(rng.choice([0.0, 3e-6]))
             assert dg._dropouts(i, off, i_exp, 1e-5, fs, cfg, sa) == _dropouts_by_gathering(i, off, i_exp, 1e-5, fs, cfg, sb)
             assert sa.ended_silent == sb.ended_silent
+
+
+def test_noise_is_the_smaller_of_its_two_bounds():
+    # The residual differences' bound skips its second partition when a count shows it above
+    # the raw second differences' bound: the same value as computing both.
+    from piezowatch.models import diagnostics as dg
+    rng = np.random.default_rng(5)
+    wins = set()
+    for trial in range(200):
+        n = int(rng.choice([17, 100, 5001, 10_000]))
+        i = rng.standard_normal(n) * 10 ** rng.uniform(-3, 0)
+        if trial % 3 == 0:
+            i = np.round(i * 100) / 100                  # quantised: ties
+        y = i + rng.standard_normal(n) * 10 ** rng.uniform(-4, 0)
+        dv, vs = rng.standard_normal(n), rng.standard_normal(n)
+        c, g = float(rng.uniform(-1, 1)), float(rng.uniform(-1, 1)) * 0.1
+        st = dg._step(n - 5)
+        a0, a1 = slice(2, n - 3, st), slice(3, n - 2, st)
+        d = (y[a1] - y[a0]) - c * (dv[a1] - dv[a0]) - g * (vs[a1] - vs[a0])
+        r = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / np.sqrt(2)
+        d2 = np.diff(i, 2)[::dg._step(n - 2)]
+        b = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / np.sqrt(6)
+        got = dg._noise(i, y, np.zeros(0), dv, vs, c, g)
+        assert got == pytest.approx(min(r, b), rel=1e-12, abs=0)
+        wins.add(r < b)
+    assert wins == {True, False}
