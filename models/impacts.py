@@ -374,16 +374,22 @@ def _kinks(v: np.ndarray, dv: np.ndarray | None = None) -> np.ndarray:
     return kink
 
 
-def _template_period(v: np.ndarray, ptp: float, cycles: Any = None, fs: float | None = None) -> float | None:
+def _template_period(v: Any, ptp: float, cycles: Any = None, fs: float | None = None,
+                     size: int | None = None) -> float | None:
     """The drive period [samples] when the template branch applies (>= 5 cycles, >= 8 samples each).
     ``cycles``: the window's :class:`~piezowatch.models.cycles.Cycles` (rising mid-level crossings
-    with hysteresis, as ours) when an earlier stage segmented it, sampled at ``fs``."""
+    with hysteresis, as ours) when an earlier stage segmented it, sampled at ``fs``. ``v``: the
+    span's V, or a function giving it (called only when the cycles do not tell), of ``size``
+    samples."""
     period = _cycles_period(cycles, fs)
     if period is None:
+        if callable(v):
+            v = v()
         period = drive_period_samples(v, ptp) if ptp > 0 else None
     elif period < 0:
         period = None                            # the crossings disagree: no steady drive
-    return period if period is not None and 5 * period <= v.size and period >= 8 else None
+    size = v.size if size is None else size
+    return period if period is not None and 5 * period <= size and period >= 8 else None
 
 
 def _cycles_period(cycles: Any, fs: float | None) -> float | None:
@@ -532,16 +538,27 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     v = np.asarray(v, dtype=np.float64)
     i = np.asarray(i, dtype=np.float64)
     n = v.size
-    # A finite sum: finite samples (an overflow of huge finite ones falls back to the exact test).
-    finite = (math.isfinite(float(v.sum())) and math.isfinite(float(i.sum()))) or (
-        bool(np.isfinite(v).all()) and bool(np.isfinite(i).all()))
-    if n < 32 or not finite:
+    if n < 32:
+        st.tail_v, st.tail_i, st.tail_i_clean, st.tail_unreported, st.tail_end_ns = [], [], [], 0, None
+        return [], st
+    # Finite extremes: finite samples (a NaN propagates into them); they are needed anyway.
+    v_hi, v_lo, i_hi, i_lo = float(v.max()), float(v.min()), float(i.max()), float(i.min())
+    if not (math.isfinite(v_hi) and math.isfinite(v_lo) and math.isfinite(i_hi) and math.isfinite(i_lo)):
         st.tail_v, st.tail_i, st.tail_i_clean, st.tail_unreported, st.tail_end_ns = [], [], [], 0, None
         return [], st
     contiguous = (st.tail_end_ns is not None and st.tail_fs == fs and len(st.tail_v)
                   and len(st.tail_i) == len(st.tail_v) and abs(st.tail_end_ns - t0_ns) <= 0.5e9 / fs)
     nc = len(st.tail_v) if contiguous else 0
-    xv = np.concatenate((np.asarray(st.tail_v, dtype=np.float64), v)) if nc else v
+    tv = np.asarray(st.tail_v, dtype=np.float64) if nc else None
+    m = nc + n
+    xv = None if nc else v
+
+    def span_v() -> np.ndarray:   # V over the span in float64, built when a path needs it
+        nonlocal xv
+        if xv is None:
+            xv = np.concatenate((tv, v))
+        return xv
+
     # The raw current over the span: only the slow branch (or a refit) needs it whole.
     xi = None if nc else i
     # The context's current less mains, kept from the last window (none: an older checkpoint,
@@ -549,10 +566,12 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     tail_clean = np.asarray(st.tail_i_clean, dtype=np.float64) if nc and len(st.tail_i_clean) == nc else None
     clean_ok = nc == 0 or tail_clean is not None
     mains = _mains_of(mains_a, n)
-    v_hi, v_lo = float(xv.max()), float(xv.min())
+    if nc:   # the span's extremes (a NaN in a restored context propagates, as np.max's would)
+        t_hi, t_lo = float(tv.max()), float(tv.min())
+        v_hi = v_hi if v_hi >= t_hi else t_hi
+        v_lo = v_lo if v_lo <= t_lo else t_lo
     ptp = v_hi - v_lo
-    period = _template_period(xv, ptp, cycles, fs)
-    m = xv.size
+    period = _template_period(span_v, ptp, cycles, fs, m)
 
     def raw_span() -> np.ndarray:
         return np.concatenate((np.asarray(st.tail_i, dtype=np.float64), i)) if nc else i
@@ -561,7 +580,7 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     # codec's samples), so it holds them exactly, and half the bytes make every pass over
     # them cheaper. (The mains wave subtracted rounds to ~1e-7 of the current's scale, far
     # below its noise.)
-    work = np.float32 if max(-v_lo, v_hi, -float(i.min()), float(i.max())) < 1e30 else np.float64
+    work = np.float32 if max(-v_lo, v_hi, -i_lo, i_hi) < 1e30 else np.float64
 
     def clean_span() -> np.ndarray:   # the context as kept, the window less its mains wave
         out = np.empty(m, dtype=work)
@@ -578,12 +597,18 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
             xic = clean_span()
         else:
             xi = raw_span()
-            xic = (xi - fit_capacitor(xv, xi, fs, tuple(cfg["mains_hz"]), noise=False)["mains_wave_a"]).astype(work)
-        r, mask = _template_branch(xv.astype(work), xic, period, ptp)
+            xic = (xi - fit_capacitor(span_v(), xi, fs, tuple(cfg["mains_hz"]), noise=False)["mains_wave_a"]).astype(work)
+        if xv is not None:
+            xvw = xv.astype(work)
+        else:                                    # the same values without the float64 span
+            xvw = np.empty(m, dtype=work)
+            xvw[:nc] = tv
+            xvw[nc:] = v
+        r, mask = _template_branch(xvw, xic, period, ptp)
         unc = None
     else:
         xi = raw_span()
-        r, mask, unc = _slow_branch(xv, xi, fs)
+        r, mask, unc = _slow_branch(span_v(), xi, fs)
         if mains is not None and clean_ok:   # the next window's template context
             xic = clean_span()
     # Samples whose right-hand context is still to come wait for the next window.
@@ -596,7 +621,7 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     # Tails as arrays (copies, not views of the span); to_dict makes them lists.
     if xi is None and keep > n:
         xi = raw_span()
-    st.tail_v = xv[m - keep:].copy()
+    st.tail_v = v[n - keep:].copy() if keep <= n else span_v()[m - keep:].copy()
     st.tail_i = xi[m - keep:].copy() if xi is not None else i[n - keep:].copy()
     st.tail_i_clean = xic[m - keep:].copy() if xic is not None else _EMPTY
     st.tail_unreported, st.tail_end_ns, st.tail_fs = m - hi, t0_ns + int(round(n * 1e9 / fs)), fs
