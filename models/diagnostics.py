@@ -253,11 +253,14 @@ def _small_median(xs: list[float]) -> float:
     return float(s[h]) if len(s) % 2 else float((s[h - 1] + s[h]) / 2)
 
 
-def _percentiles(x: np.ndarray, qs: tuple[float, ...]) -> list[float]:
+def _percentiles(x: np.ndarray, qs: tuple[float, ...],
+                 extremes: tuple[float, float] | None = None) -> list[float]:
     """np.percentile(x, qs) of finite samples (its default linear method, the same values)
     without its overhead: each neighbouring pair of order statistics by one single-rank
     partition (ranks at once cost the sum of their partitions and more, ~2x here) and the
-    extreme of the short side."""
+    extreme of the short side; for a far tail of a long array, the partition of only the
+    samples within a margin of the extreme (``extremes``: (max, min) of ``x`` when the caller
+    has them) once a count shows the margin holds the ranks wanted."""
     n = x.size
     if n < 2:
         return [float(v) for v in np.percentile(x, qs)]
@@ -271,15 +274,44 @@ def _percentiles(x: np.ndarray, qs: tuple[float, ...]) -> list[float]:
             out.append(float(np.min(x)))
             continue
         lo = int(math.floor(vi))
-        if lo < n // 2:                           # x_(lo) is the largest below x_(lo + 1)
-            p = np.partition(x, lo + 1)
-            a, b = float(p[:lo + 1].max()), float(p[lo + 1])
-        else:                                     # x_(lo + 1) is the smallest above x_(lo)
-            p = np.partition(x, lo)
-            a, b = float(p[lo]), float(p[lo + 1:].min())
+        top = n - 2 - lo                           # x_(lo + 1)'s rank from the top
+        ab = None
+        if n >= 4096 and min(lo, top) + 2 <= n // 32:
+            if extremes is None:
+                extremes = (float(x.max()), float(x.min()))
+            ab = _far_tail_pair(x, lo, top, extremes)
+        a, b = ab if ab is not None else _pair(x, lo)
         t = vi - lo
         out.append(b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t)   # numpy's _lerp
     return out
+
+
+def _far_tail_pair(x: np.ndarray, lo: int, top: int, extremes: tuple[float, float]):
+    """x_(lo), x_(lo + 1) from the samples within a widening margin of the near extreme, once
+    they are at least the lo + 2 (from the bottom) or top + 2 (from the top) wanted (ties
+    included: every sample up to the threshold is taken); None if no margin tried holds them."""
+    hi, mn = extremes
+    span = hi - mn
+    for frac in (1 / 64, 1 / 16, 1 / 4):
+        if lo <= top:
+            mask = x <= mn + frac * span
+            if np.count_nonzero(mask) >= lo + 2:
+                return _pair(x[mask], lo)
+        else:
+            mask = x >= hi - frac * span
+            m = int(np.count_nonzero(mask))
+            if m >= top + 2:
+                return _pair(x[mask], m - 2 - top)
+    return None
+
+
+def _pair(x: np.ndarray, lo: int) -> tuple[float, float]:
+    n = x.size
+    if lo < n // 2:                               # x_(lo) is the largest below x_(lo + 1)
+        p = np.partition(x, lo + 1)
+        return float(p[:lo + 1].max()), float(p[lo + 1])
+    p = np.partition(x, lo)                       # x_(lo + 1) is the smallest above x_(lo)
+    return float(p[lo]), float(p[lo + 1:].min())
 
 
 def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0),
@@ -771,7 +803,7 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     # Displacement: stroke per charge (depolarisation) and per volt (wear).
     spv = None
     if displacement is not None and c_fit > 0:
-        p_lo, p_hi = _percentiles(displacement, (0.5, 99.5))
+        p_lo, p_hi = _percentiles(displacement, (0.5, 99.5), ext_d)
         stroke = float(p_hi - p_lo)
         q_pp = c_fit * vpp
         spc = stroke / q_pp if q_pp > 0 else None
