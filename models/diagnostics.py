@@ -518,12 +518,21 @@ def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, An
     not finite, does not explain the window (rms residual above ``_SHARED_MAX_RESIDUAL`` of
     the model's: a fault or drive change, where the robust refit of :func:`fit_capacitor`
     decides), or the window is one ramp (I0 pinned: :func:`fit_capacitor`).
+
+    >>> from piezowatch.models.features import window_features
+    >>> fs = 20_000.0; t = np.arange(10_000) / fs
+    >>> v = 50 + 50 * np.sin(2 * np.pi * 130 * t)
+    >>> i = 1e-6 * np.gradient(v, 1 / fs) + 2e-5 * (v - 50) + 0.001 * np.sin(2 * np.pi * 50 * t)
+    >>> d = {}; _ = window_features(v, i, fs, derived=d)
+    >>> r = fit_from_features(v, i, fs, d["current_fit"], (50.0, 60.0), d["dvdt_v_per_s"])
+    >>> round(r["c_f"] * 1e6, 3), round(r["g_s"] * 1e5, 2), round(float(np.sqrt(2 * np.mean(r["mains_wave_a"] ** 2))), 4)
+    (1.0, 2.0, 0.001)
     """
     n = v.size
     mains_hz = tuple(float(m) for m in mains_hz)
     coef = fit.get("coef")
     if (fit.get("n") != n or fit.get("fs") != fs or tuple(fit.get("mains_considered_hz", ())) != mains_hz
-            or coef is None or not all(math.isfinite(float(x)) for x in coef) or n < 16
+            or coef is None or not math.isfinite(float(coef.sum())) or n < 16
             or not fit["residual_rms_a"] <= _SHARED_MAX_RESIDUAL * fit["model_rms_a"]):
         return None
     dv = dvdt_v_per_s

@@ -393,9 +393,13 @@ def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[flo
     stages of the same window may reuse instead of recomputing: ``dvdt_v_per_s``
     (:func:`dvdt` of the whole window), ``cycles`` (the window's
     :class:`~piezowatch.models.cycles.Cycles`, once segmented), and when the cycle fit ran ``fit_span`` (first
-    and end sample of the complete cycles it covered) and ``mains_wave_a`` (the fitted
-    mains pickup over that span). A value that overflowed (absurd sample rate or
-    samples) is None, never NaN or inf.
+    and end sample of the complete cycles it covered), ``mains_wave_a`` (the fitted
+    mains pickup over that span) and ``current_fit``: the fit for the diagnostics stage
+    (:func:`piezowatch.models.diagnostics.fit_from_features`): its ``coef``, ``mains_hz``
+    fitted (of ``mains_considered_hz``), ``span``, ``v_mean_span_v``, ``model_rms_a``,
+    ``residual_rms_a``, the window's ``n``, ``fs``, ``v_sum`` and its V and i smoothed by
+    the fit's 3-tap kernel (``v_smooth``, ``i_smooth``). A value that overflowed (absurd
+    sample rate or samples) is None, never NaN or inf.
     """
     out = _window_features(v, i, fs, mains_hz, min_vpp_v, steady_tol, derived)
     for k, x in out.items():
