@@ -568,8 +568,19 @@ def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, An
             cw, sw = math.cos(2 * math.pi * m * t0), math.sin(2 * math.pi * m * t0)
             idx += [2 * j, 2 * j + 1]
             rot += [a * cw + b * sw, b * cw - a * sw]
+        # Over the cycles' span the wave is the features fit's own (no product over the whole
+        # window); the partial cycles at either end from the rotated coefficients.
+        b0, b1 = fit["span"]
+        span_wave = fit.get("mains_wave_span_a")
         rows = mains.rows if len(idx) == mains.rows.shape[0] else mains.rows[idx]
-        mains_wave = np.array(rot) @ rows
+        r = np.array(rot)
+        if span_wave is not None and span_wave.shape == (b1 - b0,):
+            mains_wave = np.empty(n)
+            mains_wave[b0:b1] = span_wave
+            mains_wave[:b0] = r @ rows[:, :b0]
+            mains_wave[b1:] = r @ rows[:, b1:]
+        else:
+            mains_wave = r @ rows
     else:
         mains_wave = np.zeros(n)
     i0 += g * (v_mean - fit["v_mean_span_v"])    # the model's V̄ was the span's smoothed mean

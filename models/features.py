@@ -397,8 +397,9 @@ def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[flo
     mains pickup over that span) and ``current_fit``: the fit for the diagnostics stage
     (:func:`piezowatch.models.diagnostics.fit_from_features`): its ``coef``, ``mains_hz``
     fitted (of ``mains_considered_hz``), ``span``, ``v_mean_span_v``, ``model_rms_a``,
-    ``residual_rms_a``, the window's ``n``, ``fs``, ``v_sum`` and its V and i smoothed by
-    the fit's 3-tap kernel (``v_smooth``, ``i_smooth``). A value that overflowed (absurd
+    ``residual_rms_a``, ``mains_wave_span_a`` (= ``mains_wave_a``), the window's ``n``,
+    ``fs``, ``v_sum`` and its V and i smoothed by the fit's 3-tap kernel (``v_smooth``,
+    ``i_smooth``). A value that overflowed (absurd
     sample rate or samples) is None, never NaN or inf.
     """
     out = _window_features(v, i, fs, mains_hz, min_vpp_v, steady_tol, derived)
@@ -444,7 +445,7 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
         derived["current_fit"] = {
             "n": v.size, "fs": fs, "span": (b0, b1), "mains_considered_hz": tuple(mains_hz),
             "mains_hz": tuple(fit["mains_hz"]), "coef": fit["coef"], "v_mean_span_v": fit["v_mean_v"],
-            "v_sum": sv, "v_smooth": sv3, "i_smooth": si3,
+            "v_sum": sv, "v_smooth": sv3, "i_smooth": si3, "mains_wave_span_a": fit["mains_wave_a"],
             "model_rms_a": fit["model_rms_a"], "residual_rms_a": fit["residual_rms_a"]}
     i_clean = is_ - fit["mains_wave_a"]
     sub = Cycles(bounds, cyc.crossings_s - b0 / fs, cyc.mid_v, cyc.half_amp_v)
