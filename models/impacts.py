@@ -303,39 +303,30 @@ def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float) -
     x[:m] = r
     x[m:] = np.inf
     np.copyto(x[:m], np.inf, where=mask)
-    x = x.reshape(nb, block)
+    rows = x.reshape(nb, block)
     # Kept samples per block, from the mask (r is finite).
-    starts = np.arange(0, m, block)
-    cnt = np.diff(np.append(starts, m)) - np.add.reduceat(mask.view(np.uint8), starts, dtype=np.int32)
+    starts = np.arange(0, nb * block, block)
+    cnt = np.minimum(block, m - starts) - np.add.reduceat(mask.view(np.uint8), starts, dtype=np.int32)
     # Per-row medians of the kept samples, as np.nanmedian but by one sort per row
     # (masked samples are +inf: they sort last, and stay +inf as deviations).
-    # Sorted in place: the deviations need no order, one buffer serves both medians.
-    x.sort(axis=1)
-    at = _median_at(cnt, block)
-    med = _row_median(x, cnt, at)
-    dev = np.subtract(x, med[:, None].astype(dtype), out=x)
-    np.abs(dev, out=dev)
-    dev.sort(axis=1)
-    sig = 1.4826 * _row_median(dev, cnt, at)
-    sig = np.where((cnt >= 32) & np.isfinite(sig), sig, fallback)
+    # Sorted in place: the deviations need no order, one buffer serves both medians,
+    # read at the middle two kept samples' flat positions.
+    rows.sort(axis=1)
+    at_lo = starts + np.maximum((cnt - 1) // 2, 0)
+    at_hi = starts + np.minimum(np.maximum(cnt // 2, 0), block - 1)
+    med = (x[at_lo].astype(np.float64) + x[at_hi]) / 2
+    med[cnt <= 0] = 0.0                          # no kept sample: all +inf, σ +inf (not finite)
+    np.subtract(rows, med[:, None].astype(dtype), out=rows)
+    np.abs(x, out=x)
+    rows.sort(axis=1)
+    sig = 1.4826 * ((x[at_lo].astype(np.float64) + x[at_hi]) / 2)
+    sig[(cnt < 32) | ~np.isfinite(sig)] = fallback
     # A block's σ is the largest of it and its neighbours: at the edge between a quiet and a
     # busy stretch (drive stopping), the busy one's noise is not judged by the quiet one's.
-    padded = np.concatenate(([sig[0]], sig, [sig[-1]]))
-    return np.maximum(np.maximum(padded[:-2], padded[1:-1]), padded[2:])
-
-
-def _median_at(cnt: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Row numbers and the two middle positions of rows holding ``cnt`` values first."""
-    lo, hi = np.maximum((cnt - 1) // 2, 0), np.maximum(cnt // 2, 0)
-    return np.arange(cnt.size), lo, np.minimum(hi, width - 1)
-
-
-def _row_median(sorted_rows: np.ndarray, cnt: np.ndarray, at=None) -> np.ndarray:
-    """Median of the first ``cnt[k]`` values of each sorted row (NaN for an empty row);
-    ``at``: :func:`_median_at` of them, when the caller has it."""
-    rows, lo, hi = at if at is not None else _median_at(cnt, sorted_rows.shape[1])
-    med = (sorted_rows[rows, lo].astype(np.float64) + sorted_rows[rows, hi]) / 2
-    return np.where(cnt > 0, med, np.nan)
+    out = sig.copy()
+    np.maximum(out[1:], sig[:-1], out=out[1:])
+    np.maximum(out[:-1], sig[1:], out=out[:-1])
+    return out
 
 
 def _slow_width(fs: float) -> int:
