@@ -202,24 +202,36 @@ def _mains_block(n: int, fs: float, mains_hz: tuple) -> _Mains:
     return hit
 
 
-def _median(x: np.ndarray) -> float:
-    """np.median's value by one partition (no dispatch overhead)."""
-    n = x.size
+def _median_of_scratch(d: np.ndarray) -> float:
+    """np.median's value, partitioning ``d`` in place (no dispatch overhead). One pivot: the
+    lower middle of an even count is the largest value left of the upper one, and
+    partitioning at both middles at once is 5-10x slower on samples with many ties (an
+    ADC's quantised current)."""
+    n = d.size
     h = n // 2
-    p = np.partition(x, h)
+    d.partition(h)
     if n % 2:
-        return float(p[h])
-    # The lower middle is the largest of the left part: partitioning at both middles at
-    # once is 5-10x slower on samples with many ties (an ADC's quantised current).
-    return float((p[:h].max() + p[h]) / 2)
+        return float(d[h])
+    return float((d[:h].max() + d[h]) / 2)
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median's value by one partition (of a float64 copy)."""
+    return _median_of_scratch(np.array(x, dtype=np.float64))
+
+
+def _abs_dev_median(x: np.ndarray, c: float) -> float:
+    """The median of |x - c| (in x's type), partitioned in its own scratch array."""
+    d = np.subtract(x, c)
+    np.abs(d, out=d)
+    return _median_of_scratch(d)
 
 
 def _mad(x: np.ndarray) -> float:
     """Median absolute deviation from the median (unscaled)."""
     if not x.size:
         return 0.0
-    a = x - _median(x)
-    return _median(np.abs(a, out=a))
+    return _abs_dev_median(x, _median(x))
 
 
 # Robust scales come from a regular subsample of >= _SUB_MIN samples: the same estimate

@@ -56,7 +56,7 @@ from typing import Any
 
 import numpy as np
 
-from piezowatch.models.diagnostics import fit_capacitor
+from piezowatch.models.diagnostics import _abs_dev_median, _median, _median_of_scratch, fit_capacitor
 
 DEFAULTS = {"k_sigma": 6.0, "merge_s": 0.004, "min_sigma_a": 0.0, "mains_hz": [50.0, 60.0]}
 
@@ -111,30 +111,6 @@ def _zero_sigma(x: np.ndarray) -> float:
     if not x.size:
         return 0.0
     return 1.4826 * _median_of_scratch(np.abs(x[::max(1, x.size // 4096)]))   # a new array: scratch
-
-
-def _median_of_scratch(d: np.ndarray) -> float:
-    """np.median's value, partitioning ``d`` in place. One pivot: numpy's partition at two
-    is several times slower than at one; the lower middle of an even count is the
-    largest value left of the upper one."""
-    n = d.size
-    h = n // 2
-    d.partition(h)
-    if n % 2:
-        return float(d[h])
-    return float((d[:h].max() + d[h]) / 2)
-
-
-def _median(x: np.ndarray) -> float:
-    """np.median's value by one partition (of a copy)."""
-    return _median_of_scratch(np.array(x, dtype=np.float64))
-
-
-def _abs_dev_median(x: np.ndarray, c: float) -> float:
-    """The median of |x - c|, partitioned in its own scratch array (one allocation)."""
-    d = np.subtract(x, c)
-    np.abs(d, out=d)
-    return _median_of_scratch(d)
 
 
 def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | None:
