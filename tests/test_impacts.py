@@ -8,7 +8,7 @@ import pytest
 from piezowatch.models import window as windowing
 from piezowatch.models.descriptor import Descriptor
 from piezowatch.models.features import FeatureStage
-from piezowatch.models.impacts import ImpactStage, drive_period_samples
+from piezowatch.models.impacts import ImpactStage, ImpactState, detect, drive_period_samples
 from piezowatch.models.sim.physics import ActuatorParams, Drive, Segment, Simulator
 from piezowatch.monitor.stages import ActuatorContext
 
@@ -259,3 +259,24 @@ def test_detect_takes_the_period_from_the_cycles_given():
         assert abs(len(st.tail_v) - 2 * (2 * 200 + 4)) <= 2
     assert len(bad.tail_v) == 2 * _slow_reach(fs)
     assert given.noise_a == pytest.approx(own.noise_a, rel=0.02)
+
+
+@pytest.mark.parametrize("shape", ["sine", "triangle", "trapezoid"])
+@pytest.mark.parametrize("drive_hz", [100.0, 137.3, 700.0])
+def test_a_noise_free_current_gives_no_impacts(shape, drive_hz):
+    """Without noise the window's sigma collapses to the float32 samples' rounding; a perfect
+    capacitor's current over 3 s of continuous windows must still give no event."""
+    fs = 20_000.0
+    t = np.arange(60_000) / fs
+    ph = (drive_hz * t) % 1.0
+    v = {"sine": 100 + 100 * np.sin(2 * np.pi * drive_hz * t),
+         "triangle": 200 * np.abs(2 * ph - 1),
+         "trapezoid": np.clip(300 * np.abs(2 * ph - 1) - 50, 0, 200)}[shape]
+    i = 1e-6 * np.gradient(v, 1 / fs)          # over the whole record: no jump at the window edges
+    st, events = ImpactState(), []
+    for w in range(6):
+        s = slice(w * 10_000, (w + 1) * 10_000)
+        ev, st = detect(v[s].astype(np.float32).astype(float), i[s].astype(np.float32).astype(float), fs, st,
+                        t0_ns=w * 500_000_000)
+        events += ev
+    assert events == []
