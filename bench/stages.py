@@ -67,7 +67,7 @@ def main() -> None:
     print(f"{args.actuators} actuators x {args.seconds:g} s, {windows} windows, one process")
     print(f"{'floor (read + decode)':24s} {floor * 1e3:6.2f} ms/window   1.00 x")
     rest = total_s - sum(cost.values())
-    for name, s in [*cost.most_common(), ("ingest, windows, report", rest)]:
+    for name, s in [*cost.most_common(), ("ingest+windows+report+floor", rest)]:
         print(f"{name:24s} {s / windows * 1e3:6.2f} ms/window {s / windows / floor:6.2f} x")
     print(f"{'whole pipeline':24s} {total_s / windows * 1e3:6.2f} ms/window {total_s / floor_s:6.2f} x   (budget 3x)")
 

@@ -84,7 +84,7 @@ from typing import Any
 import numpy as np
 
 # _smooth3: the 3-tap kernel matching the central difference's response on V (2nd order).
-from piezowatch.models.features import _smooth3, solve_normal
+from piezowatch.models.features import _section, _smooth3, solve_normal
 
 DEFAULTS: dict[str, Any] = {
     "drive_min_vpp_v": 1.0, "snr_min": 5.0, "silent_frac": 0.2, "dropout_min_s": 0.005,
@@ -1014,9 +1014,7 @@ class DiagnosticsStage:
     name = "diagnostics"
 
     def __init__(self, ctx: Any = None, config: dict[str, Any] | None = None):
-        if config is None and ctx is not None:
-            config = ((ctx.config or {}).get("models", {}) or {}).get("diagnostics", {})
-        self.config = dict(config or {})
+        self.config = dict(config) if config is not None else _section(ctx, "diagnostics")
         self.state = DiagState()
 
     def process(self, window: Any, record: dict[str, Any], ctx: Any) -> None:

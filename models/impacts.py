@@ -57,6 +57,7 @@ from typing import Any
 import numpy as np
 
 from piezowatch.models.diagnostics import _abs_dev_median, _median, _median_of_scratch, fit_capacitor
+from piezowatch.models.features import _section
 
 DEFAULTS = {"k_sigma": 6.0, "merge_s": 0.004, "min_sigma_a": 0.0, "mains_hz": [50.0, 60.0]}
 
@@ -675,9 +676,7 @@ class ImpactStage:
     name = "impacts"
 
     def __init__(self, ctx: Any = None, config: dict[str, Any] | None = None):
-        if config is None and ctx is not None:
-            config = ((ctx.config or {}).get("models", {}) or {}).get("impacts", {})
-        self.config = dict(config or {})
+        self.config = dict(config) if config is not None else _section(ctx, "impacts")
         self.state = ImpactState()
 
     def process(self, window: Any, record: dict[str, Any], ctx: Any) -> None:

@@ -314,26 +314,19 @@ def _compile(node) -> Callable[[Lookup], Any]:
             return None if v is None else not v
         return fnot
     fa, fb = _compile(node[1]), _compile(node[2])
-    if kind == "and":
-        def fand(lookup):
-            a = fa(lookup)
-            a = None if a is None else bool(a)
-            if a is False:
-                return False
-            b = fb(lookup)
-            b = None if b is None else bool(b)
-            return False if b is False else (None if a is None or b is None else True)
-        return fand
+    # Three-valued and/or: the dominant value (False for "and", True for "or") decides
+    # alone, even beside an unknown; otherwise an unknown side leaves the result unknown.
+    dominant = kind != "and"
 
-    def f_or(lookup):  # "or"
+    def fandor(lookup):
         a = fa(lookup)
         a = None if a is None else bool(a)
-        if a is True:
-            return True
+        if a is dominant:
+            return dominant
         b = fb(lookup)
         b = None if b is None else bool(b)
-        return True if b is True else (None if a is None or b is None else False)
-    return f_or
+        return dominant if b is dominant else (None if a is None or b is None else not dominant)
+    return fandor
 
 
 # ---------------------------------------------------------------------------

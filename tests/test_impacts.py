@@ -70,14 +70,19 @@ def test_recall_timing_and_force(preset, force, seed):
     assert all(e["kind"] == "impact" and e["charge_c"] > 0 for e in events)
 
 
+def every_drive_change(seg_s, off_s, off2_s):
+    """Waveform, amplitude, frequency and offset steps, ramps and two stops (``off_s``,
+    ``off2_s``), ``seg_s`` per driven segment."""
+    return Drive([Segment("triangle", 200.0, 100.0, seg_s), Segment("off", duration_s=off_s),
+                  Segment("sine", 120.0, 100.0, seg_s), Segment("sine", 160.0, 180.0, seg_s),
+                  Segment("trapezoid", 150.0, 60.0, seg_s), Segment("off", duration_s=off2_s),
+                  Segment("triangle", 100.0, 100.0, seg_s, vpp_end_v=200.0),
+                  Segment("sine", 100.0, 40.0, seg_s, offset_v=0.0),
+                  Segment("triangle", 200.0, 150.0, seg_s, drive_hz_end=80.0)], repeat=True)
+
+
 def test_no_impacts_under_every_kind_of_drive_change():
-    drive = Drive([Segment("triangle", 200.0, 100.0, 6.0), Segment("off", duration_s=2.0),
-                   Segment("sine", 120.0, 100.0, 6.0), Segment("sine", 160.0, 180.0, 6.0),
-                   Segment("trapezoid", 150.0, 60.0, 6.0), Segment("off", duration_s=1.3),
-                   Segment("triangle", 100.0, 100.0, 6.0, vpp_end_v=200.0),
-                   Segment("sine", 100.0, 40.0, 6.0, offset_v=0.0),
-                   Segment("triangle", 200.0, 150.0, 6.0, drive_hz_end=80.0)], repeat=True)
-    events, truth, _ = run("piezo1", drive, 50.0, 4)
+    events, truth, _ = run("piezo1", every_drive_change(6.0, 2.0, 1.3), 50.0, 4)
     assert truth == [] and events == []
 
 
@@ -207,13 +212,7 @@ def test_the_features_stages_cycles_give_the_same_events(preset, force, seed):
 def test_no_impacts_under_drive_changes_with_the_features_stages_cycles():
     # The period from the window's Cycles alone (the context's checked by the last window):
     # a drive change at a window edge is caught by V's template mismatch, not the period.
-    drive = Drive([Segment("triangle", 200.0, 100.0, 3.0), Segment("off", duration_s=1.0),
-                   Segment("sine", 120.0, 100.0, 3.0), Segment("sine", 160.0, 180.0, 3.0),
-                   Segment("trapezoid", 150.0, 60.0, 3.0), Segment("off", duration_s=0.7),
-                   Segment("triangle", 100.0, 100.0, 3.0, vpp_end_v=200.0),
-                   Segment("sine", 100.0, 40.0, 3.0, offset_v=0.0),
-                   Segment("triangle", 200.0, 150.0, 3.0, drive_hz_end=80.0)], repeat=True)
-    events, truth, _ = run("piezo1", drive, 50.0, 4, features=True)
+    events, truth, _ = run("piezo1", every_drive_change(3.0, 1.0, 0.7), 50.0, 4, features=True)
     assert truth == [] and events == []
 
 
