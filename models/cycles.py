@@ -65,14 +65,6 @@ _EMPTY = np.zeros(0, dtype=np.int64)
 _OFFS = np.arange(4)
 
 
-def _median3(v: np.ndarray) -> np.ndarray:
-    """3-sample running median (ends kept), from elementwise min/max."""
-    a, b, c = v[:-2], v[1:-1], v[2:]
-    out = v.copy()
-    out[1:-1] = np.maximum(np.minimum(a, b), np.minimum(np.maximum(a, b), c))
-    return out
-
-
 def _med3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     return np.maximum(np.minimum(a, b), np.minimum(np.maximum(a, b), c))
 
