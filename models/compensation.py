@@ -489,7 +489,9 @@ class CompensationStage:
             ctx.commands.extend(cmds)
             ctx.alerts.extend(alerts)
         key, y, why = self.measure(window, record, ctx)
-        faults = self._faults(record, ctx)
+        # Off in the configuration, no actuator table or meta can turn it on (enabled_for): nothing
+        # reads the faults, so the mirror of the fault rules is not evaluated (a third of the stage).
+        faults = self._faults(record, ctx) if self.cfg.get("enabled", False) else []
         if enabled and faults:
             why = "fault:" + ",".join(faults)
         if not enabled:
