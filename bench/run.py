@@ -5,7 +5,10 @@ pipeline = `piezowatch forensics` on the same recording (every stage), in one
            process (``--jobs 1``) and as the CLI runs it by default, one worker
            process per core sharing the actuators (``--jobs N``).
 
-Each measurement runs in its own process so peak RSS is its own. The stage
+Each measurement runs in its own process so peak RSS is its own; the floor
+and the pipelines run ``--repeat`` times, interleaved, and the fastest run of
+each counts (as ``timeit`` does: on a shared machine the slower runs measure
+the neighbours, not the code). The stage
 modules (numpy, scipy) are imported before the clock starts and their import
 time is printed apart: a fixed start-up cost, not throughput. Memory is
 compared between a recording and one 4x as long: streaming means the peak
@@ -13,7 +16,7 @@ does not grow with the length (the report's series grow by a few bytes per
 window and are the only thing that may). With workers, the peak is that of
 the parent or of the largest worker, whichever is larger.
 
-    python bench/run.py [--actuators 6] [--seconds 60]
+    python bench/run.py [--actuators 6] [--seconds 60] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -79,6 +82,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--actuators", type=int, default=6)
     ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -88,9 +92,11 @@ def main() -> None:
         short, long_ = Path(tmp) / "short.mcap", Path(tmp) / "long.mcap"
         make_recording(short, args.actuators, args.seconds)
         make_recording(long_, args.actuators, 4 * args.seconds)
-        floor = run_child("floor", short)
-        pipe = run_child("pipeline", short)
-        par = run_child("parallel", short)
+        runs: dict[str, list[dict]] = {"floor": [], "pipeline": [], "parallel": []}
+        for _ in range(max(1, args.repeat)):
+            for kind, got in runs.items():
+                got.append(run_child(kind, short))
+        floor, pipe, par = (min(got, key=lambda r: r["seconds"]) for got in runs.values())
         pipe_long = run_child("pipeline", long_)
         par_long = run_child("parallel", long_)
     rate_floor = floor["samples"] / floor["seconds"]
@@ -103,7 +109,7 @@ def main() -> None:
           f"{rate_floor / rate_pipe:6.2f} x the floor")
     print(f"forensics, {par['jobs']} worker(s):      {rate_par / 1e6:8.2f} M samples/s   "
           f"{rate_floor / rate_par:6.2f} x the floor   (budget 3x; the CLI's default)")
-    print(f"(stage modules imported first, in {pipe['import_s']:.2f} s, not counted)")
+    print(f"(fastest of {max(1, args.repeat)} runs each; stage modules imported first, in {pipe['import_s']:.2f} s, not counted)")
     for name, a, b in (("one process", pipe, pipe_long), (f"{par['jobs']} worker(s)", par, par_long)):
         print(f"peak RSS, {name}, {args.seconds:g} s / {4 * args.seconds:g} s recording: {a['peak_rss_mb']:.0f} / "
               f"{b['peak_rss_mb']:.0f} MB, ratio {b['peak_rss_mb'] / a['peak_rss_mb']:.2f} (4x the data)")
