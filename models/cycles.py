@@ -31,6 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from piezowatch.models.jit import kernel
+
 
 @dataclass(frozen=True)
 class Cycles:
@@ -62,24 +64,133 @@ class Cycles:
 
 
 _EMPTY = np.zeros(0, dtype=np.int64)
-_OFFS = np.arange(4)
 
 
-def _med3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    return np.maximum(np.minimum(a, b), np.minimum(np.maximum(a, b), c))
+@kernel
+def select_kth(a, k):
+    """The k-th smallest of ``a`` (0-based; ``a`` is reordered in place): the value
+    ``np.partition(a, k)[k]`` gives, exactly. Quickselect with a pseudo-random pivot (fixed
+    seed: deterministic), because a drive's samples come in order and numba's partition is
+    several times slower on ordered data.
+
+    >>> float(select_kth(np.array([5.0, 1.0, 4.0, 2.0, 3.0]), 1))
+    2.0
+    """
+    lo, hi = 0, a.size - 1
+    seed = 12345
+    while hi > lo:
+        seed = (seed * 1103515245 + 12345) & 0x7FFFFFFF
+        p = a[lo + seed % (hi - lo + 1)]
+        i, j = lo, hi
+        while i <= j:                            # Hoare's scheme: values equal to p go either way
+            while a[i] < p:
+                i += 1
+            while a[j] > p:
+                j -= 1
+            if i <= j:
+                a[i], a[j] = a[j], a[i]
+                i += 1
+                j -= 1
+        if k <= j:                               # a[lo..j] <= p <= a[i..hi], a[j+1..i-1] == p
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            return a[k]
+    return a[k]
 
 
-def _majority(x: np.ndarray) -> np.ndarray:
-    """Of a boolean array padded by its end values, whether 2 of each 3 neighbours are set:
-    ``median3(v) > t`` is ``majority(v > t)``, so the thresholds need no filtered copy of v."""
-    a, b, c = x[:-2], x[1:-1], x[2:]
-    return (a & b) | (c & (a | b))
+@kernel
+def _med3_at(v, k):
+    """The 3-sample median of ``v`` at k, ``v`` padded by its end values (the median of (a, a, b)
+    is a: the ends are kept)."""
+    n = v.size
+    a = v[k - 1] if k > 0 else v[0]
+    b = v[k]
+    c = v[k + 1] if k < n - 1 else v[n - 1]
+    return max(min(a, b), min(max(a, b), c))
+
+
+_HIGH, _LOW, _NEG = 1, 2, 4                      # above mid + h, below mid - h, at or below mid
+
+
+@kernel
+def _level_code(x, up_v, down_v, mid_v):
+    return np.uint8((x > up_v) | ((x < down_v) << 1) | ((x <= mid_v) << 2))
+
+
+@kernel("Tuple((int64[::1], float64[::1], float64, float64))(float64[::1], float64, float64, float64)")
+def _segment_kernel(v, sample_rate_hz, hysteresis_frac, min_vpp_v):
+    """Rising mid-level crossings of the 3-sample median of ``v`` [V]: (cycle bounds [samples],
+    crossings [s], mid [V], half amplitude [V]); bounds empty when there is no drive.
+
+    A kernel because the hysteresis is a state machine: a pass coding each sample's level
+    (above, below the thresholds, at or below mid) and a scan of the changes of that code
+    carry it, where numpy needed a dozen passes of masks, run starts and searches to emulate
+    it. The median is taken sample by sample, never stored (spikes cannot cross both
+    thresholds).
+    """
+    n = v.size
+    st = max(1, n // 4096)                       # levels from a subsample: same answer, 4x cheaper
+    sub = np.empty((n + st - 1) // st)
+    for s in range(sub.size):
+        sub[s] = _med3_at(v, s * st)
+    k_lo, k_hi = int(0.005 * (sub.size - 1)), int(0.995 * (sub.size - 1))
+    lo = select_kth(sub, k_lo)
+    hi = select_kth(sub, k_hi)
+    mid, half = (hi + lo) / 2, (hi - lo) / 2
+    if hi - lo < min_vpp_v:
+        return np.zeros(0, dtype=np.int64), np.zeros(0), mid, half
+    h = hysteresis_frac * half
+    up_v, down_v = mid + h, mid - h
+    code = np.empty(n, dtype=np.uint8)
+    code[0] = _level_code(_med3_at(v, 0), up_v, down_v, mid)
+    for k in range(1, n - 1):                    # no end clamps inside: a loop the compiler vectorises
+        a, b, c = v[k - 1], v[k], v[k + 1]
+        code[k] = _level_code(max(min(a, b), min(max(a, b), c)), up_v, down_v, mid)
+    code[n - 1] = _level_code(_med3_at(v, n - 1), up_v, down_v, mid)
+    # An edge: the first sample above mid + h after the last sample beyond a threshold was
+    # below mid - h (the state before the first such sample is unknown). The cycle starts
+    # after the last sample at or below mid before the edge (j: one exists, as a low sample
+    # precedes every edge), at the interpolated crossing of j and j + 1 (0 <= frac < 1); of
+    # bounds one sample apart the first is kept.
+    bounds = np.empty(n // 2 + 2, dtype=np.int64)
+    cross = np.empty(n // 2 + 2)
+    n_edges = n_kept = 0
+    last_low = False                             # the last threshold passed was the low one
+    j = -1
+    prev_bound = -2
+    was = code[0]
+    for k in range(1, n):
+        now = code[k]
+        if now == was:
+            continue
+        if (was & _NEG) and not (now & _NEG):
+            j = k - 1
+        if (was & _LOW) and not (now & _LOW):    # a low run ended at k - 1
+            last_low = True
+        if (now & _HIGH) and not (was & _HIGH):  # a high run starts at k
+            if last_low:
+                x0, x1 = _med3_at(v, j) - mid, _med3_at(v, j + 1) - mid
+                frac = min(max(-x0 / (x1 - x0), 0.0), 1.0)
+                b = j + 1
+                if n_edges == 0 or b - prev_bound > 1:
+                    bounds[n_kept] = b
+                    cross[n_kept] = (j + frac) / sample_rate_hz
+                    n_kept += 1
+                prev_bound = b
+                n_edges += 1
+            last_low = False
+        was = now
+    if n_edges < 2:
+        return np.zeros(0, dtype=np.int64), np.zeros(0), mid, half
+    return bounds[:n_kept].copy(), cross[:n_kept].copy(), mid, half
 
 
 def segment_cycles(voltage_v: np.ndarray, sample_rate_hz: float, hysteresis_frac: float = 0.1,
                    min_vpp_v: float = 1.0) -> Cycles:
-    """Cut ``voltage_v`` into complete cycles at its rising mid-level crossings (vectorised)."""
-    v = np.asarray(voltage_v, dtype=np.float64)
+    """Cut ``voltage_v`` into complete cycles at its rising mid-level crossings."""
+    v = np.ascontiguousarray(voltage_v, dtype=np.float64)
     # A finite sum means finite samples (an overflow of huge samples falls back to the exact test).
     if v.size < 8 or not (np.isfinite(v.sum()) or np.all(np.isfinite(v))):
         return Cycles(_EMPTY, np.zeros(0), float("nan"), 0.0)
@@ -87,65 +198,48 @@ def segment_cycles(voltage_v: np.ndarray, sample_rate_hz: float, hysteresis_frac
 
 
 def _segment(v: np.ndarray, sample_rate_hz: float, hysteresis_frac: float, min_vpp_v: float) -> Cycles:
-    """:func:`segment_cycles` of a float64 array known finite, of at least 8 samples."""
-    n = v.size
-    # The 3-sample median (isolated spikes cannot cross both thresholds) is never formed
-    # whole: the levels take it at a subsample, the thresholds by majority of 3 booleans,
-    # the interpolation at the few crossing samples. v padded by its end values keeps the
-    # ends (the median of (a, a, b) is a).
-    vp = np.empty(n + 2)
-    vp[1:-1] = v
-    vp[0], vp[-1] = v[0], v[-1]
-    st = max(1, n // 4096)                       # levels from a subsample: same answer, 4x cheaper
-    sub = _med3(vp[0:n:st], vp[1:n + 1:st], vp[2:n + 2:st])
-    k_lo, k_hi = int(0.005 * (sub.size - 1)), int(0.995 * (sub.size - 1))
-    part = np.partition(sub, [k_lo, k_hi])
-    lo, hi = float(part[k_lo]), float(part[k_hi])
-    if hi - lo < min_vpp_v:
-        return Cycles(_EMPTY, np.zeros(0), float((hi + lo) / 2), float((hi - lo) / 2))
-    mid, half = (hi + lo) / 2, (hi - lo) / 2
-    # Thresholds on v itself (no centred copy): median3(v) > t is majority(v > t).
-    h = hysteresis_frac * half
-    high = _majority(vp > mid + h)
-    low = _majority(vp < mid - h)
-    # Hysteresis without a loop: among the ends of low runs and the starts of high runs (in
-    # sample order), an edge is a high start right after a low end: the last sample beyond a
-    # threshold before it was low. The state before the first such sample is unknown.
-    ev = np.empty(n, dtype=bool)
-    np.greater(high[1:], high[:-1], out=ev[1:])          # starts of high runs
-    ev[0] = False
-    ev[:-1] |= low[:-1] > low[1:]                        # ends of low runs
-    at = np.flatnonzero(ev)
-    up = high[at]
-    edges = at[1:][up[1:] > up[:-1]]                     # first sample above +h after being low
-    if edges.size < 2:
-        return Cycles(_EMPTY, np.zeros(0), float(mid), float(half))
-    # The last sample at or below mid before each edge, the end of a run at or below mid: one
-    # exists (a low sample precedes every edge), and the sample after it is above mid, so
-    # x1 > x0 and 0 <= frac < 1.
-    neg = _majority(vp <= mid)
-    r = np.flatnonzero(neg[:-1] > neg[1:])
-    j = r[np.searchsorted(r, edges) - 1]
-    w = vp[j[:, None] + _OFFS]                   # the filtered x at j and j + 1
-    x01 = _med3(w[:, :2], w[:, 1:3], w[:, 2:]) - mid
-    x0, x1 = x01[:, 0], x01[:, 1]
-    frac = np.minimum(np.maximum(-x0 / (x1 - x0), 0.0), 1.0)
-    cross = (j + frac) / sample_rate_hz
-    bounds = j + 1                               # the cycle starts at the first sample above mid
-    keep = np.empty(bounds.size, dtype=bool)
-    keep[0] = True
-    np.greater(bounds[1:] - bounds[:-1], 1, out=keep[1:])
-    return Cycles(bounds[keep].astype(np.int64), cross[keep], float(mid), float(half))
+    """:func:`segment_cycles` of a contiguous float64 array known finite, of at least 8 samples."""
+    bounds, cross, mid, half = _segment_kernel(v, float(sample_rate_hz), float(hysteresis_frac),
+                                               float(min_vpp_v))
+    return Cycles(bounds, cross, mid, half)
+
+
+@kernel("float64[::1](float64[::1], int64[::1], int64)")
+def ranges_padded(y, bounds, pad):
+    """Peak-to-peak of ``y`` padded by ``pad`` copies of y[0] in front and of y[-1] behind, in
+    each cycle ``[bounds[k], bounds[k+1])`` of the padded array (an index t of it is
+    y[clip(t - pad)]), as numpy's ``maximum.reduceat - minimum.reduceat`` over the clipped
+    starts gives it (a start not below the next one: that sample alone).
+
+    A kernel because it is one pass over the cycles' samples for both extremes, where the
+    reductions made two and the padding a copy.
+    """
+    nc = bounds.size - 1
+    out = np.zeros(max(nc, 0))
+    if nc < 1:
+        return out
+    last = y.size - 1
+    end = min(max(bounds[nc] - 1 - pad, 0), last) + 1
+    s = min(max(bounds[0] - pad, 0), last)
+    for k in range(nc):
+        e = end if k == nc - 1 else min(max(bounds[k + 1] - pad, 0), last)
+        hi = lo = y[s]
+        for t in range(s + 1, e):
+            x = y[t]
+            if x > hi:
+                hi = x
+            if x < lo:
+                lo = x
+        out[k] = hi - lo
+        s = e
+    return out
 
 
 def per_cycle_range(x: np.ndarray, bounds: np.ndarray) -> np.ndarray:
-    """Peak-to-peak of ``x`` in each cycle ``[bounds[k], bounds[k+1])`` (vectorised reduceat).
+    """Peak-to-peak of ``x`` in each cycle ``[bounds[k], bounds[k+1])`` (:func:`ranges_padded`
+    without padding).
 
     >>> per_cycle_range(np.array([0., 2., 1., 5., 3., 4.]), np.array([0, 3, 6]))
     array([2., 2.])
     """
-    if bounds.size < 2:
-        return np.zeros(0)
-    seg = x[bounds[0]:bounds[-1]]
-    starts = bounds[:-1] - bounds[0]
-    return np.maximum.reduceat(seg, starts) - np.minimum.reduceat(seg, starts)
+    return ranges_padded(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(bounds, dtype=np.int64), 0)
