@@ -51,32 +51,75 @@ from typing import Any
 
 import numpy as np
 
-from piezowatch.models.cycles import Cycles, _segment, per_cycle_range, segment_cycles
+from piezowatch.models.cycles import Cycles, _segment, per_cycle_range, ranges_padded, segment_cycles, select_kth
+from piezowatch.models.jit import kernel
 from piezowatch.models.window import Window
 
 FEATURE_KEYS = ("drive_on", "drive_steady", "drive_hz", "n_cycles", "vpp_v", "shape_factor", "ipp_a",
                 "capacitance_f", "conductance_s", "i_offset_a", "tan_delta", "loss_power_w", "v_mean_v",
                 "i_mean_a", "v_rms_v", "i_rms_a", "mains_a", "fit_residual_rel")
 
-_K3 = np.array([1 / 6, 2 / 3, 1 / 6])  # matches the central difference to 2nd order
+@kernel
+def _tap3(a, b, c):
+    """The 3-tap kernel (1/6, 2/3, 1/6): it matches the central difference's response on V to
+    second order, so a current smoothed by it and dV/dt agree."""
+    return a * (1 / 6) + b * (2 / 3) + c * (1 / 6)
+
+
+@kernel("float64[::1](float64[::1])")
+def _smooth3_kernel(x):
+    """``x`` smoothed by :func:`_tap3`, its end samples kept (a kernel: one pass, no copies)."""
+    n = x.size
+    y = np.empty(n)
+    for k in range(1, n - 1):
+        y[k] = _tap3(x[k - 1], x[k], x[k + 1])
+    if n:
+        y[0], y[n - 1] = x[0], x[n - 1]
+    return y
 
 
 def _smooth3(x: np.ndarray) -> np.ndarray:
-    y = np.convolve(x, _K3, mode="same")
-    y[0], y[-1] = x[0], x[-1]
+    """``x`` smoothed by the 3-tap kernel (1/6, 2/3, 1/6), its end samples kept.
+
+    >>> _smooth3(np.array([0.0, 6.0, 0.0, 6.0]))
+    array([0., 4., 2., 6.])
+    """
+    return _smooth3_kernel(np.ascontiguousarray(x, dtype=np.float64))
+
+
+@kernel("float64[::1](float64[::1], int64)")
+def _moving_mean(x, n):
+    """Mean of each n consecutive samples of ``x``, its n - 1 shorter "valid" part: a direct sum
+    for a short kernel, else differences of the running sum (a kernel: one pass)."""
+    m = x.size - n + 1
+    y = np.empty(max(m, 0))
+    if n <= 8:
+        w = 1.0 / n
+        for t in range(m):
+            acc = 0.0
+            for j in range(n):
+                acc += x[t + j] * w
+            y[t] = acc
+        return y
+    c = np.empty(x.size + 1)
+    c[0] = 0.0
+    for t in range(x.size):
+        c[t + 1] = c[t] + x[t]
+    for t in range(m):
+        y[t] = (c[t + n] - c[t]) / n
     return y
 
 
 def _moving_average(x: np.ndarray, n: int, pad: bool = True) -> np.ndarray:
     """Mean of each n samples; ``pad``: as long as x, the ends padded by the first and last
-    mean (else the n - 1 shorter "valid" part)."""
+    mean (else the n - 1 shorter "valid" part).
+
+    >>> _moving_average(np.array([0.0, 3.0, 6.0, 9.0, 12.0]), 3)
+    array([3., 3., 6., 9., 9.])
+    """
     if n <= 1:
         return x
-    if n <= 8:                                   # a short kernel: one pass, no cumulative sum
-        y = np.convolve(x, np.full(n, 1.0 / n), mode="valid")
-    else:
-        c = np.cumsum(np.concatenate(([0.0], x)))
-        y = (c[n:] - c[:-n]) / n
+    y = _moving_mean(np.ascontiguousarray(x, dtype=np.float64), n)
     if not pad:
         return y
     pad = n - 1
@@ -114,83 +157,238 @@ def _q(sorted_x: np.ndarray, q: float) -> float:
 _BASIS: dict[tuple, Any] = {}
 
 
-def _mains_basis(n: int, fs: float, mains: tuple[float, ...]) -> np.ndarray:
-    """sin/cos columns of the mains frequencies over n samples (cached: windows repeat sizes)."""
-    key = (n, fs, mains)
-    b = _BASIS.get(key)
-    if b is None:
-        t = np.arange(n) / fs
-        b = np.empty((n, 2 * len(mains)))
-        for k, m in enumerate(mains):
-            b[:, 2 * k], b[:, 2 * k + 1] = np.sin(2 * np.pi * m * t), np.cos(2 * np.pi * m * t)
-        if len(_BASIS) > 64:
-            _BASIS.clear()
-        _BASIS[key] = b
-    return b
-
-
-def _mains_rows(n: int, fs: float, mains: tuple[float, ...]) -> np.ndarray:
-    """:func:`_mains_basis` transposed, contiguous (a vector-matrix product is then fast)."""
-    key = (n, fs, mains, "rows")
-    b = _BASIS.get(key)
-    if b is None:
-        b = _BASIS[key] = np.ascontiguousarray(_mains_basis(n, fs, mains).T)
-    return b
-
-
 def _mains_block(n: int, fs: float, mains: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The mains columns as rows (contiguous: fast products) without the 2 samples at either
-    end, their Gram block and sums (cached)."""
-    key = (n, fs, mains, "block")
+    """sin/cos rows of the mains frequencies over n samples (phase 0 at sample 0), the same
+    without the 2 samples at either end, and the Gram block of the latter (contiguous, cached:
+    windows repeat sizes)."""
+    key = (n, fs, mains)
     hit = _BASIS.get(key)
     if hit is None:
-        bt = _mains_rows(n, fs, mains)[:, 2:-2]
-        hit = (bt, bt @ bt.T, bt.sum(axis=1))
+        t = np.arange(n) / fs
+        rows = np.empty((2 * len(mains), n))
+        for k, m in enumerate(mains):
+            rows[2 * k], rows[2 * k + 1] = np.sin(2 * np.pi * m * t), np.cos(2 * np.pi * m * t)
+        bt = np.ascontiguousarray(rows[:, 2:-2])
+        hit = (rows, bt, bt @ bt.T)
+        if len(_BASIS) > 64:
+            _BASIS.clear()
         _BASIS[key] = hit
     return hit
 
 
+@kernel("Tuple((float64[::1], int64))(float64[:, ::1], float64[::1], float64[::1])")
+def _solve_scaled(gram, rhs, scale):
+    """Solve ``gram @ x = rhs`` with the columns divided by ``scale`` by Gaussian elimination
+    with partial pivoting (LAPACK gesv's method); (x, status): 0 solved, 1 exactly singular,
+    2 a non-finite scaled entry (no answer). A kernel: 3..7 unknowns, where a LAPACK call's
+    wrapper costs more than the elimination.
+    """
+    k = rhs.size
+    s = 1.0 / scale
+    g = np.empty((k, k))
+    b = np.empty(k)
+    finite = True
+    for r in range(k):
+        for c in range(k):
+            g[r, c] = gram[r, c] * (s[r] * s[c])
+            finite &= np.isfinite(g[r, c])
+        b[r] = rhs[r] * s[r]
+        finite &= np.isfinite(b[r])
+    if not finite:
+        return b, 2
+    for c in range(k):
+        p = c                                    # the largest pivot of the column
+        for r in range(c + 1, k):
+            if abs(g[r, c]) > abs(g[p, c]):
+                p = r
+        if g[p, c] == 0.0:
+            return b, 1
+        if p != c:
+            for q in range(k):
+                g[c, q], g[p, q] = g[p, q], g[c, q]
+            b[c], b[p] = b[p], b[c]
+        for r in range(c + 1, k):
+            f = g[r, c] / g[c, c]
+            for q in range(c + 1, k):
+                g[r, q] -= f * g[c, q]
+            b[r] -= f * b[c]
+    x = np.empty(k)
+    for r in range(k - 1, -1, -1):
+        acc = b[r]
+        for q in range(r + 1, k):
+            acc -= g[r, q] * x[q]
+        x[r] = acc / g[r, r]
+    return x * s, 0
+
+
 def solve_normal(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
     """Solve normal equations with the columns divided by ``scale`` (default: Jacobi scaling,
-    the root of the diagonal), because the columns differ by ~10 decades (dV/dt vs 1)."""
+    the root of the diagonal), because the columns differ by ~10 decades (dV/dt vs 1); least
+    squares on an exactly singular matrix, NaN when an entry overflowed.
+
+    >>> solve_normal(np.array([[4.0, 0.0], [0.0, 1e-10]]), np.array([8.0, 3e-10]))
+    array([2., 3.])
+    """
+    gram = np.ascontiguousarray(gram, dtype=np.float64)
+    rhs = np.ascontiguousarray(rhs, dtype=np.float64)
     if scale is None:
         scale = np.sqrt(gram.diagonal())
         scale[scale == 0] = 1.0
-    s = 1.0 / scale
-    g = gram * np.multiply.outer(s, s)
-    # A finite sum means finite entries (an overflowed sum of finite ones takes the exact test).
-    if not (math.isfinite(float(g.sum()) + float(rhs.sum()))
-            or (np.isfinite(g).all() and np.isfinite(rhs).all())):
+    scale = np.ascontiguousarray(scale, dtype=np.float64)
+    x, status = _solve_scaled(gram, rhs, scale)
+    if status == 2:
         # Overflowed sums (absurd sample rates or values): no answer, and LAPACK's lstsq can
         # loop for ever on NaN input.
         return np.full(rhs.shape, np.nan)
-    b = rhs * s
-    # LAPACK's gesv (LU with partial pivoting) as np.linalg.solve calls it, without the ~10 µs
-    # of its wrapper; info > 0 is the exactly singular matrix np.linalg.solve raises on.
-    _, _, x, info = _dgesv(g, b)
-    if info != 0:
-        x = np.linalg.lstsq(g, b, rcond=None)[0]
-    return x * s
+    if status == 1:
+        s = 1.0 / scale
+        x = np.linalg.lstsq(gram * np.multiply.outer(s, s), rhs * s, rcond=None)[0] * s
+    return x
 
 
-_GESV: Any = None
+@kernel("Tuple((float64, float64, float64, int64[::1]))(float64[::1], float64[::1], float64, float64, float64[:, ::1])")
+def _fit_rows(v, i, fs, offset, a):
+    """The regressor rows of the capacitor fit over samples 2..n-3 of ``v`` [V], ``i`` [A]
+    into ``a`` (4 x n-4): dV/dt [V/s] by central differences, the smoothed V less its mean
+    [V], the constant ``offset`` (1 or 0) and the smoothed current [A]; returns the smoothed
+    V's mean over all n samples (ends unsmoothed) [V], its sum of squares about that mean
+    over all n samples [V²], ``step99_v`` (99th percentile of the half two-sample step, every
+    4th sample) and the samples (row indices) to leave out: isolated current spikes (far
+    from the 3-sample running median) and the waveform's corners (large curvature of V),
+    each widened by 2 samples either side (the 3-tap kernels spread them).
+
+    A kernel: the rows, the three robust levels and the masks are a few passes over the
+    samples, where numpy made some twenty (differences, medians, absolute values,
+    subsamples, masks, widening).
+    """
+    n = v.size
+    m = n - 4
+    half_fs = 0.5 * fs
+    # The sum of the smoothed V in 4 interleaved partial sums: 4 independent additions per
+    # step instead of one chain.
+    s0 = s1 = s2 = s3 = 0.0
+    t = 1
+    while t + 3 < n - 1:
+        s0 += _tap3(v[t - 1], v[t], v[t + 1])
+        s1 += _tap3(v[t], v[t + 1], v[t + 2])
+        s2 += _tap3(v[t + 1], v[t + 2], v[t + 3])
+        s3 += _tap3(v[t + 2], v[t + 3], v[t + 4])
+        t += 4
+    while t < n - 1:
+        s0 += _tap3(v[t - 1], v[t], v[t + 1])
+        t += 1
+    v_mean = ((s0 + s1) + (s2 + s3) + (v[0] + v[n - 1])) / n
+    isum = isq = vv = 0.0
+    for u in range(m):
+        t = u + 2
+        a[0, u] = (v[t + 1] - v[t - 1]) * half_fs
+        vc = _tap3(v[t - 1], v[t], v[t + 1]) - v_mean
+        a[1, u] = vc
+        vv += vc * vc
+        a[2, u] = offset
+        ic = i[t]
+        a[3, u] = _tap3(i[t - 1], ic, i[t + 1])
+        isum += ic
+        isq += ic * ic
+    ns = (m + 3) // 4                            # every 4th sample: the robust levels
+    dev4, d24, step4 = np.empty(ns), np.empty(ns), np.empty(ns)
+    inv_fs = 1.0 / fs
+    for q in range(ns):
+        t = 4 * q + 2
+        ip, ic, inx = i[t - 1], i[t], i[t + 1]
+        dev4[q] = abs(ic - max(min(ip, ic), min(max(ip, ic), inx)))
+        d24[q] = abs(((v[t + 1] - v[t]) - v[t]) + v[t - 1])
+        step4[q] = abs(a[0, t - 2]) * inv_fs
+    mad = select_kth(dev4, ns // 2)
+    im = isum / m
+    i_std = np.sqrt(max(isq / m - im * im, 0.0))
+    thr = max(8 * 1.4826 * mad, 0.05 * i_std) + 1e-18
+    step99 = select_kth(step4, int(0.99 * (ns - 1)))
+    noise2 = 1.4826 * select_kth(d24, ns // 2)
+    thr2 = max(0.5 * step99, 8 * noise2, 1e-12)
+    # Row w is left out when a sample of w-2..w+2 is bad: the last 5 flags as bits.
+    out = np.empty(m, dtype=np.int64)
+    n_out = 0
+    recent = 0
+    for u in range(m + 2):
+        bad = 0
+        if u < m:
+            t = u + 2
+            ip, ic, inx = i[t - 1], i[t], i[t + 1]
+            dev = abs(ic - max(min(ip, ic), min(max(ip, ic), inx)))
+            d2 = abs(((v[t + 1] - v[t]) - v[t]) + v[t - 1])
+            bad = (dev > thr) | (d2 > thr2)
+        recent = ((recent << 1) | bad) & 31
+        if recent != 0 and u >= 2:
+            out[n_out] = u - 2
+            n_out += 1
+    # The smoothed V's sum of squares about its mean over all n samples (the ends included).
+    e0, e3 = v[0] - v_mean, v[n - 1] - v_mean
+    e1 = _tap3(v[0], v[1], v[2]) - v_mean
+    e2 = _tap3(v[n - 3], v[n - 2], v[n - 1]) - v_mean
+    return v_mean, vv + (e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3), step99, out[:n_out].copy()
 
 
-def _dgesv(g: np.ndarray, b: np.ndarray):
-    global _GESV
-    if _GESV is None:
-        from scipy.linalg.lapack import dgesv   # late: scipy.linalg takes ~0.1 s to import
-        _GESV = dgesv
-    return _GESV(g, b)
+@kernel("Tuple((float64[:, ::1], float64[::1], float64, int64))"
+        "(float64[:, ::1], float64[:, ::1], float64[:, ::1], int64[::1], boolean)")
+def _normal_equations(a, bt, bb, out, offset):
+    """The fit's normal equations over the rows ``a`` (dV/dt, V, 1, i) and the mains rows
+    ``bt`` (their Gram block ``bb`` over all rows given, cached): (gram, rhs, the current's
+    sum of squares, the rows left out). The rows ``out`` are left out when enough remain
+    (more than 4 per unknown; else none): zeroed in ``a``, so that the products are sums
+    over the kept rows, and downdated from ``bb``. Not a downdate of the other entries: at a
+    fast edge the left-out corners carry nearly all of sum(dV/dt²), and the difference of
+    two such sums would lose most digits. A kernel: two BLAS products and the bookkeeping in
+    one call, where numpy took some fifteen small operations.
+    """
+    m = a.shape[1]
+    nm = bt.shape[0]
+    k = 3 + nm
+    n_out = out.size
+    if n_out == 0 or m - n_out <= k * 4:
+        n_out = 0
+    pm = np.zeros((nm, nm))
+    for q in range(n_out):
+        u = out[q]
+        for r in range(4):
+            a[r, u] = 0.0
+        for j in range(nm):
+            bj = bt[j, u]
+            for c in range(nm):
+                pm[j, c] += bj * bt[c, u]
+    # a[:3] @ a.T: a product of two different shapes runs as a general product; a @ a.T
+    # would be BLAS's symmetric rank-k update, 5x slower on a thin matrix.
+    g3 = np.dot(a[:3], a.T)                      # (dV/dt, V, 1) x (dV/dt, V, 1, i)
+    gram = np.empty((k, k))
+    rhs = np.empty(k)
+    gram[:3, :3] = g3[:, :3]
+    gram[2, 2] = m - n_out if offset else 1.0
+    rhs[:3] = g3[:, 3]
+    y = a[3]
+    yy = np.dot(y, y)
+    if nm:
+        ab = np.dot(bt, a.T)                     # (mains columns) x (dV/dt, V, 1, i)
+        gram[3:, 3:] = bb - pm
+        gram[3:, :3] = ab[:, :3]
+        gram[:3, 3:] = ab[:, :3].T
+        rhs[3:] = ab[:, 3]
+    return gram, rhs, yy, n_out
 
 
-_PERM: dict[int, np.ndarray] = {}
+@kernel("float64[::1](float64[::1], float64[:, ::1], int64)")
+def _combine_rows(coef, rows, n):
+    """``coef @ rows[:, :n]``: the fitted mains waveform [A] (a kernel: one pass for all rows)."""
+    w = np.zeros(n)
+    for j in range(rows.shape[0]):
+        c = coef[j]
+        r = rows[j]
+        for t in range(n):
+            w[t] += c * r[t]
+    return w
 
 
 def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
-                      mains_hz: tuple[float, ...] = (50.0, 60.0), offset: bool = True,
-                      dvdt_v_per_s: np.ndarray | None = None,
-                      smoothed: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
+                      mains_hz: tuple[float, ...] = (50.0, 60.0), offset: bool = True) -> dict[str, Any]:
     """Fit ``i = C·dV/dt + G·(V - V̄) + I0 + mains`` by robust least squares (see module doc).
 
     Returns C, G, I0, the fitted mains waveform (to subtract), the rms residual, and
@@ -199,9 +397,6 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     (C, G, I0, then sin and cos per fitted mains frequency, phase 0 at sample 0),
     ``v_mean_v`` (the V̄ of the model: the smoothed V's mean), ``model_rms_a`` and
     ``residual_rms_a`` (rms of C·dV/dt + G·(V - V̄) and of the residual over the kept samples).
-    ``dvdt_v_per_s``, when given, is the central-difference dV/dt of ``v`` (as
-    :func:`dvdt` computes it), so a derivative taken once per window is reused;
-    ``smoothed``, when given, is ``(_smooth3(v), _smooth3(i))`` already computed.
 
     >>> fs = 20_000.0; t = np.arange(4000) / fs
     >>> v = 100 * np.sin(2 * np.pi * 200 * t)
@@ -210,6 +405,8 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     >>> round(r["capacitance_f"] * 1e6, 3), round(r["conductance_s"] * 1e4, 3)
     (2.0, 1.0)
     """
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    i = np.ascontiguousarray(i, dtype=np.float64)
     n = v.size
     m = n - 4
     mains = tuple(_mains_terms(drive_hz, mains_hz, n / fs, fs))
@@ -220,92 +417,17 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     # ramp: dV/dt constant, an offset indistinguishable from C·dV/dt) the constant row is 0
     # and its equation pinned.
     a = np.empty((4, m))
-    dvi, vci, one, yi = a[0], a[1], a[2], a[3]
-    if dvdt_v_per_s is not None:
-        dvi[:] = dvdt_v_per_s[2:-2]
-    else:
-        np.subtract(v[3:-1], v[1:-3], out=dvi)
-        dvi *= 0.5 * fs
-    vs, is3 = smoothed if smoothed is not None else (_smooth3(v), None)
-    v_mean = float(vs.sum()) / n
-    np.subtract(vs[2:-2], v_mean, out=vci)
-    off = 1.0 if offset else 0.0
-    one.fill(off)
-    yi[:] = (_smooth3(i) if is3 is None else is3)[2:-2]
-    k = 3 + 2 * len(mains)
-    # a[:3] @ a.T: a product of two different shapes runs as a general product; a @ a.T
-    # would be BLAS's symmetric rank-k update, 5x slower on a thin matrix.
-    g3 = a[:3] @ a.T                             # (dV/dt, V, 1) x (dV/dt, V, 1, i)
-    vv = float(g3[1, 1])
-    yy = float(yi @ yi)
-    gram = np.empty((k, k))
-    rhs = np.empty(k)
-    gram[:3, :3] = g3[:, :3]
-    gram[2, 2] = m if offset else 1.0
-    rhs[:3] = g3[:, 3]
-    if mains:
-        bt, bb = _mains_block(n, fs, mains)[:2]
-        ab = bt @ a.T                            # (mains columns) x (dV/dt, V, 1, i)
-        gram[3:, 3:] = bb
-        gram[3:, :3] = ab[:, :3]
-        gram[:3, 3:] = ab[:, :3].T
-        rhs[3:] = ab[:, 3]
-    else:
-        bt = None
-
-    # Spikes are isolated samples: far from the 3-sample median of the raw current, which a
-    # waveform's corners and steps are not. They (and the 2 neighbours the smoothing spreads them
-    # to) leave the normal equations by a low-rank downdate.
-    ip, ic, inx = i[1:-3], i[2:-2], i[3:-1]
-    med = np.minimum(ip, ic)
-    hi_ = np.maximum(ip, ic)
-    np.minimum(hi_, inx, out=hi_)
-    np.maximum(med, hi_, out=med)
-    dev = np.abs(np.subtract(ic, med, out=med), out=med)
-    sub = dev[::4]
-    mad = float(np.partition(sub, sub.size // 2)[sub.size // 2])
-    thr = max(8 * 1.4826 * mad, 0.05 * _std(ic)) + 1e-18
-    bad = dev > thr
-    # Corners (a triangle's vertices, a trapezoid's knees): the sampled derivative and the
-    # smoothed current only agree where V is locally smooth; their curvature gives them away.
-    d2 = v[3:-1] - v[2:-2]
-    d2 -= v[2:-2]
-    d2 += v[1:-3]
-    np.abs(d2, out=d2)
-    step = np.abs(dvi[::4]) * (1.0 / fs)
-    k99 = int(0.99 * (step.size - 1))
-    step99 = float(np.partition(step, k99)[k99])
-    sub2 = d2[::4]
-    noise2 = 1.4826 * float(np.partition(sub2, sub2.size // 2)[sub2.size // 2])
-    bad |= d2 > max(0.5 * step99, 8 * noise2, 1e-12)
-    grown = bad.copy()                           # widen by 2 samples each side (the 3-tap kernels)
-    grown[1:] |= bad[:-1]
-    grown[:-1] |= bad[1:]
-    grown[2:] |= bad[:-2]
-    grown[:-2] |= bad[2:]
-    out = np.flatnonzero(grown)
-    if out.size and m - out.size > k * 4:
-        xo = np.empty((k + 1, out.size))        # the left-out rows: dV/dt, V, 1, mains..., i
-        np.take(a[:3], out, axis=1, out=xo[:3])
-        if bt is not None:
-            # From the basis as rows of samples: one cache line per left-out sample, not four.
-            xo[3:k] = np.take(_mains_basis(n, fs, mains)[2:-2], out, axis=0).T
-        np.take(yi, out, out=xo[k])
-        p = xo[:k] @ xo.T                        # two shapes again: a general product
-        gram -= p[:, :k]
-        rhs -= p[:, k]
-        yy -= float(xo[k] @ xo[k])
-    else:
-        out = out[:0]
+    v_mean, ss_v, step99, out = _fit_rows(v, i, float(fs), 1.0 if offset else 0.0, a)
+    rows, bt, bb = _mains_block(n, fs, mains)
+    # Spikes and corners (see _fit_rows) leave the normal equations.
+    gram, rhs, yy, n_out = _normal_equations(a, bt, bb, out, offset)
     coef = solve_normal(gram, rhs)
-    n_keep = m - out.size
+    n_keep = m - n_out
     # The kept samples' residual sum of squares from the normal equations: y'y - 2c'r + c'Gc.
     rss = max(yy - 2.0 * float(coef @ rhs) + float(coef @ gram @ coef), 0.0)
-    mains_wave = coef[3:] @ _mains_rows(n, fs, mains) if mains else np.zeros(n)
+    mains_wave = _combine_rows(coef[3:], rows, n)
     rms_i = math.sqrt(yy / max(n_keep, 1)) or 1.0
-    # Variance of the smoothed V over all n samples (the ends included).
-    e0, e1, e2, e3 = vs[0] - v_mean, vs[1] - v_mean, vs[-2] - v_mean, vs[-1] - v_mean
-    var_v = (vv + float(e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3)) / n
+    var_v = ss_v / n                             # of the smoothed V over all n samples
     cb = coef[:2]
     model_ms = max(float(cb @ gram[:2, :2] @ cb), 0.0) / max(n_keep, 1)
     return {"capacitance_f": float(coef[0]), "conductance_s": float(coef[1]), "i_offset_a": float(coef[2]),
@@ -313,18 +435,6 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
             "fit_residual_rel": math.sqrt(rss / max(n_keep, 1)) / rms_i, "step99_v": step99,
             "coef": coef, "v_mean_v": v_mean, "model_rms_a": math.sqrt(model_ms),
             "residual_rms_a": math.sqrt(rss / max(n_keep, 1))}
-
-
-def _ranges_padded(y: np.ndarray, pad: int, bounds: np.ndarray) -> np.ndarray:
-    """:func:`per_cycle_range` of ``y`` padded by ``pad`` copies of y[0] in front and of
-    y[-1] behind, without forming the padded copy: an index t of it is y[clip(t - pad)]."""
-    if bounds.size < 2:
-        return np.zeros(0)
-    lo = min(max(int(bounds[0]) - pad, 0), y.size - 1)
-    hi = min(max(int(bounds[-1]) - 1 - pad, 0), y.size - 1) + 1
-    seg = y[lo:hi]
-    starts = np.clip(bounds[:-1] - pad, 0, y.size - 1) - lo
-    return np.maximum.reduceat(seg, starts) - np.minimum.reduceat(seg, starts)
 
 
 def cycle_features(v: np.ndarray, i: np.ndarray, fs: float, cycles: Cycles | None = None,
@@ -349,7 +459,7 @@ def cycle_features(v: np.ndarray, i: np.ndarray, fs: float, cycles: Cycles | Non
     y = _moving_average(ic, nav, pad=False)
     cr = cyc.crossings_s
     return {"t_s": cr[:-1], "period_s": cr[1:] - cr[:-1],
-            "vpp_v": per_cycle_range(v, cyc.bounds), "ipp_a": _ranges_padded(y, (nav - 1) // 2, cyc.bounds)}
+            "vpp_v": per_cycle_range(v, cyc.bounds), "ipp_a": ranges_padded(y, cyc.bounds, (nav - 1) // 2)}
 
 
 def _none_features(v: np.ndarray, i: np.ndarray) -> dict[str, Any]:
@@ -428,19 +538,11 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
     bounds = cyc.bounds - b0
     vs, is_ = v[b0:b1], i[b0:b1]
     hz = cyc.drive_hz
-    dv = smoothed = None
+    fit = fit_current_model(vs, is_, fs, hz, mains_hz)
     if derived is not None:
-        dv = derived["dvdt_v_per_s"] = dvdt(v, fs)
-        # V and i smoothed over the whole window, for the diagnostics stage too; the span's
-        # smoothing is the same inside it (a 3-tap kernel), its end samples kept unsmoothed.
+        derived["dvdt_v_per_s"] = dvdt(v, fs)
+        # V and i smoothed over the whole window, for the diagnostics stage.
         sv3, si3 = _smooth3(v), _smooth3(i)
-        smoothed = (sv3[b0:b1].copy(), si3[b0:b1].copy())
-        for x, raw in zip(smoothed, (vs, is_)):
-            x[0], x[-1] = raw[0], raw[-1]
-    # The span's central differences at its ends reach into the window: the same numbers.
-    fit = fit_current_model(vs, is_, fs, hz, mains_hz, dvdt_v_per_s=None if dv is None else dv[b0:b1],
-                            smoothed=smoothed)
-    if derived is not None:
         derived["fit_span"], derived["mains_wave_a"] = (b0, b1), fit["mains_wave_a"]
         derived["current_fit"] = {
             "n": v.size, "fs": fs, "span": (b0, b1), "mains_considered_hz": tuple(mains_hz),
@@ -477,17 +579,25 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
             "mains_a": math.sqrt(2 * float(mw @ mw) / mw.size), "fit_residual_rel": fit["fit_residual_rel"]}
 
 
+@kernel("float64[::1](float64[::1], float64)")
+def _dvdt_kernel(v, fs):
+    """Central differences of ``v`` [V] times ``fs`` [Hz]: dV/dt [V/s], one-sided at the ends."""
+    n = v.size
+    d = np.empty(n)
+    half_fs = 0.5 * fs
+    for k in range(1, n - 1):
+        d[k] = (v[k + 1] - v[k - 1]) * half_fs
+    d[0], d[n - 1] = (v[1] - v[0]) * fs, (v[n - 1] - v[n - 2]) * fs
+    return d
+
+
 def dvdt(v: np.ndarray, fs: float) -> np.ndarray:
     """dV/dt [V/s] by central differences, one-sided at the ends (``np.gradient(v) * fs``).
 
     >>> dvdt(np.array([0.0, 1.0, 4.0, 9.0]), 10.0)
     array([10., 20., 40., 50.])
     """
-    d = np.empty(v.size)
-    np.subtract(v[2:], v[:-2], out=d[1:-1])
-    d[1:-1] *= 0.5 * fs
-    d[0], d[-1] = (v[1] - v[0]) * fs, (v[-1] - v[-2]) * fs
-    return d
+    return _dvdt_kernel(np.ascontiguousarray(v, dtype=np.float64), float(fs))
 
 
 def _section(ctx: Any, name: str) -> dict[str, Any]:
