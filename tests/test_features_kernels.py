@@ -136,3 +136,121 @@ def test_select_kth_is_the_partition_value():
                 x = np.sort(x)
             for k in range(n):
                 assert select_kth(x.copy(), k) == np.partition(x, k)[k]
+
+
+# --- the capacitor fit --------------------------------------------------------------------
+
+from piezowatch.models import features as fe  # noqa: E402
+
+
+def _smooth3_reference(x):
+    y = np.convolve(x, np.array([1 / 6, 2 / 3, 1 / 6]), mode="same")
+    y[0], y[-1] = x[0], x[-1]
+    return y
+
+
+def fit_reference(v, i, fs, drive_hz, mains_hz=(50.0, 60.0), offset=True):
+    """The fit's rule in numpy: rows over samples 2..n-3, spikes (far from the 3-sample median
+    of i) and corners (large |d²V|) left out with 2 neighbours either side when more than 4
+    rows per unknown remain, least squares over the kept rows (normal equations, Jacobi
+    scaled)."""
+    n = v.size
+    m = n - 4
+    mains = tuple(fe._mains_terms(drive_hz, mains_hz, n / fs, fs))
+    vs, is3 = _smooth3_reference(v), _smooth3_reference(i)
+    v_mean = vs.sum() / n
+    t = np.arange(n) / fs
+    cols = [(v[3:-1] - v[1:-3]) * (0.5 * fs), vs[2:-2] - v_mean, np.full(m, 1.0 if offset else 0.0)]
+    for f in mains:
+        cols += [np.sin(2 * np.pi * f * t)[2:-2], np.cos(2 * np.pi * f * t)[2:-2]]
+    x, y = np.stack(cols, 1), is3[2:-2]
+    ic = i[2:-2]
+    dev = np.abs(ic - np.median(np.stack([i[1:-3], ic, i[3:-1]]), axis=0))
+    sub = dev[::4]
+    thr = max(8 * 1.4826 * np.partition(sub, sub.size // 2)[sub.size // 2], 0.05 * ic.std()) + 1e-18
+    d2 = np.abs(v[3:-1] - 2 * v[2:-2] + v[1:-3])
+    step = np.abs(cols[0][::4]) * (1.0 / fs)
+    step99 = np.partition(step, int(0.99 * (step.size - 1)))[int(0.99 * (step.size - 1))]
+    s2 = d2[::4]
+    noise2 = 1.4826 * np.partition(s2, s2.size // 2)[s2.size // 2]
+    bad = (dev > thr) | (d2 > max(0.5 * step99, 8 * noise2, 1e-12))
+    grown = np.convolve(bad, np.ones(5), mode="same") > 0
+    k = x.shape[1]
+    keep = ~grown if grown.any() and m - grown.sum() > 4 * k else np.ones(m, bool)
+    xk, yk = x[keep], y[keep]
+    g, r = xk.T @ xk, xk.T @ yk
+    if not offset:
+        g[2, 2] = 1.0
+    s = np.sqrt(g.diagonal())
+    s[s == 0] = 1.0
+    coef = np.linalg.solve(g / np.outer(s, s), r / s) / s
+    res = yk - xk @ coef
+    wave = np.stack([np.sin(2 * np.pi * f * t) if j % 2 == 0 else np.cos(2 * np.pi * f * t)
+                     for f in mains for j in (0, 1)], 0).T @ coef[3:] if mains else np.zeros(n)
+    return {"coef": coef, "v_mean_v": v_mean, "var_v": float(np.mean((vs - v_mean) ** 2)), "step99_v": step99,
+            "residual_rms_a": float(np.sqrt(np.mean(res ** 2))), "mains_wave_a": wave,
+            "model_rms_a": float(np.sqrt(np.mean((xk[:, :2] @ coef[:2]) ** 2))), "n_keep": int(keep.sum()),
+            "col_rms": np.sqrt(np.mean(xk ** 2, axis=0)), "y_rms": float(np.sqrt(np.mean(yk ** 2)))}
+
+
+def _fit_inputs():
+    out = []
+    for kind, hz, kw in (("triangle", 100.0, {}), ("sine", 137.3, dict(noise_v=0.05, noise_a=2e-4, mains_a=5e-3)),
+                         ("triangle", 120.0, dict(spikes=6, bits=16, mains_a=5e-3, seed=3)),
+                         ("sine", 50.0, dict(mains_a=1e-3)), ("trapezoid", 100.0, dict(noise_a=1e-4)),
+                         ("sine", 700.0, dict(c_f=0.5e-6, bits=12)), ("triangle", 250.0, dict(bits=8))):
+        v, i = actuator(kind, hz, 200.0, **kw)
+        out.append((v, i, hz))
+    v, i = actuator("sine", 100.0, 200.0, n=200)                 # a single cycle
+    out.append((v, i, 100.0))
+    v, i = actuator("sine", 1000.0, 200.0, n=24, c_f=0.5e-6)     # a very short window
+    out.append((v, i, 1000.0))
+    v, i = actuator("triangle", 100.0, 200.0)
+    out.append((v, np.full(v.size, 0.01), 100.0))                 # constant current
+    out.append((v, np.round(i / 0.02) * 0.02, 100.0))             # coarsely quantised current
+    return out
+
+
+@pytest.mark.parametrize("k", range(len(_fit_inputs())))
+def test_fit_kernels_are_the_least_squares_rule(k):
+    v, i, hz = _fit_inputs()[k]
+    for offset in (True, False):
+        got = fe.fit_current_model(v, i, FS, hz, offset=offset)
+        want = fit_reference(v, i, FS, hz, offset=offset)
+        # Each coefficient to 1e-9 of itself, or of the current when its column explains
+        # nothing (the mains terms of a clean signal are rounding noise).
+        err = np.abs(got["coef"] - want["coef"])
+        ok = (err <= 1e-9 * np.abs(want["coef"])) | (err * want["col_rms"] <= 1e-9 * want["y_rms"] + 1e-30)
+        assert ok.all(), (got["coef"], want["coef"])
+        assert got["step99_v"] == want["step99_v"]              # an order statistic: exact
+        assert got["v_mean_v"] == pytest.approx(want["v_mean_v"], rel=1e-12, abs=1e-12)
+        assert got["var_v"] == pytest.approx(want["var_v"], rel=1e-9, abs=1e-18)
+        assert got["model_rms_a"] == pytest.approx(want["model_rms_a"], rel=1e-7, abs=1e-15)
+        # From y'y - 2c'r + c'Gc (as before the kernels): good to ~sqrt(eps) of the current.
+        tol = 1e-6 * want["y_rms"]
+        assert got["residual_rms_a"] == pytest.approx(want["residual_rms_a"], abs=tol)
+        np.testing.assert_allclose(got["mains_wave_a"], want["mains_wave_a"], rtol=0, atol=1e-9 * want["y_rms"])
+
+
+def test_fit_of_a_constant_voltage_does_not_crash():
+    v = np.full(400, 5.0)
+    r = fe.fit_current_model(v, np.zeros(400), FS, 100.0)
+    assert set(r) >= {"capacitance_f", "mains_wave_a"} and r["mains_wave_a"].shape == (400,)
+
+
+def test_small_kernels_are_their_numpy_rules():
+    rng = np.random.default_rng(2)
+    for n in (3, 4, 10, 1001):                    # (numpy's "same" convolution of fewer than 3
+        x = rng.standard_normal(n)                 # samples is longer than them)
+        np.testing.assert_allclose(fe._smooth3(x), _smooth3_reference(x), rtol=1e-15, atol=1e-15)
+        if n >= 2:
+            np.testing.assert_allclose(fe.dvdt(x, 7.0), np.gradient(x) * 7.0, rtol=1e-14, atol=1e-14)
+        for w in (1, 2, 3, 8, 9, 40):
+            if w <= n:
+                want = np.convolve(x, np.full(w, 1.0 / w), mode="valid")
+                np.testing.assert_allclose(fe._moving_average(x, w, pad=False), want, rtol=1e-12, atol=1e-13)
+    g = rng.standard_normal((7, 7))
+    g = g @ g.T * np.outer(np.logspace(-6, 6, 7), np.logspace(-6, 6, 7))
+    r = rng.standard_normal(7)
+    s = np.sqrt(g.diagonal())
+    np.testing.assert_allclose(fe.solve_normal(g, r), np.linalg.solve(g / np.outer(s, s), r / s) / s, rtol=1e-9)
