@@ -178,13 +178,20 @@ def _mains_block(n: int, fs: float, mains: tuple[float, ...]) -> tuple[np.ndarra
 
 @kernel("Tuple((float64[::1], int64))(float64[:, ::1], float64[::1], float64[::1])")
 def _solve_scaled(gram, rhs, scale):
-    """Solve ``gram @ x = rhs`` with the columns divided by ``scale`` by Gaussian elimination
-    with partial pivoting (LAPACK gesv's method); (x, status): 0 solved, 1 exactly singular,
-    2 a non-finite scaled entry (no answer). A kernel: 3..7 unknowns, where a LAPACK call's
-    wrapper costs more than the elimination.
+    """Solve ``gram @ x = rhs`` with the columns divided by ``scale`` (empty: the root of the
+    diagonal, 1 where it is 0) by Gaussian elimination with partial pivoting (LAPACK gesv's
+    method); (x, status): 0 solved, 1 exactly singular, 2 a non-finite scaled entry (no
+    answer). A kernel: 3..7 unknowns, where a LAPACK call's wrapper costs more than the
+    elimination.
     """
     k = rhs.size
-    s = 1.0 / scale
+    s = np.empty(k)
+    for r in range(k):
+        if scale.size:
+            s[r] = 1.0 / scale[r]
+        else:
+            d = np.sqrt(gram[r, r])
+            s[r] = 1.0 / d if d != 0 else 1.0
     g = np.empty((k, k))
     b = np.empty(k)
     finite = True
@@ -221,6 +228,9 @@ def _solve_scaled(gram, rhs, scale):
     return x * s, 0
 
 
+_NO_SCALE = np.zeros(0)
+
+
 def solve_normal(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
     """Solve normal equations with the columns divided by ``scale`` (default: Jacobi scaling,
     the root of the diagonal), because the columns differ by ~10 decades (dV/dt vs 1); least
@@ -231,16 +241,15 @@ def solve_normal(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray | None = N
     """
     gram = np.ascontiguousarray(gram, dtype=np.float64)
     rhs = np.ascontiguousarray(rhs, dtype=np.float64)
-    if scale is None:
-        scale = np.sqrt(gram.diagonal())
-        scale[scale == 0] = 1.0
-    scale = np.ascontiguousarray(scale, dtype=np.float64)
-    x, status = _solve_scaled(gram, rhs, scale)
+    x, status = _solve_scaled(gram, rhs, _NO_SCALE if scale is None else np.ascontiguousarray(scale, dtype=np.float64))
     if status == 2:
         # Overflowed sums (absurd sample rates or values): no answer, and LAPACK's lstsq can
         # loop for ever on NaN input.
         return np.full(rhs.shape, np.nan)
     if status == 1:
+        if scale is None:
+            scale = np.sqrt(gram.diagonal())
+            scale[scale == 0] = 1.0
         s = 1.0 / scale
         x = np.linalg.lstsq(gram * np.multiply.outer(s, s), rhs * s, rcond=None)[0] * s
     return x
@@ -375,16 +384,30 @@ def _normal_equations(a, bt, bb, out, offset):
     return gram, rhs, yy, n_out
 
 
-@kernel("float64[::1](float64[::1], float64[:, ::1], int64)")
-def _combine_rows(coef, rows, n):
-    """``coef @ rows[:, :n]``: the fitted mains waveform [A] (a kernel: one pass for all rows)."""
-    w = np.zeros(n)
+@kernel("Tuple((float64, float64, float64[::1]))(float64[::1], float64[:, ::1], float64[::1], float64, float64[:, ::1])")
+def _fit_summary(coef, gram, rhs, yy, rows):
+    """Of the solved normal equations: the kept rows' residual sum of squares
+    y'y - 2c'r + c'Gc [A²] (floored at 0), the model's C·dV/dt + G·(V - V̄) sum of squares
+    [A²], and the fitted mains waveform [A] over the samples of ``rows`` (the mains rows:
+    coefficients 3...). A kernel: one call for what took numpy seven small products.
+    """
+    k = coef.size
+    cgc = cr = 0.0
+    for r in range(k):
+        acc = 0.0
+        for c in range(k):
+            acc += gram[r, c] * coef[c]
+        cgc += coef[r] * acc
+        cr += coef[r] * rhs[r]
+    model = coef[0] * (gram[0, 0] * coef[0] + gram[0, 1] * coef[1]) + coef[1] * (gram[1, 0] * coef[0] + gram[1, 1] * coef[1])
+    n = rows.shape[1]
+    wave = np.zeros(n)
     for j in range(rows.shape[0]):
-        c = coef[j]
-        r = rows[j]
+        c = coef[3 + j]
+        row = rows[j]
         for t in range(n):
-            w[t] += c * r[t]
-    return w
+            wave[t] += c * row[t]
+    return max(yy - 2.0 * cr + cgc, 0.0), max(model, 0.0), wave
 
 
 def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
@@ -422,19 +445,16 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     # Spikes and corners (see _fit_rows) leave the normal equations.
     gram, rhs, yy, n_out = _normal_equations(a, bt, bb, out, offset)
     coef = solve_normal(gram, rhs)
-    n_keep = m - n_out
-    # The kept samples' residual sum of squares from the normal equations: y'y - 2c'r + c'Gc.
-    rss = max(yy - 2.0 * float(coef @ rhs) + float(coef @ gram @ coef), 0.0)
-    mains_wave = _combine_rows(coef[3:], rows, n)
-    rms_i = math.sqrt(yy / max(n_keep, 1)) or 1.0
+    n_keep = max(m - n_out, 1)
+    rss, model_ss, mains_wave = _fit_summary(coef, gram, rhs, yy, rows)
+    rms_i = math.sqrt(yy / n_keep) or 1.0
     var_v = ss_v / n                             # of the smoothed V over all n samples
-    cb = coef[:2]
-    model_ms = max(float(cb @ gram[:2, :2] @ cb), 0.0) / max(n_keep, 1)
+    model_ms = model_ss / n_keep
     return {"capacitance_f": float(coef[0]), "conductance_s": float(coef[1]), "i_offset_a": float(coef[2]),
             "mains_wave_a": mains_wave, "mains_hz": list(mains), "var_v": var_v,
-            "fit_residual_rel": math.sqrt(rss / max(n_keep, 1)) / rms_i, "step99_v": step99,
+            "fit_residual_rel": math.sqrt(rss / n_keep) / rms_i, "step99_v": step99,
             "coef": coef, "v_mean_v": v_mean, "model_rms_a": math.sqrt(model_ms),
-            "residual_rms_a": math.sqrt(rss / max(n_keep, 1))}
+            "residual_rms_a": math.sqrt(rss / n_keep)}
 
 
 def cycle_features(v: np.ndarray, i: np.ndarray, fs: float, cycles: Cycles | None = None,
@@ -521,8 +541,8 @@ def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[flo
 
 def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[float, ...], min_vpp_v: float,
                      steady_tol: float, derived: dict[str, Any] | None) -> dict[str, Any]:
-    v = np.asarray(v, dtype=np.float64)
-    i = np.asarray(i, dtype=np.float64)
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    i = np.ascontiguousarray(i, dtype=np.float64)
     # The sums give the means and, being finite, tell that every sample is (an overflow of
     # huge finite samples falls back to the exact test).
     sv, si = float(v.sum()), float(i.sum())

@@ -136,6 +136,13 @@ def test_select_kth_is_the_partition_value():
                 x = np.sort(x)
             for k in range(n):
                 assert select_kth(x.copy(), k) == np.partition(x, k)[k]
+    # Larger arrays as the kernels select from: ordered, periodic, quantised, constant, one
+    # outlier; the ranks they ask for.
+    t = np.arange(5000)
+    for x in (np.sort(rng.standard_normal(3000)), np.sin(0.0314 * t), np.round(3 * np.sin(0.05 * t)),
+              np.full(1000, 2.0), np.r_[np.zeros(999), 1.0], rng.standard_normal(513), np.abs(np.diff(np.round(np.sin(0.01 * t) * 50)))):
+        for k in sorted({0, 1, 24, x.size // 2, int(0.99 * (x.size - 1)), x.size - 25, x.size - 1}):
+            assert select_kth(x.copy(), k) == np.partition(x, k)[k]
 
 
 # --- the capacitor fit --------------------------------------------------------------------
