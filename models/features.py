@@ -157,10 +157,9 @@ def _q(sorted_x: np.ndarray, q: float) -> float:
 _BASIS: dict[tuple, Any] = {}
 
 
-def _mains_block(n: int, fs: float, mains: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """sin/cos rows of the mains frequencies over n samples (phase 0 at sample 0), the same
-    without the 2 samples at either end, and the Gram block of the latter (contiguous, cached:
-    windows repeat sizes)."""
+def _mains_block(n: int, fs: float, mains: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """sin/cos rows of the mains frequencies over n samples (phase 0 at sample 0, contiguous)
+    and their Gram block without the 2 samples at either end (cached: windows repeat sizes)."""
     key = (n, fs, mains)
     hit = _BASIS.get(key)
     if hit is None:
@@ -168,8 +167,8 @@ def _mains_block(n: int, fs: float, mains: tuple[float, ...]) -> tuple[np.ndarra
         rows = np.empty((2 * len(mains), n))
         for k, m in enumerate(mains):
             rows[2 * k], rows[2 * k + 1] = np.sin(2 * np.pi * m * t), np.cos(2 * np.pi * m * t)
-        bt = np.ascontiguousarray(rows[:, 2:-2])
-        hit = (rows, bt, bt @ bt.T)
+        bt = rows[:, 2:-2]
+        hit = (rows, bt @ bt.T)
         if len(_BASIS) > 64:
             _BASIS.clear()
         _BASIS[key] = hit
@@ -258,11 +257,12 @@ def solve_normal(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray | None = N
 @kernel("Tuple((float64, float64, float64, int64[::1]))(float64[::1], float64[::1], float64, float64, float64[:, ::1])")
 def _fit_rows(v, i, fs, offset, a):
     """The regressor rows of the capacitor fit over samples 2..n-3 of ``v`` [V], ``i`` [A]
-    into ``a`` (4 x n-4): dV/dt [V/s] by central differences, the smoothed V less its mean
-    [V], the constant ``offset`` (1 or 0) and the smoothed current [A]; returns the smoothed
+    into ``a`` (4 x n, 0 at the 2 samples at either end: central differences there would be
+    one-sided): dV/dt [V/s] by central differences, the smoothed V less its mean [V], the
+    constant ``offset`` (1 or 0) and the smoothed current [A]; returns the smoothed
     V's mean over all n samples (ends unsmoothed) [V], its sum of squares about that mean
     over all n samples [V²], ``step99_v`` (99th percentile of the half two-sample step, every
-    4th sample) and the samples (row indices) to leave out: isolated current spikes (far
+    4th sample) and the rows (sample - 2) to leave out: isolated current spikes (far
     from the 3-sample running median) and the waveform's corners (large curvature of V),
     each widened by 2 samples either side (the 3-tap kernels spread them).
 
@@ -287,16 +287,18 @@ def _fit_rows(v, i, fs, offset, a):
         s0 += _tap3(v[t - 1], v[t], v[t + 1])
         t += 1
     v_mean = ((s0 + s1) + (s2 + s3) + (v[0] + v[n - 1])) / n
+    for r in range(4):
+        a[r, 0] = a[r, 1] = a[r, n - 2] = a[r, n - 1] = 0.0
     isum = isq = vv = 0.0
     for u in range(m):
         t = u + 2
-        a[0, u] = (v[t + 1] - v[t - 1]) * half_fs
+        a[0, t] = (v[t + 1] - v[t - 1]) * half_fs
         vc = _tap3(v[t - 1], v[t], v[t + 1]) - v_mean
-        a[1, u] = vc
+        a[1, t] = vc
         vv += vc * vc
-        a[2, u] = offset
+        a[2, t] = offset
         ic = i[t]
-        a[3, u] = _tap3(i[t - 1], ic, i[t + 1])
+        a[3, t] = _tap3(i[t - 1], ic, i[t + 1])
         isum += ic
         isq += ic * ic
     ns = (m + 3) // 4                            # every 4th sample: the robust levels
@@ -307,7 +309,7 @@ def _fit_rows(v, i, fs, offset, a):
         ip, ic, inx = i[t - 1], i[t], i[t + 1]
         dev4[q] = abs(ic - max(min(ip, ic), min(max(ip, ic), inx)))
         d24[q] = abs(((v[t + 1] - v[t]) - v[t]) + v[t - 1])
-        step4[q] = abs(a[0, t - 2]) * inv_fs
+        step4[q] = abs(a[0, t]) * inv_fs
     mad = select_kth(dev4, ns // 2)
     im = isum / m
     i_std = np.sqrt(max(isq / m - im * im, 0.0))
@@ -340,18 +342,18 @@ def _fit_rows(v, i, fs, offset, a):
 
 @kernel("Tuple((float64[:, ::1], float64[::1], float64, int64))"
         "(float64[:, ::1], float64[:, ::1], float64[:, ::1], int64[::1], boolean)")
-def _normal_equations(a, bt, bb, out, offset):
-    """The fit's normal equations over the rows ``a`` (dV/dt, V, 1, i) and the mains rows
-    ``bt`` (their Gram block ``bb`` over all rows given, cached): (gram, rhs, the current's
-    sum of squares, the rows left out). The rows ``out`` are left out when enough remain
-    (more than 4 per unknown; else none): zeroed in ``a``, so that the products are sums
-    over the kept rows, and downdated from ``bb``. Not a downdate of the other entries: at a
+def _normal_equations(a, rows, bb, out, offset):
+    """The fit's normal equations over the rows ``a`` (dV/dt, V, 1, i; from :func:`_fit_rows`)
+    and the mains ``rows`` (their Gram block ``bb`` over samples 2..n-3 given, cached):
+    (gram, rhs, the current's sum of squares, the rows left out). The rows ``out`` are left
+    out when enough remain (more than 4 per unknown; else none): zeroed in ``a``, so that
+    the products are sums over the kept rows, and downdated from ``bb``. Not a downdate of the other entries: at a
     fast edge the left-out corners carry nearly all of sum(dV/dt²), and the difference of
     two such sums would lose most digits. A kernel: two BLAS products and the bookkeeping in
     one call, where numpy took some fifteen small operations.
     """
-    m = a.shape[1]
-    nm = bt.shape[0]
+    m = a.shape[1] - 4
+    nm = rows.shape[0]
     k = 3 + nm
     n_out = out.size
     if n_out == 0 or m - n_out <= k * 4:
@@ -360,11 +362,11 @@ def _normal_equations(a, bt, bb, out, offset):
     for q in range(n_out):
         u = out[q]
         for r in range(4):
-            a[r, u] = 0.0
+            a[r, u + 2] = 0.0
         for j in range(nm):
-            bj = bt[j, u]
+            bj = rows[j, u + 2]
             for c in range(nm):
-                pm[j, c] += bj * bt[c, u]
+                pm[j, c] += bj * rows[c, u + 2]
     # a[:3] @ a.T: a product of two different shapes runs as a general product; a @ a.T
     # would be BLAS's symmetric rank-k update, 5x slower on a thin matrix.
     g3 = np.dot(a[:3], a.T)                      # (dV/dt, V, 1) x (dV/dt, V, 1, i)
@@ -376,7 +378,7 @@ def _normal_equations(a, bt, bb, out, offset):
     y = a[3]
     yy = np.dot(y, y)
     if nm:
-        ab = np.dot(bt, a.T)                     # (mains columns) x (dV/dt, V, 1, i)
+        ab = np.dot(rows, a.T)                   # (mains columns) x (dV/dt, V, 1, i)
         gram[3:, 3:] = bb - pm
         gram[3:, :3] = ab[:, :3]
         gram[:3, 3:] = ab[:, :3].T
@@ -439,11 +441,11 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     # design matrix); the cached mains columns enter by blocks. Without the offset (a single
     # ramp: dV/dt constant, an offset indistinguishable from C·dV/dt) the constant row is 0
     # and its equation pinned.
-    a = np.empty((4, m))
+    a = np.empty((4, n))
     v_mean, ss_v, step99, out = _fit_rows(v, i, float(fs), 1.0 if offset else 0.0, a)
-    rows, bt, bb = _mains_block(n, fs, mains)
+    rows, bb = _mains_block(n, fs, mains)
     # Spikes and corners (see _fit_rows) leave the normal equations.
-    gram, rhs, yy, n_out = _normal_equations(a, bt, bb, out, offset)
+    gram, rhs, yy, n_out = _normal_equations(a, rows, bb, out, offset)
     coef = solve_normal(gram, rhs)
     n_keep = max(m - n_out, 1)
     rss, model_ss, mains_wave = _fit_summary(coef, gram, rhs, yy, rows)
