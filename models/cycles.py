@@ -101,6 +101,48 @@ def select_kth(a, k):
 
 
 @kernel
+def select_extreme(x, k, largest):
+    """The k-th smallest (``largest``: k-th largest) of ``x``, 0-based, exactly, for a small k
+    (a percentile near either end), ``x`` untouched: one pass keeping the k + 1 most extreme
+    values in a heap, a value entering it only when it beats the heap's least extreme. A
+    kernel, and cheaper than a selection of the whole array: after a drive's first cycle
+    few values enter.
+
+    >>> float(select_extreme(np.array([5.0, 1.0, 4.0, 2.0, 3.0]), 1, True))
+    4.0
+    """
+    sign = -1.0 if largest else 1.0
+    h = k + 1
+    heap = np.empty(h)                           # max-heap of sign * x: the root leaves first
+    for q in range(h):
+        heap[q] = sign * x[q]
+    for q in range(h // 2 - 1, -1, -1):
+        _sift_down(heap, q, h)
+    for q in range(h, x.size):
+        y = sign * x[q]
+        if y < heap[0]:
+            heap[0] = y
+            _sift_down(heap, 0, h)
+    return sign * heap[0]
+
+
+@kernel
+def _sift_down(heap, q, h):
+    y = heap[q]
+    while True:
+        c = 2 * q + 1
+        if c >= h:
+            break
+        if c + 1 < h and heap[c + 1] > heap[c]:
+            c += 1
+        if heap[c] <= y:
+            break
+        heap[q] = heap[c]
+        q = c
+    heap[q] = y
+
+
+@kernel
 def _med3_at(v, k):
     """The 3-sample median of ``v`` at k, ``v`` padded by its end values (the median of (a, a, b)
     is a: the ends are kept)."""
@@ -136,8 +178,8 @@ def _segment_kernel(v, sample_rate_hz, hysteresis_frac, min_vpp_v):
     for s in range(sub.size):
         sub[s] = _med3_at(v, s * st)
     k_lo, k_hi = int(0.005 * (sub.size - 1)), int(0.995 * (sub.size - 1))
-    lo = select_kth(sub, k_lo)
-    hi = select_kth(sub, k_hi)
+    lo = select_extreme(sub, k_lo, False)
+    hi = select_extreme(sub, sub.size - 1 - k_hi, True)
     mid, half = (hi + lo) / 2, (hi - lo) / 2
     if hi - lo < min_vpp_v:
         return np.zeros(0, dtype=np.int64), np.zeros(0), mid, half

@@ -51,7 +51,8 @@ from typing import Any
 
 import numpy as np
 
-from piezowatch.models.cycles import Cycles, _segment, per_cycle_range, ranges_padded, segment_cycles, select_kth
+from piezowatch.models.cycles import (Cycles, _segment, per_cycle_range, ranges_padded, segment_cycles,
+                                      select_extreme, select_kth)
 from piezowatch.models.jit import kernel
 from piezowatch.models.window import Window
 
@@ -314,7 +315,7 @@ def _fit_rows(v, i, fs, offset, a):
     im = isum / m
     i_std = np.sqrt(max(isq / m - im * im, 0.0))
     thr = max(8 * 1.4826 * mad, 0.05 * i_std) + 1e-18
-    step99 = select_kth(step4, int(0.99 * (ns - 1)))
+    step99 = select_extreme(step4, ns - 1 - int(0.99 * (ns - 1)), True)
     noise2 = 1.4826 * select_kth(d24, ns // 2)
     thr2 = max(0.5 * step99, 8 * noise2, 1e-12)
     # Row w is left out when a sample of w-2..w+2 is bad: the last 5 flags as bits.

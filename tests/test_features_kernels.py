@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from piezowatch.models.cycles import _segment, per_cycle_range, ranges_padded, select_kth
+from piezowatch.models.cycles import _segment, per_cycle_range, ranges_padded, select_extreme, select_kth
 from test_features import FS, actuator
 
 # --- numpy references -------------------------------------------------------------------
@@ -143,6 +143,14 @@ def test_select_kth_is_the_partition_value():
               np.full(1000, 2.0), np.r_[np.zeros(999), 1.0], rng.standard_normal(513), np.abs(np.diff(np.round(np.sin(0.01 * t) * 50)))):
         for k in sorted({0, 1, 24, x.size // 2, int(0.99 * (x.size - 1)), x.size - 25, x.size - 1}):
             assert select_kth(x.copy(), k) == np.partition(x, k)[k]
+        for k in (0, 1, 2, 24, 41):                 # the heap of the few extreme values
+            assert select_extreme(x, k, False) == np.partition(x, k)[k]
+            assert select_extreme(x, k, True) == np.partition(x, x.size - 1 - k)[x.size - 1 - k]
+    for n in range(1, 12):
+        x = rng.integers(0, 3, n).astype(float)
+        for k in range(n):
+            assert select_extreme(x, k, False) == np.sort(x)[k]
+            assert select_extreme(x, k, True) == np.sort(x)[::-1][k]
 
 
 # --- the capacitor fit --------------------------------------------------------------------
