@@ -274,35 +274,36 @@ def _fit_rows(v, i, fs, offset, a):
     n = v.size
     m = n - 4
     half_fs = 0.5 * fs
-    # The sum of the smoothed V in 4 interleaved partial sums: 4 independent additions per
-    # step instead of one chain.
-    s0 = s1 = s2 = s3 = 0.0
-    t = 1
-    while t + 3 < n - 1:
+    # Pass 1: the sums of the smoothed V and of the current and its square, each in 4
+    # interleaved partial sums (4 independent additions per step instead of one chain).
+    s0 = s1 = s2 = s3 = p0 = p1 = p2 = p3 = q0 = q1 = q2 = q3 = 0.0
+    t = 2
+    while t + 3 <= n - 3:
         s0 += _tap3(v[t - 1], v[t], v[t + 1])
         s1 += _tap3(v[t], v[t + 1], v[t + 2])
         s2 += _tap3(v[t + 1], v[t + 2], v[t + 3])
         s3 += _tap3(v[t + 2], v[t + 3], v[t + 4])
+        c0, c1, c2, c3 = i[t], i[t + 1], i[t + 2], i[t + 3]
+        p0 += c0
+        p1 += c1
+        p2 += c2
+        p3 += c3
+        q0 += c0 * c0
+        q1 += c1 * c1
+        q2 += c2 * c2
+        q3 += c3 * c3
         t += 4
-    while t < n - 1:
+    while t <= n - 3:
         s0 += _tap3(v[t - 1], v[t], v[t + 1])
+        p0 += i[t]
+        q0 += i[t] * i[t]
         t += 1
-    v_mean = ((s0 + s1) + (s2 + s3) + (v[0] + v[n - 1])) / n
-    for r in range(4):
-        a[r, 0] = a[r, 1] = a[r, n - 2] = a[r, n - 1] = 0.0
-    isum = isq = vv = 0.0
-    for u in range(m):
-        t = u + 2
-        a[0, t] = (v[t + 1] - v[t - 1]) * half_fs
-        vc = _tap3(v[t - 1], v[t], v[t + 1]) - v_mean
-        a[1, t] = vc
-        vv += vc * vc
-        a[2, t] = offset
-        ic = i[t]
-        a[3, t] = _tap3(i[t - 1], ic, i[t + 1])
-        isum += ic
-        isq += ic * ic
-    ns = (m + 3) // 4                            # every 4th sample: the robust levels
+    ends = (v[0] + v[n - 1]) + (_tap3(v[0], v[1], v[2]) + _tap3(v[n - 3], v[n - 2], v[n - 1]))
+    v_mean = ((s0 + s1) + (s2 + s3) + ends) / n
+    im = ((p0 + p1) + (p2 + p3)) / m
+    i_std = np.sqrt(max(((q0 + q1) + (q2 + q3)) / m - im * im, 0.0))
+    # Every 4th sample: the robust levels of the spike and corner tests.
+    ns = (m + 3) // 4
     dev4, d24, step4 = np.empty(ns), np.empty(ns), np.empty(ns)
     inv_fs = 1.0 / fs
     for q in range(ns):
@@ -310,28 +311,37 @@ def _fit_rows(v, i, fs, offset, a):
         ip, ic, inx = i[t - 1], i[t], i[t + 1]
         dev4[q] = abs(ic - max(min(ip, ic), min(max(ip, ic), inx)))
         d24[q] = abs(((v[t + 1] - v[t]) - v[t]) + v[t - 1])
-        step4[q] = abs(a[0, t]) * inv_fs
-    mad = select_kth(dev4, ns // 2)
-    im = isum / m
-    i_std = np.sqrt(max(isq / m - im * im, 0.0))
-    thr = max(8 * 1.4826 * mad, 0.05 * i_std) + 1e-18
+        step4[q] = abs((v[t + 1] - v[t - 1]) * half_fs) * inv_fs
+    thr = max(8 * 1.4826 * select_kth(dev4, ns // 2), 0.05 * i_std) + 1e-18
     step99 = select_extreme(step4, ns - 1 - int(0.99 * (ns - 1)), True)
-    noise2 = 1.4826 * select_kth(d24, ns // 2)
-    thr2 = max(0.5 * step99, 8 * noise2, 1e-12)
-    # Row w is left out when a sample of w-2..w+2 is bad: the last 5 flags as bits.
+    thr2 = max(0.5 * step99, 8 * (1.4826 * select_kth(d24, ns // 2)), 1e-12)
+    # Pass 2: the rows, and the rows to leave out: row w is when a sample of w-2..w+2 is
+    # bad (the last 5 flags as bits).
+    for r in range(4):
+        a[r, 0] = a[r, 1] = a[r, n - 2] = a[r, n - 1] = 0.0
+    vv = 0.0
     out = np.empty(m, dtype=np.int64)
     n_out = 0
     recent = 0
-    for u in range(m + 2):
-        bad = 0
-        if u < m:
-            t = u + 2
-            ip, ic, inx = i[t - 1], i[t], i[t + 1]
-            dev = abs(ic - max(min(ip, ic), min(max(ip, ic), inx)))
-            d2 = abs(((v[t + 1] - v[t]) - v[t]) + v[t - 1])
-            bad = (dev > thr) | (d2 > thr2)
-        recent = ((recent << 1) | bad) & 31
+    for u in range(m):
+        t = u + 2
+        vp, vt, vn = v[t - 1], v[t], v[t + 1]
+        ip, ic, inx = i[t - 1], i[t], i[t + 1]
+        a[0, t] = (vn - vp) * half_fs
+        vc = _tap3(vp, vt, vn) - v_mean
+        a[1, t] = vc
+        vv += vc * vc
+        a[2, t] = offset
+        a[3, t] = _tap3(ip, ic, inx)
+        dev = abs(ic - max(min(ip, ic), min(max(ip, ic), inx)))
+        d2 = abs(((vn - vt) - vt) + vp)
+        recent = ((recent << 1) | ((dev > thr) | (d2 > thr2))) & 31
         if recent != 0 and u >= 2:
+            out[n_out] = u - 2
+            n_out += 1
+    for u in range(m, m + 2):                    # the last 2 rows: flags of rows m-2, m-1 only
+        recent = (recent << 1) & 31
+        if recent != 0:
             out[n_out] = u - 2
             n_out += 1
     # The smoothed V's sum of squares about its mean over all n samples (the ends included).
