@@ -138,9 +138,27 @@ def _mains_terms(drive_hz: float, mains_hz: tuple[float, ...], span_s: float, fs
     return out
 
 
-def _std(x: np.ndarray) -> float:
-    m = float(x.sum()) / x.size
-    return math.sqrt(max(float(np.dot(x, x)) / x.size - m * m, 0.0))
+@kernel("Tuple((float64[::1], float64, float64))(float64[::1], float64[::1])")
+def _clean_current(i, mains_wave):
+    """The current less the fitted mains pickup [A], its standard deviation [A] and the
+    pickup's mean square [A²]: one pass (a kernel), where numpy made four.
+
+    >>> c, sd, ms = _clean_current(np.array([1.0, 3.0]), np.array([0.0, 0.0]))
+    >>> c.tolist(), sd, ms
+    ([1.0, 3.0], 1.0, 0.0)
+    """
+    n = i.size
+    out = np.empty(n)
+    s = ss = mm = 0.0
+    for t in range(n):
+        w = mains_wave[t]
+        x = i[t] - w
+        out[t] = x
+        s += x
+        ss += x * x
+        mm += w * w
+    mean = s / n
+    return out, np.sqrt(max(ss / n - mean * mean, 0.0)), mm / n
 
 
 def _median(x: np.ndarray) -> float:
@@ -519,11 +537,11 @@ def _slow_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[floa
     ramp = float(np.std(slope)) < 0.2 * abs(float(np.mean(slope)))   # one straight ramp
     fit = fit_current_model(vd, id_, fd, fd / 2, mains_hz, offset=not ramp)   # no harmonic near mains
     c, g = fit["capacitance_f"], fit["conductance_s"]
+    _, i_sd, mains_ms = _clean_current(np.ascontiguousarray(id_), fit["mains_wave_a"])
     out.update(drive_on=1.0, drive_steady=0.0, vpp_v=2 * cyc.half_amp_v, capacitance_f=c, conductance_s=g,
                i_offset_a=fit["i_offset_a"], v_rms_v=math.sqrt(fit["var_v"]),
-               i_rms_a=_std(id_ - fit["mains_wave_a"]), loss_power_w=float(max(g, 0.0) * fit["var_v"]),
-               mains_a=float(np.sqrt(2 * np.mean(fit["mains_wave_a"] ** 2))),
-               fit_residual_rel=fit["fit_residual_rel"])
+               i_rms_a=i_sd, loss_power_w=float(max(g, 0.0) * fit["var_v"]),
+               mains_a=math.sqrt(2 * mains_ms), fit_residual_rel=fit["fit_residual_rel"])
     return out
 
 
@@ -582,7 +600,7 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
             "mains_hz": tuple(fit["mains_hz"]), "coef": fit["coef"], "v_mean_span_v": fit["v_mean_v"],
             "v_sum": sv, "v_smooth": sv3, "i_smooth": si3, "mains_wave_span_a": fit["mains_wave_a"],
             "model_rms_a": fit["model_rms_a"], "residual_rms_a": fit["residual_rms_a"]}
-    i_clean = is_ - fit["mains_wave_a"]
+    i_clean, i_sd, mains_ms = _clean_current(is_, fit["mains_wave_a"])
     sub = Cycles(bounds, cyc.crossings_s - b0 / fs, cyc.mid_v, cyc.half_amp_v)
     per = cycle_features(vs, is_, fs, sub, i_clean=i_clean)
     vpp_c, per_c = per["vpp_v"], per["period_s"]
@@ -600,7 +618,6 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
     steady = (hi - lo) <= steady_tol * vpp + slack_v and (phi - plo) <= max(steady_tol * pmed, 1.5 / fs)
     c, g = fit["capacitance_f"], fit["conductance_s"]
     vrms = math.sqrt(fit["var_v"])
-    mw = fit["mains_wave_a"]
     return {"drive_on": 1.0, "drive_steady": 1.0 if steady else 0.0, "drive_hz": float(round(hz, 6)),
             "n_cycles": float(cyc.n_cycles), "vpp_v": vpp,
             "shape_factor": float(round(vrms / (vpp / 2), 3)) if vpp > 0 else None,
@@ -608,8 +625,8 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
             "tan_delta": float(g / (2 * np.pi * hz * c)) if c > 0 else None,
             "loss_power_w": float(max(g, 0.0) * fit["var_v"]),
             "v_mean_v": sv / v.size, "i_mean_a": si / i.size,
-            "v_rms_v": vrms, "i_rms_a": _std(i_clean),
-            "mains_a": math.sqrt(2 * float(mw @ mw) / mw.size), "fit_residual_rel": fit["fit_residual_rel"]}
+            "v_rms_v": vrms, "i_rms_a": i_sd,
+            "mains_a": math.sqrt(2 * mains_ms), "fit_residual_rel": fit["fit_residual_rel"]}
 
 
 @kernel("float64[::1](float64[::1], float64)")
