@@ -333,35 +333,47 @@ def _fit_rows(v, i, fs, offset, a):
     thr = max(8 * 1.4826 * select_kth(dev4, ns // 2), 0.05 * i_std) + 1e-18
     step99 = select_extreme(step4, ns - 1 - int(0.99 * (ns - 1)), True)
     thr2 = max(0.5 * step99, 8 * (1.4826 * select_kth(d24, ns // 2)), 1e-12)
-    # Pass 2: the rows, and the rows to leave out: row w is when a sample of w-2..w+2 is
-    # bad (the last 5 flags as bits).
+    # Pass 2: the rows, and each row's flag (a spike or a corner at its sample) as a byte: no
+    # reduction and no branch in the loop, so the compiler vectorises it.
     for r in range(4):
         a[r, 0] = a[r, 1] = a[r, n - 2] = a[r, n - 1] = 0.0
-    vv = 0.0
-    out = np.empty(m, dtype=np.int64)
-    n_out = 0
-    recent = 0
+    bad = np.empty(m, dtype=np.uint8)
     for u in range(m):
         t = u + 2
         vp, vt, vn = v[t - 1], v[t], v[t + 1]
         ip, ic, inx = i[t - 1], i[t], i[t + 1]
         a[0, t] = (vn - vp) * half_fs
-        vc = _tap3(vp, vt, vn) - v_mean
-        a[1, t] = vc
-        vv += vc * vc
+        a[1, t] = _tap3(vp, vt, vn) - v_mean
         a[2, t] = offset
         a[3, t] = _tap3(ip, ic, inx)
         dev = abs(ic - max(min(ip, ic), min(max(ip, ic), inx)))
         d2 = abs(((vn - vt) - vt) + vp)
-        recent = ((recent << 1) | ((dev > thr) | (d2 > thr2))) & 31
-        if recent != 0 and u >= 2:
-            out[n_out] = u - 2
-            n_out += 1
-    for u in range(m, m + 2):                    # the last 2 rows: flags of rows m-2, m-1 only
-        recent = (recent << 1) & 31
-        if recent != 0:
-            out[n_out] = u - 2
-            n_out += 1
+        bad[u] = (dev > thr) | (d2 > thr2)
+    # The smoothed V's sum of squares about its mean, in 4 interleaved partial sums.
+    w0 = w1 = w2 = w3 = 0.0
+    vc = a[1]
+    t = 2
+    while t + 3 <= n - 3:
+        w0 += vc[t] * vc[t]
+        w1 += vc[t + 1] * vc[t + 1]
+        w2 += vc[t + 2] * vc[t + 2]
+        w3 += vc[t + 3] * vc[t + 3]
+        t += 4
+    while t <= n - 3:
+        w0 += vc[t] * vc[t]
+        t += 1
+    vv = (w0 + w1) + (w2 + w3)
+    # The rows to leave out: row r when a flag of rows r-2..r+2 is set (the 3-tap kernels
+    # spread a bad sample), in order, each once. Flags are rare: a scan for them is cheap.
+    out = np.empty(m, dtype=np.int64)
+    n_out = 0
+    done = -1                                    # rows up to it are already listed
+    for u in range(m):
+        if bad[u]:
+            for r in range(max(u - 2, done + 1), min(u + 2, m - 1) + 1):
+                out[n_out] = r
+                n_out += 1
+            done = min(u + 2, m - 1)
     # The smoothed V's sum of squares about its mean over all n samples (the ends included).
     e0, e3 = v[0] - v_mean, v[n - 1] - v_mean
     e1 = _tap3(v[0], v[1], v[2]) - v_mean
