@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from piezowatch.models.cycles import (Cycles, _segment, per_cycle_range, ranges_padded, segment_cycles,
+from piezowatch.models.cycles import (Cycles, _segment, ranges_padded, segment_cycles,
                                       select_extreme, select_kth)
 from piezowatch.models.jit import kernel
 from piezowatch.models.window import Window
@@ -159,18 +159,6 @@ def _clean_current(i, mains_wave):
         mm += w * w
     mean = s / n
     return out, np.sqrt(max(ss / n - mean * mean, 0.0)), mm / n
-
-
-def _median(x: np.ndarray) -> float:
-    """np.median of a small array (same value), without its dispatch overhead."""
-    s = np.sort(x)
-    h = s.size // 2
-    return float(s[h]) if s.size % 2 else float((s[h - 1] + s[h]) / 2)
-
-
-def _q(sorted_x: np.ndarray, q: float) -> float:
-    """Quantile of an already sorted array (nearest rank below): cheaper than np.percentile."""
-    return float(sorted_x[int(q * (sorted_x.size - 1))])
 
 
 _BASIS: dict[tuple, Any] = {}
@@ -500,6 +488,43 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
             "residual_rms_a": math.sqrt(rss / n_keep)}
 
 
+@kernel("Tuple((float64[::1], float64[::1], float64[::1], float64[::1], float64[::1]))"
+        "(float64[::1], float64[::1], float64[::1], int64[::1], float64[::1], int64, float64, int64)")
+def _cycle_kernel(v, i, mains_wave, bounds, crossings_s, b0, fs, nav):
+    """Per cycle and over the cycles, in one call: ``v`` [V] and ``i`` [A] start at sample
+    ``b0`` of the window that ``bounds`` and ``crossings_s`` [s] refer to; ``mains_wave`` [A]
+    is subtracted from ``i`` (:func:`_clean_current`), which is then averaged over ``nav``
+    samples (:func:`_moving_mean`, its ends padded by the first and last mean). Returns the
+    cycles' start [s from sample b0], period [s], Vpp [V] and Ipp [A], and the summary
+    (the 90th, 2nd and 98th percentile of Vpp, the median Ipp, the 2nd, 98th and 50th
+    percentile of the period, nearest rank below; the clean current's standard deviation
+    and the pickup's mean square). A kernel: one call where numpy and Python glue took
+    some twenty (the cleaning, the average, two range passes, sorts, quantiles).
+    """
+    i_clean, i_sd, mains_ms = _clean_current(i, mains_wave)
+    nc = bounds.size - 1
+    rel = bounds - b0
+    cr = crossings_s - b0 / fs
+    t_s = cr[:nc].copy()
+    period = cr[1:] - cr[:nc]
+    if nav > 1:
+        ipp = ranges_padded(_moving_mean(i_clean, nav), rel, (nav - 1) // 2)
+    else:
+        ipp = ranges_padded(i_clean, rel, 0)
+    vpp = ranges_padded(v, rel, 0)
+    vs, ps, js = np.sort(vpp), np.sort(period), np.sort(ipp)
+    h = nc // 2
+    ipp_med = js[h] if nc % 2 else (js[h - 1] + js[h]) / 2
+    stats = np.array([vs[int(0.9 * (nc - 1))], vs[int(0.02 * (nc - 1))], vs[int(0.98 * (nc - 1))], ipp_med,
+                      ps[int(0.02 * (nc - 1))], ps[int(0.98 * (nc - 1))], ps[int(0.5 * (nc - 1))], i_sd, mains_ms])
+    return t_s, period, vpp, ipp, stats
+
+
+def _average_len(fs: float, drive_hz: float, n: int) -> int:
+    """Samples of the current's moving average: 1/40 of a drive cycle, at least 1, at most n."""
+    return min(max(1, int(round(fs / max(drive_hz, 1e-9) / 40))), n)
+
+
 def cycle_features(v: np.ndarray, i: np.ndarray, fs: float, cycles: Cycles | None = None,
                    i_clean: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Per drive cycle: start time [s from window start], period, Vpp, Ipp (arrays).
@@ -514,15 +539,12 @@ def cycle_features(v: np.ndarray, i: np.ndarray, fs: float, cycles: Cycles | Non
     if cyc.n_cycles < 1:
         z = np.zeros(0)
         return {"t_s": z, "period_s": z, "vpp_v": z, "ipp_a": z}
-    spc = fs / max(cyc.drive_hz, 1e-9)
-    ic = i if i_clean is None else i_clean
-    # The moving average's ends are padded with its first and last values (as
-    # _moving_average does), read in place.
-    nav = min(max(1, int(round(spc / 40))), ic.size)
-    y = _moving_average(ic, nav, pad=False)
-    cr = cyc.crossings_s
-    return {"t_s": cr[:-1], "period_s": cr[1:] - cr[:-1],
-            "vpp_v": per_cycle_range(v, cyc.bounds), "ipp_a": ranges_padded(y, cyc.bounds, (nav - 1) // 2)}
+    ic = np.ascontiguousarray(i if i_clean is None else i_clean, dtype=np.float64)
+    t_s, period, vpp, ipp, _ = _cycle_kernel(np.ascontiguousarray(v, dtype=np.float64), ic, np.zeros(ic.size),
+                                             np.ascontiguousarray(cyc.bounds, dtype=np.int64),
+                                             np.ascontiguousarray(cyc.crossings_s, dtype=np.float64), 0,
+                                             float(fs), _average_len(fs, cyc.drive_hz, ic.size))
+    return {"t_s": t_s, "period_s": period, "vpp_v": vpp, "ipp_a": ipp}
 
 
 def _none_features(v: np.ndarray, i: np.ndarray) -> dict[str, Any]:
@@ -598,7 +620,6 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
     if cyc.n_cycles < 2:
         return _slow_features(v, i, fs, mains_hz, min_vpp_v, cyc)
     b0, b1 = int(cyc.bounds[0]), int(cyc.bounds[-1])
-    bounds = cyc.bounds - b0
     vs, is_ = v[b0:b1], i[b0:b1]
     hz = cyc.drive_hz
     fit = fit_current_model(vs, is_, fs, hz, mains_hz)
@@ -612,17 +633,10 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
             "mains_hz": tuple(fit["mains_hz"]), "coef": fit["coef"], "v_mean_span_v": fit["v_mean_v"],
             "v_sum": sv, "v_smooth": sv3, "i_smooth": si3, "mains_wave_span_a": fit["mains_wave_a"],
             "model_rms_a": fit["model_rms_a"], "residual_rms_a": fit["residual_rms_a"]}
-    i_clean, i_sd, mains_ms = _clean_current(is_, fit["mains_wave_a"])
-    sub = Cycles(bounds, cyc.crossings_s - b0 / fs, cyc.mid_v, cyc.half_amp_v)
-    per = cycle_features(vs, is_, fs, sub, i_clean=i_clean)
-    vpp_c, per_c = per["vpp_v"], per["period_s"]
     # Sampling cuts a sharp peak short, by a cycle-to-cycle varying amount: the 90th
-    # percentile over the cycles is near the true peak, still immune to a few spikes.
-    vs_sorted, ps = np.sort(vpp_c), np.sort(per_c)
-    vpp = _q(vs_sorted, 0.9)
-    ipp = _median(per["ipp_a"])
-    lo, hi = _q(vs_sorted, 0.02), _q(vs_sorted, 0.98)
-    plo, phi, pmed = _q(ps, 0.02), _q(ps, 0.98), _q(ps, 0.5)
+    # percentile of Vpp over the cycles is near the true peak, still immune to a few spikes.
+    vpp, lo, hi, ipp, plo, phi, pmed, i_sd, mains_ms = _cycle_kernel(
+        vs, is_, fit["mains_wave_a"], cyc.bounds, cyc.crossings_s, b0, float(fs), _average_len(fs, hz, is_.size))[4].tolist()
     # Sampling misses a sharp peak by up to half a sample's slope: allow for it. The fit's
     # 99th percentile of the half two-sample step |v[k+1] - v[k-1]|/2, doubled: a two-sample
     # step, twice a one-sample step, the allowance wanted.

@@ -269,3 +269,63 @@ def test_small_kernels_are_their_numpy_rules():
     r = rng.standard_normal(7)
     s = np.sqrt(g.diagonal())
     np.testing.assert_allclose(fe.solve_normal(g, r), np.linalg.solve(g / np.outer(s, s), r / s) / s, rtol=1e-9)
+
+
+# --- the per-cycle summary ----------------------------------------------------------------
+
+def cycle_summary_reference(v, i, mains_wave, bounds, crossings_s, b0, fs, nav):
+    """The numpy the cycle kernel replaced: the mains-free current, its moving average (its
+    ends padded by the first and last mean), per-cycle ranges by reduceat, the crossings
+    shifted to sample b0, nearest-rank-below percentiles of the sorted per-cycle values."""
+    ic = i - mains_wave
+    y = np.convolve(ic, np.full(nav, 1.0 / nav), mode="valid") if nav > 1 else ic
+    rel = bounds - b0
+    cr = crossings_s - b0 / fs
+    per, vpp = cr[1:] - cr[:-1], ranges_reference(v, 0, rel)
+    ipp = ranges_reference(y, (nav - 1) // 2, rel)
+    q = lambda x, p: float(np.sort(x)[int(p * (x.size - 1))])   # noqa: E731
+    stats = [q(vpp, 0.9), q(vpp, 0.02), q(vpp, 0.98), float(np.median(ipp)),
+             q(per, 0.02), q(per, 0.98), q(per, 0.5), float(ic.std()), float(np.mean(mains_wave ** 2))]
+    return cr[:-1], per, vpp, ipp, np.array(stats)
+
+
+def _cycle_inputs():
+    out = []
+    for kind, hz, kw in (("triangle", 100.0, {}), ("sine", 137.3, dict(noise_a=2e-4, mains_a=5e-3)),
+                         ("trapezoid", 700.0, dict(bits=12)), ("triangle", 120.0, dict(spikes=6, seed=3)),
+                         ("sine", 3000.0, {})):                   # nav = 1 at 3 kHz: no average
+        v, i = actuator(kind, hz, 200.0, **kw)
+        out.append((v, i))
+    v, i = actuator("sine", 100.0, 200.0, n=260)                 # a single cycle
+    out.append((v, i))
+    v, i = actuator("sine", 1000.0, 200.0, n=64)                 # a very short window
+    out.append((v, i))
+    v, i = actuator("triangle", 100.0, 200.0)
+    out.append((v, np.full(v.size, 0.01)))                       # constant current
+    out.append((v, np.round(i / 0.02) * 0.02))                   # coarsely quantised current
+    return out
+
+
+@pytest.mark.parametrize("k", range(len(_cycle_inputs())))
+def test_cycle_kernel_is_the_numpy_rule(k):
+    v, i = _cycle_inputs()[k]
+    seg = _segment(v, FS, 0.1, 1.0)
+    assert seg.n_cycles >= 1
+    b0, b1 = int(seg.bounds[0]), int(seg.bounds[-1])
+    rng = np.random.default_rng(k)
+    for wave in (np.zeros(b1 - b0), 1e-3 * rng.standard_normal(b1 - b0)):
+        for nav in sorted({1, 2, fe._average_len(FS, seg.drive_hz, b1 - b0), 9}):
+            args = (v[b0:b1], i[b0:b1], wave, seg.bounds, seg.crossings_s, b0, FS, nav)
+            got, want = fe._cycle_kernel(*args), cycle_summary_reference(*args)
+            # Starts, periods, Vpp and their percentiles: the same arithmetic, exact. Ipp: the
+            # running sum's differences (the long average) round otherwise than a convolution.
+            for g, w in zip(got[:3], want[:3]):
+                assert np.array_equal(g, w)
+            assert got[4][[0, 1, 2, 4, 5, 6]].tolist() == want[4][[0, 1, 2, 4, 5, 6]].tolist()
+            tol = 1e-12 * np.abs(i[b0:b1] - wave).max()
+            np.testing.assert_allclose(got[3], want[3], rtol=1e-12, atol=tol)
+            assert abs(got[4][3] - want[4][3]) <= 1e-12 * abs(want[4][3]) + tol
+            np.testing.assert_allclose(got[4][7:], want[4][7:], rtol=1e-9, atol=1e-18)
+    c = fe.cycle_features(v, i, FS, seg)                           # the public wrapper, same values
+    assert np.array_equal(c["vpp_v"], fe._cycle_kernel(v, i, np.zeros(v.size), seg.bounds, seg.crossings_s, 0, FS,
+                                                       fe._average_len(FS, seg.drive_hz, v.size))[2])
