@@ -265,14 +265,19 @@ def ranges_padded(y, bounds, pad):
     s = min(max(bounds[0] - pad, 0), last)
     for k in range(nc):
         e = end if k == nc - 1 else min(max(bounds[k + 1] - pad, 0), last)
-        hi = lo = y[s]
-        for t in range(s + 1, e):
-            x = y[t]
-            if x > hi:
-                hi = x
-            if x < lo:
-                lo = x
-        out[k] = hi - lo
+        # 4 interleaved extremes of each (4 independent comparisons per step, not one chain;
+        # the extremes of a finite set do not depend on the order).
+        h0 = h1 = h2 = h3 = l0 = l1 = l2 = l3 = y[s]
+        t = s + 1
+        while t + 4 <= e:
+            x0, x1, x2, x3 = y[t], y[t + 1], y[t + 2], y[t + 3]
+            h0, h1, h2, h3 = max(h0, x0), max(h1, x1), max(h2, x2), max(h3, x3)
+            l0, l1, l2, l3 = min(l0, x0), min(l1, x1), min(l2, x2), min(l3, x3)
+            t += 4
+        while t < e:
+            h0, l0 = max(h0, y[t]), min(l0, y[t])
+            t += 1
+        out[k] = max(max(h0, h1), max(h2, h3)) - min(min(l0, l1), min(l2, l3))
         s = e
     return out
 

@@ -95,8 +95,18 @@ def _moving_mean(x, n):
     m = x.size - n + 1
     y = np.empty(max(m, 0))
     if n <= 8:
+        # Always 8 terms, those past the n-th weighted 0 (a finite x·0 added changes no sum):
+        # a fixed expression the compiler vectorises over the samples, where a loop over the n
+        # terms per sample was not. Each mean is still summed in the order of its samples.
         w = 1.0 / n
-        for t in range(m):
+        c = np.zeros(8)
+        c[:n] = w
+        c0, c1, c2, c3, c4, c5, c6, c7 = c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]
+        main = max(min(m, x.size - 7), 0)
+        for t in range(main):
+            y[t] = (((((((x[t] * c0 + x[t + 1] * c1) + x[t + 2] * c2) + x[t + 3] * c3) + x[t + 4] * c4)
+                     + x[t + 5] * c5) + x[t + 6] * c6) + x[t + 7] * c7)
+        for t in range(main, m):                 # the last few, short of 8 samples ahead
             acc = 0.0
             for j in range(n):
                 acc += x[t + j] * w
@@ -149,15 +159,36 @@ def _clean_current(i, mains_wave):
     """
     n = i.size
     out = np.empty(n)
-    s = ss = mm = 0.0
-    for t in range(n):
-        w = mains_wave[t]
-        x = i[t] - w
-        out[t] = x
-        s += x
-        ss += x * x
-        mm += w * w
-    mean = s / n
+    # 4 interleaved partial sums of each (4 independent additions per step, not one chain).
+    s0 = s1 = s2 = s3 = q0 = q1 = q2 = q3 = m0 = m1 = m2 = m3 = 0.0
+    t = 0
+    while t + 4 <= n:
+        w0, w1, w2, w3 = mains_wave[t], mains_wave[t + 1], mains_wave[t + 2], mains_wave[t + 3]
+        x0, x1, x2, x3 = i[t] - w0, i[t + 1] - w1, i[t + 2] - w2, i[t + 3] - w3
+        out[t], out[t + 1], out[t + 2], out[t + 3] = x0, x1, x2, x3
+        s0 += x0
+        s1 += x1
+        s2 += x2
+        s3 += x3
+        q0 += x0 * x0
+        q1 += x1 * x1
+        q2 += x2 * x2
+        q3 += x3 * x3
+        m0 += w0 * w0
+        m1 += w1 * w1
+        m2 += w2 * w2
+        m3 += w3 * w3
+        t += 4
+    while t < n:
+        w0 = mains_wave[t]
+        x0 = i[t] - w0
+        out[t] = x0
+        s0 += x0
+        q0 += x0 * x0
+        m0 += w0 * w0
+        t += 1
+    mean = ((s0 + s1) + (s2 + s3)) / n
+    ss, mm = (q0 + q1) + (q2 + q3), (m0 + m1) + (m2 + m3)
     return out, np.sqrt(max(ss / n - mean * mean, 0.0)), mm / n
 
 

@@ -329,3 +329,18 @@ def test_cycle_kernel_is_the_numpy_rule(k):
     c = fe.cycle_features(v, i, FS, seg)                           # the public wrapper, same values
     assert np.array_equal(c["vpp_v"], fe._cycle_kernel(v, i, np.zeros(v.size), seg.bounds, seg.crossings_s, 0, FS,
                                                        fe._average_len(FS, seg.drive_hz, v.size))[2])
+
+
+def test_short_moving_mean_sums_in_sample_order():
+    """The short average (8 terms, those past n weighted 0) is the sum of x[t + j]/n in the
+    order of j, exactly; on random, constant and quantised input and windows of 1..9."""
+    rng = np.random.default_rng(5)
+    for x in (rng.standard_normal(1001), np.full(50, 0.3), np.round(rng.standard_normal(300) * 4) / 4,
+              rng.standard_normal(9), rng.standard_normal(3)):
+        for n in range(1, 9):
+            if n > x.size:
+                continue
+            want = np.zeros(x.size - n + 1)
+            for j in range(n):
+                want += x[j:j + want.size] * (1.0 / n)
+            assert np.array_equal(fe._moving_mean(x, n), want)
