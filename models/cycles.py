@@ -68,36 +68,45 @@ _EMPTY = np.zeros(0, dtype=np.int64)
 
 @kernel
 def select_kth(a, k):
-    """The k-th smallest of ``a`` (0-based; ``a`` is reordered in place): the value
-    ``np.partition(a, k)[k]`` gives, exactly. Quickselect with a pseudo-random pivot (fixed
-    seed: deterministic), because a drive's samples come in order and numba's partition is
-    several times slower on ordered data.
+    """The k-th smallest of ``a`` (0-based; ``a`` is overwritten, its order afterwards
+    unspecified): the value ``np.partition(a, k)[k]`` gives, exactly. Quickselect with a
+    pseudo-random pivot (fixed seed: deterministic; a drive's samples come in order) whose
+    passes have no data-dependent branch: a count of the values below and equal to the
+    pivot, then a compaction of the side holding rank k to the front. Comparisons that
+    branch (Hoare's scheme) mispredict on about half of a noisy signal's samples, and
+    quantised samples (many equal values) end at the first pivot of their value.
 
     >>> float(select_kth(np.array([5.0, 1.0, 4.0, 2.0, 3.0]), 1))
     2.0
     """
-    lo, hi = 0, a.size - 1
+    n = a.size                                   # a[:n] holds the candidates, k their rank
     seed = 12345
-    while hi > lo:
+    while n > 1:
         seed = (seed * 1103515245 + 12345) & 0x7FFFFFFF
-        p = a[lo + seed % (hi - lo + 1)]
-        i, j = lo, hi
-        while i <= j:                            # Hoare's scheme: values equal to p go either way
-            while a[i] < p:
-                i += 1
-            while a[j] > p:
-                j -= 1
-            if i <= j:
-                a[i], a[j] = a[j], a[i]
-                i += 1
-                j -= 1
-        if k <= j:                               # a[lo..j] <= p <= a[i..hi], a[j+1..i-1] == p
-            hi = j
-        elif k >= i:
-            lo = i
-        else:
-            return a[k]
-    return a[k]
+        p = a[seed % n]
+        n_lo = n_eq = 0
+        for t in range(n):
+            x = a[t]
+            n_lo += x < p
+            n_eq += x == p
+        if k < n_lo:                             # below the pivot: keep those
+            j = 0
+            for t in range(n):
+                x = a[t]
+                a[j] = x
+                j += x < p
+            n = n_lo
+        elif k < n_lo + n_eq:
+            return p
+        else:                                    # above it: keep those, k among them
+            j = 0
+            for t in range(n):
+                x = a[t]
+                a[j] = x
+                j += x > p
+            n = n - n_lo - n_eq
+            k -= n_lo + n_eq
+    return a[0]
 
 
 @kernel
