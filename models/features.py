@@ -292,6 +292,17 @@ def solve_normal(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray | None = N
     return x
 
 
+@kernel
+def _subsample(v, i, t, half_fs, inv_fs, dev4, d24, step4):
+    """At sample t (entry (t - 2) / 4) of the fit's subsamples: the current's distance from
+    its 3-sample median [A], |d²V| [V] and the half two-sample step [V]."""
+    q = (t - 2) // 4
+    ip, ic, inx = i[t - 1], i[t], i[t + 1]
+    dev4[q] = abs(ic - max(min(ip, ic), min(max(ip, ic), inx)))
+    d24[q] = abs(((v[t + 1] - v[t]) - v[t]) + v[t - 1])
+    step4[q] = abs((v[t + 1] - v[t - 1]) * half_fs) * inv_fs
+
+
 @kernel("Tuple((float64, float64, float64, int64[::1]))(float64[::1], float64[::1], float64, float64, float64[:, ::1])")
 def _fit_rows(v, i, fs, offset, a):
     """The regressor rows of the capacitor fit over samples 2..n-3 of ``v`` [V], ``i`` [A]
@@ -312,7 +323,12 @@ def _fit_rows(v, i, fs, offset, a):
     m = n - 4
     half_fs = 0.5 * fs
     # Pass 1: the sums of the smoothed V and of the current and its square, each in 4
-    # interleaved partial sums (4 independent additions per step instead of one chain).
+    # interleaved partial sums (4 independent additions per step instead of one chain), and
+    # at every 4th sample (the first of each step) the robust levels' subsamples: the
+    # current's distance from its 3-sample median, |d²V| and the half two-sample step.
+    ns = (m + 3) // 4
+    dev4, d24, step4 = np.empty(ns), np.empty(ns), np.empty(ns)
+    inv_fs = 1.0 / fs
     s0 = s1 = s2 = s3 = p0 = p1 = p2 = p3 = q0 = q1 = q2 = q3 = 0.0
     t = 2
     while t + 3 <= n - 3:
@@ -329,26 +345,19 @@ def _fit_rows(v, i, fs, offset, a):
         q1 += c1 * c1
         q2 += c2 * c2
         q3 += c3 * c3
+        _subsample(v, i, t, half_fs, inv_fs, dev4, d24, step4)
         t += 4
     while t <= n - 3:
         s0 += _tap3(v[t - 1], v[t], v[t + 1])
         p0 += i[t]
         q0 += i[t] * i[t]
+        if (t - 2) % 4 == 0:
+            _subsample(v, i, t, half_fs, inv_fs, dev4, d24, step4)
         t += 1
     ends = (v[0] + v[n - 1]) + (_tap3(v[0], v[1], v[2]) + _tap3(v[n - 3], v[n - 2], v[n - 1]))
     v_mean = ((s0 + s1) + (s2 + s3) + ends) / n
     im = ((p0 + p1) + (p2 + p3)) / m
     i_std = np.sqrt(max(((q0 + q1) + (q2 + q3)) / m - im * im, 0.0))
-    # Every 4th sample: the robust levels of the spike and corner tests.
-    ns = (m + 3) // 4
-    dev4, d24, step4 = np.empty(ns), np.empty(ns), np.empty(ns)
-    inv_fs = 1.0 / fs
-    for q in range(ns):
-        t = 4 * q + 2
-        ip, ic, inx = i[t - 1], i[t], i[t + 1]
-        dev4[q] = abs(ic - max(min(ip, ic), min(max(ip, ic), inx)))
-        d24[q] = abs(((v[t + 1] - v[t]) - v[t]) + v[t - 1])
-        step4[q] = abs((v[t + 1] - v[t - 1]) * half_fs) * inv_fs
     thr = max(8 * 1.4826 * select_kth(dev4, ns // 2), 0.05 * i_std) + 1e-18
     step99 = select_extreme(step4, ns - 1 - int(0.99 * (ns - 1)), True)
     thr2 = max(0.5 * step99, 8 * (1.4826 * select_kth(d24, ns // 2)), 1e-12)
