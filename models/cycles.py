@@ -127,8 +127,22 @@ def select_extreme(x, k, largest):
         heap[q] = sign * x[q]
     for q in range(h // 2 - 1, -1, -1):
         _sift_down(heap, q, h)
-    for q in range(h, x.size):
-        y = sign * x[q]
+    q = h
+    while q + 8 <= x.size:
+        # A block of 8 is looked at value by value only when its least extreme beats the
+        # root: most blocks are passed over by one comparison (a branch-free minimum first).
+        b = sign * x[q]
+        for r in range(q + 1, q + 8):
+            b = min(b, sign * x[r])
+        if b < heap[0]:
+            for r in range(q, q + 8):
+                y = sign * x[r]
+                if y < heap[0]:
+                    heap[0] = y
+                    _sift_down(heap, 0, h)
+        q += 8
+    for r in range(q, x.size):
+        y = sign * x[r]
         if y < heap[0]:
             heap[0] = y
             _sift_down(heap, 0, h)
