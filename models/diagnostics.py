@@ -83,6 +83,8 @@ from typing import Any
 
 import numpy as np
 
+from piezowatch.models.jit import kernel
+
 # _smooth3: the 3-tap kernel matching the central difference's response on V (2nd order).
 from piezowatch.models.features import _section, _smooth3, solve_normal
 
@@ -149,21 +151,6 @@ class DiagState:
 
 def _rms(x: np.ndarray) -> float:
     return math.sqrt(float(x @ x) / x.size) if x.size else 0.0
-
-
-def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Start and end (exclusive) indices of the runs of True in ``mask``."""
-    m = np.asarray(mask, dtype=bool)
-    if not m.size:
-        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
-    ch = np.flatnonzero(m[1:] != m[:-1]) + 1    # where the value changes: one pass, one nonzero
-    up = m[ch]
-    s, e = ch[up], ch[~up]
-    if m[0]:
-        s = np.concatenate(([0], s))
-    if m[-1]:
-        e = np.concatenate((e, [m.size]))
-    return s, e
 
 
 @dataclass(frozen=True)
@@ -241,19 +228,15 @@ def _mad(x: np.ndarray) -> float:
 _SUB_MIN = 2048
 
 
-def _step(size: int) -> int:
+@kernel("intp(intp)")
+def _step(size):
+    """The stride of the regular subsample of ``size`` samples (>= _SUB_MIN of them)."""
     return max(1, size // _SUB_MIN)
 
 
 def _mad_sub(x: np.ndarray) -> float:
     """:func:`_mad` of a regular subsample of ``x`` (at least ``_SUB_MIN`` samples)."""
     return _mad(x[::_step(x.size)])
-
-
-def _diff2_sub(x: np.ndarray) -> np.ndarray:
-    """``np.diff(x, 2)[::_step(x.size - 2)]``, without computing the samples left out."""
-    k = _step(x.size - 2)
-    return x[2::k] - 2 * x[1:-1:k] + x[:-2:k]
 
 
 def _small_median(xs: list[float]) -> float:
@@ -302,19 +285,34 @@ def _far_tail_pair(x: np.ndarray, lo: int, top: int, extremes: tuple[float, floa
     """x_(lo), x_(lo + 1) from the samples within a widening margin of the near extreme, once
     they are at least the lo + 2 (from the bottom) or top + 2 (from the top) wanted (ties
     included: every sample up to the threshold is taken); None if no margin tried holds them."""
-    hi, mn = extremes
+    near, rank = _near_extreme(np.ascontiguousarray(x, dtype=np.float64), lo, top, *extremes)
+    return _pair(near, rank) if near.size else None
+
+
+@kernel("Tuple((float64[::1], intp))(float64[::1], intp, intp, float64, float64)")
+def _near_extreme(x, lo, top, hi, mn):
+    """The samples of ``x`` (max ``hi``, min ``mn``) within the first margin of the near
+    extreme (1/64, 1/16, 1/4 of the span) that holds the lo + 2 lowest (lo <= top) or the
+    top + 2 highest, and the rank of x_(lo) among them; empty if none does. Why a kernel:
+    a count and a gather per margin, where numpy made a mask, a count and a copy."""
     span = hi - mn
+    n = x.size
+    below = lo <= top
     for frac in (1 / 64, 1 / 16, 1 / 4):
-        if lo <= top:
-            mask = x <= mn + frac * span
-            if np.count_nonzero(mask) >= lo + 2:
-                return _pair(x[mask], lo)
-        else:
-            mask = x >= hi - frac * span
-            m = int(np.count_nonzero(mask))
-            if m >= top + 2:
-                return _pair(x[mask], m - 2 - top)
-    return None
+        thr = mn + frac * span if below else hi - frac * span
+        m = 0
+        for j in range(n):
+            m += np.intp(x[j] <= thr) if below else np.intp(x[j] >= thr)
+        if m < (lo + 2 if below else top + 2):
+            continue
+        near = np.empty(m)
+        k = 0
+        for j in range(n):
+            if (x[j] <= thr) if below else (x[j] >= thr):
+                near[k] = x[j]
+                k += 1
+        return near, (lo if below else m - 2 - top)
+    return np.empty(0), 0
 
 
 def _pair(x: np.ndarray, lo: int) -> tuple[float, float]:
@@ -463,7 +461,13 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     # carry dV/dt noise on slow drives) and the raw current's second differences
     # (which carry the waveform's curvature on fast ones). Both from regular subsamples
     # of the differences, only those computed.
-    noise_a = _noise(i, y, mains_wave, dv, vac, float(coef[0]), float(coef[1]), res) if noise else None
+    if not noise:
+        noise_a = None
+    elif res is not None:                        # the residual itself
+        noise_a = _noise(np.ascontiguousarray(i, dtype=np.float64), res, _EMPTY, dv, vac, 0.0, 0.0, False)
+    else:
+        noise_a = _noise(np.ascontiguousarray(i, dtype=np.float64), y, mains_wave, dv, vac,
+                         float(coef[0]), float(coef[1]), True)
     i0 = float(coef[2]) if fit_i0 else float(offset_a or 0.0)
     # Mean squares over the fitted samples from the normal equations (no pass over the
     # samples): the model C·dV/dt + G·(V - V̄), and the residual |y - A·coef|² expanded.
@@ -477,27 +481,18 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
 
 
 def _noise(i: np.ndarray, y: np.ndarray, mains_wave: np.ndarray, dv: np.ndarray, vac: np.ndarray,
-           c: float, g: float, res: np.ndarray | None = None) -> float:
-    """Current noise: the smaller of two upper bounds, the differences of the residual
-    ``y - mains - c·dv - g·vac`` (which carry dV/dt noise on slow drives) and the raw
+           c: float, g: float, model: bool = True) -> float:
+    """Current noise [A]: the smaller of two upper bounds, the differences of the residual
+    ``y - mains_wave - c·dv - g·vac`` (which carry dV/dt noise on slow drives) and the raw
     current's second differences (which carry the waveform's curvature on fast ones), over
-    samples [2, n - 2). Both from regular subsamples of the differences, only those computed;
-    ``res``: the residual when the caller has it (a constant in it cancels); ``mains_wave``
-    empty: ``y`` is already less the mains."""
-    n = i.size
-    st = _step(n - 5)
-    a0, a1 = slice(2, n - 3, st), slice(3, n - 2, st)   # np.diff(res[u])[::st] = res[a1] - res[a0]
-    if res is not None:
-        d = res[a1] - res[a0]
-    else:
-        d = y[a1] - y[a0]
-        if mains_wave.size:                      # (empty: y is already less the mains)
-            d -= mains_wave[a1] - mains_wave[a0]
-        d -= c * (dv[a1] - dv[a0])
-        d -= g * (vac[a1] - vac[a0])
-    if n <= 2 or not d.size:
-        return 1.4826 * _mad(d) / math.sqrt(2) if d.size else 0.0
-    noise_2 = 1.4826 * _mad(_diff2_sub(i)) / math.sqrt(6)
+    samples [2, n - 2); each 1.4826 MAD over the root of its differences' noise gain. Both from
+    regular subsamples of the differences, only those computed (:func:`_noise_diffs`).
+    ``model`` False: ``y`` is the residual already (a constant in it cancels); ``mains_wave``
+    empty: ``y`` is already less the mains. All float64, contiguous."""
+    d, d2 = _noise_diffs(i, y, mains_wave, dv, vac, c, g, model)
+    if not d.size:
+        return 0.0
+    noise_2 = 1.4826 * _abs_dev_median(d2, _median_of_scratch(d2)) / math.sqrt(6)   # _mad(d2)
     # The residual's bound matters only below noise_2, i.e. for a MAD below t. When no more
     # than half the deviations from the median lie below t, both middle ones are >= t: the
     # MAD is, and its second partition is skipped (the usual case: V's noise in dV/dt).
@@ -506,7 +501,41 @@ def _noise(i: np.ndarray, y: np.ndarray, mains_wave: np.ndarray, dv: np.ndarray,
     np.abs(a, out=a)
     if np.count_nonzero(a < t) <= (a.size - 1) // 2:
         return noise_2
-    return min(1.4826 * _median(a) / math.sqrt(2), noise_2)
+    return min(1.4826 * _median_of_scratch(a) / math.sqrt(2), noise_2)
+
+
+@kernel("UniTuple(float64[::1], 2)(float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], "
+        "float64, float64, boolean)")
+def _noise_diffs(i, y, mains_wave, dv, vac, c, g, model):
+    """The two subsamples :func:`_noise` takes medians of: ``np.diff(res[2:n-2])[::_step(n - 5)]``
+    of the residual ``res = y - mains_wave - c·dv - g·vac`` (``model`` False: ``y`` is it) and
+    ``np.diff(i, 2)[::_step(n - 2)]``, the same values as numpy's (the same operations in the
+    same order). Why a kernel: only the subsampled differences are formed, in one pass each,
+    where numpy made ten strided passes and their temporaries (the medians stay numpy's:
+    its partition is branch-free, a compiled quickselect's mispredictions cost 3x more)."""
+    n = i.size
+    st = _step(n - 5)
+    m = (n - 5 + st - 1) // st if n > 5 else 0  # len(range(2, n - 3, st))
+    d = np.empty(m)
+    for j in range(m):
+        a0 = 2 + j * st
+        e = y[a0 + 1] - y[a0]
+        if model:
+            if mains_wave.size:
+                e -= mains_wave[a0 + 1] - mains_wave[a0]
+            e -= c * (dv[a0 + 1] - dv[a0])
+            e -= g * (vac[a0 + 1] - vac[a0])
+        d[j] = e
+    k = _step(n - 2)
+    m2 = (n - 2 + k - 1) // k if n > 2 else 0
+    d2 = np.empty(m2)
+    for j in range(m2):
+        b = j * k
+        d2[j] = i[b + 2] - 2 * i[b + 1] + i[b]
+    return d, d2
+
+
+_EMPTY = np.zeros(0)
 
 
 # A healthy periodic drive's fit leaves 0.5-3 % of the model's rms; a drop-out, a broken
@@ -600,7 +629,7 @@ def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, An
     # The noise from the residual's differences, in which V̄ and the mains' split cancel.
     return {"c_f": c, "g_s": g, "i0_a": i0, "i0_fitted": True, "dv": dv, "vac": None,
             "i_clean": ic, "mains_wave_a": mains_wave,
-            "noise_a": _noise(i, ic, np.zeros(0), dv, vs, c, g),
+            "noise_a": _noise(i, ic, _EMPTY, np.ascontiguousarray(dv), np.ascontiguousarray(vs), c, g, True),
             "model_rms_a": fit["model_rms_a"], "residual_rms_a": fit["residual_rms_a"], "v_mean_v": v_mean,
             "rms_dv": rms_dv, "rms_vac": _sqrt0(ms_vac)}
 
@@ -617,23 +646,56 @@ def _stuck(x: np.ndarray, extremes: tuple[float, float] | None = None) -> bool:
     return hi - lo == 0.0
 
 
-def _saturated_frac(x: np.ndarray, extremes: tuple[float, float] | None = None) -> float:
-    """Fraction of samples sitting exactly at the extreme in runs >= 3 (an ADC or amplifier rail).
-    ``extremes``: (max, min) of ``x`` when the caller has them."""
-    if x.size < 8:
-        return 0.0
-    hi, lo = extremes if extremes is not None else (float(x.max()), float(x.min()))
-    if hi - lo == 0.0:
-        return 0.0
+@kernel("intp(float64[::1], float64, float64)")
+def _rail_samples(x, hi, lo):
+    """Samples of finite ``x`` sitting exactly at its max ``hi`` or min ``lo`` in runs >= 3
+    (an ADC or amplifier rail); 0 below 8 samples or for a constant channel. Why a kernel:
+    one counting pass (vectorised), and the run search only when an extreme is held by 3
+    samples or more (rarely: a rail), where numpy made two masks, two counts and a search."""
+    n = x.size
+    if n < 8 or hi - lo == 0.0:
+        return 0
+    at_hi = at_lo = 0
+    for j in range(n):
+        at_hi += np.intp(x[j] == hi)
+        at_lo += np.intp(x[j] == lo)
+    if at_hi < 3 and at_lo < 3:
+        return 0                                 # no run of 3 possible (the usual case)
     tot = 0
-    for ext in (hi, lo):
-        at = x == ext
-        if np.count_nonzero(at) < 3:
-            continue  # no run of 3 possible (the usual case: one sample at the extreme)
-        s, e = _runs(at)
-        ln = e - s
-        tot += int(ln[ln >= 3].sum())
-    return tot / x.size
+    run_hi = run_lo = 0
+    for j in range(n + 1):
+        e = x[j] if j < n else np.nan            # a NaN past the end closes the last runs
+        if e == hi:
+            run_hi += 1
+        else:
+            if run_hi >= 3:
+                tot += run_hi
+            run_hi = 0
+        if e == lo:
+            run_lo += 1
+        else:
+            if run_lo >= 3:
+                tot += run_lo
+            run_lo = 0
+    return tot
+
+
+@kernel("intp(float64[::1], float64)")
+def _flat_at_limit(i, lim):
+    """Samples of ``i`` [A] within 3 % of the driver's current limit ``lim`` [A] (either sign)
+    in runs >= 3: the current held at the limit, not passing through it. A kernel: one pass."""
+    tot = 0
+    run = 0
+    for e in i:
+        if abs(abs(e) / lim - 1.0) <= 0.03:
+            run += 1
+        else:
+            if run >= 3:
+                tot += run
+            run = 0
+    if run >= 3:
+        tot += run
+    return tot
 
 
 def _bin_key(vpp: float, w_eff: float) -> str:
@@ -667,8 +729,8 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     """
     cfg = {**DEFAULTS, **(config or {})}
     st = state.copy()
-    v = np.asarray(v, dtype=np.float64)
-    i = np.asarray(i, dtype=np.float64)
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    i = np.ascontiguousarray(i, dtype=np.float64)
     n = v.size
     dur_ns = int(round(n * 1e9 / fs))
     t_mid = t0_ns + dur_ns // 2
@@ -682,7 +744,7 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     # Sensor faults first: the other signals are computed on finite samples only.
     code = 0
     if displacement is not None:
-        displacement = np.asarray(displacement, dtype=np.float64)
+        displacement = np.ascontiguousarray(displacement, dtype=np.float64)
     chans = [v, i] + ([displacement] if displacement is not None else [])
     # Each channel's (max, min), wanted anyway: both finite exactly when every sample is
     # (NaN propagates through max and min, an infinity is one of them).
@@ -720,7 +782,8 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     # constant voltage is not flagged: a driver holding a DC level looks the same.
     if present and _stuck(i, ext_i):
         code |= 1
-    if _saturated_frac(i, ext_i) > 0.01 or (displacement is not None and _saturated_frac(displacement, ext_d) > 0.01):
+    if (_rail_samples(i, *ext_i) / n > 0.01
+            or (displacement is not None and _rail_samples(displacement, *ext_d) / max(displacement.size, 1) > 0.01)):
         code |= 2
     if displacement is not None and _stuck(displacement, ext_d) and vpp >= cfg["drive_min_vpp_v"]:
         code |= 1
@@ -771,7 +834,9 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
                 # Drop-outs of tens of ms barely move the window's current; a window where
                 # it mostly vanished is a broken wire's onset, not a drop-out. The
                 # expectation is the healthy C·dV/dt: no fit to be fooled.
-                out["dropout_count"] = float(_dropouts(ic, off, c_ref * dv + (fit["i0_a"] - off), noise, fs, cfg, st))
+                cnt, st.ended_silent = _dropouts(ic, np.ascontiguousarray(dv), c_ref, fit["i0_a"], off, noise, fs,
+                                                 cfg, st.ended_silent)
+                out["dropout_count"] = float(cnt)
             else:
                 st.ended_silent = False
         else:
@@ -827,10 +892,7 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     if lim:
         # Flat at the limit (within 3 %) for a good part of the window; a current
         # merely passing through that band spends little time in it.
-        at_lim = np.abs(np.abs(ic) / float(lim) - 1.0) <= 0.03
-        s, e = _runs(at_lim)
-        flat = int((e - s)[(e - s) >= 3].sum())
-        out["driver_saturated"] = 1.0 if flat / n > 0.15 else 0.0
+        out["driver_saturated"] = 1.0 if _flat_at_limit(ic, float(lim)) / n > 0.15 else 0.0
 
     # Displacement: stroke per charge (depolarisation) and per volt (wear).
     spv = None
@@ -859,17 +921,21 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     return _finish(out, st, t_mid, cfg), st
 
 
-def _dropouts(i: np.ndarray, off: float, i_exp: np.ndarray, noise: float, fs: float, cfg: dict[str, Any],
-              st: DiagState) -> int:
-    """Count current drop-outs: runs of large expected, near-zero measured current ``i - off``
-    (``i_exp`` is already less the offset)."""
-    exp_rms = _rms(i_exp)
+def _dropouts(i: np.ndarray, dv: np.ndarray, c_ref: float, i0_a: float, off: float, noise: float, fs: float,
+              cfg: dict[str, Any], ended_silent: bool) -> tuple[int, bool]:
+    """Current drop-outs in a window, and whether it ends inside one (state in, state out:
+    ``ended_silent``, the previous window's answer, so a drop-out across the boundary counts
+    once). A drop-out is a run of at least ``dropout_min_s`` and 5 samples where the expected
+    current ``c_ref·dv + i0_a - off`` [A] (``dv``: dV/dt [V/s], float64 contiguous) is large but
+    the measured one ``|i - off|`` is below ``silent_frac`` of it (and 3 noise [A]); the samples
+    where the expectation is small do not break a run, a run over 80 % of the window is a
+    broken wire."""
+    k0 = i0_a - off
+    exp_rms, d2 = _expectation(dv, c_ref, k0)
     if exp_rms < cfg["snr_min"] * max(noise, 1e-18):
-        st.ended_silent = False
-        return 0  # the fit says there is no current at all: a broken wire, not drop-outs
+        return 0, False   # the fit says there is no current at all: a broken wire, not drop-outs
     # "Large" must be large against the expectation's own noise too (dV/dt of a noisy
     # voltage near a slow waveform's peak is mostly noise).
-    d2 = _diff2_sub(i_exp)
     floor = max(exp_rms, 5 * noise)
     e_noise = 0.0
     if d2.size:
@@ -878,37 +944,100 @@ def _dropouts(i: np.ndarray, off: float, i_exp: np.ndarray, noise: float, fs: fl
         # than half lie within t of it: MAD <= t, and its partitions are skipped.
         t = floor * math.sqrt(6) / (5 * 1.4826) * (1 - 1e-9)
         if not np.count_nonzero(np.abs(d2) <= t / 2) > d2.size // 2:
-            e_noise = 1.4826 * _mad(d2) / math.sqrt(6)
-    a_exp = np.abs(i_exp)
-    big = a_exp > max(floor, 5 * e_noise)        # the samples looked at
-    n_big = int(np.count_nonzero(big))
+            e_noise = 1.4826 * _abs_dev_median(d2, _median_of_scratch(d2)) / math.sqrt(6)   # _mad(d2)
+    return _silent_runs(i, dv, c_ref, k0, off, max(floor, 5 * e_noise), 3 * noise, float(cfg["silent_frac"]),
+                        fs, float(cfg["dropout_min_s"]), ended_silent)
+
+
+@kernel("Tuple((float64, float64[::1]))(float64[::1], float64, float64)")
+def _expectation(dv, c_ref, k0):
+    """rms over the window of the expected current ``c_ref·dv + k0`` [A] and its second
+    differences' subsample ``np.diff(i_exp, 2)[::_step(n - 2)]`` (the same values as numpy's
+    from the materialised expectation). Why a kernel: the expectation is never materialised
+    (numpy: five passes and two temporaries); four partial sums, so the additions do not
+    wait on one another (the sum is the dot product's to rounding)."""
+    n = dv.size
+    s0 = s1 = s2 = s3 = 0.0
+    n4 = n // 4 * 4
+    for j in range(0, n4, 4):
+        e0, e1 = c_ref * dv[j] + k0, c_ref * dv[j + 1] + k0
+        e2, e3 = c_ref * dv[j + 2] + k0, c_ref * dv[j + 3] + k0
+        s0 += e0 * e0
+        s1 += e1 * e1
+        s2 += e2 * e2
+        s3 += e3 * e3
+    for j in range(n4, n):
+        e0 = c_ref * dv[j] + k0
+        s0 += e0 * e0
+    exp_rms = math.sqrt(((s0 + s1) + (s2 + s3)) / n) if n else 0.0
+    k = _step(n - 2)
+    m2 = (n - 2 + k - 1) // k if n > 2 else 0
+    d2 = np.empty(m2)
+    for j in range(m2):
+        b = j * k
+        d2[j] = (c_ref * dv[b + 2] + k0) - 2 * (c_ref * dv[b + 1] + k0) + (c_ref * dv[b] + k0)
+    return exp_rms, d2
+
+
+@kernel("boolean(intp, intp, intp, float64, float64, float64, boolean)")
+def _is_dropout(first, last, size, fs, min_s, whole_s, continued):
+    """A run of ``size`` silent samples from sample ``first`` to ``last`` is a drop-out: it
+    lasts ``min_s`` [s] and 5 samples, is not most of the window (``whole_s`` [s]: a broken
+    wire) and does not continue the previous window's (``continued``)."""
+    span_s = (last - first) / fs
+    return span_s >= min_s and size >= 5 and not span_s >= whole_s and not continued
+
+
+@kernel("Tuple((intp, boolean))(float64[::1], float64[::1], float64, float64, float64, float64, float64, float64, "
+        "float64, float64, boolean)")
+def _silent_runs(i, dv, c_ref, k0, off, big_min, q_min, silent_frac, fs, min_s, ended_silent):
+    """The drop-outs of :func:`_dropouts` and the new ``ended_silent``: among the samples
+    looked at (expectation ``|c_ref·dv + k0|`` [A] above ``big_min``), runs of silent ones
+    (``|i - off|`` below ``silent_frac`` of the expectation and ``q_min``), a run one of
+    consecutive ranks among those looked at; counted when it lasts ``min_s`` [s] and 5
+    samples and is not 80 % of the window, nor (``ended_silent``) the continuation of the
+    previous window's. Fewer than 3 samples looked at: (0, unchanged). Why a kernel: one
+    pass, where numpy made ten (masks, their product, two index searches, the runs)."""
+    n = i.size
+    # Whether a sample is looked at is a coin toss on a triangle's flat |dV/dt|: a branch
+    # on it is mispredicted half the time (~20 cycles each). So first a count without
+    # branches, which settles the usual window (no silent sample); the runs only after.
+    n_big = n_quiet = 0
+    for j in range(n):
+        a_exp = abs(c_ref * dv[j] + k0)
+        q = a_exp * silent_frac
+        q = q_min if q < q_min else q
+        n_big += np.intp(a_exp > big_min)
+        n_quiet += np.intp(a_exp > big_min) * np.intp(abs(i[j] - off) < q)
     if n_big < 3:
-        return 0
-    # Silent: the measured current under silent_frac of a large expectation. Found by
-    # whole-array passes; only the (few) silent samples are gathered: a run of silent
-    # samples among those looked at is one of consecutive ranks among them.
-    q = np.multiply(a_exp, cfg["silent_frac"])
-    np.maximum(q, 3 * noise, out=q)
-    x = np.subtract(i, off)
-    np.abs(x, out=x)
-    quiet = np.less(x, q)
-    quiet &= big
-    p = np.flatnonzero(quiet)
-    if p.size == 0:
-        st.ended_silent = False
-        return 0
-    rank = np.searchsorted(np.flatnonzero(big), p)   # p's rank among the samples looked at
-    cut = np.flatnonzero(rank[1:] != rank[:-1] + 1) + 1
-    first = np.concatenate(([0], cut))            # each run's first and last silent sample
-    last = np.concatenate((cut, [p.size])) - 1
-    s, e = rank[first], rank[last] + 1            # the runs in ranks (e exclusive)
-    span_s = (p[last] - p[first]) / fs
-    whole = span_s >= 0.8 * i.size / fs  # the whole window silent: a broken wire, not a drop-out
-    real = (span_s >= cfg["dropout_min_s"]) & ((e - s) >= 5) & ~whole
-    if st.ended_silent and s[0] == 0:
-        real[0] = False  # continues the previous window's drop-out
-    st.ended_silent = bool(e[-1] == n_big)
-    return int(real.sum())
+        return 0, ended_silent
+    if n_quiet == 0:
+        return 0, False
+    whole_s = 0.8 * n / fs
+    n_big = 0
+    count = 0
+    start_rank = first = last = 0
+    in_run = False
+    for j in range(n):
+        a_exp = abs(c_ref * dv[j] + k0)
+        big = a_exp > big_min
+        q = a_exp * silent_frac
+        q = q_min if q < q_min else q
+        quiet = big & (abs(i[j] - off) < q)
+        if quiet:
+            if not in_run:
+                in_run, start_rank, first = True, n_big, j
+            last = j
+        elif in_run and big:                     # a loud sample looked at closes the run
+            in_run = False
+            if _is_dropout(first, last, n_big - start_rank, fs, min_s, whole_s, ended_silent and start_rank == 0):
+                count += 1
+        n_big += np.intp(big)
+    if in_run:                                   # the last run reaches the last sample looked at
+        if _is_dropout(first, last, n_big - start_rank, fs, min_s, whole_s, ended_silent and start_rank == 0):
+            count += 1
+        return count, True
+    return count, False
 
 
 def _session_drift(base: dict, key: str, cold: float | None, drift: float | None) -> float | None:

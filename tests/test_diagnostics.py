@@ -460,11 +460,7 @@ def test_order_statistics_helpers_match_numpy():
             assert dg._mad(x) == float(np.median(np.abs(x - np.median(x))))
             for qs in ((0.5, 99.5), (0.0, 100.0), (50.0,), (1.0, 25.0, 99.99)):
                 assert dg._percentiles(x, qs) == [float(p) for p in np.percentile(x, qs)]
-            mask = rng.random(n) < 0.6
-            d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
-            s, e = dg._runs(mask)
-            np.testing.assert_array_equal(s, np.flatnonzero(d == 1))
-            np.testing.assert_array_equal(e, np.flatnonzero(d == -1))
+    # (the run searches are kernels now: tests/test_diagnostics_kernels.py pins them)
 
 
 def _sim_windows(preset, faults, seconds, seed):
@@ -650,7 +646,9 @@ def test_dropout_count_matches_the_gathering_rule():
         for ended in (False, True):
             sa, sb = DiagState(ended_silent=ended), DiagState(ended_silent=ended)
             off = float(rng.choice([0.0, 3e-6]))
-            assert dg._dropouts(i, off, i_exp, 1e-5, fs, cfg, sa) == _dropouts_by_gathering(i, off, i_exp, 1e-5, fs, cfg, sb)
+            # the kernel's expectation is c_ref·dv + i0_a - off: here i_exp·1 + 0, exactly
+            count, sa.ended_silent = dg._dropouts(i, i_exp, 1.0, off, off, 1e-5, fs, cfg, sa.ended_silent)
+            assert count == _dropouts_by_gathering(i, off, i_exp, 1e-5, fs, cfg, sb)
             assert sa.ended_silent == sb.ended_silent
 
 
@@ -674,7 +672,7 @@ def test_noise_is_the_smaller_of_its_two_bounds():
         r = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / np.sqrt(2)
         d2 = np.diff(i, 2)[::dg._step(n - 2)]
         b = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / np.sqrt(6)
-        got = dg._noise(i, y, np.zeros(0), dv, vs, c, g)
+        got = dg._noise(i, y, np.zeros(0), dv, vs, c, g, True)
         assert got == pytest.approx(min(r, b), rel=1e-12, abs=0)
         wins.add(r < b)
     assert wins == {True, False}
