@@ -509,8 +509,8 @@ def _noise(i: np.ndarray, y: np.ndarray, mains_wave: np.ndarray, dv: np.ndarray,
 def _noise_diffs(i, y, mains_wave, dv, vac, c, g, model):
     """The two subsamples :func:`_noise` takes medians of: ``np.diff(res[2:n-2])[::_step(n - 5)]``
     of the residual ``res = y - mains_wave - c·dv - g·vac`` (``model`` False: ``y`` is it) and
-    ``np.diff(i, 2)[::_step(n - 2)]``, the same values as numpy's (the same operations in the
-    same order). Why a kernel: only the subsampled differences are formed, in one pass each,
+    the second differences ``i[j + 2] - 2·i[j + 1] + i[j]``, j = 0, k, 2k, ... (k =
+    ``_step(n - 2)``), the values numpy gave (the same operations in the same order). Why a kernel: only the subsampled differences are formed, in one pass each,
     where numpy made ten strided passes and their temporaries (the medians stay numpy's:
     its partition is branch-free, a compiled quickselect's mispredictions cost 3x more)."""
     n = i.size
@@ -951,9 +951,10 @@ def _dropouts(i: np.ndarray, dv: np.ndarray, c_ref: float, i0_a: float, off: flo
 
 @kernel("Tuple((float64, float64[::1]))(float64[::1], float64, float64)")
 def _expectation(dv, c_ref, k0):
-    """rms over the window of the expected current ``c_ref·dv + k0`` [A] and its second
-    differences' subsample ``np.diff(i_exp, 2)[::_step(n - 2)]`` (the same values as numpy's
-    from the materialised expectation). Why a kernel: the expectation is never materialised
+    """rms over the window of the expected current ``i_exp = c_ref·dv + k0`` [A] and the
+    regular subsample of its second differences ``i_exp[j + 2] - 2·i_exp[j + 1] + i_exp[j]``,
+    j = 0, k, 2k, ... (k = ``_step(n - 2)``), the values numpy gave from the materialised
+    expectation. Why a kernel: the expectation is never materialised
     (numpy: five passes and two temporaries); four partial sums, so the additions do not
     wait on one another (the sum is the dot product's to rounding)."""
     n = dv.size

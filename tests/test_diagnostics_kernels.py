@@ -1,0 +1,229 @@
+"""The diagnostics' compiled kernels (models/diagnostics.py) against the numpy rules they replace.
+
+Each reference below is the numpy code the kernel took over (or a plain restatement of
+its rule); inputs include the awkward ones: a constant signal, windows of a few samples,
+a single cycle, a quantised current (ties), runs at the window's ends.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from piezowatch.models import diagnostics as dg
+
+FS = 20_000.0
+
+
+def _inputs(n, kind, rng):
+    """A current-like signal of n samples: noise, a constant, one cycle, or quantised."""
+    t = np.arange(n) / FS
+    if kind == "constant":
+        return np.full(n, 0.0123)
+    if kind == "cycle":                                   # a single cycle over the window
+        return 0.01 * np.sin(2 * np.pi * t * FS / max(n, 1)) + 1e-5 * rng.standard_normal(n)
+    if kind == "quantised":                               # a 12-bit ADC: many ties
+        return np.round((0.01 * np.sin(2 * np.pi * 130 * t) + 2e-4 * rng.standard_normal(n)) / 6.1e-5) * 6.1e-5
+    return 1e-3 * rng.standard_normal(n)
+
+
+KINDS = ["noise", "constant", "cycle", "quantised"]
+SIZES = [0, 1, 2, 3, 5, 6, 7, 16, 100, 2053, 10_000, 10_001]
+
+
+def _noise_diffs_numpy(i, y, mains_wave, dv, vac, c, g, model):
+    """The differences as diagnostics._noise formed them with numpy (before the kernel)."""
+    n = i.size
+    st = dg._step(n - 5)
+    a0, a1 = slice(2, n - 3, st), slice(3, n - 2, st)
+    d = y[a1] - y[a0]
+    if model:
+        if mains_wave.size:
+            d -= mains_wave[a1] - mains_wave[a0]
+        d -= c * (dv[a1] - dv[a0])
+        d -= g * (vac[a1] - vac[a0])
+    k = dg._step(n - 2)
+    d2 = i[2::k] - 2 * i[1:-1:k] + i[:-2:k]
+    return d, d2
+
+
+def _noise_numpy(i, y, mains_wave, dv, vac, c, g, model=True):
+    """diagnostics._noise as it was in numpy: medians of the differences, the skip rule."""
+    d, d2 = _noise_diffs_numpy(i, y, mains_wave, dv, vac, c, g, model)
+    if i.size <= 2 or not d.size:
+        return 1.4826 * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(2) if d.size else 0.0
+    noise_2 = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / math.sqrt(6)
+    t = noise_2 * math.sqrt(2) / 1.4826 * (1 + 1e-9)
+    a = np.abs(d - np.median(d))
+    if np.count_nonzero(a < t) <= (a.size - 1) // 2:
+        return noise_2
+    return min(1.4826 * float(np.median(a)) / math.sqrt(2), noise_2)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_noise_differences_and_noise_match_numpy(kind):
+    rng = np.random.default_rng(1)
+    for n in SIZES:
+        for trial in range(4):
+            i = _inputs(n, kind, rng)
+            y = i + 1e-4 * rng.standard_normal(n) * (trial % 2)
+            dv, vac = 1e3 * rng.standard_normal(n), 10 * rng.standard_normal(n)
+            mw = 1e-4 * np.sin(np.arange(n) * 0.0157) if trial >= 2 else np.zeros(0)
+            c, g = float(rng.uniform(-1, 1)) * 1e-6, float(rng.uniform(-1, 1)) * 1e-5
+            for model in (True, False):
+                d, d2 = dg._noise_diffs(i, y, mw, dv, vac, c, g, model)
+                rd, rd2 = _noise_diffs_numpy(i, y, mw, dv, vac, c, g, model)
+                np.testing.assert_array_equal(d, rd)          # the same operations: bit for bit
+                np.testing.assert_array_equal(d2, rd2)
+                assert dg._noise(i, y, mw, dv, vac, c, g, model) == _noise_numpy(i, y, mw, dv, vac, c, g, model)
+
+
+def _expectation_numpy(dv, c_ref, k0):
+    i_exp = c_ref * dv + k0
+    rms = math.sqrt(float(i_exp @ i_exp) / i_exp.size) if i_exp.size else 0.0
+    k = dg._step(i_exp.size - 2)
+    return rms, i_exp[2::k] - 2 * i_exp[1:-1:k] + i_exp[:-2:k]   # the old _diff2_sub(i_exp)
+
+
+@pytest.mark.parametrize("kind", KINDS + ["ramp"])
+def test_expectation_matches_numpy(kind):
+    rng = np.random.default_rng(2)
+    for n in SIZES:
+        dv = np.full(n, 2e3) if kind == "ramp" else 1e4 * _inputs(n, kind, rng)   # ramp: constant dV/dt
+        for c_ref, k0 in ((1e-6, 0.0), (2.2e-6, 3e-6), (1.0, -1e-3)):
+            rms, d2 = dg._expectation(dv, c_ref, k0)
+            r_rms, r_d2 = _expectation_numpy(dv, c_ref, k0)
+            assert rms == pytest.approx(r_rms, rel=1e-13, abs=0)   # four partial sums: rounding only
+            np.testing.assert_array_equal(d2, r_d2)
+
+
+def _dropouts_numpy(i, off, i_exp, noise, fs, cfg, ended, exp_rms=None):
+    """The drop-out count as the numpy code of diagnostics had it (masks, ranks, runs);
+    ``exp_rms``: the expectation's rms when given (else its dot product's)."""
+    if exp_rms is None:
+        exp_rms = math.sqrt(float(i_exp @ i_exp) / i_exp.size) if i_exp.size else 0.0
+    if exp_rms < cfg["snr_min"] * max(noise, 1e-18):
+        return 0, False
+    k = dg._step(i_exp.size - 2)
+    d2 = i_exp[2::k] - 2 * i_exp[1:-1:k] + i_exp[:-2:k]
+    floor = max(exp_rms, 5 * noise)
+    e_noise = 0.0
+    if d2.size:
+        t = floor * math.sqrt(6) / (5 * 1.4826) * (1 - 1e-9)
+        if not np.count_nonzero(np.abs(d2) <= t / 2) > d2.size // 2:
+            e_noise = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / math.sqrt(6)
+    a_exp = np.abs(i_exp)
+    big = a_exp > max(floor, 5 * e_noise)
+    n_big = int(np.count_nonzero(big))
+    if n_big < 3:
+        return 0, ended
+    quiet = (np.abs(i - off) < np.maximum(a_exp * cfg["silent_frac"], 3 * noise)) & big
+    p = np.flatnonzero(quiet)
+    if p.size == 0:
+        return 0, False
+    rank = np.searchsorted(np.flatnonzero(big), p)
+    cut = np.flatnonzero(rank[1:] != rank[:-1] + 1) + 1
+    first, last = np.concatenate(([0], cut)), np.concatenate((cut, [p.size])) - 1
+    s, e = rank[first], rank[last] + 1
+    span_s = (p[last] - p[first]) / fs
+    real = (span_s >= cfg["dropout_min_s"]) & ((e - s) >= 5) & ~(span_s >= 0.8 * i.size / fs)
+    if ended and s[0] == 0:
+        real[0] = False
+    return int(real.sum()), bool(e[-1] == n_big)
+
+
+def test_dropouts_match_numpy_on_awkward_windows():
+    rng = np.random.default_rng(3)
+    cfg = dict(dg.DEFAULTS)
+    cases = []
+    for n in (0, 1, 2, 3, 4, 8, 40, 400, 10_000):
+        t = np.arange(n) / FS
+        sine = 0.01 * np.sin(2 * np.pi * 100 * t)
+        tri = 0.01 * np.sign(np.sin(2 * np.pi * 50 * t))          # a triangle's flat |dV/dt|
+        one = 0.01 * np.sin(2 * np.pi * t * FS / max(n, 1))      # a single cycle
+        for i_exp in (sine, tri, one, np.full(n, 0.01), np.zeros(n)):
+            for meas in ("healthy", "gaps", "silent", "quantised", "start_end"):
+                i = i_exp + 1e-5 * rng.standard_normal(n)
+                if meas == "gaps":
+                    for _ in range(3):
+                        a = int(rng.integers(0, max(n, 1)))
+                        i[a:a + int(rng.integers(1, 600))] = 0.0
+                elif meas == "silent":
+                    i = 1e-5 * rng.standard_normal(n)
+                elif meas == "quantised":
+                    i = np.round(i / 6.1e-5) * 6.1e-5
+                    i[n // 3:n // 3 + n // 10] = 0.0
+                elif meas == "start_end":                         # drop-outs at both ends
+                    i[:n // 8] = 0.0
+                    i[n - n // 8:] = 0.0
+                cases.append((i, i_exp))
+    for i, i_exp in cases:
+        # Given the same rms: a sample "large" when above the rms is decided by the sum's last
+        # bit where |i_exp| equals it (a constant expectation; a single cycle whose samples
+        # fall on 1/8 of it), in numpy as here. The rms itself is pinned to rounding by
+        # test_expectation_matches_numpy (four partial sums against BLAS's dot product).
+        exp_rms = dg._expectation(i_exp, 1.0, 0.0)[0]
+        for ended in (False, True):
+            for off in (0.0, 3e-6):
+                got = dg._dropouts(i, i_exp, 1.0, off, off, 1e-5, FS, cfg, ended)  # expectation 1·i_exp + 0
+                assert got == _dropouts_numpy(i, off, i_exp, 1e-5, FS, cfg, ended, exp_rms)
+
+
+def _run_total_numpy(mask):
+    """Samples of mask in runs of True >= 3 (the numpy run search diagnostics had)."""
+    d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
+    ln = np.flatnonzero(d == -1) - np.flatnonzero(d == 1)
+    return int(ln[ln >= 3].sum())
+
+
+def _rails_numpy(x):
+    if x.size < 8:
+        return 0
+    hi, lo = float(x.max()), float(x.min())
+    if hi - lo == 0.0:
+        return 0
+    return _run_total_numpy(x == hi) + _run_total_numpy(x == lo)
+
+
+def test_rail_samples_match_numpy():
+    rng = np.random.default_rng(4)
+    for n in (0, 3, 7, 8, 9, 50, 10_000):
+        for kind in KINDS + ["clipped", "rails_at_ends", "pairs"]:
+            x = _inputs(n, kind if kind in KINDS else "noise", rng)
+            if kind == "clipped":
+                x = np.clip(x, -1e-3, 1.2e-3)
+            elif kind == "rails_at_ends" and n:
+                x[:3], x[-4:] = x.max() + 1, x.min() - 1
+            elif kind == "pairs" and n >= 8:                      # at the extremes, but in runs of 2
+                x[1:3], x[5:7] = x.max() + 1, x.min() - 1
+            hi, lo = (float(x.max()), float(x.min())) if n else (0.0, 0.0)
+            assert dg._rail_samples(x, hi, lo) == _rails_numpy(x)
+
+
+def test_flat_at_limit_matches_numpy():
+    rng = np.random.default_rng(5)
+    for n in (0, 1, 2, 3, 10, 10_000):
+        for kind in KINDS + ["limited"]:
+            i = _inputs(n, kind if kind in KINDS else "cycle", rng)
+            if kind == "limited":
+                i = np.clip(i, -0.006, 0.006)                     # a driver at its current limit
+            for lim in (0.006, 0.0123, 1e-3):
+                ref = _run_total_numpy(np.abs(np.abs(i) / lim - 1.0) <= 0.03)
+                assert dg._flat_at_limit(i, lim) == ref
+
+
+def test_far_tails_match_numpy_on_awkward_arrays():
+    rng = np.random.default_rng(6)
+    for n in (4096, 10_000):
+        for kind in KINDS + ["two_levels"]:
+            x = _inputs(n, kind if kind in KINDS else "noise", rng)
+            if kind == "two_levels":
+                x = np.where(x > 0, 1e-6, -1e-6)
+            qs = (0.5, 99.5, 0.01, 99.99)
+            assert dg._percentiles(x, qs) == [float(p) for p in np.percentile(x, qs)]
+            assert dg._percentiles(x, qs, (float(x.max()), float(x.min()))) == [float(p) for p in np.percentile(x, qs)]
+
+
+def test_step_is_the_subsample_stride():
+    for size in (-5, -1, 0, 1, 2047, 2048, 4095, 4096, 10_000, 10**7):
+        assert dg._step(size) == max(1, size // 2048)
