@@ -510,9 +510,11 @@ def _noise_diffs(i, y, mains_wave, dv, vac, c, g, model):
     """The two subsamples :func:`_noise` takes medians of: ``np.diff(res[2:n-2])[::_step(n - 5)]``
     of the residual ``res = y - mains_wave - c·dv - g·vac`` (``model`` False: ``y`` is it) and
     the second differences ``i[j + 2] - 2·i[j + 1] + i[j]``, j = 0, k, 2k, ... (k =
-    ``_step(n - 2)``), the values numpy gave (the same operations in the same order). Why a kernel: only the subsampled differences are formed, in one pass each,
-    where numpy made ten strided passes and their temporaries (the medians stay numpy's:
-    its partition is branch-free, a compiled quickselect's mispredictions cost 3x more)."""
+    ``_step(n - 2)``), the values numpy gave (the same operations in the same order). Why a
+    kernel: only the subsampled differences are formed, in one pass each, where numpy made
+    ten strided passes and their temporaries. The medians stay numpy's: its partition is
+    branch-free (SIMD), where a compiled quickselect on a fresh window mispredicts its
+    comparisons and took 2-3x longer."""
     n = i.size
     st = _step(n - 5)
     m = (n - 5 + st - 1) // st if n > 5 else 0  # len(range(2, n - 3, st))
@@ -954,9 +956,9 @@ def _expectation(dv, c_ref, k0):
     """rms over the window of the expected current ``i_exp = c_ref·dv + k0`` [A] and the
     regular subsample of its second differences ``i_exp[j + 2] - 2·i_exp[j + 1] + i_exp[j]``,
     j = 0, k, 2k, ... (k = ``_step(n - 2)``), the values numpy gave from the materialised
-    expectation. Why a kernel: the expectation is never materialised
-    (numpy: five passes and two temporaries); four partial sums, so the additions do not
-    wait on one another (the sum is the dot product's to rounding)."""
+    expectation. Why a kernel: the expectation is never materialised (numpy: five passes
+    and two temporaries); four partial sums, so the additions do not wait on one another
+    (the sum is the dot product's to rounding; it only sets thresholds)."""
     n = dv.size
     s0 = s1 = s2 = s3 = 0.0
     n4 = n // 4 * 4
@@ -982,9 +984,9 @@ def _expectation(dv, c_ref, k0):
 
 @kernel("boolean(intp, intp, intp, float64, float64, float64, boolean)")
 def _is_dropout(first, last, size, fs, min_s, whole_s, continued):
-    """A run of ``size`` silent samples from sample ``first`` to ``last`` is a drop-out: it
-    lasts ``min_s`` [s] and 5 samples, is not most of the window (``whole_s`` [s]: a broken
-    wire) and does not continue the previous window's (``continued``)."""
+    """A run of ``size`` silent samples, from sample ``first`` to ``last`` (at ``fs`` [Hz]), is
+    a drop-out: it lasts ``min_s`` [s] and 5 samples, less than ``whole_s`` [s] (most of the
+    window: a broken wire), and does not continue the previous window's (``continued``)."""
     span_s = (last - first) / fs
     return span_s >= min_s and size >= 5 and not span_s >= whole_s and not continued
 
@@ -997,46 +999,44 @@ def _silent_runs(i, dv, c_ref, k0, off, big_min, q_min, silent_frac, fs, min_s, 
     (``|i - off|`` below ``silent_frac`` of the expectation and ``q_min``), a run one of
     consecutive ranks among those looked at; counted when it lasts ``min_s`` [s] and 5
     samples and is not 80 % of the window, nor (``ended_silent``) the continuation of the
-    previous window's. Fewer than 3 samples looked at: (0, unchanged). Why a kernel: one
-    pass, where numpy made ten (masks, their product, two index searches, the runs)."""
+    previous window's. Fewer than 3 samples looked at: (0, unchanged). Why a kernel: two
+    passes, where numpy made ten (masks, their product, two index searches, the runs)."""
     n = i.size
-    # Whether a sample is looked at is a coin toss on a triangle's flat |dV/dt|: a branch
-    # on it is mispredicted half the time (~20 cycles each). So first a count without
-    # branches, which settles the usual window (no silent sample); the runs only after.
+    # Whether a sample is looked at is a coin toss on a triangle's flat |dV/dt|, and a
+    # branch on it is mispredicted half the time (~20 cycles each). So the first pass has
+    # no branch (it vectorises): a flag per sample, 1 looked at, 2 silent too, and their
+    # counts; the second pass, only when a sample is silent, branches on the rare ones.
+    flag = np.empty(n, dtype=np.uint8)
     n_big = n_quiet = 0
     for j in range(n):
         a_exp = abs(c_ref * dv[j] + k0)
-        q = a_exp * silent_frac
-        q = q_min if q < q_min else q
-        n_big += np.intp(a_exp > big_min)
-        n_quiet += np.intp(a_exp > big_min) * np.intp(abs(i[j] - off) < q)
+        q = max(a_exp * silent_frac, q_min)
+        big = a_exp > big_min
+        quiet = big & (abs(i[j] - off) < q)
+        flag[j] = np.uint8(big) + 2 * np.uint8(quiet)
+        n_big += np.intp(big)
+        n_quiet += np.intp(quiet)
     if n_big < 3:
         return 0, ended_silent
     if n_quiet == 0:
         return 0, False
     whole_s = 0.8 * n / fs
-    n_big = 0
     count = 0
-    start_rank = first = last = 0
+    rank = 0                                     # samples looked at before this one
     in_run = False
+    start = first = last = 0                     # the open run's first rank, first and last sample
     for j in range(n):
-        a_exp = abs(c_ref * dv[j] + k0)
-        big = a_exp > big_min
-        q = a_exp * silent_frac
-        q = q_min if q < q_min else q
-        quiet = big & (abs(i[j] - off) < q)
-        if quiet:
+        f = flag[j]
+        if f == 3:                               # silent
             if not in_run:
-                in_run, start_rank, first = True, n_big, j
+                in_run, start, first = True, rank, j
             last = j
-        elif in_run and big:                     # a loud sample looked at closes the run
+        elif in_run and f == 1:                  # a loud sample looked at: the run ends
             in_run = False
-            if _is_dropout(first, last, n_big - start_rank, fs, min_s, whole_s, ended_silent and start_rank == 0):
-                count += 1
-        n_big += np.intp(big)
+            count += _is_dropout(first, last, rank - start, fs, min_s, whole_s, ended_silent and start == 0)
+        rank += f & 1
     if in_run:                                   # the last run reaches the last sample looked at
-        if _is_dropout(first, last, n_big - start_rank, fs, min_s, whole_s, ended_silent and start_rank == 0):
-            count += 1
+        count += _is_dropout(first, last, rank - start, fs, min_s, whole_s, ended_silent and start == 0)
         return count, True
     return count, False
 
