@@ -489,7 +489,7 @@ def _noise(i: np.ndarray, y: np.ndarray, mains_wave: np.ndarray, dv: np.ndarray,
     regular subsamples of the differences, only those computed (:func:`_noise_diffs`).
     ``model`` False: ``y`` is the residual already (a constant in it cancels); ``mains_wave``
     empty: ``y`` is already less the mains. All float64, contiguous."""
-    d, d2 = _noise_diffs(i, y, mains_wave, dv, vac, c, g, model)
+    d, scratch, d2 = _noise_diffs(i, y, mains_wave, dv, vac, c, g, model)
     if not d.size:
         return 0.0
     noise_2 = 1.4826 * _abs_dev_median(d2, _median_of_scratch(d2)) / math.sqrt(6)   # _mad(d2)
@@ -497,17 +497,17 @@ def _noise(i: np.ndarray, y: np.ndarray, mains_wave: np.ndarray, dv: np.ndarray,
     # than half the deviations from the median lie below t, both middle ones are >= t: the
     # MAD is, and its second partition is skipped (the usual case: V's noise in dV/dt).
     t = noise_2 * math.sqrt(2) / 1.4826 * (1 + 1e-9)
-    a = d - _median(d)
-    np.abs(a, out=a)
-    if np.count_nonzero(a < t) <= (a.size - 1) // 2:
+    med = _median_of_scratch(scratch)
+    if _count_near(d, med, t) <= (d.size - 1) // 2:
         return noise_2
-    return min(1.4826 * _median_of_scratch(a) / math.sqrt(2), noise_2)
+    return min(1.4826 * _abs_dev_median(d, med) / math.sqrt(2), noise_2)
 
 
-@kernel("UniTuple(float64[::1], 2)(float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], "
+@kernel("UniTuple(float64[::1], 3)(float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], "
         "float64, float64, boolean)")
 def _noise_diffs(i, y, mains_wave, dv, vac, c, g, model):
-    """The two subsamples :func:`_noise` takes medians of: ``np.diff(res[2:n-2])[::_step(n - 5)]``
+    """The two subsamples :func:`_noise` takes medians of (the first twice: a scratch copy to
+    partition): ``np.diff(res[2:n-2])[::_step(n - 5)]``
     of the residual ``res = y - mains_wave - c·dv - g·vac`` (``model`` False: ``y`` is it) and
     the second differences ``i[j + 2] - 2·i[j + 1] + i[j]``, j = 0, k, 2k, ... (k =
     ``_step(n - 2)``), the values numpy gave (the same operations in the same order). Why a
@@ -519,6 +519,7 @@ def _noise_diffs(i, y, mains_wave, dv, vac, c, g, model):
     st = _step(n - 5)
     m = (n - 5 + st - 1) // st if n > 5 else 0  # len(range(2, n - 3, st))
     d = np.empty(m)
+    scratch = np.empty(m)
     for j in range(m):
         a0 = 2 + j * st
         e = y[a0 + 1] - y[a0]
@@ -528,13 +529,24 @@ def _noise_diffs(i, y, mains_wave, dv, vac, c, g, model):
             e -= c * (dv[a0 + 1] - dv[a0])
             e -= g * (vac[a0 + 1] - vac[a0])
         d[j] = e
+        scratch[j] = e
     k = _step(n - 2)
     m2 = (n - 2 + k - 1) // k if n > 2 else 0
     d2 = np.empty(m2)
     for j in range(m2):
         b = j * k
         d2[j] = i[b + 2] - 2 * i[b + 1] + i[b]
-    return d, d2
+    return d, scratch, d2
+
+
+@kernel("intp(float64[::1], float64, float64)")
+def _count_near(d, c, t):
+    """How many of ``d`` lie within ``t`` of ``c`` (|d - c| < t). A kernel: one pass where
+    numpy made four (difference, absolute value, comparison, count) and two temporaries."""
+    k = 0
+    for e in d:
+        k += np.intp(abs(e - c) < t)
+    return k
 
 
 _EMPTY = np.zeros(0)

@@ -71,10 +71,14 @@ def test_noise_differences_and_noise_match_numpy(kind):
             mw = 1e-4 * np.sin(np.arange(n) * 0.0157) if trial >= 2 else np.zeros(0)
             c, g = float(rng.uniform(-1, 1)) * 1e-6, float(rng.uniform(-1, 1)) * 1e-5
             for model in (True, False):
-                d, d2 = dg._noise_diffs(i, y, mw, dv, vac, c, g, model)
+                d, scratch, d2 = dg._noise_diffs(i, y, mw, dv, vac, c, g, model)
                 rd, rd2 = _noise_diffs_numpy(i, y, mw, dv, vac, c, g, model)
                 np.testing.assert_array_equal(d, rd)          # the same operations: bit for bit
+                np.testing.assert_array_equal(scratch, rd)
                 np.testing.assert_array_equal(d2, rd2)
+                if d.size:
+                    med, t = float(np.median(rd)), float(rng.uniform(0, 2)) * float(np.std(rd))
+                    assert dg._count_near(d, med, t) == np.count_nonzero(np.abs(rd - med) < t)
                 assert dg._noise(i, y, mw, dv, vac, c, g, model) == _noise_numpy(i, y, mw, dv, vac, c, g, model)
 
 
