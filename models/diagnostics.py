@@ -215,10 +215,57 @@ def _abs_dev_median(x: np.ndarray, c: float) -> float:
 
 
 def _mad(x: np.ndarray) -> float:
-    """Median absolute deviation from the median (unscaled)."""
-    if not x.size:
+    """Median absolute deviation from the median (unscaled), of a float64 copy."""
+    return _mad_of_scratch(np.array(x, dtype=np.float64))
+
+
+def _mad_of_scratch(d: np.ndarray) -> float:
+    """``np.median(np.abs(d - np.median(d)))`` (the same value; 0 for no samples), sorting ``d``
+    (finite, float64, contiguous) in place: one sort (~2x a partition) gives both medians,
+    where each cost a partition and the deviations a pass of their own."""
+    if not d.size:
         return 0.0
-    return _abs_dev_median(x, _median(x))
+    d.sort()
+    return _sorted_mad(d)
+
+
+@kernel("float64(float64[::1], intp, float64, intp)")
+def _kth_of_two(s, p, m, k):
+    """The k-th smallest (from 0) of the deviations from ``m`` of sorted ``s``: of the two
+    ascending runs ``a[t] = m - s[p - 1 - t]`` (t < p) and ``b[t] = s[p + t] - m``. Bisects
+    on how many of the k + 1 smallest come from ``a``: the least count ``i`` whose next
+    ``a[i]`` is not below the last ``b`` taken."""
+    na, nb = p, s.size - p
+    lo, hi = max(0, k + 1 - nb), min(k + 1, na)
+    while lo < hi:
+        i = (lo + hi) // 2
+        if m - s[p - 1 - i] >= s[p + k - i] - m:   # a[i] >= b[j - 1], j = k + 1 - i
+            hi = i
+        else:
+            lo = i + 1
+    j = k + 1 - lo
+    a = m - s[p - lo] if lo > 0 else -np.inf      # a[lo - 1]
+    b = s[p + j - 1] - m if j > 0 else -np.inf    # b[j - 1]
+    return a if a > b else b
+
+
+@kernel("float64(float64[::1])")
+def _sorted_mad(s):
+    """The median of ``|s - m|``, ``m`` the median of ``s`` (sorted ascending, finite, not
+    empty), both as np.median takes them (the mean of the two middle values of an even
+    count). The deviations of the samples below ``m``, read from there down, and those of
+    the rest, read up, are two ascending runs (``m - s[j]`` is ``|s[j] - m|`` exactly:
+    rounding is symmetric); the middle ones of both together by bisection (:func:`_kth_of_two`).
+    Why a kernel: a few dozen scalar steps, where numpy formed the deviations and
+    partitioned them."""
+    n = s.size
+    h = n // 2
+    m = s[h] if n % 2 else (s[h - 1] + s[h]) / 2
+    p = np.searchsorted(s, m)                    # samples below the median
+    upper = _kth_of_two(s, p, m, h)
+    if n % 2:
+        return upper
+    return (_kth_of_two(s, p, m, h - 1) + upper) / 2
 
 
 # Robust scales come from a regular subsample of >= _SUB_MIN samples: the same estimate
@@ -492,7 +539,7 @@ def _noise(i: np.ndarray, y: np.ndarray, mains_wave: np.ndarray, dv: np.ndarray,
     d, scratch, d2 = _noise_diffs(i, y, mains_wave, dv, vac, c, g, model)
     if not d.size:
         return 0.0
-    noise_2 = 1.4826 * _abs_dev_median(d2, _median_of_scratch(d2)) / math.sqrt(6)   # _mad(d2)
+    noise_2 = 1.4826 * _mad_of_scratch(d2) / math.sqrt(6)
     # The residual's bound matters only below noise_2, i.e. for a MAD below t. When no more
     # than half the deviations from the median lie below t, both middle ones are >= t: the
     # MAD is, and its second partition is skipped (the usual case: V's noise in dV/dt).
@@ -957,8 +1004,8 @@ def _dropouts(i: np.ndarray, dv: np.ndarray, c_ref: float, i0_a: float, off: flo
         # than half the samples have |d2| <= t/2, the median is within t/2 of 0 and so more
         # than half lie within t of it: MAD <= t, and its partitions are skipped.
         t = floor * math.sqrt(6) / (5 * 1.4826) * (1 - 1e-9)
-        if not np.count_nonzero(np.abs(d2) <= t / 2) > d2.size // 2:
-            e_noise = 1.4826 * _abs_dev_median(d2, _median_of_scratch(d2)) / math.sqrt(6)   # _mad(d2)
+        if not _count_near(d2, 0.0, math.nextafter(t / 2, math.inf)) > d2.size // 2:   # |d2| <= t/2
+            e_noise = 1.4826 * _mad_of_scratch(d2) / math.sqrt(6)
     return _silent_runs(i, dv, c_ref, k0, off, max(floor, 5 * e_noise), 3 * noise, float(cfg["silent_frac"]),
                         fs, float(cfg["dropout_min_s"]), ended_silent)
 

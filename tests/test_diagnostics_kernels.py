@@ -231,3 +231,27 @@ def test_far_tails_match_numpy_on_awkward_arrays():
 def test_step_is_the_subsample_stride():
     for size in (-5, -1, 0, 1, 2047, 2048, 4095, 4096, 10_000, 10**7):
         assert dg._step(size) == max(1, size // 2048)
+
+
+@pytest.mark.parametrize("kind", KINDS + ["two_levels", "offset", "ties_at_median"])
+def test_mad_of_sorted_samples_matches_numpy(kind):
+    # _mad_of_scratch (one sort, then _sorted_mad's bisection over the deviations on either
+    # side of the median) against np.median(|x - np.median(x)|): bit for bit, odd and even
+    # counts, ties everywhere (quantised, two levels, a run at the median), a large offset.
+    rng = np.random.default_rng(9)
+    for n in list(range(1, 24)) + [99, 100, 2047, 2048, 2499, 2500, 10_000]:
+        for trial in range(12 if n < 24 else 3):
+            x = _inputs(n, kind if kind in KINDS else "noise", rng)
+            if kind == "two_levels":
+                x = np.where(x > 0, 1e-6, -1e-6)
+            elif kind == "offset":
+                x = 1.0 + 1e-9 * x / 1e-3
+            elif kind == "ties_at_median":
+                x = np.round(x / 1e-3) * 1e-3
+                x[: n // 3] = float(np.median(x))
+            ref = float(np.median(np.abs(x - np.median(x))))
+            assert dg._mad(x) == ref
+            scratch = x.copy()
+            assert dg._mad_of_scratch(scratch) == ref
+            np.testing.assert_array_equal(scratch, np.sort(x))   # sorted in place
+    assert dg._mad(np.zeros(0)) == 0.0
