@@ -341,21 +341,26 @@ def _near_extreme(x, lo, top, hi, mn):
     """The samples of ``x`` (max ``hi``, min ``mn``) within the first margin of the near
     extreme (1/64, 1/16, 1/4 of the span) that holds the lo + 2 lowest (lo <= top) or the
     top + 2 highest, and the rank of x_(lo) among them; empty if none does. Why a kernel:
-    a count and a gather per margin, where numpy made a mask, a count and a copy."""
+    a count and a gather per margin, where numpy made a mask, a count and a copy. The
+    upper end is the lower one of -x (negation is exact), so each loop has one comparison
+    (the count vectorises, the gather's branch is taken on the few samples near the extreme)."""
     span = hi - mn
     n = x.size
     below = lo <= top
+    want = lo + 2 if below else top + 2
+    sign = 1.0 if below else -1.0
+    base = mn if below else -hi
     for frac in (1 / 64, 1 / 16, 1 / 4):
-        thr = mn + frac * span if below else hi - frac * span
+        thr = base + frac * span                 # on sign·x: mn + margin, or -(hi - margin)
         m = 0
         for j in range(n):
-            m += np.intp(x[j] <= thr) if below else np.intp(x[j] >= thr)
-        if m < (lo + 2 if below else top + 2):
+            m += np.intp(sign * x[j] <= thr)
+        if m < want:
             continue
         near = np.empty(m)
         k = 0
         for j in range(n):
-            if (x[j] <= thr) if below else (x[j] >= thr):
+            if sign * x[j] <= thr:
                 near[k] = x[j]
                 k += 1
         return near, (lo if below else m - 2 - top)
