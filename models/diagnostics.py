@@ -137,16 +137,25 @@ class DiagState:
     def copy(self) -> "DiagState":
         # Lists and dicts are only ever replaced or appended to, never edited in place
         # element-wise, so a one-level copy keeps the input state untouched. Built on the
-        # instance dict: __init__ with its default factories costs ~10x more, every window.
+        # instance dict: __init__ with its default factories costs ~10x more, every window;
+        # only the list and dict fields copied (the others are numbers, strings or None).
         new = object.__new__(DiagState)
-        new.__dict__.update({k: (list(v) if type(v) is list else dict(v) if type(v) is dict else v)
-                             for k, v in self.__dict__.items()})
+        d = new.__dict__
+        d.update(self.__dict__)
+        for k in _STATE_CONTAINERS:
+            v = d[k]
+            if type(v) is list or type(v) is dict:
+                d[k] = v.copy()
         return new
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "DiagState":
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in (d or {}).items() if k in names})
+
+
+# DiagState's list and dict fields (those with a default factory), which copy() copies.
+_STATE_CONTAINERS = tuple(f.name for f in dataclasses.fields(DiagState) if f.default_factory is not dataclasses.MISSING)
 
 
 def _rms(x: np.ndarray) -> float:
@@ -772,6 +781,15 @@ def _bin_key(vpp: float, w_eff: float) -> str:
     return f"{round(lg(vpp) * 4)}:{round(lg(w_eff) * 2)}"
 
 
+# The signals before a window is looked at: None where unknown, the counts and flags 0.
+_SIGNALS_UNKNOWN: dict[str, Any] = {k: None for k in (
+    "diag_vpp_v", "diag_capacitance_f", "diag_conductance_s", "current_noise_a", "current_ratio",
+    "resistive_ratio", "loss_tangent", "insulation_decades", "stroke_per_charge_m_per_c",
+    "stroke_per_charge_ratio", "stroke_per_volt_m_per_v", "reverse_field_ratio", "dc_conductance_s",
+    "insulation_ac_decades", "insulation_dc_decades")}
+_SIGNALS_UNKNOWN.update(drive_present=0.0, dropout_count=0.0, sensor_fault=0.0, driver_saturated=0.0)
+
+
 def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
                    t0_ns: int = 0, c_nominal_f: float | None = None, temp_c: float | None = None,
                    ambient_c: float = 25.0, temp_coeff_per_c: float = 0.0049,
@@ -800,12 +818,7 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     n = v.size
     dur_ns = int(round(n * 1e9 / fs))
     t_mid = t0_ns + dur_ns // 2
-    out: dict[str, Any] = {k: None for k in (
-        "diag_vpp_v", "diag_capacitance_f", "diag_conductance_s", "current_noise_a", "current_ratio",
-        "resistive_ratio", "loss_tangent", "insulation_decades", "stroke_per_charge_m_per_c",
-        "stroke_per_charge_ratio", "stroke_per_volt_m_per_v", "reverse_field_ratio", "dc_conductance_s",
-        "insulation_ac_decades", "insulation_dc_decades")}
-    out.update(drive_present=0.0, dropout_count=0.0, sensor_fault=0.0, driver_saturated=0.0)
+    out: dict[str, Any] = dict(_SIGNALS_UNKNOWN)
 
     # Sensor faults first: the other signals are computed on finite samples only.
     code = 0
