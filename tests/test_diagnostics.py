@@ -695,3 +695,22 @@ def test_far_tail_percentiles_match_numpy():
         qs = (0.5, 99.5, 0.01, 99.99, 2.9, 97.1)
         ext = (float(x.max()), float(x.min())) if trial % 4 < 2 else None
         assert dg._percentiles(x, qs, ext) == [float(p) for p in np.percentile(x, qs)]
+
+
+def test_state_copy_is_equal_and_independent():
+    import dataclasses
+    # window_signals copies the state it is given once; the copy must equal the original
+    # field for field and share no list or dict with it (the input state stays untouched).
+    from piezowatch.models import diagnostics as dg
+    st = dg.DiagState(c_learn=[1e-6], tan_hist=[0.02, 0.03], cap_base={"8:14": 1e-6},
+                      drift_hist=[[1.0, 0.01]], c_ref_f=1e-6, session_bin="8:14", wear_onset_ns=5)
+    cp = st.copy()
+    assert cp.to_dict() == st.to_dict() and type(cp) is dg.DiagState
+    for f in dataclasses.fields(dg.DiagState):
+        a, b = getattr(st, f.name), getattr(cp, f.name)
+        if isinstance(a, (list, dict)):
+            assert a is not b, f.name
+    cp.c_learn.append(2e-6)
+    cp.cap_base["9:14"] = 2e-6
+    assert st.c_learn == [1e-6] and st.cap_base == {"8:14": 1e-6}
+    assert dg.DiagState.from_dict(st.to_dict()).copy().to_dict() == st.to_dict()
