@@ -460,11 +460,7 @@ def test_order_statistics_helpers_match_numpy():
             assert dg._mad(x) == float(np.median(np.abs(x - np.median(x))))
             for qs in ((0.5, 99.5), (0.0, 100.0), (50.0,), (1.0, 25.0, 99.99)):
                 assert dg._percentiles(x, qs) == [float(p) for p in np.percentile(x, qs)]
-            mask = rng.random(n) < 0.6
-            d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
-            s, e = dg._runs(mask)
-            np.testing.assert_array_equal(s, np.flatnonzero(d == 1))
-            np.testing.assert_array_equal(e, np.flatnonzero(d == -1))
+    # (the run searches are kernels now: tests/test_diagnostics_kernels.py pins them)
 
 
 def _sim_windows(preset, faults, seconds, seed):
@@ -650,7 +646,9 @@ def test_dropout_count_matches_the_gathering_rule():
         for ended in (False, True):
             sa, sb = DiagState(ended_silent=ended), DiagState(ended_silent=ended)
             off = float(rng.choice([0.0, 3e-6]))
-            assert dg._dropouts(i, off, i_exp, 1e-5, fs, cfg, sa) == _dropouts_by_gathering(i, off, i_exp, 1e-5, fs, cfg, sb)
+            # the kernel's expectation is c_ref·dv + i0_a - off: here i_exp·1 + 0, exactly
+            count, sa.ended_silent = dg._dropouts(i, i_exp, 1.0, off, off, 1e-5, fs, cfg, sa.ended_silent)
+            assert count == _dropouts_by_gathering(i, off, i_exp, 1e-5, fs, cfg, sb)
             assert sa.ended_silent == sb.ended_silent
 
 
@@ -674,7 +672,7 @@ def test_noise_is_the_smaller_of_its_two_bounds():
         r = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / np.sqrt(2)
         d2 = np.diff(i, 2)[::dg._step(n - 2)]
         b = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / np.sqrt(6)
-        got = dg._noise(i, y, np.zeros(0), dv, vs, c, g)
+        got = dg._noise(i, y, np.zeros(0), dv, vs, c, g, True)
         assert got == pytest.approx(min(r, b), rel=1e-12, abs=0)
         wins.add(r < b)
     assert wins == {True, False}
@@ -697,3 +695,22 @@ def test_far_tail_percentiles_match_numpy():
         qs = (0.5, 99.5, 0.01, 99.99, 2.9, 97.1)
         ext = (float(x.max()), float(x.min())) if trial % 4 < 2 else None
         assert dg._percentiles(x, qs, ext) == [float(p) for p in np.percentile(x, qs)]
+
+
+def test_state_copy_is_equal_and_independent():
+    import dataclasses
+    # window_signals copies the state it is given once; the copy must equal the original
+    # field for field and share no list or dict with it (the input state stays untouched).
+    from piezowatch.models import diagnostics as dg
+    st = dg.DiagState(c_learn=[1e-6], tan_hist=[0.02, 0.03], cap_base={"8:14": 1e-6},
+                      drift_hist=[[1.0, 0.01]], c_ref_f=1e-6, session_bin="8:14", wear_onset_ns=5)
+    cp = st.copy()
+    assert cp.to_dict() == st.to_dict() and type(cp) is dg.DiagState
+    for f in dataclasses.fields(dg.DiagState):
+        a, b = getattr(st, f.name), getattr(cp, f.name)
+        if isinstance(a, (list, dict)):
+            assert a is not b, f.name
+    cp.c_learn.append(2e-6)
+    cp.cap_base["9:14"] = 2e-6
+    assert st.c_learn == [1e-6] and st.cap_base == {"8:14": 1e-6}
+    assert dg.DiagState.from_dict(st.to_dict()).copy().to_dict() == st.to_dict()
