@@ -58,6 +58,7 @@ import numpy as np
 
 from piezowatch.models.diagnostics import _abs_dev_median, _median, _median_of_scratch, fit_capacitor
 from piezowatch.models.features import _section
+from piezowatch.models.jit import kernel
 
 DEFAULTS = {"k_sigma": 6.0, "merge_s": 0.004, "min_sigma_a": 0.0, "mains_hz": [50.0, 60.0]}
 
@@ -102,6 +103,12 @@ def _mad_sigma(x: np.ndarray) -> float:
         return 0.0
     x = x[::max(1, x.size // 4096)]
     return 1.4826 * _abs_dev_median(x, _median(x))
+
+
+# Kernels (models/jit.py). Float32 and float64 twins: the template branch works in float32
+# (the frame codec's samples), the slow branch and out-of-range samples in float64.
+# Order statistics stay numpy's (partition and sort are SIMD code a scalar kernel loses to).
+_F = ("float32", "float64")
 
 
 def _zero_sigma(x: np.ndarray) -> float:
@@ -162,148 +169,201 @@ def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | Non
     return med if np.all(np.abs(per - med) < 0.05 * med + 2) else None
 
 
-def _shift_range(n: int, d: float) -> tuple[int, int, int, float]:
-    """For x(t + d) over n samples: the output samples [a, b) inside x, floor(d), frac(d)."""
-    fl = math.floor(d)
-    f = d - fl
-    return max(0, -fl), min(n, n - fl - (1 if f > 0 else 0)), fl, f
+@kernel()
+def _mn(a, b):
+    """np.minimum of two scalars (NaN propagates) as selects, not branches: numba's min()
+    branches, and on noise every other branch is mispredicted."""
+    m = a if a < b else b
+    return a if a != a else m
 
 
-def _shifted(x: np.ndarray, dx: np.ndarray, s0: int, s1: int, fl: int, f: float, step: int = 1) -> np.ndarray:
-    """x(t + fl + f) for output samples s0, s0 + step, ... < s1 (inside x), by linear
-    interpolation; ``dx`` = np.diff(x), shared by the shifts. A new array (the caller may
-    write it)."""
-    lo = x[s0 + fl:s1 + fl:step]
-    if f > 0:
-        out = np.multiply(dx[s0 + fl:s1 + fl:step], f)   # (x[j+1] - x[j])·f + x[j]
-        out += lo
-        return out
-    return lo.copy()
+@kernel()
+def _mx(a, b):
+    """np.maximum of two scalars (NaN propagates), as :func:`_mn`."""
+    m = a if a > b else b
+    return a if a != a else m
 
 
-def _median_rows(rows: list[np.ndarray], k: int, spread: bool) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """Elementwise median of the rows (np.nanmedian's value over the neighbours present) and,
-    when all ``k`` are present, the spread of the middle two (else None: zero). The rows
-    are scratch: overwritten."""
-    c = len(rows)
-    if c == 0:
-        return None, None
-    if c == 1:
-        return rows[0], None
-    if c == 2:
-        t = np.add(rows[0], rows[1])
-        t *= 0.5
-        return t, None
-    if c == 3:
-        a, b, d = rows
-        t = np.minimum(a, b)
-        u = np.maximum(a, b)
-        np.minimum(u, d, out=u)
-        return np.maximum(t, u, out=t), None
-    if c == 4:
-        # The middle two of four: max of the pairs' minima, min of their maxima (6 elementwise
-        # ops, no sort): the median is their mean, the spread their distance.
-        # In the rows' own buffers, one more array.
-        a, b, d, e = rows
-        p = np.minimum(a, b)
-        np.maximum(a, b, out=a)                  # a: max(a, b)
-        np.minimum(d, e, out=b)                  # b: min(d, e)
-        np.maximum(d, e, out=d)                  # d: max(d, e)
-        np.maximum(p, b, out=p)                  # the middle two: p ...
-        np.minimum(a, d, out=a)                  # ... and a
-        sp = None
-        if spread and c == k:
-            sp = np.subtract(a, p, out=b)
-            np.abs(sp, out=sp)
-        t = np.add(p, a, out=p)
-        t *= 0.5
-        return t, sp
-    srt = np.sort(np.vstack(rows), axis=0)
-    t = (srt[(c - 1) // 2] + srt[c // 2]) / 2
-    return t, (srt[2] - srt[1] if spread and c == k and k > 2 else None)
+@kernel([f"Tuple(({t}[::1], {t}[::1], boolean))({t}[::1], float64, int64, boolean)" for t in _F])
+def _template_residual(x, period, step, spread):
+    """x less its cycle-synchronous template: the median of x two and one periods before and
+    after (``period`` [samples], fractional shifts by linear interpolation), robust to an
+    impact in one neighbour cycle; returned as (residual, spread, full).
 
+    ``spread`` (when asked, else empty): the distance of the two middle neighbours where all
+    four exist (large where the template cannot be trusted: a current jump smeared by a
+    fractional shift, a changing drive), zero elsewhere. ``full``: every sample had a
+    neighbour (else the residual is NaN there). ``step``: only at samples 0, step, 2·step,
+    ... (the outputs have ceil(size / step) of them).
 
-def _template_residual(x: np.ndarray, period: float, cycles=(-2, -1, 1, 2), spread: bool = True,
-                       dx: np.ndarray | None = None, step: int = 1
-                       ) -> tuple[np.ndarray, tuple[int, np.ndarray] | None, bool]:
-    """x less the median of its neighbouring cycles at the same phase (a cycle-synchronous
-    template, robust to an impact in one of them), the spread of the two middle neighbours
-    (large where the template cannot be trusted: a current jump smeared by a fractional
-    shift, a changing drive) where all neighbours exist, as (first output sample, values)
-    (zero elsewhere; None unless ``spread``), and whether every sample had a neighbour
-    (else NaN there). ``step``: only at samples 0, step, 2·step, ... (the output has
-    ceil(n / step) of them).
-
-    The span is cut where a neighbour enters or leaves it: each piece takes the neighbours
-    it has as slices (no fill values, no NaN handling), the interior all of them. Each
-    neighbour is interpolated once over all the samples it covers; a piece takes views of
-    them (pieces are disjoint, so the median may overwrite its views)."""
+    Each sample takes the neighbours it has (1-4); the median of four is the mean of the
+    middle two, max(min(a, b), min(c, d)) and min(max(a, b), max(c, d)): a sorting network,
+    in x's type, rounded as numpy's elementwise passes rounded it. Why a kernel: numpy
+    needed an interpolated copy per neighbour and eight elementwise passes for the median;
+    here one pass, the interior (all four neighbours) without a branch per sample."""
     n = x.size
-    ranges = [_shift_range(n, k * period) for k in cycles]
-    if dx is None and any(r[3] > 0 for r in ranges):
-        dx = np.diff(x)
-    cuts = sorted({0, n, *(min(max(r[j], 0), n) for r in ranges for j in (0, 1))})
-    ns = -(-n // step)
-    res = np.empty(ns, dtype=x.dtype)
-    sp = (0, np.zeros(0, dtype=x.dtype)) if spread else None
+    ns = (n + step - 1) // step
+    res = np.empty(ns, x.dtype)
+    spr = np.zeros(ns if spread else 0, x.dtype)
+    half = x.dtype.type(0.5)
+    fl = np.empty(4, np.int64)
+    frac = np.empty(4, x.dtype)
+    lo = np.empty(4, np.int64)
+    hi = np.empty(4, np.int64)
+    for c in range(4):
+        d = (c - 2 if c < 2 else c - 1) * period          # -2, -1, 1, 2 periods
+        f = math.floor(d)
+        fl[c] = f
+        frac[c] = d - f
+        # the output samples j whose neighbour x(j + d) lies inside x
+        lo[c] = max(0, -f)
+        hi[c] = min(n, n - f - (1 if d - f > 0 else 0))
+    # The interior, where all four exist: output samples [q_a, q_b).
+    q_a = min(ns, (max(lo[0], lo[1], lo[2], lo[3]) + step - 1) // step)
+    q_b = max(q_a, min(ns, (min(hi[0], hi[1], hi[2], hi[3]) + step - 1) // step))
+    w = np.empty(4, x.dtype)
     full = True
-    nbrs = []                                    # (first output index, values) per neighbour
-    for a, b, fl, f in ranges:
-        a0 = -(-a // step) * step
-        if a0 < b:
-            nbrs.append((a, b, a0 // step, _shifted(x, dx, a0, b, fl, f, step)))
-    for s0, s1 in zip(cuts[:-1], cuts[1:]):
-        s0 = -(-s0 // step) * step               # the first output sample of the piece
-        if s1 <= s0:
+    for q in range(ns):
+        if q == q_a:                                       # the interior, straight through
+            f0, f1, f2, f3 = frac[0], frac[1], frac[2], frac[3]
+            for qq in range(q_a, q_b):
+                j = qq * step
+                k = j + fl[0]
+                a = (x[k + 1] - x[k]) * f0 + x[k] if f0 > 0 else x[k]
+                k = j + fl[1]
+                b = (x[k + 1] - x[k]) * f1 + x[k] if f1 > 0 else x[k]
+                k = j + fl[2]
+                c = (x[k + 1] - x[k]) * f2 + x[k] if f2 > 0 else x[k]
+                k = j + fl[3]
+                e = (x[k + 1] - x[k]) * f3 + x[k] if f3 > 0 else x[k]
+                p = _mx(_mn(a, b), _mn(c, e))
+                u = _mn(_mx(a, b), _mx(c, e))
+                res[qq] = x[j] - (p + u) * half
+                if spread:
+                    spr[qq] = abs(u - p)
+        if q_a <= q < q_b:
             continue
-        q0, q1 = s0 // step, (s1 - 1) // step + 1
-        rows = [y[q0 - qa:q1 - qa] for a, b, qa, y in nbrs if a <= s0 and s1 <= b]
-        tmpl, spr = _median_rows(rows, len(cycles), spread)
-        if tmpl is None:
-            res[q0:q1] = np.nan
+        j = q * step
+        cnt = 0
+        for c in range(4):
+            if lo[c] <= j < hi[c]:
+                k = j + fl[c]
+                w[cnt] = (x[k + 1] - x[k]) * frac[c] + x[k] if frac[c] > 0 else x[k]
+                cnt += 1
+        if cnt == 4:                                       # (only inside the interior)
+            p = _mx(_mn(w[0], w[1]), _mn(w[2], w[3]))
+            u = _mn(_mx(w[0], w[1]), _mx(w[2], w[3]))
+            t = (p + u) * half
+            if spread:
+                spr[q] = abs(u - p)
+        elif cnt == 3:
+            t = _mx(_mn(w[0], w[1]), _mn(_mx(w[0], w[1]), w[2]))
+        elif cnt == 2:
+            t = (w[0] + w[1]) * half
+        elif cnt == 1:
+            t = w[0]
+        else:
+            res[q] = np.nan
             full = False
             continue
-        np.subtract(x[s0:s1:step], tmpl, out=res[q0:q1])
-        if spr is not None:
-            sp = (q0, spr)
-    return res, sp, full
+        res[q] = x[j] - t
+    return res, spr, full
 
 
-def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float) -> np.ndarray:
-    """Robust σ per block of samples (``mask``ed samples ignored), one value per block."""
+@kernel([f"Tuple(({t}[:, ::1], int64[::1]))({t}[::1], boolean[::1], int64)" for t in _F])
+def _block_rows(r, mask, block):
+    """r's samples as rows of ``block`` (the last one padded), ``mask``ed samples and the
+    padding +inf (they sort last), and the kept samples per row: the block σ's sort input."""
     m = r.size
-    nb = -(-m // block)
-    # In float32 (for residuals within its range): its sort is twice as fast, and σ comes
-    # out within ~1e-7 (relative) of the float64 one.
-    dtype = np.float32 if r.dtype == np.float32 or max(-float(r.min()), float(r.max())) < 1e30 else np.float64
-    x = np.empty(nb * block, dtype=dtype)
-    x[:m] = r
-    x[m:] = np.inf
-    np.copyto(x[:m], np.inf, where=mask)
-    rows = x.reshape(nb, block)
-    # Kept samples per block, from the mask (r is finite).
-    starts = np.arange(0, nb * block, block)
-    cnt = np.minimum(block, m - starts) - np.add.reduceat(mask.view(np.uint8), starts, dtype=np.int32)
-    # Per-row medians of the kept samples, as np.nanmedian but by one sort per row
-    # (masked samples are +inf: they sort last, and stay +inf as deviations).
-    # Sorted in place: the deviations need no order, one buffer serves both medians,
-    # read at the middle two kept samples' flat positions.
-    rows.sort(axis=1)
-    at_lo = starts + np.maximum((cnt - 1) // 2, 0)
-    at_hi = starts + np.minimum(np.maximum(cnt // 2, 0), block - 1)
-    med = (x[at_lo].astype(np.float64) + x[at_hi]) / 2
-    med[cnt <= 0] = 0.0                          # no kept sample: all +inf, σ +inf (not finite)
-    np.subtract(rows, med[:, None].astype(dtype), out=rows)
-    np.abs(x, out=x)
-    rows.sort(axis=1)
-    sig = 1.4826 * ((x[at_lo].astype(np.float64) + x[at_hi]) / 2)
-    sig[(cnt < 32) | ~np.isfinite(sig)] = fallback
+    nb = (m + block - 1) // block
+    rows = np.empty((nb, block), r.dtype)
+    cnt = np.zeros(nb, np.int64)
+    for b in range(nb):
+        for j in range(block):
+            s = b * block + j
+            if s < m and not mask[s]:
+                rows[b, j] = r[s]
+                cnt[b] += 1
+            else:
+                rows[b, j] = np.inf
+    return rows, cnt
+
+
+@kernel([f"{t}({t}[::1], int64, int64, {t}, int64)" for t in _F])
+def _kth_deviation(row, j0, n, med, t):
+    """The t-th smallest (from 0) |row[.] - med| of sorted row[:n], med - row[j0 - 1 - s] (s =
+    0, 1, ...) below it and row[j0 + s] - med from it, both runs non-decreasing (a rounded
+    subtraction is monotonic): the k-th of two sorted runs by bisection on how many of the
+    t + 1 smallest come from below."""
+    na = j0
+    nb = n - j0
+    x_lo = max(0, t + 1 - nb)
+    x_hi = min(t + 1, na)
+    while True:
+        x = (x_lo + x_hi) // 2                   # from below; t + 1 - x from above
+        y = t + 1 - x
+        if x > 0 and y < nb and med - row[j0 - x] > row[j0 + y] - med:
+            x_hi = x - 1                         # too many from below
+        elif y > 0 and x < na and row[j0 + y - 1] - med > med - row[j0 - 1 - x]:
+            x_lo = x + 1                         # too few from below
+        else:
+            a = med - row[j0 - x] if x > 0 else med - med
+            c = row[j0 + y - 1] - med if y > 0 else med - med
+            return a if a > c else c
+
+
+@kernel([f"float64[::1]({t}[:, ::1], int64[::1], float64)" for t in _F])
+def _block_sigma_sorted(rows, cnt, fallback):
+    """1.4826 × the median absolute deviation from the median of each row's first ``cnt``
+    values, rows sorted (np.median's values: the mean of the middle two in float64, the
+    deviations in the rows' type), ``fallback`` for rows with fewer than 32 (or a σ not
+    finite); then each row's σ the largest of it and its neighbours'.
+
+    The deviations need no second sort (:func:`_kth_deviation`). Why a kernel: numpy's
+    passes (deviations, their |.|, a second sort, the picks) become a few reads per row."""
+    nb = rows.shape[0]
+    sig = np.empty(nb, np.float64)
+    for b in range(nb):
+        n = cnt[b]
+        if n < 32:
+            sig[b] = fallback
+            continue
+        row = rows[b]
+        k_lo = (n - 1) // 2
+        k_hi = n // 2
+        med = rows.dtype.type((np.float64(row[k_lo]) + row[k_hi]) / 2)
+        lo, hi = 0, n                            # j0: the first sample >= med
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if row[mid] < med:
+                lo = mid + 1
+            else:
+                hi = mid
+        d_lo = _kth_deviation(row, lo, n, med, k_lo)
+        d_hi = _kth_deviation(row, lo, n, med, k_hi) if k_hi != k_lo else d_lo
+        s = 1.4826 * ((np.float64(d_lo) + d_hi) / 2)
+        sig[b] = s if math.isfinite(s) else fallback
     # A block's σ is the largest of it and its neighbours: at the edge between a quiet and a
     # busy stretch (drive stopping), the busy one's noise is not judged by the quiet one's.
     out = sig.copy()
-    np.maximum(out[1:], sig[:-1], out=out[1:])
-    np.maximum(out[:-1], sig[1:], out=out[:-1])
+    for b in range(nb):
+        if b > 0 and sig[b - 1] > out[b]:
+            out[b] = sig[b - 1]
+        if b + 1 < nb and sig[b + 1] > out[b]:
+            out[b] = sig[b + 1]
     return out
+
+
+def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float) -> np.ndarray:
+    """Robust σ per block of samples (``mask``ed samples ignored), one value per block: the
+    rows of :func:`_block_rows`, sorted by numpy, read by :func:`_block_sigma_sorted`."""
+    # In float32 (for residuals within its range): its sort is twice as fast, and σ comes
+    # out within ~1e-7 (relative) of the float64 one.
+    if r.dtype != np.float32 and max(-float(r.min()), float(r.max())) < 1e30:
+        r = r.astype(np.float32)
+    rows, cnt = _block_rows(np.ascontiguousarray(r), np.ascontiguousarray(mask), block)
+    rows.sort(axis=1)
+    return _block_sigma_sorted(rows, cnt, fallback)
 
 
 def _slow_width(fs: float) -> int:
@@ -314,26 +374,42 @@ def _slow_reach(fs: float) -> int:
     return _slow_width(fs) // 2 + 2
 
 
-def _dilate(mask: np.ndarray, reach: int) -> np.ndarray:
-    """True within ``reach`` samples of a True: the mask OR-ed with copies of itself shifted
-    both ways, the reach growing to up to three times per step (log(reach) passes over bytes)."""
-    out = mask.copy()
-    r, n = max(int(reach), 0), mask.size
-    done = 0
-    while done < r and done < n:
-        s = min(2 * done + 1, r - done)         # a reach-`done` mask shifted by <= 2·done+1 leaves no gap
-        prev = out.copy()
-        out[s:] |= prev[:n - s]
-        out[:n - s] |= prev[s:]
-        done += s
+@kernel("boolean[::1](boolean[::1], int64)")
+def _dilate(mask, reach):
+    """True within ``reach`` samples of a True (the mask's running OR over ±reach): the
+    distance to the last True seen, forwards and backwards. Why a kernel: numpy needed
+    log(reach) shifted copies."""
+    n = mask.size
+    out = np.empty(n, np.bool_)
+    reach = max(reach, 0)
+    last = -reach - 1
+    for j in range(n):
+        if mask[j]:
+            last = j
+        out[j] = j - last <= reach
+    nxt = n + reach + 1
+    for j in range(n - 1, -1, -1):
+        if mask[j]:
+            nxt = j
+        if nxt - j <= reach:
+            out[j] = True
     return out
 
 
-def _kinks(v: np.ndarray, dv: np.ndarray | None = None) -> np.ndarray:
-    """Kinks of V (corners, steps, drive start/stop): outliers of its second difference
-    (``dv`` = np.diff(v) when the caller has it)."""
-    d2 = np.diff(np.diff(v) if dv is None else dv)
-    np.abs(d2, out=d2)
+@kernel([f"{t}[::1]({t}[::1])" for t in _F])
+def _abs_diff2(v):
+    """|second difference| of v, v[j + 2] - 2 v[j + 1] + v[j] as np.diff(np.diff(v)) rounds
+    it (in v's type), n - 2 values. Why a kernel: one pass where numpy made three."""
+    nd = max(v.size - 2, 0)
+    d2 = np.empty(nd, v.dtype)
+    for j in range(nd):
+        d2[j] = abs((v[j + 2] - v[j + 1]) - (v[j + 1] - v[j]))
+    return d2
+
+
+def _kinks(v: np.ndarray) -> np.ndarray:
+    """Kinks of V (corners, steps, drive start/stop): outliers of its second difference."""
+    d2 = _abs_diff2(v)
     kink = np.zeros(v.size, dtype=bool)
     if d2.size:
         sub = d2[::max(1, d2.size // 4096)]     # the levels from a subsample (see _mad_sigma)
@@ -388,9 +464,8 @@ def _template_branch(v: np.ndarray, i_clean: np.ndarray, period: float, ptp: flo
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Residual and mask of the periodic-drive branch (``i_clean``: the current less mains)."""
     n = v.size
-    dv = np.diff(v)
-    r, spread, full_i = _template_residual(i_clean, period)
-    rv, _, full_v = _template_residual(v, period, spread=False, dx=dv, step=_V_STEP)
+    r, spread, full_i = _template_residual(i_clean, period, 1, True)
+    rv, _, full_v = _template_residual(v, period, _V_STEP, False)
     # A drive change anywhere in the template's reach (two cycles) spoils it. The three
     # masks' common 3-sample dilation is taken once (dilations compose and distribute over OR).
     if full_i and full_v:
@@ -402,18 +477,17 @@ def _template_branch(v: np.ndarray, i_clean: np.ndarray, period: float, ptp: flo
             core[::_V_STEP] = bad_s
             core = _dilate(core, int(2 * period) + _V_STEP - 1)
     else:
-        rv, _, _ = _template_residual(v, period, spread=False, dx=dv)
+        rv, _, _ = _template_residual(v, period, 1, False)
         ok = np.isfinite(rv) & np.isfinite(r)
         sv = _zero_sigma(rv[ok]) if ok.any() else 0.0
         si = _zero_sigma(r[ok]) if ok.any() else 0.0
         bad = ~ok | (np.abs(np.nan_to_num(rv)) > 6 * sv + 1e-9 * ptp)
         r = np.nan_to_num(r)
         core = _dilate(bad, int(2 * period))
-    s0, spr = spread
-    core[s0:s0 + spr.size] |= spr > 4 * si
+    core |= spread > 4 * si                      # zero where not all four neighbours exist
     # Kinks of V (waveform corners): the current jumps there and a fractional
     # cycle shift smears the jump.
-    core |= _kinks(v, dv)
+    core |= _kinks(v)
     return r, _dilate(core, 3)
 
 
@@ -463,6 +537,10 @@ def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0), *,
     Savitzky-Golay baseline of the current, kinks of V masked, and the
     baseline's uncertainty (its disagreement with a running median).
     """
+    v = np.ascontiguousarray(v, dtype=np.float64)   # the kernels' contiguous float64 (or float32)
+    i = np.ascontiguousarray(i, dtype=np.float64)
+    if i_clean is not None and not (i_clean.dtype == np.float32 and i_clean.flags.c_contiguous):
+        i_clean = np.ascontiguousarray(i_clean, dtype=np.float64)
     ptp = float(v.max()) - float(v.min()) if v.size else 0.0
     period = _template_period(v, ptp)
     if period is not None:
@@ -503,8 +581,8 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     st = object.__new__(ImpactState)
     st.__dict__.update(state.__dict__)
     st.noise_a = None
-    v = np.asarray(v, dtype=np.float64)
-    i = np.asarray(i, dtype=np.float64)
+    v = np.ascontiguousarray(v, dtype=np.float64)   # contiguous: the kernels' arrays
+    i = np.ascontiguousarray(i, dtype=np.float64)
     n = v.size
     if n < 32:
         st.tail_v, st.tail_i, st.tail_i_clean, st.tail_unreported, st.tail_end_ns = [], [], [], 0, None

@@ -1,0 +1,287 @@
+"""The impact detector's compiled kernels against the numpy code they replaced.
+
+The references below are that numpy code (models/impacts.py before the kernels), kept
+here only as the definition the kernels must reproduce: the same values bit for bit,
+on awkward inputs too (constant signals, short spans without four neighbours, a single
+cycle, quantised currents, masked blocks)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from piezowatch.models import impacts as im
+from piezowatch.models.diagnostics import _abs_dev_median, _median_of_scratch
+
+
+# --- references: the replaced numpy code ------------------------------------------------
+
+def ref_shift_range(n, d):
+    fl = math.floor(d)
+    f = d - fl
+    return max(0, -fl), min(n, n - fl - (1 if f > 0 else 0)), fl, f
+
+
+def ref_shifted(x, dx, s0, s1, fl, f, step=1):
+    lo = x[s0 + fl:s1 + fl:step]
+    if f > 0:
+        out = np.multiply(dx[s0 + fl:s1 + fl:step], f)
+        out += lo
+        return out
+    return lo.copy()
+
+
+def ref_median_rows(rows, k, spread):
+    c = len(rows)
+    if c == 0:
+        return None, None
+    if c == 1:
+        return rows[0], None
+    if c == 2:
+        t = np.add(rows[0], rows[1])
+        t *= 0.5
+        return t, None
+    if c == 3:
+        a, b, d = rows
+        t = np.minimum(a, b)
+        u = np.maximum(a, b)
+        np.minimum(u, d, out=u)
+        return np.maximum(t, u, out=t), None
+    a, b, d, e = rows
+    p = np.minimum(a, b)
+    np.maximum(a, b, out=a)
+    np.minimum(d, e, out=b)
+    np.maximum(d, e, out=d)
+    np.maximum(p, b, out=p)
+    np.minimum(a, d, out=a)
+    sp = None
+    if spread and c == k:
+        sp = np.subtract(a, p, out=b)
+        np.abs(sp, out=sp)
+    t = np.add(p, a, out=p)
+    t *= 0.5
+    return t, sp
+
+
+def ref_template_residual(x, period, cycles=(-2, -1, 1, 2), spread=True, step=1):
+    n = x.size
+    ranges = [ref_shift_range(n, k * period) for k in cycles]
+    dx = np.diff(x)
+    cuts = sorted({0, n, *(min(max(r[j], 0), n) for r in ranges for j in (0, 1))})
+    ns = -(-n // step)
+    res = np.empty(ns, dtype=x.dtype)
+    sp = (0, np.zeros(0, dtype=x.dtype)) if spread else None
+    full = True
+    nbrs = []
+    for a, b, fl, f in ranges:
+        a0 = -(-a // step) * step
+        if a0 < b:
+            nbrs.append((a, b, a0 // step, ref_shifted(x, dx, a0, b, fl, f, step)))
+    for s0, s1 in zip(cuts[:-1], cuts[1:]):
+        s0 = -(-s0 // step) * step
+        if s1 <= s0:
+            continue
+        q0, q1 = s0 // step, (s1 - 1) // step + 1
+        rows = [y[q0 - qa:q1 - qa].copy() for a, b, qa, y in nbrs if a <= s0 and s1 <= b]
+        tmpl, spr = ref_median_rows(rows, len(cycles), spread)
+        if tmpl is None:
+            res[q0:q1] = np.nan
+            full = False
+            continue
+        np.subtract(x[s0:s1:step], tmpl, out=res[q0:q1])
+        if spr is not None:
+            sp = (q0, spr)
+    return res, sp, full
+
+
+def ref_block_sigma(r, mask, block, fallback):
+    m = r.size
+    nb = -(-m // block)
+    dtype = np.float32 if r.dtype == np.float32 or max(-float(r.min()), float(r.max())) < 1e30 else np.float64
+    x = np.empty(nb * block, dtype=dtype)
+    x[:m] = r
+    x[m:] = np.inf
+    np.copyto(x[:m], np.inf, where=mask)
+    rows = x.reshape(nb, block)
+    starts = np.arange(0, nb * block, block)
+    cnt = np.minimum(block, m - starts) - np.add.reduceat(mask.view(np.uint8), starts, dtype=np.int32)
+    rows.sort(axis=1)
+    at_lo = starts + np.maximum((cnt - 1) // 2, 0)
+    at_hi = starts + np.minimum(np.maximum(cnt // 2, 0), block - 1)
+    med = (x[at_lo].astype(np.float64) + x[at_hi]) / 2
+    med[cnt <= 0] = 0.0
+    np.subtract(rows, med[:, None].astype(dtype), out=rows)
+    np.abs(x, out=x)
+    rows.sort(axis=1)
+    sig = 1.4826 * ((x[at_lo].astype(np.float64) + x[at_hi]) / 2)
+    sig[(cnt < 32) | ~np.isfinite(sig)] = fallback
+    out = sig.copy()
+    np.maximum(out[1:], sig[:-1], out=out[1:])
+    np.maximum(out[:-1], sig[1:], out=out[:-1])
+    return out
+
+
+def ref_dilate(mask, reach):
+    out = mask.copy()
+    r, n = max(int(reach), 0), mask.size
+    done = 0
+    while done < r and done < n:
+        s = min(2 * done + 1, r - done)
+        prev = out.copy()
+        out[s:] |= prev[:n - s]
+        out[:n - s] |= prev[s:]
+        done += s
+    return out
+
+
+def ref_kinks(v):
+    d2 = np.diff(np.diff(v))
+    np.abs(d2, out=d2)
+    kink = np.zeros(v.size, dtype=bool)
+    if d2.size:
+        sub = d2[::max(1, d2.size // 4096)]
+        med = _median_of_scratch(sub.copy())
+        np.greater(d2, med + 10 * 1.4826 * _abs_dev_median(sub, med) + 1e-12, out=kink[1:-1])
+    return kink
+
+
+# --- inputs ------------------------------------------------------------------------------
+
+def drive(n, period, kind, rng, dtype=np.float32):
+    """A drive current-like signal over n samples: sine, triangle-ish, constant, quantised."""
+    t = np.arange(n)
+    if kind == "constant":
+        x = np.full(n, 0.25)
+    elif kind == "sine":
+        x = 1e-3 * np.sin(2 * np.pi * t / period) + 2e-5 * rng.standard_normal(n)
+    elif kind == "square":
+        x = 1e-3 * np.sign(np.sin(2 * np.pi * t / period + 0.1)) + 2e-5 * rng.standard_normal(n)
+    elif kind == "quantised":                 # an ADC's steps: many ties
+        x = np.round((1e-3 * np.sin(2 * np.pi * t / period) + 3e-5 * rng.standard_normal(n)) / 1e-5) * 1e-5
+    else:
+        raise ValueError(kind)
+    return np.ascontiguousarray(x, dtype=dtype)
+
+
+KINDS = ("constant", "sine", "square", "quantised")
+
+
+def assert_same_template(x, period, step, spread):
+    res, spr, full = im._template_residual(x, period, step, spread)
+    ref_res, ref_sp, ref_full = ref_template_residual(x, period, spread=spread, step=step)
+    assert res.dtype == x.dtype and full == ref_full
+    np.testing.assert_array_equal(res, ref_res)       # bit for bit, NaN where no neighbour
+    if spread:
+        q0, vals = ref_sp
+        want = np.zeros(res.size, dtype=x.dtype)
+        want[q0:q0 + vals.size] = vals
+        np.testing.assert_array_equal(spr, want)
+    else:
+        assert spr.size == 0
+
+
+# --- the template ------------------------------------------------------------------------
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("period", [200.0, 145.67, 8.0, 33.3333])
+def test_template_kernel_is_the_numpy_template(dtype, kind, period):
+    rng = np.random.default_rng(int(period * 10))
+    for n in (int(5 * period) + 3, 10_413):
+        x = drive(n, period, kind, rng, dtype)
+        for step, spread in ((1, True), (4, False), (1, False), (3, True)):
+            assert_same_template(x, period, step, spread)
+
+
+@pytest.mark.parametrize("n,period", [(300, 200.0), (100, 60.5), (10, 4.5), (1, 3.0), (2, 0.5), (50, 49.9)])
+def test_template_kernel_on_spans_without_all_neighbours(n, period):
+    # A single cycle, or less: some samples lack neighbours (NaN there, full False),
+    # none has all four (the spread is zero).
+    rng = np.random.default_rng(n)
+    x = drive(n, period, "sine", rng)
+    for step in (1, 4):
+        assert_same_template(x, period, step, True)
+    res, spr, full = im._template_residual(x, 200.0, 1, True)   # < 2 periods: a gap in the middle
+    assert not full and np.isnan(res).any() and not spr.any()
+
+
+def test_template_kernel_with_an_impact_in_one_neighbour():
+    rng = np.random.default_rng(7)
+    x = drive(4000, 160.5, "sine", rng)
+    x[1200:1210] += np.float32(5e-3)
+    assert_same_template(x, 160.5, 1, True)
+
+
+# --- the block σ -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_block_sigma_kernels_are_the_numpy_block_sigma(dtype):
+    rng = np.random.default_rng(3)
+    for m, block in ((10_400, 500), (10_000, 800), (1_000, 1_000), (37, 64), (999, 100)):
+        r = (2e-4 * rng.standard_normal(m)).astype(dtype)
+        for mask in (np.zeros(m, bool), rng.random(m) < 0.3, rng.random(m) < 0.97,
+                     np.repeat(rng.random(-(-m // 50)) < 0.5, 50)[:m]):
+            mask = np.ascontiguousarray(mask)
+            np.testing.assert_array_equal(im._block_sigma(r, mask, block, 1.5e-4),
+                                          ref_block_sigma(r, mask, block, 1.5e-4))
+
+
+@pytest.mark.parametrize("kind", ["constant", "quantised", "two-valued", "big", "huge", "skewed"])
+def test_block_sigma_on_awkward_residuals(kind):
+    rng = np.random.default_rng(11)
+    m, block = 6_000, 500
+    if kind == "constant":
+        r = np.full(m, 3e-5)
+    elif kind == "quantised":                 # many ties at and around the median
+        r = np.round(2e-4 * rng.standard_normal(m) / 1e-4) * 1e-4
+    elif kind == "two-valued":
+        r = np.where(rng.random(m) < 0.5, -1e-4, 2e-4)
+    elif kind == "big":                       # beyond float32's precision, within its range
+        r = 1e20 * rng.standard_normal(m)
+    elif kind == "huge":                      # beyond float32's range: the float64 path
+        r = 1e35 * rng.standard_normal(m)
+    else:
+        r = rng.exponential(1e-4, m) - 2e-5
+    for dtype in (np.float64, np.float32) if kind != "huge" else (np.float64,):
+        x = r.astype(dtype)
+        for mask in (np.zeros(m, bool), rng.random(m) < 0.5):
+            np.testing.assert_array_equal(im._block_sigma(x, mask, block, 7e-5),
+                                          ref_block_sigma(x, mask, block, 7e-5))
+
+
+def test_kth_deviation_is_the_sorted_deviations():
+    rng = np.random.default_rng(5)
+    for trial in range(300):
+        n = int(rng.integers(1, 400))
+        row = np.sort(np.round(rng.standard_normal(n) * rng.choice([1, 3, 100])).astype(np.float32))
+        med = np.float32(row[int(rng.integers(0, n))] + np.float32(rng.choice([0.0, 0.25])))
+        j0 = int(np.searchsorted(row, med, side="left"))
+        want = np.sort(np.abs(row - med))
+        for t in {0, n // 2, (n - 1) // 2, n - 1}:
+            assert im._kth_deviation(row, j0, n, med, t) == want[t]
+
+
+# --- masks and kinks ---------------------------------------------------------------------
+
+def test_dilate_kernel_is_the_numpy_dilation():
+    rng = np.random.default_rng(2)
+    for n in (0, 1, 2, 17, 1000):
+        for p in (0.0, 0.001, 0.05, 1.0):
+            mask = rng.random(n) < p
+            for reach in (-3, 0, 1, 2, 3, 7, 403, n, n + 5):
+                out = im._dilate(mask, reach)
+                r = max(reach, 0)                # the definition: any True within ±reach
+                np.testing.assert_array_equal(out, [mask[max(0, j - r):j + r + 1].any() for j in range(n)])
+                if reach < n:                    # (the numpy code's shifts broke on longer reaches)
+                    np.testing.assert_array_equal(out, ref_dilate(mask, reach))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("kind", KINDS + ("ramp",))
+def test_kinks_are_the_numpy_kinks(dtype, kind):
+    rng = np.random.default_rng(4)
+    for n in (0, 1, 2, 3, 40, 10_400):
+        v = (np.linspace(0, 150, n) if kind == "ramp" else 100 * drive(n, 137.3, kind, rng, np.float64) / 1e-3)
+        v = np.ascontiguousarray(v, dtype=dtype)
+        np.testing.assert_array_equal(im._abs_diff2(v), np.abs(np.diff(np.diff(v))) if n > 2 else np.zeros(0, dtype))
+        np.testing.assert_array_equal(im._kinks(v), ref_kinks(v))
