@@ -184,6 +184,28 @@ def _mx(a, b):
     return a if a != a else m
 
 
+@kernel()
+def _nbr(x, j, fl, frac):
+    """x(j + fl + frac) by linear interpolation, rounded as numpy's (x[k+1] - x[k])·frac + x[k]
+    (x[k] itself for a whole shift). Both computed, then selected: no branch, and the loop
+    over j vectorises (x[k + 1] is read only where it exists)."""
+    k = j + fl
+    y = (x[k + (1 if frac > 0 else 0)] - x[k]) * frac + x[k]
+    return y if frac > 0 else x[k]
+
+
+@kernel()
+def _middle_two(x, j, g0, g1, g2, g3, f0, f1, f2, f3):
+    """The middle two of the four neighbours x(j - 2P), x(j - P), x(j + P), x(j + 2P) (at
+    j + g + f): max(min(a, b), min(c, d)) and min(max(a, b), max(c, d)), a sorting network.
+    Scalars, not arrays: loads the compiler can hoist out of the loop over j."""
+    a = _nbr(x, j, g0, f0)
+    b = _nbr(x, j, g1, f1)
+    c = _nbr(x, j, g2, f2)
+    d = _nbr(x, j, g3, f3)
+    return _mx(_mn(a, b), _mn(c, d)), _mn(_mx(a, b), _mx(c, d))
+
+
 @kernel([f"Tuple(({t}[::1], {t}[::1], boolean))({t}[::1], float64, int64, boolean)" for t in _F])
 def _template_residual(x, period, step, spread):
     """x less its cycle-synchronous template: the median of x two and one periods before and
@@ -197,10 +219,10 @@ def _template_residual(x, period, step, spread):
     ... (the outputs have ceil(size / step) of them).
 
     Each sample takes the neighbours it has (1-4); the median of four is the mean of the
-    middle two, max(min(a, b), min(c, d)) and min(max(a, b), max(c, d)): a sorting network,
-    in x's type, rounded as numpy's elementwise passes rounded it. Why a kernel: numpy
-    needed an interpolated copy per neighbour and eight elementwise passes for the median;
-    here one pass, the interior (all four neighbours) without a branch per sample."""
+    middle two (:func:`_middle_two`), in x's type, rounded as numpy's elementwise passes
+    rounded it. Why a kernel: numpy needed an interpolated copy per neighbour and eight
+    elementwise passes for the median; here one pass, the interior (all four neighbours)
+    without a branch per sample (and at step 1 a loop the compiler vectorises)."""
     n = x.size
     ns = (n + step - 1) // step
     res = np.empty(ns, x.dtype)
@@ -221,52 +243,42 @@ def _template_residual(x, period, step, spread):
     # The interior, where all four exist: output samples [q_a, q_b).
     q_a = min(ns, (max(lo[0], lo[1], lo[2], lo[3]) + step - 1) // step)
     q_b = max(q_a, min(ns, (min(hi[0], hi[1], hi[2], hi[3]) + step - 1) // step))
-    w = np.empty(4, x.dtype)
-    full = True
-    for q in range(ns):
-        if q == q_a:                                       # the interior, straight through
-            f0, f1, f2, f3 = frac[0], frac[1], frac[2], frac[3]
-            for qq in range(q_a, q_b):
-                j = qq * step
-                k = j + fl[0]
-                a = (x[k + 1] - x[k]) * f0 + x[k] if f0 > 0 else x[k]
-                k = j + fl[1]
-                b = (x[k + 1] - x[k]) * f1 + x[k] if f1 > 0 else x[k]
-                k = j + fl[2]
-                c = (x[k + 1] - x[k]) * f2 + x[k] if f2 > 0 else x[k]
-                k = j + fl[3]
-                e = (x[k + 1] - x[k]) * f3 + x[k] if f3 > 0 else x[k]
-                p = _mx(_mn(a, b), _mn(c, e))
-                u = _mn(_mx(a, b), _mx(c, e))
-                res[qq] = x[j] - (p + u) * half
-                if spread:
-                    spr[qq] = abs(u - p)
-        if q_a <= q < q_b:
-            continue
-        j = q * step
-        cnt = 0
-        for c in range(4):
-            if lo[c] <= j < hi[c]:
-                k = j + fl[c]
-                w[cnt] = (x[k + 1] - x[k]) * frac[c] + x[k] if frac[c] > 0 else x[k]
-                cnt += 1
-        if cnt == 4:                                       # (only inside the interior)
-            p = _mx(_mn(w[0], w[1]), _mn(w[2], w[3]))
-            u = _mn(_mx(w[0], w[1]), _mx(w[2], w[3]))
-            t = (p + u) * half
+    g0, g1, g2, g3 = fl[0], fl[1], fl[2], fl[3]
+    f0, f1, f2, f3 = frac[0], frac[1], frac[2], frac[3]
+    if step == 1:
+        for j in range(q_a, q_b):
+            p, u = _middle_two(x, j, g0, g1, g2, g3, f0, f1, f2, f3)
+            res[j] = x[j] - (p + u) * half
+            if spread:
+                spr[j] = abs(u - p)
+    else:
+        for q in range(q_a, q_b):
+            p, u = _middle_two(x, q * step, g0, g1, g2, g3, f0, f1, f2, f3)
+            res[q] = x[q * step] - (p + u) * half
             if spread:
                 spr[q] = abs(u - p)
-        elif cnt == 3:
-            t = _mx(_mn(w[0], w[1]), _mn(_mx(w[0], w[1]), w[2]))
-        elif cnt == 2:
-            t = (w[0] + w[1]) * half
-        elif cnt == 1:
-            t = w[0]
-        else:
-            res[q] = np.nan
-            full = False
-            continue
-        res[q] = x[j] - t
+    # The edges: the neighbours each sample has (fewer than four).
+    w = np.empty(4, x.dtype)
+    full = True
+    for part in range(2):
+        for q in range(0 if part == 0 else q_b, q_a if part == 0 else ns):
+            j = q * step
+            cnt = 0
+            for c in range(4):
+                if lo[c] <= j < hi[c]:
+                    w[cnt] = _nbr(x, j, fl[c], frac[c])
+                    cnt += 1
+            if cnt == 3:
+                t = _mx(_mn(w[0], w[1]), _mn(_mx(w[0], w[1]), w[2]))
+            elif cnt == 2:
+                t = (w[0] + w[1]) * half
+            elif cnt == 1:
+                t = w[0]
+            else:
+                res[q] = np.nan
+                full = False
+                continue
+            res[q] = x[j] - t
     return res, spr, full
 
 
@@ -277,15 +289,17 @@ def _block_rows(r, mask, block):
     m = r.size
     nb = (m + block - 1) // block
     rows = np.empty((nb, block), r.dtype)
+    flat = rows.reshape(nb * block)
     cnt = np.zeros(nb, np.int64)
+    inf = r.dtype.type(np.inf)
+    for s in range(m):
+        flat[s] = inf if mask[s] else r[s]      # a select, not a branch
     for b in range(nb):
-        for j in range(block):
-            s = b * block + j
-            if s < m and not mask[s]:
-                rows[b, j] = r[s]
-                cnt[b] += 1
-            else:
-                rows[b, j] = np.inf
+        c = 0
+        for s in range(b * block, min(m, (b + 1) * block)):
+            c += not mask[s]
+        cnt[b] = c
+    flat[m:] = inf
     return rows, cnt
 
 
@@ -366,6 +380,24 @@ def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float) -
     return _block_sigma_sorted(rows, cnt, fallback)
 
 
+@kernel([f"int64[::1]({t}[::1], boolean[::1], {t}[::1], int64)" for t in _F])
+def _over_threshold(r, mask, thr, block):
+    """The samples not ``mask``ed whose residual is beyond ±thr of their block (``block``
+    samples per threshold, compared in r's type), ascending: the impact candidates. Why a
+    kernel: one pass where numpy made two comparisons, two ORs and a search."""
+    m = r.size
+    idx = np.empty(m, np.int64)
+    c = 0
+    for b in range(thr.size):
+        th = thr[b]
+        for j in range(b * block, min(m, (b + 1) * block)):
+            x = r[j]
+            if (x > th or x < -th) and not mask[j]:   # rare: a well predicted branch
+                idx[c] = j
+                c += 1
+    return idx[:c].copy()
+
+
 def _slow_width(fs: float) -> int:
     return max(int(0.02 * fs) | 1, 5)
 
@@ -376,23 +408,21 @@ def _slow_reach(fs: float) -> int:
 
 @kernel("boolean[::1](boolean[::1], int64)")
 def _dilate(mask, reach):
-    """True within ``reach`` samples of a True (the mask's running OR over ±reach): the
-    distance to the last True seen, forwards and backwards. Why a kernel: numpy needed
-    log(reach) shifted copies."""
+    """True within ``reach`` samples of a True (the mask's running OR over ±reach): a running
+    count of the Trues in the window [j - reach, j + reach], one pass whatever the reach.
+    Why a kernel: numpy needed log(reach) shifted copies."""
     n = mask.size
+    reach = min(max(reach, 0), n)
     out = np.empty(n, np.bool_)
-    reach = max(reach, 0)
-    last = -reach - 1
+    c = 0
+    for j in range(reach):
+        c += mask[j]
     for j in range(n):
-        if mask[j]:
-            last = j
-        out[j] = j - last <= reach
-    nxt = n + reach + 1
-    for j in range(n - 1, -1, -1):
-        if mask[j]:
-            nxt = j
-        if nxt - j <= reach:
-            out[j] = True
+        if j + reach < n:
+            c += mask[j + reach]
+        if j > reach:
+            c -= mask[j - reach - 1]
+        out[j] = c > 0
     return out
 
 
@@ -691,20 +721,11 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     local = np.maximum(_block_sigma(r, mask, block, sigma), floor)   # per block
     thr = cfg["k_sigma"] * local
     if unc is None:
-        # |r| > threshold block by block, as two comparisons of r (no |r| or per-sample
-        # threshold arrays), in r's type.
-        thr = thr.astype(r.dtype)
-        over, below = np.empty(m, dtype=bool), np.empty(m, dtype=bool)
-        nf = m // block
-        for th, part in ((thr[:nf, None], slice(0, nf * block)), (thr[nf:nf + 1], slice(nf * block, m))):
-            rp = r[part].reshape(-1, block) if th.ndim == 2 else r[part]
-            np.greater(rp, th, out=over[part].reshape(rp.shape))
-            np.less(rp, -th, out=below[part].reshape(rp.shape))
-        over |= below
+        idx = _over_threshold(r, mask, thr.astype(r.dtype), block)
     else:
         over = np.abs(r) > np.repeat(thr, block)[:m] + unc
-    over &= good
-    idx = np.flatnonzero(over)
+        over &= good
+        idx = np.flatnonzero(over)
     events: list[dict[str, Any]] = []
     if idx.size == 0:
         return events, st

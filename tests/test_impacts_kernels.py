@@ -285,3 +285,31 @@ def test_kinks_are_the_numpy_kinks(dtype, kind):
         v = np.ascontiguousarray(v, dtype=dtype)
         np.testing.assert_array_equal(im._abs_diff2(v), np.abs(np.diff(np.diff(v))) if n > 2 else np.zeros(0, dtype))
         np.testing.assert_array_equal(im._kinks(v), ref_kinks(v))
+
+
+# --- the candidates ----------------------------------------------------------------------
+
+def ref_over_threshold(r, mask, thr, block):
+    m = r.size
+    over, below = np.empty(m, dtype=bool), np.empty(m, dtype=bool)
+    nf = m // block
+    for th, part in ((thr[:nf, None], slice(0, nf * block)), (thr[nf:nf + 1], slice(nf * block, m))):
+        rp = r[part].reshape(-1, block) if th.ndim == 2 else r[part]
+        np.greater(rp, th, out=over[part].reshape(rp.shape))
+        np.less(rp, -th, out=below[part].reshape(rp.shape))
+    over |= below
+    over &= ~mask
+    return np.flatnonzero(over)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_over_threshold_kernel_is_the_numpy_comparison(dtype):
+    rng = np.random.default_rng(9)
+    for m, block in ((10_400, 500), (10_000, 800), (64, 64), (65, 64), (37, 64)):
+        r = (2e-4 * rng.standard_normal(m)).astype(dtype)
+        r[rng.integers(0, m, 5)] = dtype(3e-3)   # a few impacts, and samples right at a threshold
+        thr = (6 * 2e-4 * rng.uniform(0.5, 1.5, -(-m // block))).astype(dtype)
+        r[:3] = [thr[0], -thr[0], np.nextafter(thr[0], dtype(1))]
+        for mask in (np.zeros(m, bool), rng.random(m) < 0.3):
+            np.testing.assert_array_equal(im._over_threshold(r, mask, thr, block),
+                                          ref_over_threshold(r, mask, thr, block))
