@@ -185,24 +185,17 @@ def _mx(a, b):
 
 
 @kernel()
-def _nbr(x, j, fl, frac):
-    """x(j + fl + frac) by linear interpolation, rounded as numpy's (x[k+1] - x[k])·frac + x[k]
-    (x[k] itself for a whole shift). Both computed, then selected: no branch, and the loop
-    over j vectorises (x[k + 1] is read only where it exists)."""
-    k = j + fl
-    y = (x[k + (1 if frac > 0 else 0)] - x[k]) * frac + x[k]
-    return y if frac > 0 else x[k]
+def _lerp(xa, ia, xb, ib, frac):
+    """x(k + frac) = (x[k+1] - x[k])·frac + x[k] (xa[ia]: x[k], xb[ib]: x[k+1]; x[k] itself for
+    a whole shift), rounded as numpy's passes rounded it. Both computed, then selected: no
+    branch, so the loop over samples vectorises."""
+    y = (xb[ib] - xa[ia]) * frac + xa[ia]
+    return y if frac > 0 else xa[ia]
 
 
 @kernel()
-def _middle_two(x, j, g0, g1, g2, g3, f0, f1, f2, f3):
-    """The middle two of the four neighbours x(j - 2P), x(j - P), x(j + P), x(j + 2P) (at
-    j + g + f): max(min(a, b), min(c, d)) and min(max(a, b), max(c, d)), a sorting network.
-    Scalars, not arrays: loads the compiler can hoist out of the loop over j."""
-    a = _nbr(x, j, g0, f0)
-    b = _nbr(x, j, g1, f1)
-    c = _nbr(x, j, g2, f2)
-    d = _nbr(x, j, g3, f3)
+def _middle_two(a, b, c, d):
+    """The middle two of four values: max(min(a, b), min(c, d)), min(max(a, b), max(c, d))."""
     return _mx(_mn(a, b), _mn(c, d)), _mn(_mx(a, b), _mx(c, d))
 
 
@@ -219,8 +212,8 @@ def _template_residual(x, period, step, spread):
     ... (the outputs have ceil(size / step) of them).
 
     Each sample takes the neighbours it has (1-4); the median of four is the mean of the
-    middle two (:func:`_middle_two`), in x's type, rounded as numpy's elementwise passes
-    rounded it. Why a kernel: numpy needed an interpolated copy per neighbour and eight
+    middle two (:func:`_middle_two`, a sorting network), in x's type, rounded as numpy's
+    elementwise passes rounded it. Why a kernel: numpy needed an interpolated copy per neighbour and eight
     elementwise passes for the median; here one pass, the interior (all four neighbours)
     without a branch per sample (and at step 1 a loop the compiler vectorises)."""
     n = x.size
@@ -243,20 +236,33 @@ def _template_residual(x, period, step, spread):
     # The interior, where all four exist: output samples [q_a, q_b).
     q_a = min(ns, (max(lo[0], lo[1], lo[2], lo[3]) + step - 1) // step)
     q_b = max(q_a, min(ns, (min(hi[0], hi[1], hi[2], hi[3]) + step - 1) // step))
-    g0, g1, g2, g3 = fl[0], fl[1], fl[2], fl[3]
+    # Views starting at the interior's first sample's neighbours (x[k], and x[k+1] where the
+    # shift is fractional): every index below is the loop counter itself, provably >= 0, so
+    # numba adds no negative-index check and the step-1 loop vectorises.
     f0, f1, f2, f3 = frac[0], frac[1], frac[2], frac[3]
+    j_a = q_a * step
+    a0, b0, c0, d0 = x[j_a + fl[0]:], x[j_a + fl[1]:], x[j_a + fl[2]:], x[j_a + fl[3]:]
+    a1 = x[j_a + fl[0] + (1 if f0 > 0 else 0):]
+    b1 = x[j_a + fl[1] + (1 if f1 > 0 else 0):]
+    c1 = x[j_a + fl[2] + (1 if f2 > 0 else 0):]
+    d1 = x[j_a + fl[3] + (1 if f3 > 0 else 0):]
+    xs, rs, ss = x[j_a:], res[q_a:], spr[q_a:] if spread else spr
     if step == 1:
-        for j in range(q_a, q_b):
-            p, u = _middle_two(x, j, g0, g1, g2, g3, f0, f1, f2, f3)
-            res[j] = x[j] - (p + u) * half
+        for i in range(q_b - q_a):
+            p, u = _middle_two(_lerp(a0, i, a1, i, f0), _lerp(b0, i, b1, i, f1),
+                               _lerp(c0, i, c1, i, f2), _lerp(d0, i, d1, i, f3))
+            rs[i] = xs[i] - (p + u) * half
             if spread:
-                spr[j] = abs(u - p)
+                ss[i] = abs(u - p)
     else:
-        for q in range(q_a, q_b):
-            p, u = _middle_two(x, q * step, g0, g1, g2, g3, f0, f1, f2, f3)
-            res[q] = x[q * step] - (p + u) * half
+        ustep = np.uint64(step)
+        for i in range(q_b - q_a):
+            k = np.uint64(i) * ustep              # unsigned: no negative-index check
+            p, u = _middle_two(_lerp(a0, k, a1, k, f0), _lerp(b0, k, b1, k, f1),
+                               _lerp(c0, k, c1, k, f2), _lerp(d0, k, d1, k, f3))
+            rs[i] = xs[k] - (p + u) * half
             if spread:
-                spr[q] = abs(u - p)
+                ss[i] = abs(u - p)
     # The edges: the neighbours each sample has (fewer than four).
     w = np.empty(4, x.dtype)
     full = True
@@ -266,7 +272,8 @@ def _template_residual(x, period, step, spread):
             cnt = 0
             for c in range(4):
                 if lo[c] <= j < hi[c]:
-                    w[cnt] = _nbr(x, j, fl[c], frac[c])
+                    k = j + fl[c]
+                    w[cnt] = _lerp(x, k, x, k + (1 if frac[c] > 0 else 0), frac[c])
                     cnt += 1
             if cnt == 3:
                 t = _mx(_mn(w[0], w[1]), _mn(_mx(w[0], w[1]), w[2]))
