@@ -444,15 +444,34 @@ def _abs_diff2(v):
     return d2
 
 
+def _kink_level(d2: np.ndarray) -> float:
+    """The level above which V's |second difference| ``d2`` (not empty) marks a kink: its
+    median + 10·1.4826·MAD, from a subsample (see :func:`_mad_sigma`), in d2's type."""
+    sub = d2[::max(1, d2.size // 4096)]
+    med = _median_of_scratch(sub.copy())
+    return med + 10 * 1.4826 * _abs_dev_median(sub, med) + 1e-12
+
+
 def _kinks(v: np.ndarray) -> np.ndarray:
     """Kinks of V (corners, steps, drive start/stop): outliers of its second difference."""
     d2 = _abs_diff2(v)
     kink = np.zeros(v.size, dtype=bool)
     if d2.size:
-        sub = d2[::max(1, d2.size // 4096)]     # the levels from a subsample (see _mad_sigma)
-        med = _median_of_scratch(sub.copy())     # in d2's type (float32 from the template branch)
-        np.greater(d2, med + 10 * 1.4826 * _abs_dev_median(sub, med) + 1e-12, out=kink[1:-1])
+        np.greater(d2, _kink_level(d2), out=kink[1:-1])
     return kink
+
+
+@kernel([f"boolean[::1](boolean[::1], {s}[::1], {s}, {d}[::1], {d})" for s in _F for d in _F])
+def _finish_mask(core, spread, spread_max, d2, kink_level):
+    """The template branch's mask: ``core`` (scratch: overwritten), or the template's spread
+    beyond ``spread_max`` (sample by sample, ``spread`` as long as core), or a kink of V
+    (``d2``: its |second difference|, beyond ``kink_level``: sample j + 1 for d2[j]), all
+    dilated by 3 samples. Why a kernel: one pass and the dilation's, where numpy made five."""
+    for j in range(spread.size):
+        core[j] = core[j] | (spread[j] > spread_max)
+    for j in range(d2.size):
+        core[j + 1] = core[j + 1] | (d2[j] > kink_level)
+    return _dilate(core, 3)
 
 
 def _template_period(v: Any, ptp: float, cycles: Any = None, fs: float | None = None,
@@ -521,11 +540,12 @@ def _template_branch(v: np.ndarray, i_clean: np.ndarray, period: float, ptp: flo
         bad = ~ok | (np.abs(np.nan_to_num(rv)) > 6 * sv + 1e-9 * ptp)
         r = np.nan_to_num(r)
         core = _dilate(bad, int(2 * period))
-    core |= spread > 4 * si                      # zero where not all four neighbours exist
-    # Kinks of V (waveform corners): the current jumps there and a fractional
-    # cycle shift smears the jump.
-    core |= _kinks(v)
-    return r, _dilate(core, 3)
+    # The template's spread (zero where not all four neighbours exist) and the kinks of V
+    # (waveform corners: the current jumps there and a fractional cycle shift smears the
+    # jump), thresholds compared in the arrays' types as numpy compares a float with them.
+    d2 = _abs_diff2(v)
+    level = _kink_level(d2) if d2.size else math.inf
+    return r, _finish_mask(core, spread, spread.dtype.type(4 * si), d2, d2.dtype.type(level))
 
 
 def _slow_branch(v: np.ndarray, i: np.ndarray, fs: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -313,3 +313,19 @@ def test_over_threshold_kernel_is_the_numpy_comparison(dtype):
         for mask in (np.zeros(m, bool), rng.random(m) < 0.3):
             np.testing.assert_array_equal(im._over_threshold(r, mask, thr, block),
                                           ref_over_threshold(r, mask, thr, block))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_finish_mask_is_the_numpy_masks(dtype):
+    # The numpy code: core |= spread > 4 si; core |= kinks(v); dilate(core, 3).
+    rng = np.random.default_rng(12)
+    for n in (3, 40, 10_400):
+        v = np.ascontiguousarray(100 * drive(n, 137.3, "square", rng, np.float64) / 1e-3, dtype=dtype)
+        spread = np.abs(2e-5 * rng.standard_normal(n)).astype(dtype)
+        spread[: n // 10] = 0                   # where not all four neighbours exist
+        si = 1.1e-5
+        for core in (np.zeros(n, bool), rng.random(n) < 0.01):
+            want = core | (spread > 4 * si) | ref_kinks(v)
+            d2 = im._abs_diff2(v)
+            got = im._finish_mask(core.copy(), spread, dtype(4 * si), d2, dtype(im._kink_level(d2)))
+            np.testing.assert_array_equal(got, ref_dilate(want, 3))
