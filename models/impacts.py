@@ -213,9 +213,9 @@ def _template_residual(x, period, step, spread):
 
     Each sample takes the neighbours it has (1-4); the median of four is the mean of the
     middle two (:func:`_middle_two`, a sorting network), in x's type, rounded as numpy's
-    elementwise passes rounded it. Why a kernel: numpy needed an interpolated copy per neighbour and eight
-    elementwise passes for the median; here one pass, the interior (all four neighbours)
-    without a branch per sample (and at step 1 a loop the compiler vectorises)."""
+    elementwise passes rounded it. Why a kernel: numpy needed an interpolated copy per
+    neighbour and eight elementwise passes for the median; here one pass, the interior (all
+    four neighbours) without a branch per sample (at step 1 a loop the compiler vectorises)."""
     n = x.size
     ns = (n + step - 1) // step
     res = np.empty(ns, x.dtype)

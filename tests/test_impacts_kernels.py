@@ -281,9 +281,13 @@ def test_dilate_kernel_is_the_numpy_dilation():
 def test_kinks_are_the_numpy_kinks(dtype, kind):
     rng = np.random.default_rng(4)
     for n in (0, 1, 2, 3, 40, 10_400):
-        v = (np.linspace(0, 150, n) if kind == "ramp" else 100 * drive(n, 137.3, kind, rng, np.float64) / 1e-3)
+        if kind == "ramp":
+            v = np.linspace(0, 150, n)
+        else:
+            v = 100 * drive(n, 137.3, kind, rng, np.float64) / 1e-3
         v = np.ascontiguousarray(v, dtype=dtype)
-        np.testing.assert_array_equal(im._abs_diff2(v), np.abs(np.diff(np.diff(v))) if n > 2 else np.zeros(0, dtype))
+        want = np.abs(np.diff(np.diff(v))) if n > 2 else np.zeros(0, dtype)
+        np.testing.assert_array_equal(im._abs_diff2(v), want)
         np.testing.assert_array_equal(im._kinks(v), ref_kinks(v))
 
 
