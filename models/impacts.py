@@ -169,6 +169,11 @@ def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | Non
     return med if np.all(np.abs(per - med) < 0.05 * med + 2) else None
 
 
+# V's template mismatch is looked for at every _V_STEP-th sample: a drive change lasts
+# longer, and its mask reaches two cycles around it anyway (widened by the step).
+_V_STEP = 4
+
+
 @kernel()
 def _mn(a, b):
     """np.minimum of two scalars (NaN propagates) as selects, not branches: numba's min()
@@ -208,14 +213,16 @@ def _template_residual(x, period, step, spread):
     ``spread`` (when asked, else empty): the distance of the two middle neighbours where all
     four exist (large where the template cannot be trusted: a current jump smeared by a
     fractional shift, a changing drive), zero elsewhere. ``full``: every sample had a
-    neighbour (else the residual is NaN there). ``step``: only at samples 0, step, 2·step,
-    ... (the outputs have ceil(size / step) of them).
+    neighbour (else the residual is NaN there). ``step`` (1 or ``_V_STEP``: a stride the
+    compiler knows): only at samples 0, step, 2·step, ... (ceil(size / step) outputs).
 
     Each sample takes the neighbours it has (1-4); the median of four is the mean of the
     middle two (:func:`_middle_two`, a sorting network), in x's type, rounded as numpy's
     elementwise passes rounded it. Why a kernel: numpy needed an interpolated copy per
     neighbour and eight elementwise passes for the median; here one pass, the interior (all
     four neighbours) without a branch per sample (at step 1 a loop the compiler vectorises)."""
+    if step != 1 and step != _V_STEP:
+        raise ValueError("step: 1 or _V_STEP")
     n = x.size
     ns = (n + step - 1) // step
     res = np.empty(ns, x.dtype)
@@ -255,9 +262,8 @@ def _template_residual(x, period, step, spread):
             if spread:
                 ss[i] = abs(u - p)
     else:
-        ustep = np.uint64(step)
         for i in range(q_b - q_a):
-            k = np.uint64(i) * ustep              # unsigned: no negative-index check
+            k = np.uint64(i) * np.uint64(_V_STEP)   # unsigned, a constant stride: vectorised
             p, u = _middle_two(_lerp(a0, k, a1, k, f0), _lerp(b0, k, b1, k, f1),
                                _lerp(c0, k, c1, k, f2), _lerp(d0, k, d1, k, f3))
             rs[i] = xs[k] - (p + u) * half
@@ -391,16 +397,22 @@ def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float) -
 def _over_threshold(r, mask, thr, block):
     """The samples not ``mask``ed whose residual is beyond ±thr of their block (``block``
     samples per threshold, compared in r's type), ascending: the impact candidates. Why a
-    kernel: one pass where numpy made two comparisons, two ORs and a search."""
+    kernel: one pass (and a second over the rare blocks with any) where numpy made two
+    comparisons, two ORs and a search."""
     m = r.size
     idx = np.empty(m, np.int64)
     c = 0
     for b in range(thr.size):
         th = thr[b]
-        for j in range(b * block, min(m, (b + 1) * block)):
-            x = r[j]
-            if (x > th or x < -th) and not mask[j]:   # rare: a well predicted branch
-                idx[c] = j
+        seg, seg_mask = r[b * block:min(m, (b + 1) * block)], mask[b * block:min(m, (b + 1) * block)]
+        beyond = 0                               # any at all? (a vectorised count; mostly none)
+        for j in range(seg.size):
+            beyond += (seg[j] > th) | (seg[j] < -th)
+        if beyond == 0:
+            continue
+        for j in range(seg.size):
+            if (seg[j] > th or seg[j] < -th) and not seg_mask[j]:
+                idx[c] = b * block + j
                 c += 1
     return idx[:c].copy()
 
@@ -415,11 +427,24 @@ def _slow_reach(fs: float) -> int:
 
 @kernel("boolean[::1](boolean[::1], int64)")
 def _dilate(mask, reach):
-    """True within ``reach`` samples of a True (the mask's running OR over ±reach): a running
-    count of the Trues in the window [j - reach, j + reach], one pass whatever the reach.
-    Why a kernel: numpy needed log(reach) shifted copies."""
+    """True within ``reach`` samples of a True (the mask's running OR over ±reach). A short
+    reach: the mask's bytes OR-ed with themselves shifted by each offset (passes the
+    compiler vectorises); a long one: a running count of the Trues in the window
+    [j - reach, j + reach], one pass whatever the reach. Why a kernel: numpy needed
+    log(reach) shifted copies."""
     n = mask.size
     reach = min(max(reach, 0), n)
+    if reach <= 8:
+        m8 = mask.view(np.uint8)
+        out8 = m8.copy()
+        for d in range(1, reach + 1):
+            early, late = m8[:n - d], m8[d:]
+            shifted = out8[d:]
+            for i in range(n - d):
+                shifted[i] |= early[i]
+            for i in range(n - d):
+                out8[i] |= late[i]
+        return out8.view(np.bool_)
     out = np.empty(n, np.bool_)
     c = 0
     for j in range(reach):
@@ -510,10 +535,6 @@ def _cycles_period(cycles: Any, fs: float | None) -> float | None:
     tol = 0.05 * med + 2
     return med if float(srt[-1]) - med < tol and med - float(srt[0]) < tol else -1.0
 
-
-# V's template mismatch is looked for at every _V_STEP-th sample: a drive change lasts
-# longer, and its mask reaches two cycles around it anyway (widened by the step).
-_V_STEP = 4
 
 
 def _template_branch(v: np.ndarray, i_clean: np.ndarray, period: float, ptp: float

@@ -189,7 +189,7 @@ def test_template_kernel_is_the_numpy_template(dtype, kind, period):
     rng = np.random.default_rng(int(period * 10))
     for n in (int(5 * period) + 3, 10_413):
         x = drive(n, period, kind, rng, dtype)
-        for step, spread in ((1, True), (4, False), (1, False), (3, True)):
+        for step, spread in ((1, True), (4, False), (1, False), (4, True)):
             assert_same_template(x, period, step, spread)
 
 
@@ -203,6 +203,11 @@ def test_template_kernel_on_spans_without_all_neighbours(n, period):
         assert_same_template(x, period, step, True)
     res, spr, full = im._template_residual(x, 200.0, 1, True)   # < 2 periods: a gap in the middle
     assert not full and np.isnan(res).any() and not spr.any()
+
+
+def test_template_kernel_takes_only_its_two_steps():
+    with pytest.raises(ValueError):
+        im._template_residual(np.zeros(100, np.float32), 10.0, 3, False)
 
 
 def test_template_kernel_with_an_impact_in_one_neighbour():
