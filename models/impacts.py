@@ -116,31 +116,9 @@ def _zero_sigma(x: np.ndarray) -> float:
     baseline subtracted): 1.4826 median |x|, its MAD about zero rather than about its median
     (~1e-4 apart on a bench window; the window σ moved by < 1 % with the masks built from
     it), one partition instead of two, in x's type (a float32 order statistic is exact)."""
-    return _sigma_of_abs(np.abs(x[::max(1, x.size // 4096)]))   # a new array: scratch
-
-
-def _sigma_of_abs(a: np.ndarray) -> float:
-    """1.4826 × the median of ``a`` (|x|'s subsample, scratch: partitioned), 0 for none."""
-    return 1.4826 * _median_of_scratch(a) if a.size else 0.0
-
-
-@kernel([f"{t}[::1]({t}[::1], boolean[::1], int64)" for t in _F])
-def _kept_abs_sub(r, mask, step):
-    """|r| over :func:`_zero_sigma`'s subsample of r[::step][~mask[::step]] (of those kept
-    samples every max(1, count // 4096)-th), without the intermediate arrays. Why a kernel:
-    a count and one pass where numpy made a mask, two strided views, an index and |.|."""
-    kept = 0
-    for j in range(0, r.size, step):
-        kept += not mask[j]
-    every = max(1, kept // 4096)
-    out = np.empty((kept + every - 1) // every, r.dtype)
-    k = 0
-    for j in range(0, r.size, step):
-        if not mask[j]:
-            if k % every == 0:
-                out[k // every] = abs(r[j])
-            k += 1
-    return out
+    if not x.size:
+        return 0.0
+    return 1.4826 * _median_of_scratch(np.abs(x[::max(1, x.size // 4096)]))   # a new array: scratch
 
 
 def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | None:
@@ -778,9 +756,12 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     n_good = m - int(np.count_nonzero(mask))
     if n_good < 16:
         return [], st
+    good = ~mask
     # The span's σ from a regular subsample of its kept samples (see _mad_sigma).
+    step = max(1, n_good // 4096)
+    sub = r[::step][good[::step]]
     floor = max(float(cfg["min_sigma_a"]), 1e-18)
-    sigma = max(_sigma_of_abs(_kept_abs_sub(r, mask, max(1, n_good // 4096))), floor)
+    sigma = max(_zero_sigma(sub), floor)
     st.noise_a = sigma
     # The noise is local: a drive stopping or changing inside the span changes it.
     # At most the whole span (one block): the same medians, no huge padding at absurd rates.
@@ -791,7 +772,7 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
         idx = _over_threshold(r, mask, thr.astype(r.dtype), block)
     else:
         over = np.abs(r) > np.repeat(thr, block)[:m] + unc
-        over &= ~mask
+        over &= good
         idx = np.flatnonzero(over)
     events: list[dict[str, Any]] = []
     if idx.size == 0:

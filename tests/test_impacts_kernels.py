@@ -338,18 +338,3 @@ def test_finish_mask_is_the_numpy_masks(dtype):
             d2 = im._abs_diff2(v)
             got = im._finish_mask(core.copy(), spread, dtype(4 * si), d2, dtype(im._kink_level(d2)))
             np.testing.assert_array_equal(got, ref_dilate(want, 3))
-
-
-@pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_kept_abs_sub_is_zero_sigmas_subsample(dtype):
-    # The numpy code: step = max(1, n_good // 4096); _zero_sigma(r[::step][~mask[::step]]).
-    rng = np.random.default_rng(13)
-    for m in (16, 4095, 4096, 8193, 10_400, 30_000):
-        r = (2e-4 * rng.standard_normal(m)).astype(dtype)
-        for mask in (np.zeros(m, bool), rng.random(m) < 0.3, rng.random(m) < 0.999, np.ones(m, bool)):
-            step = max(1, (m - int(mask.sum())) // 4096)
-            sub = r[::step][~mask[::step]]
-            want = np.abs(sub[::max(1, sub.size // 4096)])
-            got = im._kept_abs_sub(r, mask, step)
-            np.testing.assert_array_equal(got, want)
-            assert im._sigma_of_abs(got) == im._zero_sigma(sub)
