@@ -614,6 +614,18 @@ def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0), *,
     are masked. Otherwise (slow drives, no drive): a robust 20 ms cubic
     Savitzky-Golay baseline of the current, kinks of V masked, and the
     baseline's uncertainty (its disagreement with a running median).
+
+    A 1 mA spike on a 100 Hz sine drive's current (thesis 7.2: what the drive does not
+    explain) stands out of the template residual, unmasked:
+
+    >>> fs = 20_000.0; t = np.arange(10_000) / fs
+    >>> v = 100 + 100 * np.sin(2 * np.pi * 100 * t)
+    >>> i = 1e-6 * 100 * 2 * np.pi * 100 * np.cos(2 * np.pi * 100 * t)
+    >>> i = i + 2e-5 * np.random.default_rng(0).standard_normal(t.size)
+    >>> i[4000] += 1e-3
+    >>> r, mask, period, unc = residual(v, i, fs)
+    >>> round(period), int(np.argmax(np.abs(r))), round(float(r[4000]) * 1e3, 1), bool(mask[4000])
+    (200, 4000, 1.0, False)
     """
     v = np.ascontiguousarray(v, dtype=np.float64)   # the kernels' contiguous float64 (or float32)
     i = np.ascontiguousarray(i, dtype=np.float64)
