@@ -417,6 +417,95 @@ def _over_threshold(r, mask, thr, block):
     return idx[:c].copy()
 
 
+@kernel("int64(float64[::1])")
+def _count_nonfinite(x):
+    """How many of x are inf or NaN (their exponent bits all set): an integer count the
+    compiler vectorises (a float reduction it may not reorder)."""
+    b = x.view(np.uint64)
+    e = np.uint64(0x7FF0000000000000)
+    c = 0
+    for j in range(b.size):
+        c += (b[j] & e) == e
+    return c
+
+
+@kernel("UniTuple(float64, 2)(float64[::1])")
+def _finite_extremes(x):
+    """(max, min) of x (-inf, inf when empty), its samples finite (else any order of them):
+    eight running extremes, the samples' order is irrelevant to a max. Why a kernel: both in
+    one pass without a dependency chain of 10k compares."""
+    n = x.size
+    h0 = h1 = h2 = h3 = h4 = h5 = h6 = h7 = -np.inf
+    l0 = l1 = l2 = l3 = l4 = l5 = l6 = l7 = np.inf
+    j = 0
+    while j + 8 <= n:
+        h0, h1, h2, h3 = max(h0, x[j]), max(h1, x[j + 1]), max(h2, x[j + 2]), max(h3, x[j + 3])
+        h4, h5, h6, h7 = max(h4, x[j + 4]), max(h5, x[j + 5]), max(h6, x[j + 6]), max(h7, x[j + 7])
+        l0, l1, l2, l3 = min(l0, x[j]), min(l1, x[j + 1]), min(l2, x[j + 2]), min(l3, x[j + 3])
+        l4, l5, l6, l7 = min(l4, x[j + 4]), min(l5, x[j + 5]), min(l6, x[j + 6]), min(l7, x[j + 7])
+        j += 8
+    for k in range(j, n):
+        h0, l0 = max(h0, x[k]), min(l0, x[k])
+    return max(h0, h1, h2, h3, h4, h5, h6, h7), min(l0, l1, l2, l3, l4, l5, l6, l7)
+
+
+@kernel("Tuple((boolean, float64, float64, float64, float64, float64, float64, boolean))"
+        "(float64[::1], float64[::1], float64[::1], float64[::1])")
+def _span_extremes(v, i, tv, mains):
+    """(window finite; V's max, min and I's over the window (when finite); V's max, min over
+    the context ``tv`` (NaN when one of it is, as np.max's: -inf, inf when empty); ``mains``
+    finite (or empty)). Why a kernel: the finite checks, V's swing and the float32 range
+    test in a few vectorised passes, where numpy made seven (and a sum)."""
+    finite = _count_nonfinite(v) == 0 and _count_nonfinite(i) == 0
+    v_hi, v_lo = _finite_extremes(v)
+    i_hi, i_lo = _finite_extremes(i)
+    t_hi, t_lo = _finite_extremes(tv)
+    for j in range(tv.size):                     # a NaN in a restored context propagates
+        if tv[j] != tv[j]:
+            t_hi = t_lo = np.nan
+    return finite, v_hi, v_lo, i_hi, i_lo, t_hi, t_lo, _count_nonfinite(mains) == 0
+
+
+@kernel([f"void(float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], {t}[::1], {t}[::1])"
+         for t in _F])
+def _fill_spans(tv, v, tail_clean, i, mains, out_v, out_clean):
+    """The span's V (context ``tv``, then the window's ``v``) into ``out_v``, and (unless
+    ``out_clean`` is empty) its current less mains (the context as kept, then ``i - mains``
+    rounded to out's type from float64, as numpy's subtract into out) into ``out_clean``.
+    Why a kernel: one pass each, without numpy's concatenation and casting copies. (Views
+    from the window's first sample: indices from zero, no negative-index checks.)"""
+    nc = tv.size
+    if out_v.size:
+        ow = out_v[nc:]
+        for j in range(nc):
+            out_v[j] = tv[j]
+        for j in range(v.size):
+            ow[j] = v[j]
+    if out_clean.size:
+        cw = out_clean[nc:]
+        for j in range(nc):
+            out_clean[j] = tail_clean[j]
+        for j in range(i.size):
+            cw[j] = i[j] - mains[j]
+
+
+@kernel("float64(float64[::1], float64)")
+def _crossings_period(cr, fs):
+    """The median period [samples] of crossings ``cr`` [s] sampled at ``fs`` (np.median's
+    value of np.diff(cr)·fs), -1 when one is not within 5 % + 2 samples of it, NaN when the
+    median is not finite. Why a kernel: numpy's diff, sort and picks are ten small calls."""
+    per = np.empty(cr.size - 1, np.float64)
+    for j in range(per.size):
+        per[j] = (cr[j + 1] - cr[j]) * fs
+    srt = np.sort(per)
+    h = per.size // 2
+    med = srt[h] if per.size % 2 else (srt[h - 1] + srt[h]) / 2
+    if not math.isfinite(med):
+        return np.nan
+    tol = 0.05 * med + 2                         # all within: the extremes are
+    return med if srt[-1] - med < tol and med - srt[0] < tol else -1.0
+
+
 def _slow_width(fs: float) -> int:
     return max(int(0.02 * fs) | 1, 5)
 
@@ -525,15 +614,8 @@ def _cycles_period(cycles: Any, fs: float | None) -> float | None:
     cr = getattr(cycles, "crossings_s", None)
     if not isinstance(cr, np.ndarray) or cr.ndim != 1 or cr.size < 3 or not fs or not math.isfinite(fs):
         return None
-    per = np.diff(cr) * fs
-    srt = np.sort(per)
-    h = per.size // 2
-    med = float(srt[h]) if per.size % 2 else float((srt[h - 1] + srt[h]) / 2)
-    if not math.isfinite(med):
-        return None
-    # All within 5 % + 2 samples of the median: the extremes are.
-    tol = 0.05 * med + 2
-    return med if float(srt[-1]) - med < tol and med - float(srt[0]) < tol else -1.0
+    med = _crossings_period(np.ascontiguousarray(cr, dtype=np.float64), float(fs))
+    return None if med != med else med
 
 
 
@@ -644,10 +726,10 @@ def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0), *,
 
 
 def _mains_of(mains_a: Any, n: int) -> np.ndarray | None:
-    """The window's mains pickup from an earlier stage, if it is one (floats, n samples, finite)."""
-    if (isinstance(mains_a, np.ndarray) and mains_a.dtype.kind == "f" and mains_a.shape == (n,)
-            and math.isfinite(float(mains_a.sum()))):   # a finite sum: finite samples
-        return mains_a
+    """The window's mains pickup from an earlier stage, if it is one (floats, n samples), as
+    contiguous float64 (the caller checks it is finite)."""
+    if isinstance(mains_a, np.ndarray) and mains_a.dtype.kind == "f" and mains_a.shape == (n,):
+        return np.ascontiguousarray(mains_a, dtype=np.float64)
     return None
 
 
@@ -677,16 +759,24 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     if n < 32:
         st.tail_v, st.tail_i, st.tail_i_clean, st.tail_unreported, st.tail_end_ns = [], [], [], 0, None
         return [], st
-    # Finite extremes: finite samples (a NaN propagates into them); they are needed anyway.
-    v_hi, v_lo, i_hi, i_lo = float(v.max()), float(v.min()), float(i.max()), float(i.min())
-    if not (math.isfinite(v_hi) and math.isfinite(v_lo) and math.isfinite(i_hi) and math.isfinite(i_lo)):
-        st.tail_v, st.tail_i, st.tail_i_clean, st.tail_unreported, st.tail_end_ns = [], [], [], 0, None
-        return [], st
     contiguous = (st.tail_end_ns is not None and st.tail_fs == fs and len(st.tail_v)
                   and len(st.tail_i) == len(st.tail_v) and abs(st.tail_end_ns - t0_ns) <= 0.5e9 / fs)
     nc = len(st.tail_v) if contiguous else 0
-    tv = np.asarray(st.tail_v, dtype=np.float64) if nc else None
+    tv = np.asarray(st.tail_v, dtype=np.float64) if nc else _EMPTY
+    mains = _mains_of(mains_a, n)
+    # Finite extremes: finite samples (a NaN propagates into them); they are needed anyway.
+    # The span's extremes: a NaN in a restored context propagates, as np.max's would.
+    finite, v_hi, v_lo, i_hi, i_lo, t_hi, t_lo, mains_finite = _span_extremes(
+        v, i, tv, mains if mains is not None else _EMPTY)
+    if not finite:
+        st.tail_v, st.tail_i, st.tail_i_clean, st.tail_unreported, st.tail_end_ns = [], [], [], 0, None
+        return [], st
+    if not mains_finite:                         # a sample not finite: no usable mains wave
+        mains = None
     m = nc + n
+    if nc:
+        v_hi = v_hi if v_hi >= t_hi else t_hi
+        v_lo = v_lo if v_lo <= t_lo else t_lo
     xv = None if nc else v
 
     def span_v() -> np.ndarray:   # V over the span in float64, built when a path needs it
@@ -701,11 +791,6 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     # or a last window that had no mains wave).
     tail_clean = np.asarray(st.tail_i_clean, dtype=np.float64) if nc and len(st.tail_i_clean) == nc else None
     clean_ok = nc == 0 or tail_clean is not None
-    mains = _mains_of(mains_a, n)
-    if nc:   # the span's extremes (a NaN in a restored context propagates, as np.max's would)
-        t_hi, t_lo = float(tv.max()), float(tv.min())
-        v_hi = v_hi if v_hi >= t_hi else t_hi
-        v_lo = v_lo if v_lo <= t_lo else t_lo
     ptp = v_hi - v_lo
     period = _template_period(span_v, ptp, cycles, fs, m)
 
@@ -717,36 +802,35 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     # them cheaper. (The mains wave subtracted rounds to ~1e-7 of the current's scale, far
     # below its noise.)
     work = np.float32 if max(-v_lo, v_hi, -i_lo, i_hi) < 1e30 else np.float64
+    empty_w = np.zeros(0, dtype=work)
 
-    def clean_span() -> np.ndarray:   # the context as kept, the window less its mains wave
-        out = np.empty(m, dtype=work)
-        out[:nc] = tail_clean if nc else 0.0
-        np.subtract(i, mains, out=out[nc:])
-        return out
+    def spans(want_v: bool, want_clean: bool) -> tuple[np.ndarray, np.ndarray]:
+        """V over the span, the current less mains (the context as kept), in ``work``."""
+        out_v = np.empty(m, dtype=work) if want_v else empty_w
+        out_c = np.empty(m, dtype=work) if want_clean else empty_w
+        _fill_spans(tv, v, tail_clean if tail_clean is not None else _EMPTY, i,
+                    mains if want_clean else _EMPTY, out_v, out_c)
+        return out_v, out_c
 
     xic = None
     if period is not None:
         if clean_ok:
             if mains is None:
                 # Mains pickup is not cycle-synchronous with the drive: remove it first.
-                mains = fit_capacitor(v, i, fs, tuple(cfg["mains_hz"]), noise=False)["mains_wave_a"]
-            xic = clean_span()
+                mains = np.ascontiguousarray(fit_capacitor(v, i, fs, tuple(cfg["mains_hz"]), noise=False)
+                                             ["mains_wave_a"], dtype=np.float64)
+            xvw, xic = spans(True, True)
         else:
             xi = raw_span()
             xic = (xi - fit_capacitor(span_v(), xi, fs, tuple(cfg["mains_hz"]), noise=False)["mains_wave_a"]).astype(work)
-        if xv is not None:
-            xvw = xv.astype(work)
-        else:                                    # the same values without the float64 span
-            xvw = np.empty(m, dtype=work)
-            xvw[:nc] = tv
-            xvw[nc:] = v
+            xvw, _ = spans(True, False)
         r, mask = _template_branch(xvw, xic, period, ptp)
         unc = None
     else:
         xi = raw_span()
         r, mask, unc = _slow_branch(span_v(), xi, fs)
         if mains is not None and clean_ok:   # the next window's template context
-            xic = clean_span()
+            _, xic = spans(False, True)
     # Samples whose right-hand context is still to come wait for the next window.
     hold = int(math.ceil(2 * period)) + 4 if period is not None else _slow_reach(fs)
     # Without context the template (or the median) has no left-hand side: those samples

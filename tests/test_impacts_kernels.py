@@ -6,6 +6,7 @@ on awkward inputs too (constant signals, short spans without four neighbours, a 
 cycle, quantised currents, masked blocks)."""
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -338,3 +339,85 @@ def test_finish_mask_is_the_numpy_masks(dtype):
             d2 = im._abs_diff2(v)
             got = im._finish_mask(core.copy(), spread, dtype(4 * si), d2, dtype(im._kink_level(d2)))
             np.testing.assert_array_equal(got, ref_dilate(want, 3))
+
+
+# --- detect()'s entry: extremes, finite checks, the float32 spans, the cycles' period -------
+
+def ref_cycles_period(cr, fs):
+    per = np.diff(cr) * fs
+    srt = np.sort(per)
+    h = per.size // 2
+    med = float(srt[h]) if per.size % 2 else float((srt[h - 1] + srt[h]) / 2)
+    if not math.isfinite(med):
+        return None
+    tol = 0.05 * med + 2
+    return med if float(srt[-1]) - med < tol and med - float(srt[0]) < tol else -1.0
+
+
+def _awkward_signals(rng):
+    yield np.full(37, 3.25)                                   # constant
+    yield np.array([1.0, -2.0, 0.5])                          # very short
+    yield np.sin(np.linspace(0, 2 * np.pi, 200, endpoint=False))   # a single cycle
+    yield np.round(rng.standard_normal(10_001) * 20) / 20     # quantised
+    yield rng.standard_normal(10_000) * 1e-3 + 5e-4
+    yield np.array([-0.0, 0.0, -0.0])
+
+
+def test_span_extremes_are_numpys():
+    rng = np.random.default_rng(7)
+    sigs = list(_awkward_signals(rng))
+    for v in sigs:
+        for i in sigs[::-1]:
+            for tv in (np.zeros(0), v[: max(1, v.size // 3)], i[:5]):
+                got = im._span_extremes(v, i, tv, i)
+                assert got[0] is True and got[7] is True
+                assert got[1:5] == (float(v.max()), float(v.min()), float(i.max()), float(i.min()))
+                if tv.size:
+                    assert got[5:7] == (float(tv.max()), float(tv.min()))
+                else:
+                    assert got[5:7] == (-math.inf, math.inf)
+    v = rng.standard_normal(1000)
+    for bad in (np.nan, np.inf, -np.inf):
+        w = v.copy()
+        w[rng.integers(0, w.size)] = bad
+        assert im._span_extremes(w, v, v, v)[0] is False
+        assert im._span_extremes(v, w, v, v)[0] is False
+        assert im._span_extremes(v, v, v, w)[7] is False
+        t_hi, t_lo = im._span_extremes(v, v, w, v)[5:7]
+        assert (t_hi, t_lo) == (float(w.max()), float(w.min())) or (math.isnan(t_hi) and math.isnan(t_lo))
+        assert math.isnan(t_hi) == math.isnan(float(w.max()))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_fill_spans_is_numpys_concatenation_and_subtraction(dtype):
+    rng = np.random.default_rng(8)
+    for v in _awkward_signals(rng):
+        i = v[::-1] * 1e-3
+        mains = np.sin(np.arange(v.size) * 0.1) * 1e-5
+        for nc in (0, 1, 7):
+            tv, tc = rng.standard_normal(nc), rng.standard_normal(nc).astype(dtype).astype(np.float64)
+            out_v, out_c = np.empty(nc + v.size, dtype), np.empty(nc + v.size, dtype)
+            im._fill_spans(tv, v, tc, i, mains, out_v, out_c)
+            np.testing.assert_array_equal(out_v, np.concatenate((tv, v)).astype(dtype))
+            want = np.empty(nc + v.size, dtype)
+            want[:nc] = tc
+            np.subtract(i, mains, out=want[nc:])
+            np.testing.assert_array_equal(out_c, want)
+            only_v = np.empty(nc + v.size, dtype)
+            im._fill_spans(tv, v, np.zeros(0), i, np.zeros(0), only_v, np.zeros(0, dtype))
+            np.testing.assert_array_equal(only_v, out_v)
+
+
+def test_crossings_period_is_the_numpy_median_rule():
+    rng = np.random.default_rng(9)
+    fs = 20_000.0
+    cases = [np.arange(3) / 100.0, np.arange(4) / 137.3, np.cumsum(np.full(60, 1 / 700.0)),
+             np.cumsum(1 / 100.0 + rng.standard_normal(50) * 1e-5),
+             np.cumsum(1 / 100.0 + rng.standard_normal(50) * 1e-3),           # disagree: -1
+             np.array([0.0, 0.01, 0.02, 0.5]), np.array([0.0, 0.01, np.nan, 0.03]),
+             np.array([0.0, 0.01, 0.02, np.nan, np.nan]), np.full(5, 0.25),
+             np.round(np.cumsum(np.full(30, 1 / 137.3)) * fs) / fs]            # on samples
+    for cr in cases:
+        got = im._cycles_period(SimpleNamespace(crossings_s=cr), fs)
+        want = ref_cycles_period(cr, fs)
+        assert got == want or (got is None and want is None), (cr, got, want)
