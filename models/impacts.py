@@ -506,6 +506,56 @@ def _crossings_period(cr, fs):
     return med if srt[-1] - med < tol and med - srt[0] < tol else -1.0
 
 
+@kernel([f"Tuple((int64[:, ::1], float64[::1]))({t}[::1], int64[::1], int64, int64, float64, float64)"
+         for t in _F])
+def _group_events(r, idx, gap, pad, echo_reach, fs):
+    """The candidates ``idx`` (ascending) as events: runs whose neighbours are at most ``gap``
+    samples apart, one row each (first, last, peak: the first largest |r|, echo: 1 when
+    another event's peak within ``echo_reach`` samples is >= 1.3 times as large, in r's
+    type), and each event's charge [C]: the largest |q[s] - q[a - pad - 1]| over s in
+    [a - pad, b + pad] (clipped to r) of q = r's running sum in float64 / ``fs`` (np.cumsum's
+    sequential sum). Why a kernel: numpy's diff, split, a Python loop over the groups' peaks
+    and a cumulative sum over the whole span (only up to the last event here)."""
+    m = r.size
+    ng = 1
+    for j in range(1, idx.size):
+        ng += idx[j] - idx[j - 1] > gap
+    ev = np.zeros((ng, 4), np.int64)
+    amp = np.empty(ng, r.dtype)
+    g = -1
+    for j in range(idx.size):
+        s = idx[j]
+        if j == 0 or s - idx[j - 1] > gap:      # a new event
+            g += 1
+            ev[g, 0], ev[g, 2], amp[g] = s, s, abs(r[s])
+        elif abs(r[s]) > amp[g]:                 # the first largest of its candidates
+            ev[g, 2], amp[g] = s, abs(r[s])
+        ev[g, 1] = s
+    if echo_reach:
+        for g in range(ng):
+            big = r.dtype.type(1.3) * amp[g]
+            for h in range(ng):
+                if abs(ev[h, 2] - ev[g, 2]) <= echo_reach and amp[h] >= big:
+                    ev[g, 3] = 1
+    charge = np.zeros(ng, np.float64)
+    q = 0.0                                      # running sum through sample s - 1
+    s = 0
+    for g in range(ng):
+        s0, s1 = max(0, ev[g, 0] - pad), min(m, ev[g, 1] + pad + 1)
+        while s < s0:
+            q += r[s]
+            s += 1
+        base = q / fs if s0 > 0 else 0.0         # q[s0 - 1] as np.cumsum(r) / fs gave it
+        c = 0.0
+        acc = q
+        for t in range(s0, s1):
+            acc += r[t]
+            d = abs(acc / fs - base)
+            c = d if d > c else c
+        charge[g] = c
+    return ev, charge
+
+
 def _slow_width(fs: float) -> int:
     return max(int(0.02 * fs) | 1, 5)
 
@@ -874,29 +924,19 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     if idx.size == 0:
         return events, st
     gap = max(1, int(round(cfg["merge_s"] * fs)))
-    splits = np.flatnonzero(np.diff(idx) > gap) + 1
-    groups = np.split(idx, splits)
-    peaks = np.array([int(g[np.argmax(np.abs(r[g]))]) for g in groups])
-    amp = np.abs(r[peaks])
     pad = int(round(0.002 * fs))
-    q = np.cumsum(r, dtype=np.float64) / fs
+    # A template carries a strong impact's echo to the cycles around it.
     echo_reach = (2 * period + gap) if period is not None else 0
-    for grp, k in zip(groups, peaks):   # one iteration per event, not per sample
-        a, b = int(grp[0]), int(grp[-1])
+    groups, charges = _group_events(r, idx, gap, pad, float(echo_reach), float(fs))
+    for (a, b, k, echo), charge in zip(groups.tolist(), charges.tolist()):   # one per event
         if not lo <= a < hi:
             continue  # context already searched, or waiting for its right-hand context
-        # A template carries a strong impact's echo to the cycles around it.
-        near = (np.abs(peaks - k) <= echo_reach) & (amp >= 1.3 * abs(r[k]))
-        if echo_reach and near.any():
+        if echo:
             continue
         t_on = t_of(a)
         if st.last_end_ns is not None and t_on - st.last_end_ns <= cfg["merge_s"] * 1e9:
             st.last_end_ns = max(st.last_end_ns, t_of(b))
             continue  # the tail of an event already reported
-        k = int(k)
-        s0, s1 = max(0, a - pad), min(m, b + pad + 1)
-        seg = q[s0:s1] - (q[s0 - 1] if s0 > 0 else 0.0)
-        charge = float(np.max(np.abs(seg)))
         loc = float(local[k // block])
         events.append({"kind": "impact", "t_ns": t_on, "peak_t_ns": t_of(k),
                        "peak_a": float(r[k]), "charge_c": charge,

@@ -421,3 +421,41 @@ def test_crossings_period_is_the_numpy_median_rule():
         got = im._cycles_period(SimpleNamespace(crossings_s=cr), fs)
         want = ref_cycles_period(cr, fs)
         assert got == want or (got is None and want is None), (cr, got, want)
+
+
+def ref_group_events(r, idx, gap, pad, echo_reach, fs):
+    """detect()'s numpy grouping: (first, last, peak, echo) per event and the charges."""
+    m = r.size
+    groups = np.split(idx, np.flatnonzero(np.diff(idx) > gap) + 1)
+    peaks = np.array([int(g[np.argmax(np.abs(r[g]))]) for g in groups])
+    amp = np.abs(r[peaks])
+    q = np.cumsum(r, dtype=np.float64) / fs
+    rows, charges = [], []
+    for grp, k in zip(groups, peaks):
+        a, b = int(grp[0]), int(grp[-1])
+        near = (np.abs(peaks - k) <= echo_reach) & (amp >= 1.3 * abs(r[k]))
+        s0, s1 = max(0, a - pad), min(m, b + pad + 1)
+        seg = q[s0:s1] - (q[s0 - 1] if s0 > 0 else 0.0)
+        rows.append([a, b, int(k), int(bool(echo_reach and near.any()))])
+        charges.append(float(np.max(np.abs(seg))))
+    return np.array(rows, dtype=np.int64), np.array(charges)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_group_events_is_the_numpy_grouping(dtype):
+    rng = np.random.default_rng(10)
+    fs = 20_000.0
+    for m in (1, 5, 300, 10_810):
+        r = (rng.standard_normal(m) * 1e-4).astype(dtype)
+        r[rng.integers(0, m, 3)] *= 40                       # pulses, some with an echo
+        rq = (np.round(r / 1e-4) * 1e-4).astype(dtype)       # quantised: ties in |r|
+        for x in (r, rq, np.full(m, dtype(2e-4))):
+            for frac in (0.002, 0.05, 1.0):
+                idx = np.flatnonzero(rng.random(m) < frac).astype(np.int64)
+                if not idx.size:
+                    idx = np.array([m // 2], dtype=np.int64)
+                for gap, pad, reach in ((80, 40, 0.0), (1, 0, 500.0), (3, 40, 1e9)):
+                    got = im._group_events(x, idx, gap, pad, reach, fs)
+                    want = ref_group_events(x, idx, gap, pad, reach, fs)
+                    np.testing.assert_array_equal(got[0], want[0])
+                    np.testing.assert_array_equal(got[1], want[1])
