@@ -116,9 +116,50 @@ def _zero_sigma(x: np.ndarray) -> float:
     baseline subtracted): 1.4826 median |x|, its MAD about zero rather than about its median
     (~1e-4 apart on a bench window; the window σ moved by < 1 % with the masks built from
     it), one partition instead of two, in x's type (a float32 order statistic is exact)."""
-    if not x.size:
-        return 0.0
-    return 1.4826 * _median_of_scratch(np.abs(x[::max(1, x.size // 4096)]))   # a new array: scratch
+    return _sigma_of_abs(_abs_every(np.ascontiguousarray(x)))
+
+
+def _sigma_of_abs(a: np.ndarray) -> float:
+    """1.4826 × the median of ``a`` (:func:`_abs_every`'s subsample, scratch: partitioned by
+    numpy, whose SIMD partition a scalar kernel loses to), 0 for none."""
+    return 1.4826 * _median_of_scratch(a) if a.size else 0.0
+
+
+@kernel()
+def _every(n):
+    """The stride of the robust scales' regular subsample of n samples (>= 4096 of them)."""
+    return max(1, n // 4096)
+
+
+@kernel([f"{t}[::1]({t}[::1])" for t in _F])
+def _abs_every(x):
+    """|x[::_every(x.size)]| as a new array (a median's scratch). Why a kernel: numpy's
+    strided |.| is a slow gather; here the subsample and |.| in one pass."""
+    st = _every(x.size)
+    out = np.empty((x.size + st - 1) // st, x.dtype)
+    for j in range(out.size):
+        out[j] = abs(x[j * st])
+    return out
+
+
+@kernel([f"{t}[::1]({t}[::1])" for t in _F])
+def _copy_every(x):
+    """x[::_every(x.size)] as a new array (a median's scratch), as :func:`_abs_every`."""
+    st = _every(x.size)
+    out = np.empty((x.size + st - 1) // st, x.dtype)
+    for j in range(out.size):
+        out[j] = x[j * st]
+    return out
+
+
+@kernel([f"{t}[::1]({t}[::1], {t})" for t in _F])
+def _abs_dev(x, c):
+    """|x - c| in x's type as a new array (numpy's subtract of a float of x's type and its
+    |.|): a MAD's scratch in one pass where numpy made two."""
+    out = np.empty(x.size, x.dtype)
+    for j in range(x.size):
+        out[j] = abs(x[j] - c)
+    return out
 
 
 def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | None:
@@ -608,12 +649,13 @@ def _abs_diff2(v):
     return d2
 
 
-def _kink_level(d2: np.ndarray) -> float:
-    """The level above which V's |second difference| ``d2`` (not empty) marks a kink: its
-    median + 10·1.4826·MAD, from a subsample (see :func:`_mad_sigma`), in d2's type."""
-    sub = d2[::max(1, d2.size // 4096)]
-    med = _median_of_scratch(sub.copy())
-    return med + 10 * 1.4826 * _abs_dev_median(sub, med) + 1e-12
+def _kink_level(sub: np.ndarray) -> float:
+    """The level above which V's |second difference| marks a kink: its median + 10·1.4826·MAD,
+    from a subsample (see :func:`_mad_sigma`; ``sub``: :func:`_copy_every` of it, not empty,
+    scratch), in its type. The deviations come from the partitioned subsample: a median
+    does not depend on the order."""
+    med = _median_of_scratch(sub)
+    return med + 10 * 1.4826 * _median_of_scratch(_abs_dev(sub, sub.dtype.type(med))) + 1e-12
 
 
 def _kinks(v: np.ndarray) -> np.ndarray:
@@ -621,7 +663,7 @@ def _kinks(v: np.ndarray) -> np.ndarray:
     d2 = _abs_diff2(v)
     kink = np.zeros(v.size, dtype=bool)
     if d2.size:
-        np.greater(d2, _kink_level(d2), out=kink[1:-1])
+        np.greater(d2, _kink_level(_copy_every(d2)), out=kink[1:-1])
     return kink
 
 
@@ -636,6 +678,33 @@ def _finish_mask(core, spread, spread_max, d2, kink_level):
     for j in range(d2.size):
         core[j + 1] = core[j + 1] | (d2[j] > kink_level)
     return _dilate(core, 3)
+
+
+@kernel([f"Tuple(({t}[::1], {t}[::1], boolean, {t}[::1], {t}[::1], {t}[::1], {t}[::1], {t}[::1]))"
+         f"({t}[::1], {t}[::1], float64)" for t in _F])
+def _template_pass(i_clean, v, period):
+    """The template branch's samples in one call: (r, spread, full: :func:`_template_residual`
+    of ``i_clean`` at step 1 with its spread, and of ``v`` at ``_V_STEP``; rv; d2:
+    :func:`_abs_diff2` of v; the medians' scratch subsamples |rv|, |r| (:func:`_abs_every`)
+    and d2's (:func:`_copy_every`))."""
+    r, spread, full_i = _template_residual(i_clean, period, 1, True)
+    rv, _, full_v = _template_residual(v, period, _V_STEP, False)
+    d2 = _abs_diff2(v)
+    return r, spread, full_i and full_v, rv, d2, _abs_every(rv), _abs_every(r), _copy_every(d2)
+
+
+@kernel([f"boolean[::1]({t}[::1], {t}, int64, int64)" for t in _F])
+def _v_mismatch(rv, level, n, reach):
+    """The drive-change mask of n samples: sample q·_V_STEP where |rv[q]| (V's template
+    mismatch at every _V_STEP-th sample) is beyond ``level``, dilated by ``reach`` (none: no
+    dilation). Why a kernel: numpy's |.|, comparison, any, zeros and strided store."""
+    core = np.zeros(n, np.bool_)
+    hit = False
+    for q in range(rv.size):
+        b = abs(rv[q]) > level
+        core[q * _V_STEP] = b
+        hit |= b
+    return _dilate(core, reach) if hit else core
 
 
 def _template_period(v: Any, ptp: float, cycles: Any = None, fs: float | None = None,
@@ -672,19 +741,13 @@ def _cycles_period(cycles: Any, fs: float | None) -> float | None:
 def _template_branch(v: np.ndarray, i_clean: np.ndarray, period: float, ptp: float
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Residual and mask of the periodic-drive branch (``i_clean``: the current less mains)."""
-    n = v.size
-    r, spread, full_i = _template_residual(i_clean, period, 1, True)
-    rv, _, full_v = _template_residual(v, period, _V_STEP, False)
+    r, spread, full, rv, d2, a_rv, a_r, d2_sub = _template_pass(i_clean, v, period)
     # A drive change anywhere in the template's reach (two cycles) spoils it. The three
     # masks' common 3-sample dilation is taken once (dilations compose and distribute over OR).
-    if full_i and full_v:
+    if full:
         # Every sample has a neighbour cycle (always, with 5 cycles in the span): all finite.
-        sv, si = _zero_sigma(rv), _zero_sigma(r)
-        bad_s = np.abs(rv, out=rv) > 6 * sv + 1e-9 * ptp
-        core = np.zeros(n, dtype=bool)
-        if bad_s.any():
-            core[::_V_STEP] = bad_s
-            core = _dilate(core, int(2 * period) + _V_STEP - 1)
+        sv, si = _sigma_of_abs(a_rv), _sigma_of_abs(a_r)
+        core = _v_mismatch(rv, rv.dtype.type(6 * sv + 1e-9 * ptp), v.size, int(2 * period) + _V_STEP - 1)
     else:
         rv, _, _ = _template_residual(v, period, 1, False)
         ok = np.isfinite(rv) & np.isfinite(r)
@@ -696,8 +759,7 @@ def _template_branch(v: np.ndarray, i_clean: np.ndarray, period: float, ptp: flo
     # The template's spread (zero where not all four neighbours exist) and the kinks of V
     # (waveform corners: the current jumps there and a fractional cycle shift smears the
     # jump), thresholds compared in the arrays' types as numpy compares a float with them.
-    d2 = _abs_diff2(v)
-    level = _kink_level(d2) if d2.size else math.inf
+    level = _kink_level(d2_sub) if d2.size else math.inf
     return r, _finish_mask(core, spread, spread.dtype.type(4 * si), d2, d2.dtype.type(level))
 
 

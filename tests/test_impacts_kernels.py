@@ -337,7 +337,7 @@ def test_finish_mask_is_the_numpy_masks(dtype):
         for core in (np.zeros(n, bool), rng.random(n) < 0.01):
             want = core | (spread > 4 * si) | ref_kinks(v)
             d2 = im._abs_diff2(v)
-            got = im._finish_mask(core.copy(), spread, dtype(4 * si), d2, dtype(im._kink_level(d2)))
+            got = im._finish_mask(core.copy(), spread, dtype(4 * si), d2, dtype(im._kink_level(im._copy_every(d2))))
             np.testing.assert_array_equal(got, ref_dilate(want, 3))
 
 
@@ -459,3 +459,74 @@ def test_group_events_is_the_numpy_grouping(dtype):
                     want = ref_group_events(x, idx, gap, pad, reach, fs)
                     np.testing.assert_array_equal(got[0], want[0])
                     np.testing.assert_array_equal(got[1], want[1])
+
+
+# --- the template branch's scratch subsamples and its drive-change mask --------------------
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_scratch_subsamples_are_numpys(dtype):
+    rng = np.random.default_rng(11)
+    for x in _awkward_signals(rng):
+        for y in (x, np.tile(x, 5000 // x.size + 2)):         # short and > 8192 (stride 2+)
+            y = np.ascontiguousarray(y.astype(dtype) - dtype(0.5))
+            st = max(1, y.size // 4096)
+            np.testing.assert_array_equal(im._abs_every(y), np.abs(y[::st]))
+            np.testing.assert_array_equal(im._copy_every(y), y[::st])
+            c = float(y[::st][len(y[::st]) // 2])
+            np.testing.assert_array_equal(im._abs_dev(y, dtype(c)), np.abs(np.subtract(y, c)))
+            assert im._zero_sigma(y) == 1.4826 * _median_of_scratch(np.abs(y[::st]))
+    assert im._zero_sigma(np.zeros(0, dtype)) == 0.0
+
+
+def ref_kink_level(d2):
+    sub = d2[::max(1, d2.size // 4096)]
+    med = _median_of_scratch(sub.copy())
+    return med + 10 * 1.4826 * _abs_dev_median(sub, med) + 1e-12
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_kink_level_from_the_partitioned_subsample_is_the_numpy_level(dtype):
+    rng = np.random.default_rng(12)
+    for v in _awkward_signals(rng):
+        d2 = im._abs_diff2(np.ascontiguousarray(v, dtype=dtype))
+        if d2.size:
+            assert im._kink_level(im._copy_every(d2)) == ref_kink_level(d2)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_template_pass_is_its_kernels_and_the_numpy_masks(dtype):
+    rng = np.random.default_rng(13)
+    fs = 20_000.0
+    for period in (200.0, 145.67, 28.6):
+        t = np.arange(10_810) / fs
+        v = (100 + 100 * np.sin(2 * np.pi * t * fs / period)).astype(dtype)
+        v[6000:] *= dtype(0.5)                                # a drive change
+        i = (np.round(np.diff(v, prepend=v[0]) * 1e3) * 1e-6).astype(dtype)   # quantised
+        i[4000] += dtype(1e-3)
+        for x in (i, np.full(v.size, dtype(2e-6)), np.zeros(v.size, dtype)):
+            r, spread, full, rv, d2, a_rv, a_r, d2_sub = im._template_pass(x, v, period)
+            r0, sp0, f0 = im._template_residual(x, period, 1, True)
+            rv0, _, f1 = im._template_residual(v, period, im._V_STEP, False)
+            np.testing.assert_array_equal(r, r0)
+            np.testing.assert_array_equal(spread, sp0)
+            np.testing.assert_array_equal(rv, rv0)
+            assert full == (f0 and f1)
+            np.testing.assert_array_equal(d2, im._abs_diff2(v))
+            np.testing.assert_array_equal(a_rv, np.abs(rv[::max(1, rv.size // 4096)]))
+            np.testing.assert_array_equal(a_r, np.abs(r[::max(1, r.size // 4096)]))
+            np.testing.assert_array_equal(d2_sub, d2[::max(1, d2.size // 4096)])
+            # the drive-change mask as numpy built it
+            ptp = float(v.max()) - float(v.min())
+            sv = im._zero_sigma(rv)
+            level = 6 * sv + 1e-9 * ptp
+            for lev in (level, 0.0, 1e30):
+                bad_s = np.abs(rv) > lev
+                want = np.zeros(v.size, dtype=bool)
+                reach = int(2 * period) + im._V_STEP - 1
+                if bad_s.any():
+                    want[::im._V_STEP] = bad_s
+                    want = ref_dilate(want, reach)
+                np.testing.assert_array_equal(im._v_mismatch(rv, dtype(lev), v.size, reach), want)
+    short = np.arange(40, dtype=dtype)                        # a very short span, 5 cycles of 8
+    r, spread, full, *_ = im._template_pass(short, short, 8.0)
+    np.testing.assert_array_equal(r, im._template_residual(short, 8.0, 1, True)[0])
