@@ -348,11 +348,12 @@ def _block_rows(r, mask, block):
     inf = r.dtype.type(np.inf)
     for s in range(m):
         flat[s] = inf if mask[s] else r[s]      # a select, not a branch
+    m8 = mask.view(np.uint8)
     for b in range(nb):
         c = 0
         for s in range(b * block, min(m, (b + 1) * block)):
-            c += not mask[s]
-        cnt[b] = c
+            c += m8[s]                           # an integer sum: vectorised
+        cnt[b] = min(m, (b + 1) * block) - b * block - c
     flat[m:] = inf
     return rows, cnt
 
@@ -380,12 +381,12 @@ def _kth_deviation(row, j0, n, med, t):
             return a if a > c else c
 
 
-@kernel([f"float64[::1]({t}[:, ::1], int64[::1], float64)" for t in _F])
-def _block_sigma_sorted(rows, cnt, fallback):
+@kernel([f"float64[::1]({t}[:, ::1], int64[::1], float64, float64)" for t in _F])
+def _block_sigma_sorted(rows, cnt, fallback, floor):
     """1.4826 × the median absolute deviation from the median of each row's first ``cnt``
     values, rows sorted (np.median's values: the mean of the middle two in float64, the
     deviations in the rows' type), ``fallback`` for rows with fewer than 32 (or a σ not
-    finite); then each row's σ the largest of it and its neighbours'.
+    finite); then each row's σ the largest of it and its neighbours' and ``floor``.
 
     The deviations need no second sort (:func:`_kth_deviation`). Why a kernel: numpy's
     passes (deviations, their |.|, a second sort, the picks) become a few reads per row."""
@@ -419,32 +420,37 @@ def _block_sigma_sorted(rows, cnt, fallback):
             out[b] = sig[b - 1]
         if b + 1 < nb and sig[b + 1] > out[b]:
             out[b] = sig[b + 1]
+        if floor > out[b]:                       # np.maximum(σ, floor): the σ floor
+            out[b] = floor
     return out
 
 
-def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float) -> np.ndarray:
-    """Robust σ per block of samples (``mask``ed samples ignored), one value per block: the
-    rows of :func:`_block_rows`, sorted by numpy, read by :func:`_block_sigma_sorted`."""
+def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float,
+                 floor: float = 0.0) -> np.ndarray:
+    """Robust σ per block of samples (``mask``ed samples ignored), one value per block (at
+    least ``floor``): the rows of :func:`_block_rows`, sorted by numpy, read by
+    :func:`_block_sigma_sorted`."""
     # In float32 (for residuals within its range): its sort is twice as fast, and σ comes
     # out within ~1e-7 (relative) of the float64 one.
     if r.dtype != np.float32 and max(-float(r.min()), float(r.max())) < 1e30:
         r = r.astype(np.float32)
     rows, cnt = _block_rows(np.ascontiguousarray(r), np.ascontiguousarray(mask), block)
     rows.sort(axis=1)
-    return _block_sigma_sorted(rows, cnt, fallback)
+    return _block_sigma_sorted(rows, cnt, fallback, floor)
 
 
-@kernel([f"int64[::1]({t}[::1], boolean[::1], {t}[::1], int64)" for t in _F])
-def _over_threshold(r, mask, thr, block):
-    """The samples not ``mask``ed whose residual is beyond ±thr of their block (``block``
-    samples per threshold, compared in r's type), ascending: the impact candidates. Why a
-    kernel: one pass (and a second over the rare blocks with any) where numpy made two
-    comparisons, two ORs and a search."""
+@kernel([f"int64[::1]({t}[::1], boolean[::1], float64[::1], float64, int64)" for t in _F])
+def _over_threshold(r, mask, local, k_sigma, block):
+    """The samples not ``mask``ed whose residual is beyond ±thr of their block, thr =
+    ``k_sigma`` × the block's σ ``local`` (``block`` samples per σ; the product in float64,
+    compared in r's type as numpy's astype gave it), ascending: the impact candidates. Why a
+    kernel: one pass (and a second over the rare blocks with any) where numpy made a
+    product, a cast, two comparisons, two ORs and a search."""
     m = r.size
     idx = np.empty(m, np.int64)
     c = 0
-    for b in range(thr.size):
-        th = thr[b]
+    for b in range(local.size):
+        th = r.dtype.type(k_sigma * local[b])
         seg, seg_mask = r[b * block:min(m, (b + 1) * block)], mask[b * block:min(m, (b + 1) * block)]
         beyond = 0                               # any at all? (a vectorised count; mostly none)
         for j in range(seg.size):
@@ -595,6 +601,32 @@ def _group_events(r, idx, gap, pad, echo_reach, fs):
             c = d if d > c else c
         charge[g] = c
     return ev, charge
+
+
+@kernel([f"Tuple((int64, {t}[::1]))({t}[::1], boolean[::1])" for t in _F])
+def _kept_abs(r, mask):
+    """(n_good: the samples not ``mask``ed; the span σ's scratch: :func:`_abs_every` of
+    r[::step][~mask[::step]], step = max(1, n_good // 4096)). Why a kernel: a byte count and
+    one compacting pass (stored always, advanced when kept: no branch) where numpy made a
+    count, an inverted mask, two strided views, a gather and |.|."""
+    m8 = mask.view(np.uint8)
+    c = 0
+    for j in range(m8.size):
+        c += m8[j]
+    n_good = r.size - c
+    step = max(1, n_good // 4096)
+    buf = np.empty(r.size // step + 2, r.dtype)
+    k = 0
+    for j in range(0, r.size, step):
+        buf[k] = abs(r[j])
+        k += 1 - m8[j]
+    st = _every(k)
+    if st == 1:
+        return n_good, buf[:k]
+    out = np.empty((k + st - 1) // st, r.dtype)
+    for j in range(out.size):
+        out[j] = buf[j * st]
+    return n_good, out
 
 
 def _slow_width(fs: float) -> int:
@@ -961,26 +993,22 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     def t_of(j: int) -> int:
         return t0_ns + int(round((j - nc) * 1e9 / fs))
 
-    n_good = m - int(np.count_nonzero(mask))
+    n_good, kept_abs = _kept_abs(r, mask)
     if n_good < 16:
         return [], st
-    good = ~mask
     # The span's σ from a regular subsample of its kept samples (see _mad_sigma).
-    step = max(1, n_good // 4096)
-    sub = r[::step][good[::step]]
     floor = max(float(cfg["min_sigma_a"]), 1e-18)
-    sigma = max(_zero_sigma(sub), floor)
+    sigma = max(_sigma_of_abs(kept_abs), floor)
     st.noise_a = sigma
     # The noise is local: a drive stopping or changing inside the span changes it.
     # At most the whole span (one block): the same medians, no huge padding at absurd rates.
     block = min(max(int(0.025 * fs), 4 * int(period or 0), 64), m)
-    local = np.maximum(_block_sigma(r, mask, block, sigma), floor)   # per block
-    thr = cfg["k_sigma"] * local
+    local = _block_sigma(r, mask, block, sigma, floor)   # per block
     if unc is None:
-        idx = _over_threshold(r, mask, thr.astype(r.dtype), block)
+        idx = _over_threshold(r, mask, local, float(cfg["k_sigma"]), block)
     else:
-        over = np.abs(r) > np.repeat(thr, block)[:m] + unc
-        over &= good
+        over = np.abs(r) > np.repeat(cfg["k_sigma"] * local, block)[:m] + unc
+        over &= ~mask
         idx = np.flatnonzero(over)
     events: list[dict[str, Any]] = []
     if idx.size == 0:

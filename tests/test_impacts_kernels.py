@@ -230,6 +230,8 @@ def test_block_sigma_kernels_are_the_numpy_block_sigma(dtype):
             mask = np.ascontiguousarray(mask)
             np.testing.assert_array_equal(im._block_sigma(r, mask, block, 1.5e-4),
                                           ref_block_sigma(r, mask, block, 1.5e-4))
+            np.testing.assert_array_equal(im._block_sigma(r, mask, block, 1.5e-4, 2.1e-4),
+                                          np.maximum(ref_block_sigma(r, mask, block, 1.5e-4), 2.1e-4))
 
 
 @pytest.mark.parametrize("kind", ["constant", "quantised", "two-valued", "big", "huge", "skewed"])
@@ -318,10 +320,11 @@ def test_over_threshold_kernel_is_the_numpy_comparison(dtype):
     for m, block in ((10_400, 500), (10_000, 800), (64, 64), (65, 64), (37, 64)):
         r = (2e-4 * rng.standard_normal(m)).astype(dtype)
         r[rng.integers(0, m, 5)] = dtype(3e-3)   # a few impacts, and samples right at a threshold
-        thr = (6 * 2e-4 * rng.uniform(0.5, 1.5, -(-m // block))).astype(dtype)
+        local = 2e-4 * rng.uniform(0.5, 1.5, -(-m // block))   # the blocks' σ (float64)
+        thr = (6.0 * local).astype(dtype)                      # detect()'s numpy thresholds
         r[:3] = [thr[0], -thr[0], np.nextafter(thr[0], dtype(1))]
         for mask in (np.zeros(m, bool), rng.random(m) < 0.3):
-            np.testing.assert_array_equal(im._over_threshold(r, mask, thr, block),
+            np.testing.assert_array_equal(im._over_threshold(r, mask, local, 6.0, block),
                                           ref_over_threshold(r, mask, thr, block))
 
 
@@ -530,3 +533,20 @@ def test_template_pass_is_its_kernels_and_the_numpy_masks(dtype):
     short = np.arange(40, dtype=dtype)                        # a very short span, 5 cycles of 8
     r, spread, full, *_ = im._template_pass(short, short, 8.0)
     np.testing.assert_array_equal(r, im._template_residual(short, 8.0, 1, True)[0])
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_kept_abs_is_the_numpy_span_subsample(dtype):
+    rng = np.random.default_rng(14)
+    for m in (16, 40, 4096, 8191, 8192, 10_810, 25_000, 40_000):
+        r = (rng.standard_normal(m) * 1e-4).astype(dtype)
+        for mask in (np.zeros(m, bool), np.ones(m, bool), rng.random(m) < 0.3, rng.random(m) < 0.999,
+                     np.repeat(rng.random(-(-m // 700)) < 0.4, 700)[:m]):
+            mask = np.ascontiguousarray(mask)
+            n_good, got = im._kept_abs(r, mask)
+            assert n_good == m - int(np.count_nonzero(mask))
+            step = max(1, n_good // 4096)
+            sub = r[::step][~mask[::step]]                     # detect()'s numpy subsample
+            np.testing.assert_array_equal(got, np.abs(sub[::max(1, sub.size // 4096)]))
+            if sub.size:
+                assert im._sigma_of_abs(got) == im._zero_sigma(sub)
