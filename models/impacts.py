@@ -339,21 +339,25 @@ def _template_residual(x, period, step, spread):
 @kernel([f"Tuple(({t}[:, ::1], int64[::1]))({t}[::1], boolean[::1], int64)" for t in _F])
 def _block_rows(r, mask, block):
     """r's samples as rows of ``block`` (the last one padded), ``mask``ed samples and the
-    padding +inf (they sort last), and the kept samples per row: the block σ's sort input."""
+    padding +inf (they sort last), and the kept samples per row: the block σ's sort input.
+    (Per row, views from its first sample: indices from zero, the select and the mask's
+    byte count in one vectorised loop.)"""
     m = r.size
     nb = (m + block - 1) // block
     rows = np.empty((nb, block), r.dtype)
     flat = rows.reshape(nb * block)
-    cnt = np.zeros(nb, np.int64)
+    cnt = np.empty(nb, np.int64)
     inf = r.dtype.type(np.inf)
-    for s in range(m):
-        flat[s] = inf if mask[s] else r[s]      # a select, not a branch
     m8 = mask.view(np.uint8)
     for b in range(nb):
+        s0 = b * block
+        s1 = min(m, s0 + block)
+        rb, mb, out = r[s0:s1], m8[s0:s1], flat[s0:s1]
         c = 0
-        for s in range(b * block, min(m, (b + 1) * block)):
-            c += m8[s]                           # an integer sum: vectorised
-        cnt[b] = min(m, (b + 1) * block) - b * block - c
+        for s in range(s1 - s0):
+            out[s] = inf if mb[s] else rb[s]     # a select, not a branch
+            c += mb[s]
+        cnt[b] = s1 - s0 - c
     flat[m:] = inf
     return rows, cnt
 
@@ -496,44 +500,51 @@ def _finite_extremes(x):
     return max(h0, h1, h2, h3, h4, h5, h6, h7), min(l0, l1, l2, l3, l4, l5, l6, l7)
 
 
-@kernel("Tuple((boolean, float64, float64, float64, float64, float64, float64, boolean))"
-        "(float64[::1], float64[::1], float64[::1], float64[::1])")
-def _span_extremes(v, i, tv, mains):
-    """(window finite; V's max, min and I's over the window (when finite); V's max, min over
-    the context ``tv`` (NaN when one of it is, as np.max's: -inf, inf when empty); ``mains``
-    finite (or empty)). Why a kernel: the finite checks, V's swing and the float32 range
-    test in a few vectorised passes, where numpy made seven (and a sum)."""
-    finite = _count_nonfinite(v) == 0 and _count_nonfinite(i) == 0
-    v_hi, v_lo = _finite_extremes(v)
-    i_hi, i_lo = _finite_extremes(i)
-    t_hi, t_lo = _finite_extremes(tv)
-    for j in range(tv.size):                     # a NaN in a restored context propagates
-        if tv[j] != tv[j]:
-            t_hi = t_lo = np.nan
-    return finite, v_hi, v_lo, i_hi, i_lo, t_hi, t_lo, _count_nonfinite(mains) == 0
-
-
-@kernel([f"void(float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], {t}[::1], {t}[::1])"
+@kernel([f"Tuple((boolean, float64, float64, float64, float64, float64, float64, boolean))"
+         f"(float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], {t}[::1], {t}[::1])"
          for t in _F])
-def _fill_spans(tv, v, tail_clean, i, mains, out_v, out_clean):
-    """The span's V (context ``tv``, then the window's ``v``) into ``out_v``, and (unless
-    ``out_clean`` is empty) its current less mains (the context as kept, then ``i - mains``
-    rounded to out's type from float64, as numpy's subtract into out) into ``out_clean``.
-    Why a kernel: one pass each, without numpy's concatenation and casting copies. (Views
+def _enter(tv, v, tail_clean, i, mains, out_v, out_clean):
+    """detect()'s first pass over the window: (window finite; V's max, min and I's over the
+    window (when finite); V's max, min over the context ``tv`` (NaN when one of it is, as
+    np.max's; -inf, inf when empty); ``mains`` finite (or empty)); and, unless empty, the
+    span's V (``tv``, then ``v``) into ``out_v`` and its current less mains (the context as
+    kept, ``tail_clean``, then ``i - mains`` rounded from float64 to out's type, as numpy's
+    subtract into out) into ``out_clean``, the caller's guess at the working type.
+
+    Why a kernel: the finite checks, V's swing, the float32 range test and the float32
+    spans in one read of the window, where numpy made eleven passes and two copies. (Views
     from the window's first sample: indices from zero, no negative-index checks.)"""
     nc = tv.size
+    bad = 0
     if out_v.size:
         ow = out_v[nc:]
         for j in range(nc):
             out_v[j] = tv[j]
-        for j in range(v.size):
+        b = v.view(np.uint64)
+        e = np.uint64(0x7FF0000000000000)
+        for j in range(v.size):                  # the copy and an integer finite count
             ow[j] = v[j]
+            bad += (b[j] & e) == e
+    else:
+        bad += _count_nonfinite(v)
     if out_clean.size:
         cw = out_clean[nc:]
         for j in range(nc):
             out_clean[j] = tail_clean[j]
+        b = i.view(np.uint64)
+        e = np.uint64(0x7FF0000000000000)
         for j in range(i.size):
             cw[j] = i[j] - mains[j]
+            bad += (b[j] & e) == e
+    else:
+        bad += _count_nonfinite(i)
+    v_hi, v_lo = _finite_extremes(v)
+    i_hi, i_lo = _finite_extremes(i)
+    t_hi, t_lo = _finite_extremes(tv)
+    for j in range(nc):                          # a NaN in a restored context propagates
+        if tv[j] != tv[j]:
+            t_hi = t_lo = np.nan
+    return bad == 0, v_hi, v_lo, i_hi, i_lo, t_hi, t_lo, _count_nonfinite(mains) == 0
 
 
 @kernel("float64(float64[::1], float64)")
@@ -878,6 +889,7 @@ def _mains_of(mains_a: Any, n: int) -> np.ndarray | None:
 
 
 _EMPTY = np.zeros(0)
+_EMPTY32 = np.zeros(0, dtype=np.float32)
 
 
 def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns: int = 0,
@@ -908,16 +920,28 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     nc = len(st.tail_v) if contiguous else 0
     tv = np.asarray(st.tail_v, dtype=np.float64) if nc else _EMPTY
     mains = _mains_of(mains_a, n)
-    # Finite extremes: finite samples (a NaN propagates into them); they are needed anyway.
-    # The span's extremes: a NaN in a restored context propagates, as np.max's would.
-    finite, v_hi, v_lo, i_hi, i_lo, t_hi, t_lo, mains_finite = _span_extremes(
-        v, i, tv, mains if mains is not None else _EMPTY)
+    m = nc + n
+    # The context's current less mains, kept from the last window (none: an older checkpoint,
+    # or a last window that had no mains wave).
+    tail_clean = np.asarray(st.tail_i_clean, dtype=np.float64) if nc and len(st.tail_i_clean) == nc else None
+    clean_ok = nc == 0 or tail_clean is not None
+    tc = tail_clean if tail_clean is not None else _EMPTY
+    # The template works in float32 when the samples fit it: they came as float32 (the frame
+    # codec's samples), so it holds them exactly, and half the bytes make every pass over
+    # them cheaper. (The mains wave subtracted rounds to ~1e-7 of the current's scale, far
+    # below its noise.) The float32 spans are filled in the first pass, then checked.
+    guess_clean = mains is not None and clean_ok
+    xvw = np.empty(m, dtype=np.float32)
+    xic32 = np.empty(m, dtype=np.float32) if guess_clean else _EMPTY32
+    # Finite extremes: finite samples; they are needed anyway. The span's extremes: a NaN in
+    # a restored context propagates, as np.max's would.
+    finite, v_hi, v_lo, i_hi, i_lo, t_hi, t_lo, mains_finite = _enter(
+        tv, v, tc, i, mains if mains is not None else _EMPTY, xvw, xic32)
     if not finite:
         st.tail_v, st.tail_i, st.tail_i_clean, st.tail_unreported, st.tail_end_ns = [], [], [], 0, None
         return [], st
     if not mains_finite:                         # a sample not finite: no usable mains wave
-        mains = None
-    m = nc + n
+        mains, guess_clean = None, False
     if nc:
         v_hi = v_hi if v_hi >= t_hi else t_hi
         v_lo = v_lo if v_lo <= t_lo else t_lo
@@ -931,29 +955,21 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
 
     # The raw current over the span: only the slow branch (or a refit) needs it whole.
     xi = None if nc else i
-    # The context's current less mains, kept from the last window (none: an older checkpoint,
-    # or a last window that had no mains wave).
-    tail_clean = np.asarray(st.tail_i_clean, dtype=np.float64) if nc and len(st.tail_i_clean) == nc else None
-    clean_ok = nc == 0 or tail_clean is not None
     ptp = v_hi - v_lo
     period = _template_period(span_v, ptp, cycles, fs, m)
 
     def raw_span() -> np.ndarray:
         return np.concatenate((np.asarray(st.tail_i, dtype=np.float64), i)) if nc else i
 
-    # The template works in float32 when the samples fit it: they came as float32 (the frame
-    # codec's samples), so it holds them exactly, and half the bytes make every pass over
-    # them cheaper. (The mains wave subtracted rounds to ~1e-7 of the current's scale, far
-    # below its noise.)
     work = np.float32 if max(-v_lo, v_hi, -i_lo, i_hi) < 1e30 else np.float64
-    empty_w = np.zeros(0, dtype=work)
 
-    def spans(want_v: bool, want_clean: bool) -> tuple[np.ndarray, np.ndarray]:
+    def spans(want_clean: bool) -> tuple[np.ndarray, np.ndarray]:
         """V over the span, the current less mains (the context as kept), in ``work``."""
-        out_v = np.empty(m, dtype=work) if want_v else empty_w
-        out_c = np.empty(m, dtype=work) if want_clean else empty_w
-        _fill_spans(tv, v, tail_clean if tail_clean is not None else _EMPTY, i,
-                    mains if want_clean else _EMPTY, out_v, out_c)
+        if work is np.float32 and (guess_clean or not want_clean):
+            return xvw, xic32                    # the first pass's
+        out_v = np.empty(m, dtype=work)
+        out_c = np.empty(m, dtype=work) if want_clean else np.zeros(0, dtype=work)
+        _enter(tv, v, tc, i, mains if want_clean else _EMPTY, out_v, out_c)
         return out_v, out_c
 
     xic = None
@@ -963,18 +979,18 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
                 # Mains pickup is not cycle-synchronous with the drive: remove it first.
                 mains = np.ascontiguousarray(fit_capacitor(v, i, fs, tuple(cfg["mains_hz"]), noise=False)
                                              ["mains_wave_a"], dtype=np.float64)
-            xvw, xic = spans(True, True)
+            xvw, xic = spans(True)
         else:
             xi = raw_span()
             xic = (xi - fit_capacitor(span_v(), xi, fs, tuple(cfg["mains_hz"]), noise=False)["mains_wave_a"]).astype(work)
-            xvw, _ = spans(True, False)
+            xvw, _ = spans(False)
         r, mask = _template_branch(xvw, xic, period, ptp)
         unc = None
     else:
         xi = raw_span()
         r, mask, unc = _slow_branch(span_v(), xi, fs)
         if mains is not None and clean_ok:   # the next window's template context
-            _, xic = spans(False, True)
+            _, xic = spans(True)
     # Samples whose right-hand context is still to come wait for the next window.
     hold = int(math.ceil(2 * period)) + 4 if period is not None else _slow_reach(fs)
     # Without context the template (or the median) has no left-hand side: those samples

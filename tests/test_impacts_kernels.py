@@ -366,49 +366,52 @@ def _awkward_signals(rng):
     yield np.array([-0.0, 0.0, -0.0])
 
 
-def test_span_extremes_are_numpys():
+def _enter_checks(tv, v, i, mains, tc=None, dtype=np.float32, fill_v=True, fill_c=True):
+    tc = np.zeros(tv.size) if tc is None else tc
+    out_v = np.empty(tv.size + v.size if fill_v else 0, dtype)
+    out_c = np.empty(tv.size + v.size if fill_c else 0, dtype)
+    got = im._enter(tv, v, tc, i, mains, out_v, out_c)
+    if fill_v:
+        np.testing.assert_array_equal(out_v, np.concatenate((tv, v)).astype(dtype))
+    if fill_c:
+        want = np.empty(tv.size + v.size, dtype)
+        want[:tv.size] = tc
+        np.subtract(i, mains, out=want[tv.size:])
+        np.testing.assert_array_equal(out_c, want)
+    return got
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_enter_is_numpys_extremes_checks_and_spans(dtype):
     rng = np.random.default_rng(7)
     sigs = list(_awkward_signals(rng))
     for v in sigs:
         for i in sigs[::-1]:
+            i = np.resize(i, v.size)
+            mains = np.sin(np.arange(v.size) * 0.1) * 1e-5
             for tv in (np.zeros(0), v[: max(1, v.size // 3)], i[:5]):
-                got = im._span_extremes(v, i, tv, i)
-                assert got[0] is True and got[7] is True
-                assert got[1:5] == (float(v.max()), float(v.min()), float(i.max()), float(i.min()))
-                if tv.size:
-                    assert got[5:7] == (float(tv.max()), float(tv.min()))
-                else:
-                    assert got[5:7] == (-math.inf, math.inf)
+                tc = rng.standard_normal(tv.size).astype(dtype).astype(np.float64)
+                for fill_v, fill_c in ((True, True), (True, False), (False, True), (False, False)):
+                    got = _enter_checks(tv, v, i, mains, tc, dtype, fill_v, fill_c)
+                    assert got[0] is True and got[7] is True
+                    assert got[1:5] == (float(v.max()), float(v.min()), float(i.max()), float(i.min()))
+                    if tv.size:
+                        assert got[5:7] == (float(tv.max()), float(tv.min()))
+                    else:
+                        assert got[5:7] == (-math.inf, math.inf)
     v = rng.standard_normal(1000)
     for bad in (np.nan, np.inf, -np.inf):
         w = v.copy()
         w[rng.integers(0, w.size)] = bad
-        assert im._span_extremes(w, v, v, v)[0] is False
-        assert im._span_extremes(v, w, v, v)[0] is False
-        assert im._span_extremes(v, v, v, w)[7] is False
-        t_hi, t_lo = im._span_extremes(v, v, w, v)[5:7]
-        assert (t_hi, t_lo) == (float(w.max()), float(w.min())) or (math.isnan(t_hi) and math.isnan(t_lo))
-        assert math.isnan(t_hi) == math.isnan(float(w.max()))
-
-
-@pytest.mark.parametrize("dtype", [np.float32, np.float64])
-def test_fill_spans_is_numpys_concatenation_and_subtraction(dtype):
-    rng = np.random.default_rng(8)
-    for v in _awkward_signals(rng):
-        i = v[::-1] * 1e-3
-        mains = np.sin(np.arange(v.size) * 0.1) * 1e-5
-        for nc in (0, 1, 7):
-            tv, tc = rng.standard_normal(nc), rng.standard_normal(nc).astype(dtype).astype(np.float64)
-            out_v, out_c = np.empty(nc + v.size, dtype), np.empty(nc + v.size, dtype)
-            im._fill_spans(tv, v, tc, i, mains, out_v, out_c)
-            np.testing.assert_array_equal(out_v, np.concatenate((tv, v)).astype(dtype))
-            want = np.empty(nc + v.size, dtype)
-            want[:nc] = tc
-            np.subtract(i, mains, out=want[nc:])
-            np.testing.assert_array_equal(out_c, want)
-            only_v = np.empty(nc + v.size, dtype)
-            im._fill_spans(tv, v, np.zeros(0), i, np.zeros(0), only_v, np.zeros(0, dtype))
-            np.testing.assert_array_equal(only_v, out_v)
+        for fill in (True, False):
+            assert _enter_checks(v[:3], w, v, v, None, dtype, fill, fill)[0] is False
+            assert _enter_checks(v[:3], v, w, v, None, dtype, fill, fill)[0] is False
+            got = _enter_checks(v[:3], v, v, w, None, dtype, fill, False)
+            assert got[0] is True and got[7] is False
+            t_hi, t_lo = _enter_checks(w, v, v, v, None, dtype, fill, fill)[5:7]
+            assert math.isnan(t_hi) == math.isnan(t_lo) == math.isnan(float(w.max()))
+            if not math.isnan(t_hi):
+                assert (t_hi, t_lo) == (float(w.max()), float(w.min()))
 
 
 def test_crossings_period_is_the_numpy_median_rule():
@@ -550,3 +553,33 @@ def test_kept_abs_is_the_numpy_span_subsample(dtype):
             np.testing.assert_array_equal(got, np.abs(sub[::max(1, sub.size // 4096)]))
             if sub.size:
                 assert im._sigma_of_abs(got) == im._zero_sigma(sub)
+
+
+def test_detect_rejects_a_mains_wave_or_a_window_that_is_not_finite():
+    # _enter's checks through detect(): a mains wave with a NaN is no mains wave (the
+    # detector fits its own, as without one); a window with a NaN or an inf has no events
+    # and leaves no context.
+    fs = 20_000.0
+    t = np.arange(30_000) / fs
+    v = 100 + 100 * np.sin(2 * np.pi * 100 * t)
+    i = 1e-4 * 2 * np.pi * 100 * np.cos(2 * np.pi * 100 * t) + 2e-6 * np.sin(2 * np.pi * 50 * t)
+    i = i + 2e-5 * np.random.default_rng(15).standard_normal(t.size)
+    i[[4_000, 17_000, 26_000]] += 1e-3
+    mains = np.full(10_000, 1e-7)
+    mains[123] = np.nan
+    for bad in (None, mains):
+        st, out = im.ImpactState(), []
+        for w in range(3):
+            sl = slice(w * 10_000, (w + 1) * 10_000)
+            ev, st = im.detect(v[sl], i[sl], fs, st, t0_ns=int(w * 5e8), mains_a=bad)
+            out.append((ev, st.noise_a))
+        if bad is None:
+            want = out
+    assert out == want and sum(len(e) for e, _ in out) == 3
+    for x in (np.nan, np.inf):
+        st = im.ImpactState()
+        ev, st = im.detect(v[:10_000], i[:10_000], fs, st, t0_ns=0)
+        vw = v[10_000:20_000].copy()
+        vw[77] = x
+        ev, st2 = im.detect(vw, i[10_000:20_000], fs, st, t0_ns=int(5e8))
+        assert ev == [] and st2.tail_end_ns is None and st2.noise_a is None
