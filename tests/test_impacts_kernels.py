@@ -340,7 +340,8 @@ def test_finish_mask_is_the_numpy_masks(dtype):
         for core in (np.zeros(n, bool), rng.random(n) < 0.01):
             want = core | (spread > 4 * si) | ref_kinks(v)
             d2 = im._abs_diff2(v)
-            got = im._finish_mask(core.copy(), spread, dtype(4 * si), d2, dtype(im._kink_level(im._copy_every(d2))))
+            level = dtype(im._kink_level(im._copy_every(d2)))
+            got = im._finish_mask(core.copy(), spread, dtype(4 * si), d2, level)
             np.testing.assert_array_equal(got, ref_dilate(want, 3))
 
 
