@@ -531,20 +531,24 @@ def _enter(tv, v, tail_clean, i, mains, out_v, out_clean):
         cw = out_clean[nc:]
         for j in range(nc):
             out_clean[j] = tail_clean[j]
-        b = i.view(np.uint64)
+        b, bm = i.view(np.uint64), mains.view(np.uint64)
         e = np.uint64(0x7FF0000000000000)
-        for j in range(i.size):
+        bad_mains = 0
+        for j in range(i.size):                  # mains read once: its finite count here
             cw[j] = i[j] - mains[j]
             bad += (b[j] & e) == e
+            bad_mains += (bm[j] & e) == e
+        mains_ok = bad_mains == 0
     else:
         bad += _count_nonfinite(i)
+        mains_ok = _count_nonfinite(mains) == 0
     v_hi, v_lo = _finite_extremes(v)
     i_hi, i_lo = _finite_extremes(i)
     t_hi, t_lo = _finite_extremes(tv)
     for j in range(nc):                          # a NaN in a restored context propagates
         if tv[j] != tv[j]:
             t_hi = t_lo = np.nan
-    return bad == 0, v_hi, v_lo, i_hi, i_lo, t_hi, t_lo, _count_nonfinite(mains) == 0
+    return bad == 0, v_hi, v_lo, i_hi, i_lo, t_hi, t_lo, mains_ok
 
 
 @kernel("float64(float64[::1], float64)")
@@ -626,11 +630,14 @@ def _kept_abs(r, mask):
         c += m8[j]
     n_good = r.size - c
     step = max(1, n_good // 4096)
-    buf = np.empty(r.size // step + 2, r.dtype)
+    ns = (r.size + step - 1) // step
+    buf = np.empty(ns + 1, r.dtype)
     k = 0
-    for j in range(0, r.size, step):
+    ust = np.uint64(step)
+    for q in range(ns):
+        j = np.uint64(q) * ust                   # unsigned: no negative-index check
         buf[k] = abs(r[j])
-        k += 1 - m8[j]
+        k += 1 - np.int64(m8[j])
     st = _every(k)
     if st == 1:
         return n_good, buf[:k]
