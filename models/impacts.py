@@ -58,6 +58,7 @@ import numpy as np
 
 from piezowatch.models.diagnostics import _abs_dev_median, _median, _median_of_scratch, fit_capacitor
 from piezowatch.models.features import _section
+from piezowatch.models.jit import kernel
 
 DEFAULTS = {"k_sigma": 6.0, "merge_s": 0.004, "min_sigma_a": 0.0, "mains_hz": [50.0, 60.0]}
 
@@ -104,14 +105,61 @@ def _mad_sigma(x: np.ndarray) -> float:
     return 1.4826 * _abs_dev_median(x, _median(x))
 
 
+# Kernels (models/jit.py). Float32 and float64 twins: the template branch works in float32
+# (the frame codec's samples), the slow branch and out-of-range samples in float64.
+# Order statistics stay numpy's (partition and sort are SIMD code a scalar kernel loses to).
+_F = ("float32", "float64")
+
+
 def _zero_sigma(x: np.ndarray) -> float:
     """:func:`_mad_sigma` of a residual zero-centred by construction (a cycle template or a
     baseline subtracted): 1.4826 median |x|, its MAD about zero rather than about its median
     (~1e-4 apart on a bench window; the window σ moved by < 1 % with the masks built from
     it), one partition instead of two, in x's type (a float32 order statistic is exact)."""
-    if not x.size:
-        return 0.0
-    return 1.4826 * _median_of_scratch(np.abs(x[::max(1, x.size // 4096)]))   # a new array: scratch
+    return _sigma_of_abs(_abs_every(np.ascontiguousarray(x)))
+
+
+def _sigma_of_abs(a: np.ndarray) -> float:
+    """1.4826 × the median of ``a`` (:func:`_abs_every`'s subsample, scratch: partitioned by
+    numpy, whose SIMD partition a scalar kernel loses to), 0 for none."""
+    return 1.4826 * _median_of_scratch(a) if a.size else 0.0
+
+
+@kernel()
+def _every(n):
+    """The stride of the robust scales' regular subsample of n samples (>= 4096 of them)."""
+    return max(1, n // 4096)
+
+
+@kernel([f"{t}[::1]({t}[::1])" for t in _F])
+def _abs_every(x):
+    """|x[::_every(x.size)]| as a new array (a median's scratch). Why a kernel: numpy's
+    strided |.| is a slow gather; here the subsample and |.| in one pass."""
+    st = _every(x.size)
+    out = np.empty((x.size + st - 1) // st, x.dtype)
+    for j in range(out.size):
+        out[j] = abs(x[j * st])
+    return out
+
+
+@kernel([f"{t}[::1]({t}[::1])" for t in _F])
+def _copy_every(x):
+    """x[::_every(x.size)] as a new array (a median's scratch), as :func:`_abs_every`."""
+    st = _every(x.size)
+    out = np.empty((x.size + st - 1) // st, x.dtype)
+    for j in range(out.size):
+        out[j] = x[j * st]
+    return out
+
+
+@kernel([f"{t}[::1]({t}[::1], {t})" for t in _F])
+def _abs_dev(x, c):
+    """|x - c| in x's type as a new array (numpy's subtract of a float of x's type and its
+    |.|): a MAD's scratch in one pass where numpy made two."""
+    out = np.empty(x.size, x.dtype)
+    for j in range(x.size):
+        out[j] = abs(x[j] - c)
+    return out
 
 
 def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | None:
@@ -162,148 +210,441 @@ def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | Non
     return med if np.all(np.abs(per - med) < 0.05 * med + 2) else None
 
 
-def _shift_range(n: int, d: float) -> tuple[int, int, int, float]:
-    """For x(t + d) over n samples: the output samples [a, b) inside x, floor(d), frac(d)."""
-    fl = math.floor(d)
-    f = d - fl
-    return max(0, -fl), min(n, n - fl - (1 if f > 0 else 0)), fl, f
+# V's template mismatch is looked for at every _V_STEP-th sample: a drive change lasts
+# longer, and its mask reaches two cycles around it anyway (widened by the step).
+_V_STEP = 4
 
 
-def _shifted(x: np.ndarray, dx: np.ndarray, s0: int, s1: int, fl: int, f: float, step: int = 1) -> np.ndarray:
-    """x(t + fl + f) for output samples s0, s0 + step, ... < s1 (inside x), by linear
-    interpolation; ``dx`` = np.diff(x), shared by the shifts. A new array (the caller may
-    write it)."""
-    lo = x[s0 + fl:s1 + fl:step]
-    if f > 0:
-        out = np.multiply(dx[s0 + fl:s1 + fl:step], f)   # (x[j+1] - x[j])·f + x[j]
-        out += lo
-        return out
-    return lo.copy()
+@kernel()
+def _mn(a, b):
+    """np.minimum of two scalars (NaN propagates) as selects, not branches: numba's min()
+    branches, and on noise every other branch is mispredicted."""
+    m = a if a < b else b
+    return a if a != a else m
 
 
-def _median_rows(rows: list[np.ndarray], k: int, spread: bool) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """Elementwise median of the rows (np.nanmedian's value over the neighbours present) and,
-    when all ``k`` are present, the spread of the middle two (else None: zero). The rows
-    are scratch: overwritten."""
-    c = len(rows)
-    if c == 0:
-        return None, None
-    if c == 1:
-        return rows[0], None
-    if c == 2:
-        t = np.add(rows[0], rows[1])
-        t *= 0.5
-        return t, None
-    if c == 3:
-        a, b, d = rows
-        t = np.minimum(a, b)
-        u = np.maximum(a, b)
-        np.minimum(u, d, out=u)
-        return np.maximum(t, u, out=t), None
-    if c == 4:
-        # The middle two of four: max of the pairs' minima, min of their maxima (6 elementwise
-        # ops, no sort): the median is their mean, the spread their distance.
-        # In the rows' own buffers, one more array.
-        a, b, d, e = rows
-        p = np.minimum(a, b)
-        np.maximum(a, b, out=a)                  # a: max(a, b)
-        np.minimum(d, e, out=b)                  # b: min(d, e)
-        np.maximum(d, e, out=d)                  # d: max(d, e)
-        np.maximum(p, b, out=p)                  # the middle two: p ...
-        np.minimum(a, d, out=a)                  # ... and a
-        sp = None
-        if spread and c == k:
-            sp = np.subtract(a, p, out=b)
-            np.abs(sp, out=sp)
-        t = np.add(p, a, out=p)
-        t *= 0.5
-        return t, sp
-    srt = np.sort(np.vstack(rows), axis=0)
-    t = (srt[(c - 1) // 2] + srt[c // 2]) / 2
-    return t, (srt[2] - srt[1] if spread and c == k and k > 2 else None)
+@kernel()
+def _mx(a, b):
+    """np.maximum of two scalars (NaN propagates), as :func:`_mn`."""
+    m = a if a > b else b
+    return a if a != a else m
 
 
-def _template_residual(x: np.ndarray, period: float, cycles=(-2, -1, 1, 2), spread: bool = True,
-                       dx: np.ndarray | None = None, step: int = 1
-                       ) -> tuple[np.ndarray, tuple[int, np.ndarray] | None, bool]:
-    """x less the median of its neighbouring cycles at the same phase (a cycle-synchronous
-    template, robust to an impact in one of them), the spread of the two middle neighbours
-    (large where the template cannot be trusted: a current jump smeared by a fractional
-    shift, a changing drive) where all neighbours exist, as (first output sample, values)
-    (zero elsewhere; None unless ``spread``), and whether every sample had a neighbour
-    (else NaN there). ``step``: only at samples 0, step, 2·step, ... (the output has
-    ceil(n / step) of them).
+@kernel()
+def _lerp(xa, ia, xb, ib, frac):
+    """x(k + frac) = (x[k+1] - x[k])·frac + x[k] (xa[ia]: x[k], xb[ib]: x[k+1]; x[k] itself for
+    a whole shift), rounded as numpy's passes rounded it. Both computed, then selected: no
+    branch, so the loop over samples vectorises."""
+    y = (xb[ib] - xa[ia]) * frac + xa[ia]
+    return y if frac > 0 else xa[ia]
 
-    The span is cut where a neighbour enters or leaves it: each piece takes the neighbours
-    it has as slices (no fill values, no NaN handling), the interior all of them. Each
-    neighbour is interpolated once over all the samples it covers; a piece takes views of
-    them (pieces are disjoint, so the median may overwrite its views)."""
+
+@kernel()
+def _middle_two(a, b, c, d):
+    """The middle two of four values: max(min(a, b), min(c, d)), min(max(a, b), max(c, d))."""
+    return _mx(_mn(a, b), _mn(c, d)), _mn(_mx(a, b), _mx(c, d))
+
+
+@kernel([f"Tuple(({t}[::1], {t}[::1], boolean))({t}[::1], float64, int64, boolean)" for t in _F])
+def _template_residual(x, period, step, spread):
+    """x less its cycle-synchronous template: the median of x two and one periods before and
+    after (``period`` [samples], fractional shifts by linear interpolation), robust to an
+    impact in one neighbour cycle; returned as (residual, spread, full).
+
+    ``spread`` (when asked, else empty): the distance of the two middle neighbours where all
+    four exist (large where the template cannot be trusted: a current jump smeared by a
+    fractional shift, a changing drive), zero elsewhere. ``full``: every sample had a
+    neighbour (else the residual is NaN there). ``step`` (1 or ``_V_STEP``: a stride the
+    compiler knows): only at samples 0, step, 2·step, ... (ceil(size / step) outputs).
+
+    Each sample takes the neighbours it has (1-4); the median of four is the mean of the
+    middle two (:func:`_middle_two`, a sorting network), in x's type, rounded as numpy's
+    elementwise passes rounded it. Why a kernel: numpy needed an interpolated copy per
+    neighbour and eight elementwise passes for the median; here one pass, the interior (all
+    four neighbours) without a branch per sample (at step 1 a loop the compiler vectorises)."""
+    if step != 1 and step != _V_STEP:
+        raise ValueError("step: 1 or _V_STEP")
     n = x.size
-    ranges = [_shift_range(n, k * period) for k in cycles]
-    if dx is None and any(r[3] > 0 for r in ranges):
-        dx = np.diff(x)
-    cuts = sorted({0, n, *(min(max(r[j], 0), n) for r in ranges for j in (0, 1))})
-    ns = -(-n // step)
-    res = np.empty(ns, dtype=x.dtype)
-    sp = (0, np.zeros(0, dtype=x.dtype)) if spread else None
+    ns = (n + step - 1) // step
+    res = np.empty(ns, x.dtype)
+    spr = np.zeros(ns if spread else 0, x.dtype)
+    half = x.dtype.type(0.5)
+    fl = np.empty(4, np.int64)
+    frac = np.empty(4, x.dtype)
+    lo = np.empty(4, np.int64)
+    hi = np.empty(4, np.int64)
+    for c in range(4):
+        d = (c - 2 if c < 2 else c - 1) * period          # -2, -1, 1, 2 periods
+        f = math.floor(d)
+        fl[c] = f
+        frac[c] = d - f
+        # the output samples j whose neighbour x(j + d) lies inside x
+        lo[c] = max(0, -f)
+        hi[c] = min(n, n - f - (1 if d - f > 0 else 0))
+    # The interior, where all four exist: output samples [q_a, q_b).
+    q_a = min(ns, (max(lo[0], lo[1], lo[2], lo[3]) + step - 1) // step)
+    q_b = max(q_a, min(ns, (min(hi[0], hi[1], hi[2], hi[3]) + step - 1) // step))
+    # Views starting at the interior's first sample's neighbours (x[k], and x[k+1] where the
+    # shift is fractional): every index below is the loop counter itself, provably >= 0, so
+    # numba adds no negative-index check and the step-1 loop vectorises.
+    f0, f1, f2, f3 = frac[0], frac[1], frac[2], frac[3]
+    j_a = q_a * step
+    a0, b0, c0, d0 = x[j_a + fl[0]:], x[j_a + fl[1]:], x[j_a + fl[2]:], x[j_a + fl[3]:]
+    a1 = x[j_a + fl[0] + (1 if f0 > 0 else 0):]
+    b1 = x[j_a + fl[1] + (1 if f1 > 0 else 0):]
+    c1 = x[j_a + fl[2] + (1 if f2 > 0 else 0):]
+    d1 = x[j_a + fl[3] + (1 if f3 > 0 else 0):]
+    xs, rs, ss = x[j_a:], res[q_a:], spr[q_a:] if spread else spr
+    if step == 1:
+        for i in range(q_b - q_a):
+            p, u = _middle_two(_lerp(a0, i, a1, i, f0), _lerp(b0, i, b1, i, f1),
+                               _lerp(c0, i, c1, i, f2), _lerp(d0, i, d1, i, f3))
+            rs[i] = xs[i] - (p + u) * half
+            if spread:
+                ss[i] = abs(u - p)
+    else:
+        for i in range(q_b - q_a):
+            k = np.uint64(i) * np.uint64(_V_STEP)   # unsigned, a constant stride: vectorised
+            p, u = _middle_two(_lerp(a0, k, a1, k, f0), _lerp(b0, k, b1, k, f1),
+                               _lerp(c0, k, c1, k, f2), _lerp(d0, k, d1, k, f3))
+            rs[i] = xs[k] - (p + u) * half
+            if spread:
+                ss[i] = abs(u - p)
+    # The edges: the neighbours each sample has (fewer than four).
+    w = np.empty(4, x.dtype)
     full = True
-    nbrs = []                                    # (first output index, values) per neighbour
-    for a, b, fl, f in ranges:
-        a0 = -(-a // step) * step
-        if a0 < b:
-            nbrs.append((a, b, a0 // step, _shifted(x, dx, a0, b, fl, f, step)))
-    for s0, s1 in zip(cuts[:-1], cuts[1:]):
-        s0 = -(-s0 // step) * step               # the first output sample of the piece
-        if s1 <= s0:
-            continue
-        q0, q1 = s0 // step, (s1 - 1) // step + 1
-        rows = [y[q0 - qa:q1 - qa] for a, b, qa, y in nbrs if a <= s0 and s1 <= b]
-        tmpl, spr = _median_rows(rows, len(cycles), spread)
-        if tmpl is None:
-            res[q0:q1] = np.nan
-            full = False
-            continue
-        np.subtract(x[s0:s1:step], tmpl, out=res[q0:q1])
-        if spr is not None:
-            sp = (q0, spr)
-    return res, sp, full
+    for part in range(2):
+        for q in range(0 if part == 0 else q_b, q_a if part == 0 else ns):
+            j = q * step
+            cnt = 0
+            for c in range(4):
+                if lo[c] <= j < hi[c]:
+                    k = j + fl[c]
+                    w[cnt] = _lerp(x, k, x, k + (1 if frac[c] > 0 else 0), frac[c])
+                    cnt += 1
+            if cnt == 3:
+                t = _mx(_mn(w[0], w[1]), _mn(_mx(w[0], w[1]), w[2]))
+            elif cnt == 2:
+                t = (w[0] + w[1]) * half
+            elif cnt == 1:
+                t = w[0]
+            else:
+                res[q] = np.nan
+                full = False
+                continue
+            res[q] = x[j] - t
+    return res, spr, full
 
 
-def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float) -> np.ndarray:
-    """Robust σ per block of samples (``mask``ed samples ignored), one value per block."""
+@kernel([f"Tuple(({t}[:, ::1], int64[::1]))({t}[::1], boolean[::1], int64)" for t in _F])
+def _block_rows(r, mask, block):
+    """r's samples as rows of ``block`` (the last one padded), ``mask``ed samples and the
+    padding +inf (they sort last), and the kept samples per row: the block σ's sort input.
+    (Per row, views from its first sample: indices from zero, the select and the mask's
+    byte count in one vectorised loop.)"""
     m = r.size
-    nb = -(-m // block)
-    # In float32 (for residuals within its range): its sort is twice as fast, and σ comes
-    # out within ~1e-7 (relative) of the float64 one.
-    dtype = np.float32 if r.dtype == np.float32 or max(-float(r.min()), float(r.max())) < 1e30 else np.float64
-    x = np.empty(nb * block, dtype=dtype)
-    x[:m] = r
-    x[m:] = np.inf
-    np.copyto(x[:m], np.inf, where=mask)
-    rows = x.reshape(nb, block)
-    # Kept samples per block, from the mask (r is finite).
-    starts = np.arange(0, nb * block, block)
-    cnt = np.minimum(block, m - starts) - np.add.reduceat(mask.view(np.uint8), starts, dtype=np.int32)
-    # Per-row medians of the kept samples, as np.nanmedian but by one sort per row
-    # (masked samples are +inf: they sort last, and stay +inf as deviations).
-    # Sorted in place: the deviations need no order, one buffer serves both medians,
-    # read at the middle two kept samples' flat positions.
-    rows.sort(axis=1)
-    at_lo = starts + np.maximum((cnt - 1) // 2, 0)
-    at_hi = starts + np.minimum(np.maximum(cnt // 2, 0), block - 1)
-    med = (x[at_lo].astype(np.float64) + x[at_hi]) / 2
-    med[cnt <= 0] = 0.0                          # no kept sample: all +inf, σ +inf (not finite)
-    np.subtract(rows, med[:, None].astype(dtype), out=rows)
-    np.abs(x, out=x)
-    rows.sort(axis=1)
-    sig = 1.4826 * ((x[at_lo].astype(np.float64) + x[at_hi]) / 2)
-    sig[(cnt < 32) | ~np.isfinite(sig)] = fallback
+    nb = (m + block - 1) // block
+    rows = np.empty((nb, block), r.dtype)
+    flat = rows.reshape(nb * block)
+    cnt = np.empty(nb, np.int64)
+    inf = r.dtype.type(np.inf)
+    m8 = mask.view(np.uint8)
+    for b in range(nb):
+        s0 = b * block
+        s1 = min(m, s0 + block)
+        rb, mb, out = r[s0:s1], m8[s0:s1], flat[s0:s1]
+        c = 0
+        for s in range(s1 - s0):
+            out[s] = inf if mb[s] else rb[s]     # a select, not a branch
+            c += mb[s]
+        cnt[b] = s1 - s0 - c
+    flat[m:] = inf
+    return rows, cnt
+
+
+@kernel([f"{t}({t}[::1], int64, int64, {t}, int64)" for t in _F])
+def _kth_deviation(row, j0, n, med, t):
+    """The t-th smallest (from 0) |row[.] - med| of sorted row[:n], med - row[j0 - 1 - s] (s =
+    0, 1, ...) below it and row[j0 + s] - med from it, both runs non-decreasing (a rounded
+    subtraction is monotonic): the k-th of two sorted runs by bisection on how many of the
+    t + 1 smallest come from below."""
+    na = j0
+    nb = n - j0
+    x_lo = max(0, t + 1 - nb)
+    x_hi = min(t + 1, na)
+    while True:
+        x = (x_lo + x_hi) // 2                   # from below; t + 1 - x from above
+        y = t + 1 - x
+        if x > 0 and y < nb and med - row[j0 - x] > row[j0 + y] - med:
+            x_hi = x - 1                         # too many from below
+        elif y > 0 and x < na and row[j0 + y - 1] - med > med - row[j0 - 1 - x]:
+            x_lo = x + 1                         # too few from below
+        else:
+            a = med - row[j0 - x] if x > 0 else med - med
+            c = row[j0 + y - 1] - med if y > 0 else med - med
+            return a if a > c else c
+
+
+@kernel([f"float64[::1]({t}[:, ::1], int64[::1], float64, float64)" for t in _F])
+def _block_sigma_sorted(rows, cnt, fallback, floor):
+    """1.4826 × the median absolute deviation from the median of each row's first ``cnt``
+    values, rows sorted (np.median's values: the mean of the middle two in float64, the
+    deviations in the rows' type), ``fallback`` for rows with fewer than 32 (or a σ not
+    finite); then each row's σ the largest of it and its neighbours' and ``floor``.
+
+    The deviations need no second sort (:func:`_kth_deviation`). Why a kernel: numpy's
+    passes (deviations, their |.|, a second sort, the picks) become a few reads per row."""
+    nb = rows.shape[0]
+    sig = np.empty(nb, np.float64)
+    for b in range(nb):
+        n = cnt[b]
+        if n < 32:
+            sig[b] = fallback
+            continue
+        row = rows[b]
+        k_lo = (n - 1) // 2
+        k_hi = n // 2
+        med = rows.dtype.type((np.float64(row[k_lo]) + row[k_hi]) / 2)
+        lo, hi = 0, n                            # j0: the first sample >= med
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if row[mid] < med:
+                lo = mid + 1
+            else:
+                hi = mid
+        d_lo = _kth_deviation(row, lo, n, med, k_lo)
+        d_hi = _kth_deviation(row, lo, n, med, k_hi) if k_hi != k_lo else d_lo
+        s = 1.4826 * ((np.float64(d_lo) + d_hi) / 2)
+        sig[b] = s if math.isfinite(s) else fallback
     # A block's σ is the largest of it and its neighbours: at the edge between a quiet and a
     # busy stretch (drive stopping), the busy one's noise is not judged by the quiet one's.
     out = sig.copy()
-    np.maximum(out[1:], sig[:-1], out=out[1:])
-    np.maximum(out[:-1], sig[1:], out=out[:-1])
+    for b in range(nb):
+        if b > 0 and sig[b - 1] > out[b]:
+            out[b] = sig[b - 1]
+        if b + 1 < nb and sig[b + 1] > out[b]:
+            out[b] = sig[b + 1]
+        if floor > out[b]:                       # np.maximum(σ, floor): the σ floor
+            out[b] = floor
     return out
+
+
+def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float,
+                 floor: float = 0.0) -> np.ndarray:
+    """Robust σ per block of samples (``mask``ed samples ignored), one value per block (at
+    least ``floor``): the rows of :func:`_block_rows`, sorted by numpy, read by
+    :func:`_block_sigma_sorted`."""
+    # In float32 (for residuals within its range): its sort is twice as fast, and σ comes
+    # out within ~1e-7 (relative) of the float64 one.
+    if r.dtype != np.float32 and max(-float(r.min()), float(r.max())) < 1e30:
+        r = r.astype(np.float32)
+    rows, cnt = _block_rows(np.ascontiguousarray(r), np.ascontiguousarray(mask), block)
+    rows.sort(axis=1)
+    return _block_sigma_sorted(rows, cnt, fallback, floor)
+
+
+@kernel([f"int64[::1]({t}[::1], boolean[::1], float64[::1], float64, int64)" for t in _F])
+def _over_threshold(r, mask, local, k_sigma, block):
+    """The samples not ``mask``ed whose residual is beyond ±thr of their block, thr =
+    ``k_sigma`` × the block's σ ``local`` (``block`` samples per σ; the product in float64,
+    compared in r's type as numpy's astype gave it), ascending: the impact candidates. Why a
+    kernel: one pass (and a second over the rare blocks with any) where numpy made a
+    product, a cast, two comparisons, two ORs and a search."""
+    m = r.size
+    idx = np.empty(m, np.int64)
+    c = 0
+    for b in range(local.size):
+        th = r.dtype.type(k_sigma * local[b])
+        seg, seg_mask = r[b * block:min(m, (b + 1) * block)], mask[b * block:min(m, (b + 1) * block)]
+        beyond = 0                               # any at all? (a vectorised count; mostly none)
+        for j in range(seg.size):
+            beyond += (seg[j] > th) | (seg[j] < -th)
+        if beyond == 0:
+            continue
+        for j in range(seg.size):
+            if (seg[j] > th or seg[j] < -th) and not seg_mask[j]:
+                idx[c] = b * block + j
+                c += 1
+    return idx[:c].copy()
+
+
+@kernel("int64(float64[::1])")
+def _count_nonfinite(x):
+    """How many of x are inf or NaN (their exponent bits all set): an integer count the
+    compiler vectorises (a float reduction it may not reorder)."""
+    b = x.view(np.uint64)
+    e = np.uint64(0x7FF0000000000000)
+    c = 0
+    for j in range(b.size):
+        c += (b[j] & e) == e
+    return c
+
+
+@kernel("UniTuple(float64, 2)(float64[::1])")
+def _finite_extremes(x):
+    """(max, min) of x (-inf, inf when empty), its samples finite (else any order of them):
+    eight running extremes, the samples' order is irrelevant to a max. Why a kernel: both in
+    one pass without a dependency chain of 10k compares."""
+    n = x.size
+    h0 = h1 = h2 = h3 = h4 = h5 = h6 = h7 = -np.inf
+    l0 = l1 = l2 = l3 = l4 = l5 = l6 = l7 = np.inf
+    j = 0
+    while j + 8 <= n:
+        h0, h1, h2, h3 = max(h0, x[j]), max(h1, x[j + 1]), max(h2, x[j + 2]), max(h3, x[j + 3])
+        h4, h5, h6, h7 = max(h4, x[j + 4]), max(h5, x[j + 5]), max(h6, x[j + 6]), max(h7, x[j + 7])
+        l0, l1, l2, l3 = min(l0, x[j]), min(l1, x[j + 1]), min(l2, x[j + 2]), min(l3, x[j + 3])
+        l4, l5, l6, l7 = min(l4, x[j + 4]), min(l5, x[j + 5]), min(l6, x[j + 6]), min(l7, x[j + 7])
+        j += 8
+    for k in range(j, n):
+        h0, l0 = max(h0, x[k]), min(l0, x[k])
+    return max(h0, h1, h2, h3, h4, h5, h6, h7), min(l0, l1, l2, l3, l4, l5, l6, l7)
+
+
+@kernel([f"Tuple((boolean, float64, float64, float64, float64, float64, float64, boolean))"
+         f"(float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], {t}[::1], {t}[::1])"
+         for t in _F])
+def _enter(tv, v, tail_clean, i, mains, out_v, out_clean):
+    """detect()'s first pass over the window: (window finite; V's max, min and I's over the
+    window (when finite); V's max, min over the context ``tv`` (NaN when one of it is, as
+    np.max's; -inf, inf when empty); ``mains`` finite (or empty)); and, unless empty, the
+    span's V (``tv``, then ``v``) into ``out_v`` and its current less mains (the context as
+    kept, ``tail_clean``, then ``i - mains`` rounded from float64 to out's type, as numpy's
+    subtract into out) into ``out_clean``, the caller's guess at the working type.
+
+    Why a kernel: the finite checks, V's swing, the float32 range test and the float32
+    spans in one read of the window, where numpy made eleven passes and two copies. (Views
+    from the window's first sample: indices from zero, no negative-index checks.)"""
+    nc = tv.size
+    bad = 0
+    if out_v.size:
+        ow = out_v[nc:]
+        for j in range(nc):
+            out_v[j] = tv[j]
+        b = v.view(np.uint64)
+        e = np.uint64(0x7FF0000000000000)
+        for j in range(v.size):                  # the copy and an integer finite count
+            ow[j] = v[j]
+            bad += (b[j] & e) == e
+    else:
+        bad += _count_nonfinite(v)
+    if out_clean.size:
+        cw = out_clean[nc:]
+        for j in range(nc):
+            out_clean[j] = tail_clean[j]
+        b, bm = i.view(np.uint64), mains.view(np.uint64)
+        e = np.uint64(0x7FF0000000000000)
+        bad_mains = 0
+        for j in range(i.size):                  # mains read once: its finite count here
+            cw[j] = i[j] - mains[j]
+            bad += (b[j] & e) == e
+            bad_mains += (bm[j] & e) == e
+        mains_ok = bad_mains == 0
+    else:
+        bad += _count_nonfinite(i)
+        mains_ok = _count_nonfinite(mains) == 0
+    v_hi, v_lo = _finite_extremes(v)
+    i_hi, i_lo = _finite_extremes(i)
+    t_hi, t_lo = _finite_extremes(tv)
+    for j in range(nc):                          # a NaN in a restored context propagates
+        if tv[j] != tv[j]:
+            t_hi = t_lo = np.nan
+    return bad == 0, v_hi, v_lo, i_hi, i_lo, t_hi, t_lo, mains_ok
+
+
+@kernel("float64(float64[::1], float64)")
+def _crossings_period(cr, fs):
+    """The median period [samples] of crossings ``cr`` [s] sampled at ``fs`` (np.median's
+    value of np.diff(cr)·fs), -1 when one is not within 5 % + 2 samples of it, NaN when the
+    median is not finite. Why a kernel: numpy's diff, sort and picks are ten small calls."""
+    per = np.empty(cr.size - 1, np.float64)
+    for j in range(per.size):
+        per[j] = (cr[j + 1] - cr[j]) * fs
+    srt = np.sort(per)
+    h = per.size // 2
+    med = srt[h] if per.size % 2 else (srt[h - 1] + srt[h]) / 2
+    if not math.isfinite(med):
+        return np.nan
+    tol = 0.05 * med + 2                         # all within: the extremes are
+    return med if srt[-1] - med < tol and med - srt[0] < tol else -1.0
+
+
+@kernel([f"Tuple((int64[:, ::1], float64[::1]))({t}[::1], int64[::1], int64, int64, float64, float64)"
+         for t in _F])
+def _group_events(r, idx, gap, pad, echo_reach, fs):
+    """The candidates ``idx`` (ascending) as events: runs whose neighbours are at most ``gap``
+    samples apart, one row each (first, last, peak: the first largest |r|, echo: 1 when
+    another event's peak within ``echo_reach`` samples is >= 1.3 times as large, in r's
+    type), and each event's charge [C]: the largest |q[s] - q[a - pad - 1]| over s in
+    [a - pad, b + pad] (clipped to r) of q = r's running sum in float64 / ``fs`` (np.cumsum's
+    sequential sum). Why a kernel: numpy's diff, split, a Python loop over the groups' peaks
+    and a cumulative sum over the whole span (only up to the last event here)."""
+    m = r.size
+    ng = 1
+    for j in range(1, idx.size):
+        ng += idx[j] - idx[j - 1] > gap
+    ev = np.zeros((ng, 4), np.int64)
+    amp = np.empty(ng, r.dtype)
+    g = -1
+    for j in range(idx.size):
+        s = idx[j]
+        if j == 0 or s - idx[j - 1] > gap:      # a new event
+            g += 1
+            ev[g, 0], ev[g, 2], amp[g] = s, s, abs(r[s])
+        elif abs(r[s]) > amp[g]:                 # the first largest of its candidates
+            ev[g, 2], amp[g] = s, abs(r[s])
+        ev[g, 1] = s
+    if echo_reach:
+        for g in range(ng):
+            big = r.dtype.type(1.3) * amp[g]
+            for h in range(ng):
+                if abs(ev[h, 2] - ev[g, 2]) <= echo_reach and amp[h] >= big:
+                    ev[g, 3] = 1
+    charge = np.zeros(ng, np.float64)
+    q = 0.0                                      # running sum through sample s - 1
+    s = 0
+    for g in range(ng):
+        s0, s1 = max(0, ev[g, 0] - pad), min(m, ev[g, 1] + pad + 1)
+        while s < s0:
+            q += r[s]
+            s += 1
+        base = q / fs if s0 > 0 else 0.0         # q[s0 - 1] as np.cumsum(r) / fs gave it
+        c = 0.0
+        acc = q
+        for t in range(s0, s1):
+            acc += r[t]
+            d = abs(acc / fs - base)
+            c = d if d > c else c
+        charge[g] = c
+    return ev, charge
+
+
+@kernel([f"Tuple((int64, {t}[::1]))({t}[::1], boolean[::1])" for t in _F])
+def _kept_abs(r, mask):
+    """(n_good: the samples not ``mask``ed; the span σ's scratch: :func:`_abs_every` of
+    r[::step][~mask[::step]], step = max(1, n_good // 4096)). Why a kernel: a byte count and
+    one compacting pass (stored always, advanced when kept: no branch) where numpy made a
+    count, an inverted mask, two strided views, a gather and |.|."""
+    m8 = mask.view(np.uint8)
+    c = 0
+    for j in range(m8.size):
+        c += m8[j]
+    n_good = r.size - c
+    step = max(1, n_good // 4096)
+    ns = (r.size + step - 1) // step
+    buf = np.empty(ns + 1, r.dtype)
+    k = 0
+    ust = np.uint64(step)
+    for q in range(ns):
+        j = np.uint64(q) * ust                   # unsigned: no negative-index check
+        buf[k] = abs(r[j])
+        k += 1 - np.int64(m8[j])
+    st = _every(k)
+    if st == 1:
+        return n_good, buf[:k]
+    out = np.empty((k + st - 1) // st, r.dtype)
+    for j in range(out.size):
+        out[j] = buf[j * st]
+    return n_good, out
 
 
 def _slow_width(fs: float) -> int:
@@ -314,32 +655,106 @@ def _slow_reach(fs: float) -> int:
     return _slow_width(fs) // 2 + 2
 
 
-def _dilate(mask: np.ndarray, reach: int) -> np.ndarray:
-    """True within ``reach`` samples of a True: the mask OR-ed with copies of itself shifted
-    both ways, the reach growing to up to three times per step (log(reach) passes over bytes)."""
-    out = mask.copy()
-    r, n = max(int(reach), 0), mask.size
-    done = 0
-    while done < r and done < n:
-        s = min(2 * done + 1, r - done)         # a reach-`done` mask shifted by <= 2·done+1 leaves no gap
-        prev = out.copy()
-        out[s:] |= prev[:n - s]
-        out[:n - s] |= prev[s:]
-        done += s
+@kernel("boolean[::1](boolean[::1], int64)")
+def _dilate(mask, reach):
+    """True within ``reach`` samples of a True (the mask's running OR over ±reach). A short
+    reach: the mask's bytes OR-ed with themselves shifted by each offset (passes the
+    compiler vectorises); a long one: a running count of the Trues in the window
+    [j - reach, j + reach], one pass whatever the reach. Why a kernel: numpy needed
+    log(reach) shifted copies."""
+    n = mask.size
+    reach = min(max(reach, 0), n)
+    if reach <= 8:
+        m8 = mask.view(np.uint8)
+        out8 = m8.copy()
+        for d in range(1, reach + 1):
+            early, late = m8[:n - d], m8[d:]
+            shifted = out8[d:]
+            for i in range(n - d):
+                shifted[i] |= early[i]
+            for i in range(n - d):
+                out8[i] |= late[i]
+        return out8.view(np.bool_)
+    out = np.empty(n, np.bool_)
+    c = 0
+    for j in range(reach):
+        c += mask[j]
+    for j in range(n):
+        if j + reach < n:
+            c += mask[j + reach]
+        if j > reach:
+            c -= mask[j - reach - 1]
+        out[j] = c > 0
     return out
 
 
-def _kinks(v: np.ndarray, dv: np.ndarray | None = None) -> np.ndarray:
-    """Kinks of V (corners, steps, drive start/stop): outliers of its second difference
-    (``dv`` = np.diff(v) when the caller has it)."""
-    d2 = np.diff(np.diff(v) if dv is None else dv)
-    np.abs(d2, out=d2)
+@kernel([f"{t}[::1]({t}[::1])" for t in _F])
+def _abs_diff2(v):
+    """|second difference| of v, v[j + 2] - 2 v[j + 1] + v[j] as np.diff(np.diff(v)) rounds
+    it (in v's type), n - 2 values. Why a kernel: one pass where numpy made three."""
+    nd = max(v.size - 2, 0)
+    d2 = np.empty(nd, v.dtype)
+    for j in range(nd):
+        d2[j] = abs((v[j + 2] - v[j + 1]) - (v[j + 1] - v[j]))
+    return d2
+
+
+def _kink_level(sub: np.ndarray) -> float:
+    """The level above which V's |second difference| marks a kink: its median + 10·1.4826·MAD,
+    from a subsample (see :func:`_mad_sigma`; ``sub``: :func:`_copy_every` of it, not empty,
+    scratch), in its type. The deviations come from the partitioned subsample: a median
+    does not depend on the order."""
+    med = _median_of_scratch(sub)
+    return med + 10 * 1.4826 * _median_of_scratch(_abs_dev(sub, sub.dtype.type(med))) + 1e-12
+
+
+def _kinks(v: np.ndarray) -> np.ndarray:
+    """Kinks of V (corners, steps, drive start/stop): outliers of its second difference."""
+    d2 = _abs_diff2(v)
     kink = np.zeros(v.size, dtype=bool)
     if d2.size:
-        sub = d2[::max(1, d2.size // 4096)]     # the levels from a subsample (see _mad_sigma)
-        med = _median_of_scratch(sub.copy())     # in d2's type (float32 from the template branch)
-        np.greater(d2, med + 10 * 1.4826 * _abs_dev_median(sub, med) + 1e-12, out=kink[1:-1])
+        np.greater(d2, _kink_level(_copy_every(d2)), out=kink[1:-1])
     return kink
+
+
+@kernel([f"boolean[::1](boolean[::1], {s}[::1], {s}, {d}[::1], {d})" for s in _F for d in _F])
+def _finish_mask(core, spread, spread_max, d2, kink_level):
+    """The template branch's mask: ``core`` (scratch: overwritten), or the template's spread
+    beyond ``spread_max`` (sample by sample, ``spread`` as long as core), or a kink of V
+    (``d2``: its |second difference|, beyond ``kink_level``: sample j + 1 for d2[j]), all
+    dilated by 3 samples. Why a kernel: one pass and the dilation's, where numpy made five."""
+    for j in range(spread.size):
+        core[j] = core[j] | (spread[j] > spread_max)
+    for j in range(d2.size):
+        core[j + 1] = core[j + 1] | (d2[j] > kink_level)
+    return _dilate(core, 3)
+
+
+@kernel([f"Tuple(({t}[::1], {t}[::1], boolean, {t}[::1], {t}[::1], {t}[::1], {t}[::1], {t}[::1]))"
+         f"({t}[::1], {t}[::1], float64)" for t in _F])
+def _template_pass(i_clean, v, period):
+    """The template branch's samples in one call: (r, spread, full: :func:`_template_residual`
+    of ``i_clean`` at step 1 with its spread, and of ``v`` at ``_V_STEP``; rv; d2:
+    :func:`_abs_diff2` of v; the medians' scratch subsamples |rv|, |r| (:func:`_abs_every`)
+    and d2's (:func:`_copy_every`))."""
+    r, spread, full_i = _template_residual(i_clean, period, 1, True)
+    rv, _, full_v = _template_residual(v, period, _V_STEP, False)
+    d2 = _abs_diff2(v)
+    return r, spread, full_i and full_v, rv, d2, _abs_every(rv), _abs_every(r), _copy_every(d2)
+
+
+@kernel([f"boolean[::1]({t}[::1], {t}, int64, int64)" for t in _F])
+def _v_mismatch(rv, level, n, reach):
+    """The drive-change mask of n samples: sample q·_V_STEP where |rv[q]| (V's template
+    mismatch at every _V_STEP-th sample) is beyond ``level``, dilated by ``reach`` (none: no
+    dilation). Why a kernel: numpy's |.|, comparison, any, zeros and strided store."""
+    core = np.zeros(n, np.bool_)
+    hit = False
+    for q in range(rv.size):
+        b = abs(rv[q]) > level
+        core[q * _V_STEP] = b
+        hit |= b
+    return _dilate(core, reach) if hit else core
 
 
 def _template_period(v: Any, ptp: float, cycles: Any = None, fs: float | None = None,
@@ -368,53 +783,34 @@ def _cycles_period(cycles: Any, fs: float | None) -> float | None:
     cr = getattr(cycles, "crossings_s", None)
     if not isinstance(cr, np.ndarray) or cr.ndim != 1 or cr.size < 3 or not fs or not math.isfinite(fs):
         return None
-    per = np.diff(cr) * fs
-    srt = np.sort(per)
-    h = per.size // 2
-    med = float(srt[h]) if per.size % 2 else float((srt[h - 1] + srt[h]) / 2)
-    if not math.isfinite(med):
-        return None
-    # All within 5 % + 2 samples of the median: the extremes are.
-    tol = 0.05 * med + 2
-    return med if float(srt[-1]) - med < tol and med - float(srt[0]) < tol else -1.0
+    med = _crossings_period(np.ascontiguousarray(cr, dtype=np.float64), float(fs))
+    return None if med != med else med
 
-
-# V's template mismatch is looked for at every _V_STEP-th sample: a drive change lasts
-# longer, and its mask reaches two cycles around it anyway (widened by the step).
-_V_STEP = 4
 
 
 def _template_branch(v: np.ndarray, i_clean: np.ndarray, period: float, ptp: float
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Residual and mask of the periodic-drive branch (``i_clean``: the current less mains)."""
-    n = v.size
-    dv = np.diff(v)
-    r, spread, full_i = _template_residual(i_clean, period)
-    rv, _, full_v = _template_residual(v, period, spread=False, dx=dv, step=_V_STEP)
+    r, spread, full, rv, d2, a_rv, a_r, d2_sub = _template_pass(i_clean, v, period)
     # A drive change anywhere in the template's reach (two cycles) spoils it. The three
     # masks' common 3-sample dilation is taken once (dilations compose and distribute over OR).
-    if full_i and full_v:
+    if full:
         # Every sample has a neighbour cycle (always, with 5 cycles in the span): all finite.
-        sv, si = _zero_sigma(rv), _zero_sigma(r)
-        bad_s = np.abs(rv, out=rv) > 6 * sv + 1e-9 * ptp
-        core = np.zeros(n, dtype=bool)
-        if bad_s.any():
-            core[::_V_STEP] = bad_s
-            core = _dilate(core, int(2 * period) + _V_STEP - 1)
+        sv, si = _sigma_of_abs(a_rv), _sigma_of_abs(a_r)
+        core = _v_mismatch(rv, rv.dtype.type(6 * sv + 1e-9 * ptp), v.size, int(2 * period) + _V_STEP - 1)
     else:
-        rv, _, _ = _template_residual(v, period, spread=False, dx=dv)
+        rv, _, _ = _template_residual(v, period, 1, False)
         ok = np.isfinite(rv) & np.isfinite(r)
         sv = _zero_sigma(rv[ok]) if ok.any() else 0.0
         si = _zero_sigma(r[ok]) if ok.any() else 0.0
         bad = ~ok | (np.abs(np.nan_to_num(rv)) > 6 * sv + 1e-9 * ptp)
         r = np.nan_to_num(r)
         core = _dilate(bad, int(2 * period))
-    s0, spr = spread
-    core[s0:s0 + spr.size] |= spr > 4 * si
-    # Kinks of V (waveform corners): the current jumps there and a fractional
-    # cycle shift smears the jump.
-    core |= _kinks(v, dv)
-    return r, _dilate(core, 3)
+    # The template's spread (zero where not all four neighbours exist) and the kinks of V
+    # (waveform corners: the current jumps there and a fractional cycle shift smears the
+    # jump), thresholds compared in the arrays' types as numpy compares a float with them.
+    level = _kink_level(d2_sub) if d2.size else math.inf
+    return r, _finish_mask(core, spread, spread.dtype.type(4 * si), d2, d2.dtype.type(level))
 
 
 def _slow_branch(v: np.ndarray, i: np.ndarray, fs: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -462,7 +858,23 @@ def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0), *,
     are masked. Otherwise (slow drives, no drive): a robust 20 ms cubic
     Savitzky-Golay baseline of the current, kinks of V masked, and the
     baseline's uncertainty (its disagreement with a running median).
+
+    A 1 mA spike on a 100 Hz sine drive's current (thesis 7.2: what the drive does not
+    explain) stands out of the template residual, unmasked:
+
+    >>> fs = 20_000.0; t = np.arange(10_000) / fs
+    >>> v = 100 + 100 * np.sin(2 * np.pi * 100 * t)
+    >>> i = 1e-6 * 100 * 2 * np.pi * 100 * np.cos(2 * np.pi * 100 * t)
+    >>> i = i + 2e-5 * np.random.default_rng(0).standard_normal(t.size)
+    >>> i[4000] += 1e-3
+    >>> r, mask, period, unc = residual(v, i, fs)
+    >>> round(period), int(np.argmax(np.abs(r))), round(float(r[4000]) * 1e3, 1), bool(mask[4000])
+    (200, 4000, 1.0, False)
     """
+    v = np.ascontiguousarray(v, dtype=np.float64)   # the kernels' contiguous float64 (or float32)
+    i = np.ascontiguousarray(i, dtype=np.float64)
+    if i_clean is not None and not (i_clean.dtype == np.float32 and i_clean.flags.c_contiguous):
+        i_clean = np.ascontiguousarray(i_clean, dtype=np.float64)
     ptp = float(v.max()) - float(v.min()) if v.size else 0.0
     period = _template_period(v, ptp)
     if period is not None:
@@ -476,14 +888,15 @@ def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0), *,
 
 
 def _mains_of(mains_a: Any, n: int) -> np.ndarray | None:
-    """The window's mains pickup from an earlier stage, if it is one (floats, n samples, finite)."""
-    if (isinstance(mains_a, np.ndarray) and mains_a.dtype.kind == "f" and mains_a.shape == (n,)
-            and math.isfinite(float(mains_a.sum()))):   # a finite sum: finite samples
-        return mains_a
+    """The window's mains pickup from an earlier stage, if it is one (floats, n samples), as
+    contiguous float64 (the caller checks it is finite)."""
+    if isinstance(mains_a, np.ndarray) and mains_a.dtype.kind == "f" and mains_a.shape == (n,):
+        return np.ascontiguousarray(mains_a, dtype=np.float64)
     return None
 
 
 _EMPTY = np.zeros(0)
+_EMPTY32 = np.zeros(0, dtype=np.float32)
 
 
 def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns: int = 0,
@@ -503,22 +916,42 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     st = object.__new__(ImpactState)
     st.__dict__.update(state.__dict__)
     st.noise_a = None
-    v = np.asarray(v, dtype=np.float64)
-    i = np.asarray(i, dtype=np.float64)
+    v = np.ascontiguousarray(v, dtype=np.float64)   # contiguous: the kernels' arrays
+    i = np.ascontiguousarray(i, dtype=np.float64)
     n = v.size
     if n < 32:
-        st.tail_v, st.tail_i, st.tail_i_clean, st.tail_unreported, st.tail_end_ns = [], [], [], 0, None
-        return [], st
-    # Finite extremes: finite samples (a NaN propagates into them); they are needed anyway.
-    v_hi, v_lo, i_hi, i_lo = float(v.max()), float(v.min()), float(i.max()), float(i.min())
-    if not (math.isfinite(v_hi) and math.isfinite(v_lo) and math.isfinite(i_hi) and math.isfinite(i_lo)):
         st.tail_v, st.tail_i, st.tail_i_clean, st.tail_unreported, st.tail_end_ns = [], [], [], 0, None
         return [], st
     contiguous = (st.tail_end_ns is not None and st.tail_fs == fs and len(st.tail_v)
                   and len(st.tail_i) == len(st.tail_v) and abs(st.tail_end_ns - t0_ns) <= 0.5e9 / fs)
     nc = len(st.tail_v) if contiguous else 0
-    tv = np.asarray(st.tail_v, dtype=np.float64) if nc else None
+    tv = np.asarray(st.tail_v, dtype=np.float64) if nc else _EMPTY
+    mains = _mains_of(mains_a, n)
     m = nc + n
+    # The context's current less mains, kept from the last window (none: an older checkpoint,
+    # or a last window that had no mains wave).
+    tail_clean = np.asarray(st.tail_i_clean, dtype=np.float64) if nc and len(st.tail_i_clean) == nc else None
+    clean_ok = nc == 0 or tail_clean is not None
+    tc = tail_clean if tail_clean is not None else _EMPTY
+    # The template works in float32 when the samples fit it: they came as float32 (the frame
+    # codec's samples), so it holds them exactly, and half the bytes make every pass over
+    # them cheaper. (The mains wave subtracted rounds to ~1e-7 of the current's scale, far
+    # below its noise.) The float32 spans are filled in the first pass, then checked.
+    guess_clean = mains is not None and clean_ok
+    xvw = np.empty(m, dtype=np.float32)
+    xic32 = np.empty(m, dtype=np.float32) if guess_clean else _EMPTY32
+    # Finite extremes: finite samples; they are needed anyway. The span's extremes: a NaN in
+    # a restored context propagates, as np.max's would.
+    finite, v_hi, v_lo, i_hi, i_lo, t_hi, t_lo, mains_finite = _enter(
+        tv, v, tc, i, mains if mains is not None else _EMPTY, xvw, xic32)
+    if not finite:
+        st.tail_v, st.tail_i, st.tail_i_clean, st.tail_unreported, st.tail_end_ns = [], [], [], 0, None
+        return [], st
+    if not mains_finite:                         # a sample not finite: no usable mains wave
+        mains, guess_clean = None, False
+    if nc:
+        v_hi = v_hi if v_hi >= t_hi else t_hi
+        v_lo = v_lo if v_lo <= t_lo else t_lo
     xv = None if nc else v
 
     def span_v() -> np.ndarray:   # V over the span in float64, built when a path needs it
@@ -529,56 +962,42 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
 
     # The raw current over the span: only the slow branch (or a refit) needs it whole.
     xi = None if nc else i
-    # The context's current less mains, kept from the last window (none: an older checkpoint,
-    # or a last window that had no mains wave).
-    tail_clean = np.asarray(st.tail_i_clean, dtype=np.float64) if nc and len(st.tail_i_clean) == nc else None
-    clean_ok = nc == 0 or tail_clean is not None
-    mains = _mains_of(mains_a, n)
-    if nc:   # the span's extremes (a NaN in a restored context propagates, as np.max's would)
-        t_hi, t_lo = float(tv.max()), float(tv.min())
-        v_hi = v_hi if v_hi >= t_hi else t_hi
-        v_lo = v_lo if v_lo <= t_lo else t_lo
     ptp = v_hi - v_lo
     period = _template_period(span_v, ptp, cycles, fs, m)
 
     def raw_span() -> np.ndarray:
         return np.concatenate((np.asarray(st.tail_i, dtype=np.float64), i)) if nc else i
 
-    # The template works in float32 when the samples fit it: they came as float32 (the frame
-    # codec's samples), so it holds them exactly, and half the bytes make every pass over
-    # them cheaper. (The mains wave subtracted rounds to ~1e-7 of the current's scale, far
-    # below its noise.)
     work = np.float32 if max(-v_lo, v_hi, -i_lo, i_hi) < 1e30 else np.float64
 
-    def clean_span() -> np.ndarray:   # the context as kept, the window less its mains wave
-        out = np.empty(m, dtype=work)
-        out[:nc] = tail_clean if nc else 0.0
-        np.subtract(i, mains, out=out[nc:])
-        return out
+    def spans(want_clean: bool) -> tuple[np.ndarray, np.ndarray]:
+        """V over the span, the current less mains (the context as kept), in ``work``."""
+        if work is np.float32 and (guess_clean or not want_clean):
+            return xvw, xic32                    # the first pass's
+        out_v = np.empty(m, dtype=work)
+        out_c = np.empty(m, dtype=work) if want_clean else np.zeros(0, dtype=work)
+        _enter(tv, v, tc, i, mains if want_clean else _EMPTY, out_v, out_c)
+        return out_v, out_c
 
     xic = None
     if period is not None:
         if clean_ok:
             if mains is None:
                 # Mains pickup is not cycle-synchronous with the drive: remove it first.
-                mains = fit_capacitor(v, i, fs, tuple(cfg["mains_hz"]), noise=False)["mains_wave_a"]
-            xic = clean_span()
+                mains = np.ascontiguousarray(fit_capacitor(v, i, fs, tuple(cfg["mains_hz"]), noise=False)
+                                             ["mains_wave_a"], dtype=np.float64)
+            xvw, xic = spans(True)
         else:
             xi = raw_span()
             xic = (xi - fit_capacitor(span_v(), xi, fs, tuple(cfg["mains_hz"]), noise=False)["mains_wave_a"]).astype(work)
-        if xv is not None:
-            xvw = xv.astype(work)
-        else:                                    # the same values without the float64 span
-            xvw = np.empty(m, dtype=work)
-            xvw[:nc] = tv
-            xvw[nc:] = v
+            xvw, _ = spans(False)
         r, mask = _template_branch(xvw, xic, period, ptp)
         unc = None
     else:
         xi = raw_span()
         r, mask, unc = _slow_branch(span_v(), xi, fs)
         if mains is not None and clean_ok:   # the next window's template context
-            xic = clean_span()
+            _, xic = spans(True)
     # Samples whose right-hand context is still to come wait for the next window.
     hold = int(math.ceil(2 * period)) + 4 if period is not None else _slow_reach(fs)
     # Without context the template (or the median) has no left-hand side: those samples
@@ -597,63 +1016,40 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     def t_of(j: int) -> int:
         return t0_ns + int(round((j - nc) * 1e9 / fs))
 
-    n_good = m - int(np.count_nonzero(mask))
+    n_good, kept_abs = _kept_abs(r, mask)
     if n_good < 16:
         return [], st
-    good = ~mask
     # The span's σ from a regular subsample of its kept samples (see _mad_sigma).
-    step = max(1, n_good // 4096)
-    sub = r[::step][good[::step]]
     floor = max(float(cfg["min_sigma_a"]), 1e-18)
-    sigma = max(_zero_sigma(sub), floor)
+    sigma = max(_sigma_of_abs(kept_abs), floor)
     st.noise_a = sigma
     # The noise is local: a drive stopping or changing inside the span changes it.
     # At most the whole span (one block): the same medians, no huge padding at absurd rates.
     block = min(max(int(0.025 * fs), 4 * int(period or 0), 64), m)
-    local = np.maximum(_block_sigma(r, mask, block, sigma), floor)   # per block
-    thr = cfg["k_sigma"] * local
+    local = _block_sigma(r, mask, block, sigma, floor)   # per block
     if unc is None:
-        # |r| > threshold block by block, as two comparisons of r (no |r| or per-sample
-        # threshold arrays), in r's type.
-        thr = thr.astype(r.dtype)
-        over, below = np.empty(m, dtype=bool), np.empty(m, dtype=bool)
-        nf = m // block
-        for th, part in ((thr[:nf, None], slice(0, nf * block)), (thr[nf:nf + 1], slice(nf * block, m))):
-            rp = r[part].reshape(-1, block) if th.ndim == 2 else r[part]
-            np.greater(rp, th, out=over[part].reshape(rp.shape))
-            np.less(rp, -th, out=below[part].reshape(rp.shape))
-        over |= below
+        idx = _over_threshold(r, mask, local, float(cfg["k_sigma"]), block)
     else:
-        over = np.abs(r) > np.repeat(thr, block)[:m] + unc
-    over &= good
-    idx = np.flatnonzero(over)
+        over = np.abs(r) > np.repeat(cfg["k_sigma"] * local, block)[:m] + unc
+        over &= ~mask
+        idx = np.flatnonzero(over)
     events: list[dict[str, Any]] = []
     if idx.size == 0:
         return events, st
     gap = max(1, int(round(cfg["merge_s"] * fs)))
-    splits = np.flatnonzero(np.diff(idx) > gap) + 1
-    groups = np.split(idx, splits)
-    peaks = np.array([int(g[np.argmax(np.abs(r[g]))]) for g in groups])
-    amp = np.abs(r[peaks])
     pad = int(round(0.002 * fs))
-    q = np.cumsum(r, dtype=np.float64) / fs
+    # A template carries a strong impact's echo to the cycles around it.
     echo_reach = (2 * period + gap) if period is not None else 0
-    for grp, k in zip(groups, peaks):   # one iteration per event, not per sample
-        a, b = int(grp[0]), int(grp[-1])
+    groups, charges = _group_events(r, idx, gap, pad, float(echo_reach), float(fs))
+    for (a, b, k, echo), charge in zip(groups.tolist(), charges.tolist()):   # one per event
         if not lo <= a < hi:
             continue  # context already searched, or waiting for its right-hand context
-        # A template carries a strong impact's echo to the cycles around it.
-        near = (np.abs(peaks - k) <= echo_reach) & (amp >= 1.3 * abs(r[k]))
-        if echo_reach and near.any():
+        if echo:
             continue
         t_on = t_of(a)
         if st.last_end_ns is not None and t_on - st.last_end_ns <= cfg["merge_s"] * 1e9:
             st.last_end_ns = max(st.last_end_ns, t_of(b))
             continue  # the tail of an event already reported
-        k = int(k)
-        s0, s1 = max(0, a - pad), min(m, b + pad + 1)
-        seg = q[s0:s1] - (q[s0 - 1] if s0 > 0 else 0.0)
-        charge = float(np.max(np.abs(seg)))
         loc = float(local[k // block])
         events.append({"kind": "impact", "t_ns": t_on, "peak_t_ns": t_of(k),
                        "peak_a": float(r[k]), "charge_c": charge,
