@@ -57,6 +57,9 @@ def split_topic(key: str) -> tuple[str, str, str] | None:
     return (site, actuator, parts[-1]) if valid_name(site) and valid_name(actuator) else None
 
 
+_OTHER = object()   # a topic of no actuator
+
+
 class Forensics:
     """Feeds recorded messages to a fleet and collects the report."""
 
@@ -69,6 +72,7 @@ class Forensics:
         # messages of no actuator are counted by worker 0 only.
         self.worker, self.workers = worker, workers
         self._dealt: dict[tuple[str, str], bool] = {}
+        self._topics: dict[str, Any] = {}
 
     def _mine(self, site: str, actuator: str) -> bool:
         key = (site, actuator)
@@ -76,6 +80,14 @@ class Forensics:
         if mine is None:
             mine = self._dealt[key] = len(self._dealt) % self.workers == self.worker
         return mine
+
+    def _route(self, key: str) -> tuple[str, str, str, bool] | object:
+        """(site, actuator, kind, whether this worker takes it) of a topic, or _OTHER."""
+        where = split_topic(key)
+        if where is None:
+            return _OTHER
+        site, actuator, kind = where
+        return site, actuator, kind, self.workers == 1 or self._mine(site, actuator)
 
     def collect(self, outputs: Iterable[Output]) -> None:
         for out in outputs:
@@ -88,12 +100,14 @@ class Forensics:
 
     def on_message(self, key: str, data: bytes) -> None:
         """One recorded message; the topic decides what it is (the channel encoding is not needed)."""
-        where = split_topic(key)
-        if where is None:
+        where = self._topics.get(key)
+        if where is None:   # a recording has a few topics: each is parsed and dealt once
+            where = self._topics[key] = self._route(key)
+        if where is _OTHER:
             self.other_topics += self.worker == 0
             return
-        site, actuator, kind = where
-        if self.workers > 1 and not self._mine(site, actuator):
+        site, actuator, kind, mine = where
+        if not mine:
             return
         if kind == "iv":
             try:
