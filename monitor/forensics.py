@@ -101,8 +101,10 @@ class Forensics:
     def on_message(self, key: str, data: bytes) -> None:
         """One recorded message; the topic decides what it is (the channel encoding is not needed)."""
         where = self._topics.get(key)
-        if where is None:   # a recording has a few topics: each is parsed and dealt once
-            where = self._topics[key] = self._route(key)
+        if where is None:   # an actuator's topic is parsed and dealt once (others are not kept)
+            where = self._route(key)
+            if where is not _OTHER:
+                self._topics[key] = where
         if where is _OTHER:
             self.other_topics += self.worker == 0
             return
