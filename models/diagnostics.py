@@ -628,7 +628,9 @@ def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, An
     moved to the window's start), I0 to this window's V̄ (``G·(V̄_window - V̄_cycles)``), and
     the noise estimate taken here as :func:`fit_capacitor` takes it. ``model_rms_a`` and
     ``residual_rms_a`` are the features fit's (over its kept samples); ``vac`` is not formed
-    (None), its rms is ``rms_vac``, and ``rms_dv`` that of ``dv`` over the fitted samples.
+    (None), its rms is ``rms_vac``, and ``rms_dv`` that of ``dv`` over the fitted samples
+    (from the fit's ``dvdt_ss_fitted`` and ``v_smooth_ss`` when it has them: the sums of
+    squares of its ``dvdt_v_per_s``, which ``dvdt_v_per_s`` then is, and of its ``v_smooth``).
 
     None (the caller fits) when the fit is not this window's (size, rate, mains candidates),
     not finite, does not explain the window (rms residual above ``_SHARED_MAX_RESIDUAL`` of
@@ -655,8 +657,11 @@ def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, An
     if dv is None or dv.shape != (n,):
         return None
     m_use = n - 4
-    dvu = dv[2:n - 2]
-    ss_dv = float(dvu @ dvu)
+    # The sums of squares of the features stage's read of the window, when it left them.
+    ss_dv = fit.get("dvdt_ss_fitted")
+    if ss_dv is None:
+        dvu = dv[2:n - 2]
+        ss_dv = float(dvu @ dvu)
     rms_dv = math.sqrt(ss_dv / m_use)
     # The central differences' sum telescopes: (v[n-2] + v[n-3] - v[1] - v[2])·fs/2.
     s_dv = (float(v[n - 2]) + float(v[n - 3]) - float(v[1]) - float(v[2])) * 0.5 * fs
@@ -668,7 +673,8 @@ def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, An
     # rms of the smoothed V - V̄ without forming it: the smoothed samples' sum is the raw
     # one but for the ends' (3-tap kernel, ends kept), their squares one dot product.
     s_vs = fit["v_sum"] + (float(v[0]) + float(v[-1]) - float(v[1]) - float(v[-2])) / 6.0
-    ms_vac = float(vs @ vs) / n - 2.0 * v_mean * s_vs / n + v_mean * v_mean
+    ss_vs = fit.get("v_smooth_ss")
+    ms_vac = (float(vs @ vs) if ss_vs is None else ss_vs) / n - 2.0 * v_mean * s_vs / n + v_mean * v_mean
     isf = fit["i_smooth"]
     # The features' mains columns start at the span's first sample b0: a sin(w(t - t0)) +
     # b cos(w(t - t0)) is (a cos wt0 + b sin wt0) sin wt + (b cos wt0 - a sin wt0) cos wt.
@@ -712,6 +718,11 @@ def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, An
 def _sqrt0(ms: float) -> float:
     """Root of a mean square computed by expansion (rounding may leave it just below 0); NaN stays."""
     return math.sqrt(max(ms, 0.0)) if math.isfinite(ms) else ms
+
+
+def _extremes(x: np.ndarray) -> tuple[float, float]:
+    """(max, min) of ``x``, (0, 0) for no samples."""
+    return (float(x.max()), float(x.min())) if x.size else (0.0, 0.0)
 
 
 def _stuck(x: np.ndarray, extremes: tuple[float, float] | None = None) -> bool:
@@ -826,8 +837,15 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
         displacement = np.ascontiguousarray(displacement, dtype=np.float64)
     chans = [v, i] + ([displacement] if displacement is not None else [])
     # Each channel's (max, min), wanted anyway: both finite exactly when every sample is
-    # (NaN propagates through max and min, an infinity is one of them).
-    ext = [(float(x.max()), float(x.min())) if x.size else (0.0, 0.0) for x in chans]
+    # (NaN propagates through max and min, an infinity is one of them). V's and i's from the
+    # features stage's read of the window when it left them (every sample of both finite).
+    shared = derived.get("window_extremes") if derived is not None else None
+    if shared is not None and len(shared) == 2:
+        ext = [(float(shared[0][0]), float(shared[0][1])), (float(shared[1][0]), float(shared[1][1]))]
+        if displacement is not None:
+            ext.append(_extremes(displacement))
+    else:
+        ext = [_extremes(x) for x in chans]
     all_finite = all(math.isfinite(hi) and math.isfinite(lo) for hi, lo in ext)
     finite = None
     if not all_finite:

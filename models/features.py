@@ -619,6 +619,91 @@ def _slow_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[floa
     return out
 
 
+@kernel("Tuple((float64[::1], float64[::1], float64[::1], float64[::1]))"
+        "(float64[::1], float64[::1], float64, boolean)")
+def _window_pass(v, i, fs, arrays):
+    """What the stages want of a window's ``v`` [V] and ``i`` [A] (same length) as a whole:
+    ``stats`` = (sum of V [V], sum of i [A], max V, min V, max i, min i, the sum of dV/dt²
+    over samples 2..n-3 [V²/s²], the sum of the smoothed V² over all n samples [V²]) and, when
+    ``arrays`` (n >= 2), dV/dt [V/s] (central differences, one-sided at the ends:
+    ``np.gradient(v) * fs``) and V and i smoothed by :func:`_tap3` (ends kept); else empty
+    arrays and the two sums of squares 0. Max and min mean something only for finite samples
+    (the caller tests the sums first).
+
+    Why a kernel: one read of the window for the sums and extremes (numpy: a pass each, six
+    over V and i, in features and diagnostics) and one for the derived arrays and their sums
+    of squares (numpy: five passes and temporaries). Sums in 4 interleaved partial sums, so
+    the additions do not wait on one another.
+    """
+    n = v.size
+    sv0 = sv1 = sv2 = sv3 = si0 = si1 = si2 = si3 = 0.0
+    vx0 = vx1 = vx2 = vx3 = vn0 = vn1 = vn2 = vn3 = v[0] if n else 0.0
+    ix0 = ix1 = ix2 = ix3 = in0 = in1 = in2 = in3 = i[0] if n else 0.0
+    t = 0
+    while t + 4 <= n:
+        a0, a1, a2, a3 = v[t], v[t + 1], v[t + 2], v[t + 3]
+        b0, b1, b2, b3 = i[t], i[t + 1], i[t + 2], i[t + 3]
+        sv0 += a0
+        sv1 += a1
+        sv2 += a2
+        sv3 += a3
+        si0 += b0
+        si1 += b1
+        si2 += b2
+        si3 += b3
+        vx0, vx1, vx2, vx3 = max(vx0, a0), max(vx1, a1), max(vx2, a2), max(vx3, a3)
+        vn0, vn1, vn2, vn3 = min(vn0, a0), min(vn1, a1), min(vn2, a2), min(vn3, a3)
+        ix0, ix1, ix2, ix3 = max(ix0, b0), max(ix1, b1), max(ix2, b2), max(ix3, b3)
+        in0, in1, in2, in3 = min(in0, b0), min(in1, b1), min(in2, b2), min(in3, b3)
+        t += 4
+    while t < n:
+        a0, b0 = v[t], i[t]
+        sv0 += a0
+        si0 += b0
+        vx0, vn0, ix0, in0 = max(vx0, a0), min(vn0, a0), max(ix0, b0), min(in0, b0)
+        t += 1
+    ss_dv = ss_vs = 0.0
+    if arrays and n >= 2:
+        d = np.empty(n)
+        vs = np.empty(n)
+        is3 = np.empty(n)
+        half_fs = 0.5 * fs
+        for k in range(1, n - 1):
+            d[k] = (v[k + 1] - v[k - 1]) * half_fs
+            vs[k] = _tap3(v[k - 1], v[k], v[k + 1])
+            is3[k] = _tap3(i[k - 1], i[k], i[k + 1])
+        d[0], d[n - 1] = (v[1] - v[0]) * fs, (v[n - 1] - v[n - 2]) * fs
+        vs[0], vs[n - 1], is3[0], is3[n - 1] = v[0], v[n - 1], i[0], i[n - 1]
+        p0 = p1 = p2 = p3 = w0 = w1 = w2 = w3 = 0.0
+        t = 0
+        while t + 4 <= n:
+            w0 += vs[t] * vs[t]
+            w1 += vs[t + 1] * vs[t + 1]
+            w2 += vs[t + 2] * vs[t + 2]
+            w3 += vs[t + 3] * vs[t + 3]
+            t += 4
+        while t < n:
+            w0 += vs[t] * vs[t]
+            t += 1
+        t = 2
+        while t + 4 <= n - 2:
+            p0 += d[t] * d[t]
+            p1 += d[t + 1] * d[t + 1]
+            p2 += d[t + 2] * d[t + 2]
+            p3 += d[t + 3] * d[t + 3]
+            t += 4
+        while t < n - 2:
+            p0 += d[t] * d[t]
+            t += 1
+        ss_dv, ss_vs = (p0 + p1) + (p2 + p3), (w0 + w1) + (w2 + w3)
+    else:
+        d = vs = is3 = np.empty(0)
+    stats = np.array([(sv0 + sv1) + (sv2 + sv3), (si0 + si1) + (si2 + si3),
+                      max(max(vx0, vx1), max(vx2, vx3)), min(min(vn0, vn1), min(vn2, vn3)),
+                      max(max(ix0, ix1), max(ix2, ix3)), min(min(in0, in1), min(in2, in3)), ss_dv, ss_vs])
+    return stats, d, vs, is3
+
+
 def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[float, ...] = (50.0, 60.0),
                     min_vpp_v: float = 1.0, steady_tol: float = 0.01,
                     derived: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -634,8 +719,10 @@ def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[flo
     fitted (of ``mains_considered_hz``), ``span``, ``v_mean_span_v``, ``model_rms_a``,
     ``residual_rms_a``, ``mains_wave_span_a`` (= ``mains_wave_a``), the window's ``n``,
     ``fs``, ``v_sum`` and its V and i smoothed by the fit's 3-tap kernel (``v_smooth``,
-    ``i_smooth``). A value that overflowed (absurd
-    sample rate or samples) is None, never NaN or inf.
+    ``i_smooth``), ``dvdt_ss_fitted`` (the sum of ``dvdt_v_per_s``² over samples 2..n-3)
+    and ``v_smooth_ss`` (that of ``v_smooth``² over all n); and whenever every sample is
+    finite ``window_extremes``: ((max V, min V), (max i, min i)) of the whole window, as
+    floats. A value that overflowed (absurd sample rate or samples) is None, never NaN or inf.
     """
     out = _window_features(v, i, fs, mains_hz, min_vpp_v, steady_tol, derived)
     for k, x in out.items():
@@ -648,15 +735,20 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
                      steady_tol: float, derived: dict[str, Any] | None) -> dict[str, Any]:
     v = np.ascontiguousarray(v, dtype=np.float64)
     i = np.ascontiguousarray(i, dtype=np.float64)
-    # The sums give the means and, being finite, tell that every sample is (an overflow of
-    # huge finite samples falls back to the exact test).
-    sv, si = float(v.sum()), float(i.sum())
-    finite = math.isfinite(sv + si) or (bool(np.all(np.isfinite(v))) and bool(np.all(np.isfinite(i))))
-    if v.size != i.size or v.size < 16 or not finite:
+    if v.size != i.size or v.size < 16:
+        return _none_features(v[np.isfinite(v)], i[np.isfinite(i)])
+    # One read of the window (_window_pass): the sums give the means and, being finite, tell
+    # that every sample is (an overflow of huge finite samples falls back to the exact test);
+    # the extremes and, for the later stages, the derived arrays come with them.
+    stats, dv, sv3, si3 = _window_pass(v, i, float(fs), derived is not None)
+    sv, si, v_hi, v_lo, i_hi, i_lo, ss_dv, ss_vs = stats.tolist()
+    exact = math.isfinite(sv + si)
+    if not (exact or (bool(np.all(np.isfinite(v))) and bool(np.all(np.isfinite(i))))):
         return _none_features(v[np.isfinite(v)], i[np.isfinite(i)])
     cyc = _segment(v, fs, 0.1, min_vpp_v)       # v is float64 and finite (above)
     if derived is not None:
         derived["cycles"] = cyc
+        derived["window_extremes"] = ((v_hi, v_lo), (i_hi, i_lo))
     if cyc.n_cycles < 2:
         return _slow_features(v, i, fs, mains_hz, min_vpp_v, cyc)
     b0, b1 = int(cyc.bounds[0]), int(cyc.bounds[-1])
@@ -664,15 +756,14 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
     hz = cyc.drive_hz
     fit = fit_current_model(vs, is_, fs, hz, mains_hz)
     if derived is not None:
-        derived["dvdt_v_per_s"] = dvdt(v, fs)
-        # V and i smoothed over the whole window, for the diagnostics stage.
-        sv3, si3 = _smooth3(v), _smooth3(i)
+        derived["dvdt_v_per_s"] = dv
         derived["fit_span"], derived["mains_wave_a"] = (b0, b1), fit["mains_wave_a"]
         derived["current_fit"] = {
             "n": v.size, "fs": fs, "span": (b0, b1), "mains_considered_hz": tuple(mains_hz),
             "mains_hz": tuple(fit["mains_hz"]), "coef": fit["coef"], "v_mean_span_v": fit["v_mean_v"],
             "v_sum": sv, "v_smooth": sv3, "i_smooth": si3, "mains_wave_span_a": fit["mains_wave_a"],
-            "model_rms_a": fit["model_rms_a"], "residual_rms_a": fit["residual_rms_a"]}
+            "model_rms_a": fit["model_rms_a"], "residual_rms_a": fit["residual_rms_a"],
+            "dvdt_ss_fitted": ss_dv, "v_smooth_ss": ss_vs}
     # Sampling cuts a sharp peak short, by a cycle-to-cycle varying amount: the 90th
     # percentile of Vpp over the cycles is near the true peak, still immune to a few spikes.
     vpp, lo, hi, ipp, plo, phi, pmed, i_sd, mains_ms = _cycle_kernel(
@@ -695,25 +786,15 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
             "mains_a": math.sqrt(2 * mains_ms), "fit_residual_rel": fit["fit_residual_rel"]}
 
 
-@kernel("float64[::1](float64[::1], float64)")
-def _dvdt_kernel(v, fs):
-    """Central differences of ``v`` [V] times ``fs`` [Hz]: dV/dt [V/s], one-sided at the ends."""
-    n = v.size
-    d = np.empty(n)
-    half_fs = 0.5 * fs
-    for k in range(1, n - 1):
-        d[k] = (v[k + 1] - v[k - 1]) * half_fs
-    d[0], d[n - 1] = (v[1] - v[0]) * fs, (v[n - 1] - v[n - 2]) * fs
-    return d
-
-
 def dvdt(v: np.ndarray, fs: float) -> np.ndarray:
-    """dV/dt [V/s] by central differences, one-sided at the ends (``np.gradient(v) * fs``).
+    """dV/dt [V/s] by central differences, one-sided at the ends (``np.gradient(v) * fs``;
+    :func:`_window_pass`'s, the array the stage publishes).
 
     >>> dvdt(np.array([0.0, 1.0, 4.0, 9.0]), 10.0)
     array([10., 20., 40., 50.])
     """
-    return _dvdt_kernel(np.ascontiguousarray(v, dtype=np.float64), float(fs))
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    return _window_pass(v, v, float(fs), v.size >= 2)[1]
 
 
 def _section(ctx: Any, name: str) -> dict[str, Any]:
