@@ -81,6 +81,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import numba
 import numpy as np
 
 from piezowatch.models.jit import kernel
@@ -628,7 +629,8 @@ def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, An
     moved to the window's start), I0 to this window's V̄ (``G·(V̄_window - V̄_cycles)``), and
     the noise estimate taken here as :func:`fit_capacitor` takes it. ``model_rms_a`` and
     ``residual_rms_a`` are the features fit's (over its kept samples); ``vac`` is not formed
-    (None), its rms is ``rms_vac``, and ``rms_dv`` that of ``dv`` over the fitted samples
+    (None), its rms is ``rms_vac``, ``rms_dv`` that of ``dv`` over the fitted samples,
+    ``i_meas_ss`` the sum over them of (``i_clean`` - ``i0_a``)² (:func:`_window_mains`)
     (from the fit's ``dvdt_ss_fitted`` and ``v_smooth_ss`` when it has them: the sums of
     squares of its ``dvdt_v_per_s``, which ``dvdt_v_per_s`` then is, and of its ``v_smooth``).
 
@@ -679,10 +681,14 @@ def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, An
     # The features' mains columns start at the span's first sample b0: a sin(w(t - t0)) +
     # b cos(w(t - t0)) is (a cos wt0 + b sin wt0) sin wt + (b cos wt0 - a sin wt0) cos wt.
     used = fit["mains_hz"]
+    i0 += g * (v_mean - fit["v_mean_span_v"])    # the model's V̄ was the span's smoothed mean
+    idx, rot = [], []
+    b0 = b1 = 0
+    span_wave = _EMPTY
+    rows = _NO_ROWS
     if used:
         rows_hz = [m for m in mains_hz if m < fs / 2]
-        mains = _mains_block(n, fs, mains_hz)
-        idx, rot = [], []
+        rows = _mains_block(n, fs, mains_hz).rows
         t0 = fit["span"][0] / fs
         for k, m in enumerate(used):
             j = rows_hz.index(m)
@@ -692,27 +698,70 @@ def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, An
             rot += [a * cw + b * sw, b * cw - a * sw]
         # Over the cycles' span the wave is the features fit's own (no product over the whole
         # window); the partial cycles at either end from the rotated coefficients.
-        b0, b1 = fit["span"]
-        span_wave = fit.get("mains_wave_span_a")
-        rows = mains.rows if len(idx) == mains.rows.shape[0] else mains.rows[idx]
-        r = np.array(rot)
-        if span_wave is not None and span_wave.shape == (b1 - b0,):
-            mains_wave = np.empty(n)
-            mains_wave[b0:b1] = span_wave
-            mains_wave[:b0] = r @ rows[:, :b0]
-            mains_wave[b1:] = r @ rows[:, b1:]
-        else:
-            mains_wave = r @ rows
-    else:
-        mains_wave = np.zeros(n)
-    i0 += g * (v_mean - fit["v_mean_span_v"])    # the model's V̄ was the span's smoothed mean
-    ic = isf - mains_wave
+        sw_ = fit.get("mains_wave_span_a")
+        if sw_ is not None and sw_.shape == (fit["span"][1] - fit["span"][0],):
+            b0, b1 = fit["span"]
+            span_wave = np.ascontiguousarray(sw_, dtype=np.float64)
+    mains_wave, ic, ss_meas = _window_mains(np.ascontiguousarray(isf, dtype=np.float64), span_wave, int(b0), int(b1),
+                                            np.array(rot, dtype=np.float64), np.array(idx, dtype=np.intp), rows, i0)
     # The noise from the residual's differences, in which V̄ and the mains' split cancel.
     return {"c_f": c, "g_s": g, "i0_a": i0, "i0_fitted": True, "dv": dv, "vac": None,
             "i_clean": ic, "mains_wave_a": mains_wave,
             "noise_a": _noise(i, ic, _EMPTY, np.ascontiguousarray(dv), np.ascontiguousarray(vs), c, g, True),
             "model_rms_a": fit["model_rms_a"], "residual_rms_a": fit["residual_rms_a"], "v_mean_v": v_mean,
-            "rms_dv": rms_dv, "rms_vac": _sqrt0(ms_vac)}
+            "rms_dv": rms_dv, "rms_vac": _sqrt0(ms_vac), "i_meas_ss": ss_meas}
+
+
+_NO_ROWS = np.zeros((0, 0))
+_NO_ROWS.flags.writeable = False
+
+
+@kernel
+def _rows_wave(isf, r, idx, rows, lo, hi, wave, ic):
+    """Samples [lo, hi) of :func:`_window_mains`: the wave from the rows, the clean current."""
+    nk = r.size
+    for t in range(lo, hi):
+        w = 0.0
+        for k in range(nk):
+            w += r[k] * rows[idx[k], t]
+        wave[t] = w
+        ic[t] = isf[t] - w
+
+
+_f8, _rows_ro = numba.types.float64, numba.types.Array(numba.types.float64, 2, "C", readonly=True)   # _Mains rows
+
+
+@kernel(numba.types.Tuple((_f8[::1], _f8[::1], _f8))(_f8[::1], _f8[::1], numba.types.intp, numba.types.intp,
+                                                     _f8[::1], numba.types.intp[::1], _rows_ro, _f8))
+def _window_mains(isf, span_wave, b0, b1, r, idx, rows, i0):
+    """The mains wave over the whole window [A]: ``span_wave`` on samples [b0, b1) and
+    ``sum_k r[k]·rows[idx[k]]`` elsewhere (no rows: 0); the clean current ``isf`` less it [A];
+    and the sum over samples 2..n-3 of (clean current - ``i0``)² [A²] (the measured current
+    the current ratio compares). Why a kernel: one pass writing both arrays and the sum,
+    where numpy made two products, a copy, a subtraction, a difference and a dot product."""
+    n = isf.size
+    wave = np.empty(n)
+    ic = np.empty(n)
+    for t in range(b0, b1):                      # the span: the features fit's wave
+        w = span_wave[t - b0]
+        wave[t] = w
+        ic[t] = isf[t] - w
+    _rows_wave(isf, r, idx, rows, 0, b0, wave, ic)       # the partial cycles at either end
+    _rows_wave(isf, r, idx, rows, b1, n, wave, ic)
+    s0 = s1 = s2 = s3 = 0.0
+    t = 2
+    while t + 4 <= n - 2:
+        e0, e1, e2, e3 = ic[t] - i0, ic[t + 1] - i0, ic[t + 2] - i0, ic[t + 3] - i0
+        s0 += e0 * e0
+        s1 += e1 * e1
+        s2 += e2 * e2
+        s3 += e3 * e3
+        t += 4
+    while t < n - 2:
+        e0 = ic[t] - i0
+        s0 += e0 * e0
+        t += 1
+    return wave, ic, (s0 + s1) + (s2 + s3)
 
 
 def _sqrt0(ms: float) -> float:
@@ -922,8 +971,11 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
             # The measured current (offset and mains removed, noise power subtracted)
             # against the expectation: no fit involved, so a window holding a fraction
             # of a slow cycle (where C and G are ill-conditioned) is not biased.
-            i_meas = ic[2:-2] - fit["i0_a"]
-            ms = max(float(i_meas @ i_meas) / i_meas.size - noise * noise, 0.0)
+            ss_meas = fit.get("i_meas_ss")
+            if ss_meas is None:
+                i_meas = ic[2:-2] - fit["i0_a"]
+                ss_meas = float(i_meas @ i_meas)
+            ms = max(ss_meas / (n - 4) - noise * noise, 0.0)
             out["current_ratio"] = math.sqrt(ms) / exp_rms
             out["resistive_ratio"] = abs(g) * rms_vac / exp_rms
             off = st.i_offset_a or 0.0

@@ -255,3 +255,42 @@ def test_mad_of_sorted_samples_matches_numpy(kind):
             assert dg._mad_of_scratch(scratch) == ref
             np.testing.assert_array_equal(scratch, np.sort(x))   # sorted in place
     assert dg._mad(np.zeros(0)) == 0.0
+
+
+def _window_mains_numpy(isf, span_wave, b0, b1, r, idx, rows, i0):
+    """fit_from_features' mains wave, clean current and measured sum of squares as numpy made
+    them (before the kernel)."""
+    n = isf.size
+    if r.size:
+        rw = rows[idx]
+        wave = np.empty(n)
+        wave[b0:b1] = span_wave
+        wave[:b0] = r @ rw[:, :b0]
+        wave[b1:] = r @ rw[:, b1:]
+    else:
+        wave = np.zeros(n)
+    ic = isf - wave
+    i_meas = ic[2:-2] - i0
+    return wave, ic, float(i_meas @ i_meas)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_window_mains_matches_numpy(kind):
+    rng = np.random.default_rng(21)
+    for n in (16, 17, 100, 2053, 10_000):
+        isf = _inputs(n, kind, rng)
+        mains = dg._mains_block(n, FS, (50.0, 60.0))
+        for b0, b1 in ((0, 0), (0, n), (3, n - 5), (n // 3, n // 3 + 7), (n - 1, n)):
+            for used in ([], [0, 1], [2, 3], [0, 1, 2, 3]):
+                idx = np.array(used, dtype=np.intp)
+                r = rng.standard_normal(idx.size) * 1e-3
+                span = rng.standard_normal(b1 - b0) * 1e-3 if used else np.zeros(b1 - b0)
+                if not used:
+                    b0 = b1 = 0
+                    span = dg._EMPTY
+                i0 = 1e-4 if kind != "constant" else 0.0123
+                w, ic, ss = dg._window_mains(isf, span, b0, b1, r, idx, mains.rows, i0)
+                wr, icr, ssr = _window_mains_numpy(isf, span, b0, b1, r, idx, mains.rows, i0)
+                np.testing.assert_allclose(w, wr, rtol=1e-13, atol=1e-18)
+                np.testing.assert_allclose(ic, icr, rtol=1e-13, atol=1e-15)
+                assert ss == pytest.approx(ssr, rel=1e-12, abs=1e-30)
