@@ -472,12 +472,29 @@ def _fit_summary(coef, gram, rhs, yy, rows):
         cr += coef[r] * rhs[r]
     model = coef[0] * (gram[0, 0] * coef[0] + gram[0, 1] * coef[1]) + coef[1] * (gram[1, 0] * coef[0] + gram[1, 1] * coef[1])
     n = rows.shape[1]
-    wave = np.zeros(n)
-    for j in range(rows.shape[0]):
-        c = coef[3 + j]
-        row = rows[j]
+    nm = rows.shape[0]
+    # The wave sample by sample, its terms added in the rows' order to 0 (the same sums as
+    # a pass per row adding to a zeroed wave, in one write of it): one or two mains
+    # frequencies (2 or 4 rows) as fixed expressions the compiler vectorises.
+    if nm == 4:
+        c0, c1, c2, c3 = coef[3], coef[4], coef[5], coef[6]
+        r0, r1, r2, r3 = rows[0], rows[1], rows[2], rows[3]
+        wave = np.empty(n)
         for t in range(n):
-            wave[t] += c * row[t]
+            wave[t] = (((0.0 + c0 * r0[t]) + c1 * r1[t]) + c2 * r2[t]) + c3 * r3[t]
+    elif nm == 2:
+        c0, c1 = coef[3], coef[4]
+        r0, r1 = rows[0], rows[1]
+        wave = np.empty(n)
+        for t in range(n):
+            wave[t] = (0.0 + c0 * r0[t]) + c1 * r1[t]
+    else:
+        wave = np.zeros(n)
+        for j in range(nm):
+            c = coef[3 + j]
+            row = rows[j]
+            for t in range(n):
+                wave[t] += c * row[t]
     return max(yy - 2.0 * cr + cgc, 0.0), max(model, 0.0), wave
 
 

@@ -148,3 +148,23 @@ def test_shared_and_fallback_give_the_same_signals(kind):
     e, _ = window_signals(v, i, FS, DiagState(), c_nominal_f=1e-6, derived={k: x for k, x in d.items()
                                                                                if k == "window_extremes"})
     assert c == e
+
+
+@pytest.mark.parametrize("nm", [0, 2, 4, 6])
+def test_fit_summary_wave_is_the_rows_sum_in_their_order(nm):
+    # The fitted mains wave: 0 + c3·row0 + c4·row1 + ... added in the rows' order, sample by
+    # sample: exactly what a zeroed wave plus one pass per row gave (numpy below).
+    rng = np.random.default_rng(nm)
+    k = 3 + nm
+    for n in (0, 1, 5, 9_800):
+        rows = np.ascontiguousarray(rng.standard_normal((nm, n)))
+        if n > 1:
+            rows[:, 0] = -0.0                             # signed zeros stay numpy's
+        coef = rng.standard_normal(k)
+        gram = np.ascontiguousarray(rng.standard_normal((k, k)))
+        rhs = rng.standard_normal(k)
+        _, _, wave = fe._fit_summary(coef, gram, rhs, 1.0, rows)
+        ref = np.zeros(n)
+        for j in range(nm):
+            ref += coef[3 + j] * rows[j]
+        assert wave.tobytes() == ref.tobytes()
