@@ -636,6 +636,16 @@ def _slow_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[floa
     return out
 
 
+@kernel
+def _row(v, i, k, half_fs, d, vs, is3):
+    """Sample k (interior) of :func:`_window_pass`'s arrays; returns its dV/dt."""
+    e = (v[k + 1] - v[k - 1]) * half_fs
+    d[k] = e
+    vs[k] = _tap3(v[k - 1], v[k], v[k + 1])
+    is3[k] = _tap3(i[k - 1], i[k], i[k + 1])
+    return e
+
+
 @kernel("Tuple((float64[::1], float64[::1], float64[::1], float64[::1]))"
         "(float64[::1], float64[::1], float64, boolean)")
 def _window_pass(v, i, fs, arrays):
@@ -685,33 +695,34 @@ def _window_pass(v, i, fs, arrays):
         vs = np.empty(n)
         is3 = np.empty(n)
         half_fs = 0.5 * fs
-        for k in range(1, n - 1):
-            d[k] = (v[k + 1] - v[k - 1]) * half_fs
-            vs[k] = _tap3(v[k - 1], v[k], v[k + 1])
-            is3[k] = _tap3(i[k - 1], i[k], i[k + 1])
-        d[0], d[n - 1] = (v[1] - v[0]) * fs, (v[n - 1] - v[n - 2]) * fs
-        vs[0], vs[n - 1], is3[0], is3[n - 1] = v[0], v[n - 1], i[0], i[n - 1]
+        # Samples 2..n-3 four at a time, the sums of squares as they are written (4 partial
+        # sums of each); then the rest of the interior, sample 1 and the ends.
         p0 = p1 = p2 = p3 = w0 = w1 = w2 = w3 = 0.0
-        t = 0
-        while t + 4 <= n:
+        t = 2
+        while t + 4 <= n - 2:
+            e0, e1, e2, e3 = _row(v, i, t, half_fs, d, vs, is3), _row(v, i, t + 1, half_fs, d, vs, is3), \
+                _row(v, i, t + 2, half_fs, d, vs, is3), _row(v, i, t + 3, half_fs, d, vs, is3)
+            p0 += e0 * e0
+            p1 += e1 * e1
+            p2 += e2 * e2
+            p3 += e3 * e3
             w0 += vs[t] * vs[t]
             w1 += vs[t + 1] * vs[t + 1]
             w2 += vs[t + 2] * vs[t + 2]
             w3 += vs[t + 3] * vs[t + 3]
             t += 4
-        while t < n:
+        while t < n - 1:
+            e0 = _row(v, i, t, half_fs, d, vs, is3)
+            if t < n - 2:
+                p0 += e0 * e0
             w0 += vs[t] * vs[t]
             t += 1
-        t = 2
-        while t + 4 <= n - 2:
-            p0 += d[t] * d[t]
-            p1 += d[t + 1] * d[t + 1]
-            p2 += d[t + 2] * d[t + 2]
-            p3 += d[t + 3] * d[t + 3]
-            t += 4
-        while t < n - 2:
-            p0 += d[t] * d[t]
-            t += 1
+        if n >= 3:
+            _row(v, i, 1, half_fs, d, vs, is3)
+            w0 += vs[1] * vs[1]
+        d[0], d[n - 1] = (v[1] - v[0]) * fs, (v[n - 1] - v[n - 2]) * fs
+        vs[0], vs[n - 1], is3[0], is3[n - 1] = v[0], v[n - 1], i[0], i[n - 1]
+        w0 += v[0] * v[0] + v[n - 1] * v[n - 1]
         ss_dv, ss_vs = (p0 + p1) + (p2 + p3), (w0 + w1) + (w2 + w3)
     else:
         d = vs = is3 = np.empty(0)
