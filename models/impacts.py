@@ -152,16 +152,6 @@ def _copy_every(x):
     return out
 
 
-@kernel([f"{t}[::1]({t}[::1], {t})" for t in _F])
-def _abs_dev(x, c):
-    """|x - c| in x's type as a new array (numpy's subtract of a float of x's type and its
-    |.|): a MAD's scratch in one pass where numpy made two."""
-    out = np.empty(x.size, x.dtype)
-    for j in range(x.size):
-        out[j] = abs(x[j] - c)
-    return out
-
-
 def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | None:
     """Mean drive period [samples] from the upward crossings of V - mean (interpolated), or None.
     ``ptp``: V's peak-to-peak when the caller has it already."""
@@ -385,6 +375,35 @@ def _kth_deviation(row, j0, n, med, t):
             return a if a > c else c
 
 
+@kernel([f"UniTuple({t}, 2)({t}[::1], int64, {t})" for t in _F])
+def _middle_deviations(row, n, med):
+    """The middle two (ranks (n - 1) // 2 and n // 2, from 0) of |row[.] - med| over sorted
+    row[:n] (n >= 1), in the row's type: the MAD's picks without a second sort or partition."""
+    lo, hi = 0, n                                # j0: the first sample >= med
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if row[mid] < med:
+            lo = mid + 1
+        else:
+            hi = mid
+    k_lo, k_hi = (n - 1) // 2, n // 2
+    d_lo = _kth_deviation(row, lo, n, med, k_lo)
+    d_hi = _kth_deviation(row, lo, n, med, k_hi) if k_hi != k_lo else d_lo
+    return d_lo, d_hi
+
+
+@kernel([f"UniTuple({t}, 2)({t}[::1])" for t in _F])
+def _median_mad_sorted(x):
+    """(median, MAD) of sorted x (not empty) as numpy computes them in x's type: np.median's
+    mean of the middle two, then the median of |x - median| (rounded in x's type), the same
+    mean of its middle two (:func:`_middle_deviations`)."""
+    n = x.size
+    two = x.dtype.type(2)
+    med = (x[(n - 1) // 2] + x[n // 2]) / two
+    d_lo, d_hi = _middle_deviations(x, n, med)
+    return med, (d_lo + d_hi) / two
+
+
 @kernel([f"float64[::1]({t}[:, ::1], int64[::1], float64, float64)" for t in _F])
 def _block_sigma_sorted(rows, cnt, fallback, floor):
     """1.4826 × the median absolute deviation from the median of each row's first ``cnt``
@@ -405,15 +424,7 @@ def _block_sigma_sorted(rows, cnt, fallback, floor):
         k_lo = (n - 1) // 2
         k_hi = n // 2
         med = rows.dtype.type((np.float64(row[k_lo]) + row[k_hi]) / 2)
-        lo, hi = 0, n                            # j0: the first sample >= med
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if row[mid] < med:
-                lo = mid + 1
-            else:
-                hi = mid
-        d_lo = _kth_deviation(row, lo, n, med, k_lo)
-        d_hi = _kth_deviation(row, lo, n, med, k_hi) if k_hi != k_lo else d_lo
+        d_lo, d_hi = _middle_deviations(row, n, med)
         s = 1.4826 * ((np.float64(d_lo) + d_hi) / 2)
         sig[b] = s if math.isfinite(s) else fallback
     # A block's σ is the largest of it and its neighbours: at the edge between a quiet and a
@@ -702,10 +713,12 @@ def _abs_diff2(v):
 def _kink_level(sub: np.ndarray) -> float:
     """The level above which V's |second difference| marks a kink: its median + 10·1.4826·MAD,
     from a subsample (see :func:`_mad_sigma`; ``sub``: :func:`_copy_every` of it, not empty,
-    scratch), in its type. The deviations come from the partitioned subsample: a median
-    does not depend on the order."""
-    med = _median_of_scratch(sub)
-    return med + 10 * 1.4826 * _median_of_scratch(_abs_dev(sub, sub.dtype.type(med))) + 1e-12
+    scratch), in its type. One sort (numpy's SIMD sort, in place) gives both: the median's
+    picks and the deviations' by bisection (:func:`_median_mad_sorted`), where two partitions
+    and a pass for the deviations cost twice as much."""
+    sub.sort()
+    med, mad = _median_mad_sorted(sub)
+    return float(med) + 10 * 1.4826 * float(mad) + 1e-12
 
 
 def _kinks(v: np.ndarray) -> np.ndarray:

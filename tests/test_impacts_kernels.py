@@ -479,8 +479,6 @@ def test_scratch_subsamples_are_numpys(dtype):
             st = max(1, y.size // 4096)
             np.testing.assert_array_equal(im._abs_every(y), np.abs(y[::st]))
             np.testing.assert_array_equal(im._copy_every(y), y[::st])
-            c = float(y[::st][len(y[::st]) // 2])
-            np.testing.assert_array_equal(im._abs_dev(y, dtype(c)), np.abs(np.subtract(y, c)))
             assert im._zero_sigma(y) == 1.4826 * _median_of_scratch(np.abs(y[::st]))
     assert im._zero_sigma(np.zeros(0, dtype)) == 0.0
 
@@ -498,6 +496,26 @@ def test_kink_level_from_the_partitioned_subsample_is_the_numpy_level(dtype):
         d2 = im._abs_diff2(np.ascontiguousarray(v, dtype=dtype))
         if d2.size:
             assert im._kink_level(im._copy_every(d2)) == ref_kink_level(d2)
+    for kind in KINDS:                           # ties (quantised, constant), odd and even counts
+        for n in (3, 4, 5, 40, 8193, 10_400):
+            d2 = im._abs_diff2(np.ascontiguousarray(100 * drive(n, 37.3, kind, rng) / 1e-3, dtype=dtype))
+            assert im._kink_level(im._copy_every(d2)) == ref_kink_level(d2)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_median_mad_of_a_sorted_array_is_numpys(dtype):
+    rng = np.random.default_rng(14)
+    for trial in range(400):
+        n = int(rng.integers(1, 300))
+        x = (np.round(rng.standard_normal(n) * rng.choice([1, 3, 100])) * rng.choice([1.0, 0.1])).astype(dtype)
+        if trial % 7 == 0:
+            x[:] = x[0]                          # constant
+        x.sort()
+        med = _median_of_scratch(x.copy())
+        mad = _abs_dev_median(x, med)            # numpy's |x - med| in x's type, its median
+        got = im._median_mad_sorted(x)
+        assert (float(got[0]), float(got[1])) == (med, mad)
+        assert np.median(x) == med and np.median(np.abs(x - dtype(med))) == mad
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
