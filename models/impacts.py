@@ -479,36 +479,64 @@ def _over_threshold(r, mask, local, k_sigma, block):
     return idx[:c].copy()
 
 
-@kernel("int64(float64[::1])")
-def _count_nonfinite(x):
-    """How many of x are inf or NaN (their exponent bits all set): an integer count the
-    compiler vectorises (a float reduction it may not reorder)."""
-    b = x.view(np.uint64)
+@kernel()
+def _order_key(b):
+    """A float64's bits (``b``, int64) as an int64 ordered as the floats (-0 just below +0;
+    NaNs beyond ±inf by their sign bit): an integer max or min, which the compiler
+    vectorises (a float one it may not: NaN's order), gives the float extreme."""
+    return b ^ ((b >> 63) & np.int64(0x7FFFFFFFFFFFFFFF))
+
+
+@kernel()
+def _from_key(k):
+    """The float64 of an :func:`_order_key` (the map is its own inverse)."""
+    return np.array([_order_key(k)]).view(np.float64)[0]
+
+
+@kernel([f"UniTuple(int64, 2)(float64[::1], {t}[::1])" for t in _F])
+def _keys_copy(x, out):
+    """The :func:`_order_key` extremes (max, min) of x (INT64_MIN, INT64_MAX when empty),
+    copying x into ``out`` (rounded to its type) when it is not empty: one vectorised read."""
+    b = x.view(np.int64)
+    hi, lo = np.int64(-0x7FFFFFFFFFFFFFFF - 1), np.int64(0x7FFFFFFFFFFFFFFF)
+    if out.size:
+        for j in range(x.size):
+            out[j] = x[j]
+            k = _order_key(b[j])
+            hi = k if k > hi else hi
+            lo = k if k < lo else lo
+    else:
+        for j in range(x.size):
+            k = _order_key(b[j])
+            hi = k if k > hi else hi
+            lo = k if k < lo else lo
+    return hi, lo
+
+
+@kernel([f"UniTuple(int64, 3)(float64[::1], float64[::1], {t}[::1])" for t in _F])
+def _keys_sub(i, mains, out):
+    """(:func:`_order_key` max and min of i, how many of ``mains`` are not finite), and
+    ``i - mains`` (rounded to out's type, as numpy's subtract into out) into ``out`` when it
+    is not empty (``mains`` as long as i, or empty with ``out``): one vectorised read."""
+    b, bm = i.view(np.int64), mains.view(np.uint64)
     e = np.uint64(0x7FF0000000000000)
-    c = 0
-    for j in range(b.size):
-        c += (b[j] & e) == e
-    return c
-
-
-@kernel("UniTuple(float64, 2)(float64[::1])")
-def _finite_extremes(x):
-    """(max, min) of x (-inf, inf when empty), its samples finite (else any order of them):
-    eight running extremes, the samples' order is irrelevant to a max. Why a kernel: both in
-    one pass without a dependency chain of 10k compares."""
-    n = x.size
-    h0 = h1 = h2 = h3 = h4 = h5 = h6 = h7 = -np.inf
-    l0 = l1 = l2 = l3 = l4 = l5 = l6 = l7 = np.inf
-    j = 0
-    while j + 8 <= n:
-        h0, h1, h2, h3 = max(h0, x[j]), max(h1, x[j + 1]), max(h2, x[j + 2]), max(h3, x[j + 3])
-        h4, h5, h6, h7 = max(h4, x[j + 4]), max(h5, x[j + 5]), max(h6, x[j + 6]), max(h7, x[j + 7])
-        l0, l1, l2, l3 = min(l0, x[j]), min(l1, x[j + 1]), min(l2, x[j + 2]), min(l3, x[j + 3])
-        l4, l5, l6, l7 = min(l4, x[j + 4]), min(l5, x[j + 5]), min(l6, x[j + 6]), min(l7, x[j + 7])
-        j += 8
-    for k in range(j, n):
-        h0, l0 = max(h0, x[k]), min(l0, x[k])
-    return max(h0, h1, h2, h3, h4, h5, h6, h7), min(l0, l1, l2, l3, l4, l5, l6, l7)
+    hi, lo = np.int64(-0x7FFFFFFFFFFFFFFF - 1), np.int64(0x7FFFFFFFFFFFFFFF)
+    bad = 0
+    if out.size:
+        for j in range(i.size):
+            out[j] = i[j] - mains[j]
+            k = _order_key(b[j])
+            hi = k if k > hi else hi
+            lo = k if k < lo else lo
+            bad += (bm[j] & e) == e
+    else:
+        for j in range(i.size):
+            k = _order_key(b[j])
+            hi = k if k > hi else hi
+            lo = k if k < lo else lo
+        for j in range(mains.size):
+            bad += (bm[j] & e) == e
+    return hi, lo, bad
 
 
 @kernel([f"Tuple((boolean, float64, float64, float64, float64, float64, float64, boolean))"
@@ -522,44 +550,33 @@ def _enter(tv, v, tail_clean, i, mains, out_v, out_clean):
     kept, ``tail_clean``, then ``i - mains`` rounded from float64 to out's type, as numpy's
     subtract into out) into ``out_clean``, the caller's guess at the working type.
 
-    Why a kernel: the finite checks, V's swing, the float32 range test and the float32
-    spans in one read of the window, where numpy made eleven passes and two copies. (Views
-    from the window's first sample: indices from zero, no negative-index checks.)"""
+    The extremes as integer keys (:func:`_order_key`): a NaN or an inf shows as an extreme
+    beyond the finite floats, so they are the finite checks too. Why a kernel: the finite
+    checks, V's swing, the float32 range test and the float32 spans in one vectorised read
+    of each input, where numpy made eleven passes and two copies."""
     nc = tv.size
-    bad = 0
     if out_v.size:
-        ow = out_v[nc:]
         for j in range(nc):
             out_v[j] = tv[j]
-        b = v.view(np.uint64)
-        e = np.uint64(0x7FF0000000000000)
-        for j in range(v.size):                  # the copy and an integer finite count
-            ow[j] = v[j]
-            bad += (b[j] & e) == e
+        v_hk, v_lk = _keys_copy(v, out_v[nc:])
     else:
-        bad += _count_nonfinite(v)
+        v_hk, v_lk = _keys_copy(v, out_v)
     if out_clean.size:
-        cw = out_clean[nc:]
         for j in range(nc):
             out_clean[j] = tail_clean[j]
-        b, bm = i.view(np.uint64), mains.view(np.uint64)
-        e = np.uint64(0x7FF0000000000000)
-        bad_mains = 0
-        for j in range(i.size):                  # mains read once: its finite count here
-            cw[j] = i[j] - mains[j]
-            bad += (b[j] & e) == e
-            bad_mains += (bm[j] & e) == e
-        mains_ok = bad_mains == 0
+        i_hk, i_lk, bad_mains = _keys_sub(i, mains, out_clean[nc:])
     else:
-        bad += _count_nonfinite(i)
-        mains_ok = _count_nonfinite(mains) == 0
-    v_hi, v_lo = _finite_extremes(v)
-    i_hi, i_lo = _finite_extremes(i)
-    t_hi, t_lo = _finite_extremes(tv)
-    for j in range(nc):                          # a NaN in a restored context propagates
-        if tv[j] != tv[j]:
+        i_hk, i_lk, bad_mains = _keys_sub(i, mains, out_clean)
+    v_hi, v_lo, i_hi, i_lo = _from_key(v_hk), _from_key(v_lk), _from_key(i_hk), _from_key(i_lk)
+    finite = (math.isfinite(v_hi) and math.isfinite(v_lo) and math.isfinite(i_hi)
+              and math.isfinite(i_lo))
+    t_hi, t_lo = -np.inf, np.inf
+    if nc:
+        t_hk, t_lk = _keys_copy(tv, out_v[:0])
+        t_hi, t_lo = _from_key(t_hk), _from_key(t_lk)
+        if t_hi != t_hi or t_lo != t_lo:         # a NaN in a restored context propagates
             t_hi = t_lo = np.nan
-    return bad == 0, v_hi, v_lo, i_hi, i_lo, t_hi, t_lo, mains_ok
+    return finite, v_hi, v_lo, i_hi, i_lo, t_hi, t_lo, bad_mains == 0
 
 
 @kernel("float64(float64[::1], float64)")

@@ -602,3 +602,21 @@ def test_detect_rejects_a_mains_wave_or_a_window_that_is_not_finite():
         vw[77] = x
         ev, st2 = im.detect(vw, i[10_000:20_000], fs, st, t0_ns=int(5e8))
         assert ev == [] and st2.tail_end_ns is None and st2.noise_a is None
+
+
+def test_order_keys_order_as_the_floats():
+    # _enter's extremes as integer keys: their order is the floats' order (-0 below +0), the
+    # map is its own inverse, and a NaN of either sign lies beyond ±inf.
+    x = np.array([-np.inf, -1e308, -1.5, -5e-324, -0.0, 0.0, 5e-324, 2.0**-1022, 1.0, 1e308, np.inf])
+    k = np.array([im._order_key(b) for b in x.view(np.int64)])
+    assert np.all(np.diff(k) > 0)
+    assert [im._from_key(c) for c in k] == x.tolist()
+    nan_keys = [im._order_key(b) for b in np.array([np.nan, -np.nan]).view(np.int64)]
+    assert max(nan_keys) > k[-1] and min(nan_keys) < k[0]
+    for dtype in (np.float32, np.float64):
+        out = np.empty(x.size, dtype)
+        hi, lo = im._keys_copy(x, out)
+        assert (im._from_key(hi), im._from_key(lo)) == (np.inf, -np.inf)
+        with np.errstate(over="ignore"):             # ±1e308 to float32: ±inf, as the kernel
+            np.testing.assert_array_equal(out, x.astype(dtype))
+    assert im._keys_copy(np.zeros(0), np.zeros(0)) == (np.iinfo(np.int64).min, np.iinfo(np.int64).max)
