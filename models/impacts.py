@@ -300,29 +300,54 @@ def _template_residual(x, period, step, spread):
             rs[i] = xs[k] - (p + u) * half
             if spread:
                 ss[i] = abs(u - p)
-    # The edges: the neighbours each sample has (fewer than four).
-    w = np.empty(4, x.dtype)
+    # The edges: the neighbours each sample has (fewer than four), constant over runs of
+    # samples between the neighbours' range ends: per run its set of neighbours, then a loop
+    # without a branch per sample (a per-sample test of the four made the edges, 4 of 25
+    # cycles of a window, cost half the kernel). Views from the run's first sample's
+    # neighbours, as the interior's.
     full = True
+    cs = np.empty(3, np.int64)
     for part in range(2):
-        for q in range(0 if part == 0 else q_b, q_a if part == 0 else ns):
-            j = q * step
-            cnt = 0
+        q_s, q_end = (0, q_a) if part == 0 else (q_b, ns)
+        while q_s < q_end:
+            j_s = q_s * step
+            q_e, cnt = q_end, 0
             for c in range(4):
-                if lo[c] <= j < hi[c]:
-                    k = j + fl[c]
-                    w[cnt] = _lerp(x, k, x, k + (1 if frac[c] > 0 else 0), frac[c])
+                for bnd in (lo[c], hi[c]):       # the first output whose sample is >= bnd
+                    qb = (bnd + step - 1) // step
+                    if q_s < qb < q_e:
+                        q_e = qb
+                if lo[c] <= j_s < hi[c]:
+                    cs[cnt] = c
                     cnt += 1
-            if cnt == 3:
-                t = _mx(_mn(w[0], w[1]), _mn(_mx(w[0], w[1]), w[2]))
-            elif cnt == 2:
-                t = (w[0] + w[1]) * half
-            elif cnt == 1:
-                t = w[0]
-            else:
-                res[q] = np.nan
+            ln = q_e - q_s
+            if cnt == 0:
+                res[q_s:q_e] = np.nan
                 full = False
+                q_s = q_e
                 continue
-            res[q] = x[j] - t
+            c0, c1, c2 = cs[0], cs[1 if cnt > 1 else 0], cs[2 if cnt > 2 else 0]
+            g0, g1, g2 = frac[c0], frac[c1], frac[c2]
+            u0, u1, u2 = x[j_s + fl[c0]:], x[j_s + fl[c1]:], x[j_s + fl[c2]:]
+            v0 = x[j_s + fl[c0] + (1 if g0 > 0 else 0):]
+            v1 = x[j_s + fl[c1] + (1 if g1 > 0 else 0):]
+            v2 = x[j_s + fl[c2] + (1 if g2 > 0 else 0):]
+            xs, rs = x[j_s:], res[q_s:q_e]
+            ust = np.uint64(step)                # unsigned indices: no negative-index check
+            if cnt == 3:
+                for i in range(ln):
+                    k = np.uint64(i) * ust
+                    w0, w1 = _lerp(u0, k, v0, k, g0), _lerp(u1, k, v1, k, g1)
+                    rs[i] = xs[k] - _mx(_mn(w0, w1), _mn(_mx(w0, w1), _lerp(u2, k, v2, k, g2)))
+            elif cnt == 2:
+                for i in range(ln):
+                    k = np.uint64(i) * ust
+                    rs[i] = xs[k] - (_lerp(u0, k, v0, k, g0) + _lerp(u1, k, v1, k, g1)) * half
+            else:
+                for i in range(ln):
+                    k = np.uint64(i) * ust
+                    rs[i] = xs[k] - _lerp(u0, k, v0, k, g0)
+            q_s = q_e
     return res, spr, full
 
 

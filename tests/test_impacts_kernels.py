@@ -206,6 +206,19 @@ def test_template_kernel_on_spans_without_all_neighbours(n, period):
     assert not full and np.isnan(res).any() and not spr.any()
 
 
+def test_template_kernel_edges_over_many_lengths_and_periods():
+    # The edges run by runs of samples with the same neighbours: every arrangement of the
+    # neighbours' range ends (spans shorter than a period to many periods, integer and
+    # fractional shifts, both steps) against the numpy template.
+    rng = np.random.default_rng(21)
+    for trial in range(300):
+        n = int(rng.integers(1, 1200))
+        period = float(rng.choice([rng.uniform(0.3, 400.0), float(rng.integers(1, 300))]))
+        x = drive(n, max(period, 2.0), str(rng.choice(KINDS)), rng, rng.choice([np.float32, np.float64]))
+        for step in (1, 4):
+            assert_same_template(x, period, step, bool(trial % 2))
+
+
 def test_template_kernel_takes_only_its_two_steps():
     with pytest.raises(ValueError):
         im._template_residual(np.zeros(100, np.float32), 10.0, 3, False)
