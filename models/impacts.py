@@ -200,6 +200,8 @@ def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | Non
     return med if np.all(np.abs(per - med) < 0.05 * med + 2) else None
 
 
+_NO_MASK = np.zeros(0, dtype=bool)   # _finish_mask: build the drive-change mask itself
+
 # V's template mismatch is looked for at every _V_STEP-th sample: a drive change lasts
 # longer, and its mask reaches two cycles around it anyway (widened by the step).
 _V_STEP = 4
@@ -752,15 +754,22 @@ def _abs_diff2(v):
     return d2
 
 
+@kernel([f"float64({t}[::1])" for t in _F])
+def _kink_level_sorted(sub):
+    """:func:`_kink_level` of its subsample sorted: median + 10·1.4826·MAD + 1e-12 (the
+    medians in sub's type, :func:`_median_mad_sorted`; the sum in float64)."""
+    med, mad = _median_mad_sorted(sub)
+    return np.float64(med) + 10 * 1.4826 * np.float64(mad) + 1e-12
+
+
 def _kink_level(sub: np.ndarray) -> float:
     """The level above which V's |second difference| marks a kink: its median + 10·1.4826·MAD,
     from a subsample (see :func:`_mad_sigma`; ``sub``: :func:`_copy_every` of it, not empty,
     scratch), in its type. One sort (numpy's SIMD sort, in place) gives both: the median's
-    picks and the deviations' by bisection (:func:`_median_mad_sorted`), where two partitions
+    picks and the deviations' by bisection (:func:`_kink_level_sorted`), where two partitions
     and a pass for the deviations cost twice as much."""
     sub.sort()
-    med, mad = _median_mad_sorted(sub)
-    return float(med) + 10 * 1.4826 * float(mad) + 1e-12
+    return _kink_level_sorted(sub)
 
 
 def _kinks(v: np.ndarray) -> np.ndarray:
@@ -770,19 +779,6 @@ def _kinks(v: np.ndarray) -> np.ndarray:
     if d2.size:
         np.greater(d2, _kink_level(_copy_every(d2)), out=kink[1:-1])
     return kink
-
-
-@kernel([f"boolean[::1](boolean[::1], {s}[::1], {s}, {d}[::1], {d})" for s in _F for d in _F])
-def _finish_mask(core, spread, spread_max, d2, kink_level):
-    """The template branch's mask: ``core`` (scratch: overwritten), or the template's spread
-    beyond ``spread_max`` (sample by sample, ``spread`` as long as core), or a kink of V
-    (``d2``: its |second difference|, beyond ``kink_level``: sample j + 1 for d2[j]), all
-    dilated by 3 samples. Why a kernel: one pass and the dilation's, where numpy made five."""
-    for j in range(spread.size):
-        core[j] = core[j] | (spread[j] > spread_max)
-    for j in range(d2.size):
-        core[j + 1] = core[j + 1] | (d2[j] > kink_level)
-    return _dilate(core, 3)
 
 
 @kernel([f"Tuple(({t}[::1], {t}[::1], boolean, {t}[::1], {t}[::1], {t}[::1], {t}[::1], {t}[::1]))"
@@ -810,6 +806,27 @@ def _v_mismatch(rv, level, n, reach):
         core[q * _V_STEP] = b
         hit |= b
     return _dilate(core, reach) if hit else core
+
+
+@kernel([f"boolean[::1](boolean[::1], {s}[::1], {s}, int64, {s}[::1], {s}, {d}[::1], {d}[::1])"
+         for s in _F for d in _F])
+def _finish_mask(core, rv, rv_level, reach, spread, spread_max, d2, d2_sorted):
+    """The template branch's mask: the drive changes (``core``, scratch: overwritten; when
+    empty, :func:`_v_mismatch` of ``rv`` beyond ``rv_level``, dilated by ``reach``), or the
+    template's spread beyond ``spread_max`` (sample by sample, ``spread`` as long as the
+    mask), or a kink of V (``d2``: its |second difference|, beyond :func:`_kink_level_sorted`
+    of ``d2_sorted``, its subsample sorted (empty with d2): sample j + 1 for d2[j]), all
+    dilated by 3 samples. Why a kernel: one call and one pass and the dilation's, where numpy
+    made five passes (and the pieces three calls)."""
+    if core.size == 0:
+        core = _v_mismatch(rv, rv_level, spread.size, reach)
+    for j in range(spread.size):
+        core[j] = core[j] | (spread[j] > spread_max)
+    if d2.size:
+        kink_level = d2.dtype.type(_kink_level_sorted(d2_sorted))
+        for j in range(d2.size):
+            core[j + 1] = core[j + 1] | (d2[j] > kink_level)
+    return _dilate(core, 3)
 
 
 def _template_period(v: Any, ptp: float, cycles: Any = None, fs: float | None = None,
@@ -851,8 +868,9 @@ def _template_branch(v: np.ndarray, i_clean: np.ndarray, period: float, ptp: flo
     # masks' common 3-sample dilation is taken once (dilations compose and distribute over OR).
     if full:
         # Every sample has a neighbour cycle (always, with 5 cycles in the span): all finite.
+        # The drive-change mask from V's mismatch is built in _finish_mask.
         sv, si = _sigma_of_abs(a_rv), _sigma_of_abs(a_r)
-        core = _v_mismatch(rv, rv.dtype.type(6 * sv + 1e-9 * ptp), v.size, int(2 * period) + _V_STEP - 1)
+        core = _NO_MASK
     else:
         rv, _, _ = _template_residual(v, period, 1, False)
         ok = np.isfinite(rv) & np.isfinite(r)
@@ -864,8 +882,10 @@ def _template_branch(v: np.ndarray, i_clean: np.ndarray, period: float, ptp: flo
     # The template's spread (zero where not all four neighbours exist) and the kinks of V
     # (waveform corners: the current jumps there and a fractional cycle shift smears the
     # jump), thresholds compared in the arrays' types as numpy compares a float with them.
-    level = _kink_level(d2_sub) if d2.size else math.inf
-    return r, _finish_mask(core, spread, spread.dtype.type(4 * si), d2, d2.dtype.type(level))
+    if d2.size:
+        d2_sub.sort()                            # the kink level's (numpy's SIMD sort)
+    return r, _finish_mask(core, rv, rv.dtype.type(6 * sv + 1e-9 * ptp), int(2 * period) + _V_STEP - 1,
+                           spread, spread.dtype.type(4 * si), d2, d2_sub)
 
 
 def _slow_branch(v: np.ndarray, i: np.ndarray, fs: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -343,19 +343,27 @@ def test_over_threshold_kernel_is_the_numpy_comparison(dtype):
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_finish_mask_is_the_numpy_masks(dtype):
-    # The numpy code: core |= spread > 4 si; core |= kinks(v); dilate(core, 3).
+    # The numpy code: core |= spread > 4 si; core |= kinks(v); dilate(core, 3); core either
+    # given (scratch) or V's mismatch at every _V_STEP-th sample beyond its level, dilated.
     rng = np.random.default_rng(12)
     for n in (3, 40, 10_400):
         v = np.ascontiguousarray(100 * drive(n, 137.3, "square", rng, np.float64) / 1e-3, dtype=dtype)
         spread = np.abs(2e-5 * rng.standard_normal(n)).astype(dtype)
         spread[: n // 10] = 0                   # where not all four neighbours exist
         si = 1.1e-5
-        for core in (np.zeros(n, bool), rng.random(n) < 0.01):
-            want = core | (spread > 4 * si) | ref_kinks(v)
-            d2 = im._abs_diff2(v)
-            level = dtype(im._kink_level(im._copy_every(d2)))
-            got = im._finish_mask(core.copy(), spread, dtype(4 * si), d2, level)
-            np.testing.assert_array_equal(got, ref_dilate(want, 3))
+        rv = (1e-3 * rng.standard_normal((n + im._V_STEP - 1) // im._V_STEP)).astype(dtype)
+        d2 = im._abs_diff2(v)
+        d2_sorted = np.sort(im._copy_every(d2))
+        reach = 17
+        for lev in (dtype(2.5e-3), dtype(1e30)):
+            drive_change = np.zeros(n, dtype=bool)
+            drive_change[::im._V_STEP] = np.abs(rv) > lev
+            cores = ((np.zeros(n, bool), np.zeros(n, bool)), (rng.random(n) < 0.01,) * 2,
+                     (im._NO_MASK, ref_dilate(drive_change, reach)))
+            for core, want_core in cores:
+                want = want_core | (spread > 4 * si) | ref_kinks(v)
+                got = im._finish_mask(core.copy(), rv, lev, reach, spread, dtype(4 * si), d2, d2_sorted)
+                np.testing.assert_array_equal(got, ref_dilate(want, 3))
 
 
 # --- detect()'s entry: extremes, finite checks, the float32 spans, the cycles' period -------
