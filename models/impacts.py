@@ -477,6 +477,11 @@ def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float,
     if r.dtype != np.float32 and max(-float(r.min()), float(r.max())) < 1e30:
         r = r.astype(np.float32)
     rows, cnt = _block_rows(np.ascontiguousarray(r), np.ascontiguousarray(mask), block)
+    return _sigma_of_rows(rows, cnt, fallback, floor)
+
+
+def _sigma_of_rows(rows: np.ndarray, cnt: np.ndarray, fallback: float, floor: float) -> np.ndarray:
+    """:func:`_block_sigma` of :func:`_block_rows`' rows (scratch: sorted by numpy in place)."""
     rows.sort(axis=1)
     return _block_sigma_sorted(rows, cnt, fallback, floor)
 
@@ -700,6 +705,15 @@ def _kept_abs(r, mask):
     for j in range(out.size):
         out[j] = buf[j * st]
     return n_good, out
+
+
+@kernel("Tuple((int64, float32[::1], float32[:, ::1], int64[::1]))(float32[::1], boolean[::1], int64)")
+def _kept_rows(r, mask, block):
+    """:func:`_kept_abs` and :func:`_block_rows` of a float32 residual in one call (the
+    template branch's: the span σ's scratch and the block σ's rows)."""
+    n_good, kept = _kept_abs(r, mask)
+    rows, cnt = _block_rows(r, mask, block)
+    return n_good, kept, rows, cnt
 
 
 def _slow_width(fs: float) -> int:
@@ -1091,17 +1105,22 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     def t_of(j: int) -> int:
         return t0_ns + int(round((j - nc) * 1e9 / fs))
 
-    n_good, kept_abs = _kept_abs(r, mask)
+    # The noise is local: a drive stopping or changing inside the span changes it (a σ per
+    # block). At most the whole span (one block): the same medians, no huge padding at
+    # absurd rates.
+    block = min(max(int(0.025 * fs), 4 * int(period or 0), 64), m)
+    if r.dtype == np.float32:                    # the block rows with the span's subsample
+        n_good, kept_abs, rows, cnt = _kept_rows(r, mask, block)
+    else:
+        (n_good, kept_abs), rows, cnt = _kept_abs(r, mask), None, None
     if n_good < 16:
         return [], st
     # The span's σ from a regular subsample of its kept samples (see _mad_sigma).
     floor = max(float(cfg["min_sigma_a"]), 1e-18)
     sigma = max(_sigma_of_abs(kept_abs), floor)
     st.noise_a = sigma
-    # The noise is local: a drive stopping or changing inside the span changes it.
-    # At most the whole span (one block): the same medians, no huge padding at absurd rates.
-    block = min(max(int(0.025 * fs), 4 * int(period or 0), 64), m)
-    local = _block_sigma(r, mask, block, sigma, floor)   # per block
+    local = (_sigma_of_rows(rows, cnt, sigma, floor) if rows is not None
+             else _block_sigma(r, mask, block, sigma, floor))   # per block
     if unc is None:
         idx = _over_threshold(r, mask, local, float(cfg["k_sigma"]), block)
     else:

@@ -593,6 +593,16 @@ def test_kept_abs_is_the_numpy_span_subsample(dtype):
             np.testing.assert_array_equal(got, np.abs(sub[::max(1, sub.size // 4096)]))
             if sub.size:
                 assert im._sigma_of_abs(got) == im._zero_sigma(sub)
+            if dtype == np.float32:                # detect()'s one call for both
+                for block in (64, 800, m):
+                    n2, got2, rows, cnt = im._kept_rows(r, mask, block)
+                    rows0, cnt0 = im._block_rows(r, mask, block)
+                    assert n2 == n_good
+                    np.testing.assert_array_equal(got2, im._kept_abs(r, mask)[1])   # (got: partitioned)
+                    np.testing.assert_array_equal(rows, rows0)
+                    np.testing.assert_array_equal(cnt, cnt0)
+                    np.testing.assert_array_equal(im._sigma_of_rows(rows, cnt, 7e-5, 1e-18),
+                                                  im._block_sigma(r, mask, block, 7e-5, 1e-18))
 
 
 def test_detect_rejects_a_mains_wave_or_a_window_that_is_not_finite():
