@@ -304,8 +304,8 @@ def _template_residual(x, period, step, spread):
                 ss[i] = abs(u - p)
     # The edges: the neighbours each sample has (fewer than four), constant over runs of
     # samples between the neighbours' range ends: per run its set of neighbours, then a loop
-    # without a branch per sample (a per-sample test of the four made the edges, 4 of 25
-    # cycles of a window, cost half the kernel). Views from the run's first sample's
+    # without a branch per sample (a per-sample test of the four made the edges, 4 of a
+    # 100 Hz window's ~50 cycles, cost half the kernel). Views from the run's first sample's
     # neighbours, as the interior's.
     full = True
     cs = np.empty(3, np.int64)
