@@ -152,16 +152,6 @@ def _copy_every(x):
     return out
 
 
-@kernel([f"{t}[::1]({t}[::1], {t})" for t in _F])
-def _abs_dev(x, c):
-    """|x - c| in x's type as a new array (numpy's subtract of a float of x's type and its
-    |.|): a MAD's scratch in one pass where numpy made two."""
-    out = np.empty(x.size, x.dtype)
-    for j in range(x.size):
-        out[j] = abs(x[j] - c)
-    return out
-
-
 def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | None:
     """Mean drive period [samples] from the upward crossings of V - mean (interpolated), or None.
     ``ptp``: V's peak-to-peak when the caller has it already."""
@@ -209,6 +199,8 @@ def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | Non
     med = float(srt[h]) if per.size % 2 else float((srt[h - 1] + srt[h]) / 2)   # np.median's value
     return med if np.all(np.abs(per - med) < 0.05 * med + 2) else None
 
+
+_NO_MASK = np.zeros(0, dtype=bool)   # _finish_mask: build the drive-change mask itself
 
 # V's template mismatch is looked for at every _V_STEP-th sample: a drive change lasts
 # longer, and its mask reaches two cycles around it anyway (widened by the step).
@@ -310,29 +302,54 @@ def _template_residual(x, period, step, spread):
             rs[i] = xs[k] - (p + u) * half
             if spread:
                 ss[i] = abs(u - p)
-    # The edges: the neighbours each sample has (fewer than four).
-    w = np.empty(4, x.dtype)
+    # The edges: the neighbours each sample has (fewer than four), constant over runs of
+    # samples between the neighbours' range ends: per run its set of neighbours, then a loop
+    # without a branch per sample (a per-sample test of the four made the edges, 4 of a
+    # 100 Hz window's ~50 cycles, cost half the kernel). Views from the run's first sample's
+    # neighbours, as the interior's.
     full = True
+    cs = np.empty(3, np.int64)
     for part in range(2):
-        for q in range(0 if part == 0 else q_b, q_a if part == 0 else ns):
-            j = q * step
-            cnt = 0
+        q_s, q_end = (0, q_a) if part == 0 else (q_b, ns)
+        while q_s < q_end:
+            j_s = q_s * step
+            q_e, cnt = q_end, 0
             for c in range(4):
-                if lo[c] <= j < hi[c]:
-                    k = j + fl[c]
-                    w[cnt] = _lerp(x, k, x, k + (1 if frac[c] > 0 else 0), frac[c])
+                for bnd in (lo[c], hi[c]):       # the first output whose sample is >= bnd
+                    qb = (bnd + step - 1) // step
+                    if q_s < qb < q_e:
+                        q_e = qb
+                if lo[c] <= j_s < hi[c]:
+                    cs[cnt] = c
                     cnt += 1
-            if cnt == 3:
-                t = _mx(_mn(w[0], w[1]), _mn(_mx(w[0], w[1]), w[2]))
-            elif cnt == 2:
-                t = (w[0] + w[1]) * half
-            elif cnt == 1:
-                t = w[0]
-            else:
-                res[q] = np.nan
+            ln = q_e - q_s
+            if cnt == 0:
+                res[q_s:q_e] = np.nan
                 full = False
+                q_s = q_e
                 continue
-            res[q] = x[j] - t
+            c0, c1, c2 = cs[0], cs[1 if cnt > 1 else 0], cs[2 if cnt > 2 else 0]
+            g0, g1, g2 = frac[c0], frac[c1], frac[c2]
+            u0, u1, u2 = x[j_s + fl[c0]:], x[j_s + fl[c1]:], x[j_s + fl[c2]:]
+            v0 = x[j_s + fl[c0] + (1 if g0 > 0 else 0):]
+            v1 = x[j_s + fl[c1] + (1 if g1 > 0 else 0):]
+            v2 = x[j_s + fl[c2] + (1 if g2 > 0 else 0):]
+            xs, rs = x[j_s:], res[q_s:q_e]
+            ust = np.uint64(step)                # unsigned indices: no negative-index check
+            if cnt == 3:
+                for i in range(ln):
+                    k = np.uint64(i) * ust
+                    w0, w1 = _lerp(u0, k, v0, k, g0), _lerp(u1, k, v1, k, g1)
+                    rs[i] = xs[k] - _mx(_mn(w0, w1), _mn(_mx(w0, w1), _lerp(u2, k, v2, k, g2)))
+            elif cnt == 2:
+                for i in range(ln):
+                    k = np.uint64(i) * ust
+                    rs[i] = xs[k] - (_lerp(u0, k, v0, k, g0) + _lerp(u1, k, v1, k, g1)) * half
+            else:
+                for i in range(ln):
+                    k = np.uint64(i) * ust
+                    rs[i] = xs[k] - _lerp(u0, k, v0, k, g0)
+            q_s = q_e
     return res, spr, full
 
 
@@ -385,6 +402,35 @@ def _kth_deviation(row, j0, n, med, t):
             return a if a > c else c
 
 
+@kernel([f"UniTuple({t}, 2)({t}[::1], int64, {t})" for t in _F])
+def _middle_deviations(row, n, med):
+    """The middle two (ranks (n - 1) // 2 and n // 2, from 0) of |row[.] - med| over sorted
+    row[:n] (n >= 1), in the row's type: the MAD's picks without a second sort or partition."""
+    lo, hi = 0, n                                # j0: the first sample >= med
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if row[mid] < med:
+            lo = mid + 1
+        else:
+            hi = mid
+    k_lo, k_hi = (n - 1) // 2, n // 2
+    d_lo = _kth_deviation(row, lo, n, med, k_lo)
+    d_hi = _kth_deviation(row, lo, n, med, k_hi) if k_hi != k_lo else d_lo
+    return d_lo, d_hi
+
+
+@kernel([f"UniTuple({t}, 2)({t}[::1])" for t in _F])
+def _median_mad_sorted(x):
+    """(median, MAD) of sorted x (not empty) as numpy computes them in x's type: np.median's
+    mean of the middle two, then the median of |x - median| (rounded in x's type), the same
+    mean of its middle two (:func:`_middle_deviations`)."""
+    n = x.size
+    two = x.dtype.type(2)
+    med = (x[(n - 1) // 2] + x[n // 2]) / two
+    d_lo, d_hi = _middle_deviations(x, n, med)
+    return med, (d_lo + d_hi) / two
+
+
 @kernel([f"float64[::1]({t}[:, ::1], int64[::1], float64, float64)" for t in _F])
 def _block_sigma_sorted(rows, cnt, fallback, floor):
     """1.4826 × the median absolute deviation from the median of each row's first ``cnt``
@@ -405,15 +451,7 @@ def _block_sigma_sorted(rows, cnt, fallback, floor):
         k_lo = (n - 1) // 2
         k_hi = n // 2
         med = rows.dtype.type((np.float64(row[k_lo]) + row[k_hi]) / 2)
-        lo, hi = 0, n                            # j0: the first sample >= med
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if row[mid] < med:
-                lo = mid + 1
-            else:
-                hi = mid
-        d_lo = _kth_deviation(row, lo, n, med, k_lo)
-        d_hi = _kth_deviation(row, lo, n, med, k_hi) if k_hi != k_lo else d_lo
+        d_lo, d_hi = _middle_deviations(row, n, med)
         s = 1.4826 * ((np.float64(d_lo) + d_hi) / 2)
         sig[b] = s if math.isfinite(s) else fallback
     # A block's σ is the largest of it and its neighbours: at the edge between a quiet and a
@@ -439,6 +477,11 @@ def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float,
     if r.dtype != np.float32 and max(-float(r.min()), float(r.max())) < 1e30:
         r = r.astype(np.float32)
     rows, cnt = _block_rows(np.ascontiguousarray(r), np.ascontiguousarray(mask), block)
+    return _sigma_of_rows(rows, cnt, fallback, floor)
+
+
+def _sigma_of_rows(rows: np.ndarray, cnt: np.ndarray, fallback: float, floor: float) -> np.ndarray:
+    """:func:`_block_sigma` of :func:`_block_rows`' rows (scratch: sorted by numpy in place)."""
     rows.sort(axis=1)
     return _block_sigma_sorted(rows, cnt, fallback, floor)
 
@@ -468,36 +511,64 @@ def _over_threshold(r, mask, local, k_sigma, block):
     return idx[:c].copy()
 
 
-@kernel("int64(float64[::1])")
-def _count_nonfinite(x):
-    """How many of x are inf or NaN (their exponent bits all set): an integer count the
-    compiler vectorises (a float reduction it may not reorder)."""
-    b = x.view(np.uint64)
+@kernel()
+def _order_key(b):
+    """A float64's bits (``b``, int64) as an int64 ordered as the floats (-0 just below +0;
+    NaNs beyond ±inf by their sign bit): an integer max or min, which the compiler
+    vectorises (a float one it may not: NaN's order), gives the float extreme."""
+    return b ^ ((b >> 63) & np.int64(0x7FFFFFFFFFFFFFFF))
+
+
+@kernel()
+def _from_key(k):
+    """The float64 of an :func:`_order_key` (the map is its own inverse)."""
+    return np.array([_order_key(k)]).view(np.float64)[0]
+
+
+@kernel([f"UniTuple(int64, 2)(float64[::1], {t}[::1])" for t in _F])
+def _keys_copy(x, out):
+    """The :func:`_order_key` extremes (max, min) of x (INT64_MIN, INT64_MAX when empty),
+    copying x into ``out`` (rounded to its type) when it is not empty: one vectorised read."""
+    b = x.view(np.int64)
+    hi, lo = np.int64(-0x7FFFFFFFFFFFFFFF - 1), np.int64(0x7FFFFFFFFFFFFFFF)
+    if out.size:
+        for j in range(x.size):
+            out[j] = x[j]
+            k = _order_key(b[j])
+            hi = k if k > hi else hi
+            lo = k if k < lo else lo
+    else:
+        for j in range(x.size):
+            k = _order_key(b[j])
+            hi = k if k > hi else hi
+            lo = k if k < lo else lo
+    return hi, lo
+
+
+@kernel([f"UniTuple(int64, 3)(float64[::1], float64[::1], {t}[::1])" for t in _F])
+def _keys_sub(i, mains, out):
+    """(:func:`_order_key` max and min of i, how many of ``mains`` are not finite), and
+    ``i - mains`` (rounded to out's type, as numpy's subtract into out) into ``out`` when it
+    is not empty (``mains`` as long as i, or empty with ``out``): one vectorised read."""
+    b, bm = i.view(np.int64), mains.view(np.uint64)
     e = np.uint64(0x7FF0000000000000)
-    c = 0
-    for j in range(b.size):
-        c += (b[j] & e) == e
-    return c
-
-
-@kernel("UniTuple(float64, 2)(float64[::1])")
-def _finite_extremes(x):
-    """(max, min) of x (-inf, inf when empty), its samples finite (else any order of them):
-    eight running extremes, the samples' order is irrelevant to a max. Why a kernel: both in
-    one pass without a dependency chain of 10k compares."""
-    n = x.size
-    h0 = h1 = h2 = h3 = h4 = h5 = h6 = h7 = -np.inf
-    l0 = l1 = l2 = l3 = l4 = l5 = l6 = l7 = np.inf
-    j = 0
-    while j + 8 <= n:
-        h0, h1, h2, h3 = max(h0, x[j]), max(h1, x[j + 1]), max(h2, x[j + 2]), max(h3, x[j + 3])
-        h4, h5, h6, h7 = max(h4, x[j + 4]), max(h5, x[j + 5]), max(h6, x[j + 6]), max(h7, x[j + 7])
-        l0, l1, l2, l3 = min(l0, x[j]), min(l1, x[j + 1]), min(l2, x[j + 2]), min(l3, x[j + 3])
-        l4, l5, l6, l7 = min(l4, x[j + 4]), min(l5, x[j + 5]), min(l6, x[j + 6]), min(l7, x[j + 7])
-        j += 8
-    for k in range(j, n):
-        h0, l0 = max(h0, x[k]), min(l0, x[k])
-    return max(h0, h1, h2, h3, h4, h5, h6, h7), min(l0, l1, l2, l3, l4, l5, l6, l7)
+    hi, lo = np.int64(-0x7FFFFFFFFFFFFFFF - 1), np.int64(0x7FFFFFFFFFFFFFFF)
+    bad = 0
+    if out.size:
+        for j in range(i.size):
+            out[j] = i[j] - mains[j]
+            k = _order_key(b[j])
+            hi = k if k > hi else hi
+            lo = k if k < lo else lo
+            bad += (bm[j] & e) == e
+    else:
+        for j in range(i.size):
+            k = _order_key(b[j])
+            hi = k if k > hi else hi
+            lo = k if k < lo else lo
+        for j in range(mains.size):
+            bad += (bm[j] & e) == e
+    return hi, lo, bad
 
 
 @kernel([f"Tuple((boolean, float64, float64, float64, float64, float64, float64, boolean))"
@@ -511,44 +582,33 @@ def _enter(tv, v, tail_clean, i, mains, out_v, out_clean):
     kept, ``tail_clean``, then ``i - mains`` rounded from float64 to out's type, as numpy's
     subtract into out) into ``out_clean``, the caller's guess at the working type.
 
-    Why a kernel: the finite checks, V's swing, the float32 range test and the float32
-    spans in one read of the window, where numpy made eleven passes and two copies. (Views
-    from the window's first sample: indices from zero, no negative-index checks.)"""
+    The extremes as integer keys (:func:`_order_key`): a NaN or an inf shows as an extreme
+    beyond the finite floats, so they are the finite checks too. Why a kernel: the finite
+    checks, V's swing, the float32 range test and the float32 spans in one vectorised read
+    of each input, where numpy made eleven passes and two copies."""
     nc = tv.size
-    bad = 0
     if out_v.size:
-        ow = out_v[nc:]
         for j in range(nc):
             out_v[j] = tv[j]
-        b = v.view(np.uint64)
-        e = np.uint64(0x7FF0000000000000)
-        for j in range(v.size):                  # the copy and an integer finite count
-            ow[j] = v[j]
-            bad += (b[j] & e) == e
+        v_hk, v_lk = _keys_copy(v, out_v[nc:])
     else:
-        bad += _count_nonfinite(v)
+        v_hk, v_lk = _keys_copy(v, out_v)
     if out_clean.size:
-        cw = out_clean[nc:]
         for j in range(nc):
             out_clean[j] = tail_clean[j]
-        b, bm = i.view(np.uint64), mains.view(np.uint64)
-        e = np.uint64(0x7FF0000000000000)
-        bad_mains = 0
-        for j in range(i.size):                  # mains read once: its finite count here
-            cw[j] = i[j] - mains[j]
-            bad += (b[j] & e) == e
-            bad_mains += (bm[j] & e) == e
-        mains_ok = bad_mains == 0
+        i_hk, i_lk, bad_mains = _keys_sub(i, mains, out_clean[nc:])
     else:
-        bad += _count_nonfinite(i)
-        mains_ok = _count_nonfinite(mains) == 0
-    v_hi, v_lo = _finite_extremes(v)
-    i_hi, i_lo = _finite_extremes(i)
-    t_hi, t_lo = _finite_extremes(tv)
-    for j in range(nc):                          # a NaN in a restored context propagates
-        if tv[j] != tv[j]:
+        i_hk, i_lk, bad_mains = _keys_sub(i, mains, out_clean)
+    v_hi, v_lo, i_hi, i_lo = _from_key(v_hk), _from_key(v_lk), _from_key(i_hk), _from_key(i_lk)
+    finite = (math.isfinite(v_hi) and math.isfinite(v_lo) and math.isfinite(i_hi)
+              and math.isfinite(i_lo))
+    t_hi, t_lo = -np.inf, np.inf
+    if nc:
+        t_hk, t_lk = _keys_copy(tv, out_v[:0])
+        t_hi, t_lo = _from_key(t_hk), _from_key(t_lk)
+        if t_hi != t_hi or t_lo != t_lo:         # a NaN in a restored context propagates
             t_hi = t_lo = np.nan
-    return bad == 0, v_hi, v_lo, i_hi, i_lo, t_hi, t_lo, mains_ok
+    return finite, v_hi, v_lo, i_hi, i_lo, t_hi, t_lo, bad_mains == 0
 
 
 @kernel("float64(float64[::1], float64)")
@@ -647,6 +707,15 @@ def _kept_abs(r, mask):
     return n_good, out
 
 
+@kernel("Tuple((int64, float32[::1], float32[:, ::1], int64[::1]))(float32[::1], boolean[::1], int64)")
+def _kept_rows(r, mask, block):
+    """:func:`_kept_abs` and :func:`_block_rows` of a float32 residual in one call (the
+    template branch's: the span σ's scratch and the block σ's rows)."""
+    n_good, kept = _kept_abs(r, mask)
+    rows, cnt = _block_rows(r, mask, block)
+    return n_good, kept, rows, cnt
+
+
 def _slow_width(fs: float) -> int:
     return max(int(0.02 * fs) | 1, 5)
 
@@ -699,13 +768,22 @@ def _abs_diff2(v):
     return d2
 
 
+@kernel([f"float64({t}[::1])" for t in _F])
+def _kink_level_sorted(sub):
+    """:func:`_kink_level` of its subsample sorted: median + 10·1.4826·MAD + 1e-12 (the
+    medians in sub's type, :func:`_median_mad_sorted`; the sum in float64)."""
+    med, mad = _median_mad_sorted(sub)
+    return np.float64(med) + 10 * 1.4826 * np.float64(mad) + 1e-12
+
+
 def _kink_level(sub: np.ndarray) -> float:
     """The level above which V's |second difference| marks a kink: its median + 10·1.4826·MAD,
     from a subsample (see :func:`_mad_sigma`; ``sub``: :func:`_copy_every` of it, not empty,
-    scratch), in its type. The deviations come from the partitioned subsample: a median
-    does not depend on the order."""
-    med = _median_of_scratch(sub)
-    return med + 10 * 1.4826 * _median_of_scratch(_abs_dev(sub, sub.dtype.type(med))) + 1e-12
+    scratch), in its type. One sort (numpy's SIMD sort, in place) gives both: the median's
+    picks and the deviations' by bisection (:func:`_kink_level_sorted`), where two partitions
+    and a pass for the deviations cost twice as much."""
+    sub.sort()
+    return _kink_level_sorted(sub)
 
 
 def _kinks(v: np.ndarray) -> np.ndarray:
@@ -715,19 +793,6 @@ def _kinks(v: np.ndarray) -> np.ndarray:
     if d2.size:
         np.greater(d2, _kink_level(_copy_every(d2)), out=kink[1:-1])
     return kink
-
-
-@kernel([f"boolean[::1](boolean[::1], {s}[::1], {s}, {d}[::1], {d})" for s in _F for d in _F])
-def _finish_mask(core, spread, spread_max, d2, kink_level):
-    """The template branch's mask: ``core`` (scratch: overwritten), or the template's spread
-    beyond ``spread_max`` (sample by sample, ``spread`` as long as core), or a kink of V
-    (``d2``: its |second difference|, beyond ``kink_level``: sample j + 1 for d2[j]), all
-    dilated by 3 samples. Why a kernel: one pass and the dilation's, where numpy made five."""
-    for j in range(spread.size):
-        core[j] = core[j] | (spread[j] > spread_max)
-    for j in range(d2.size):
-        core[j + 1] = core[j + 1] | (d2[j] > kink_level)
-    return _dilate(core, 3)
 
 
 @kernel([f"Tuple(({t}[::1], {t}[::1], boolean, {t}[::1], {t}[::1], {t}[::1], {t}[::1], {t}[::1]))"
@@ -755,6 +820,27 @@ def _v_mismatch(rv, level, n, reach):
         core[q * _V_STEP] = b
         hit |= b
     return _dilate(core, reach) if hit else core
+
+
+@kernel([f"boolean[::1](boolean[::1], {s}[::1], {s}, int64, {s}[::1], {s}, {d}[::1], {d}[::1])"
+         for s in _F for d in _F])
+def _finish_mask(core, rv, rv_level, reach, spread, spread_max, d2, d2_sorted):
+    """The template branch's mask: the drive changes (``core``, scratch: overwritten; when
+    empty, :func:`_v_mismatch` of ``rv`` beyond ``rv_level``, dilated by ``reach``), or the
+    template's spread beyond ``spread_max`` (sample by sample, ``spread`` as long as the
+    mask), or a kink of V (``d2``: its |second difference|, beyond :func:`_kink_level_sorted`
+    of ``d2_sorted``, its subsample sorted (empty with d2): sample j + 1 for d2[j]), all
+    dilated by 3 samples. Why a kernel: one call and one pass and the dilation's, where numpy
+    made five passes (and the pieces three calls)."""
+    if core.size == 0:
+        core = _v_mismatch(rv, rv_level, spread.size, reach)
+    for j in range(spread.size):
+        core[j] = core[j] | (spread[j] > spread_max)
+    if d2.size:
+        kink_level = d2.dtype.type(_kink_level_sorted(d2_sorted))
+        for j in range(d2.size):
+            core[j + 1] = core[j + 1] | (d2[j] > kink_level)
+    return _dilate(core, 3)
 
 
 def _template_period(v: Any, ptp: float, cycles: Any = None, fs: float | None = None,
@@ -796,8 +882,9 @@ def _template_branch(v: np.ndarray, i_clean: np.ndarray, period: float, ptp: flo
     # masks' common 3-sample dilation is taken once (dilations compose and distribute over OR).
     if full:
         # Every sample has a neighbour cycle (always, with 5 cycles in the span): all finite.
+        # The drive-change mask from V's mismatch is built in _finish_mask.
         sv, si = _sigma_of_abs(a_rv), _sigma_of_abs(a_r)
-        core = _v_mismatch(rv, rv.dtype.type(6 * sv + 1e-9 * ptp), v.size, int(2 * period) + _V_STEP - 1)
+        core = _NO_MASK
     else:
         rv, _, _ = _template_residual(v, period, 1, False)
         ok = np.isfinite(rv) & np.isfinite(r)
@@ -809,8 +896,10 @@ def _template_branch(v: np.ndarray, i_clean: np.ndarray, period: float, ptp: flo
     # The template's spread (zero where not all four neighbours exist) and the kinks of V
     # (waveform corners: the current jumps there and a fractional cycle shift smears the
     # jump), thresholds compared in the arrays' types as numpy compares a float with them.
-    level = _kink_level(d2_sub) if d2.size else math.inf
-    return r, _finish_mask(core, spread, spread.dtype.type(4 * si), d2, d2.dtype.type(level))
+    if d2.size:
+        d2_sub.sort()                            # the kink level's (numpy's SIMD sort)
+    return r, _finish_mask(core, rv, rv.dtype.type(6 * sv + 1e-9 * ptp), int(2 * period) + _V_STEP - 1,
+                           spread, spread.dtype.type(4 * si), d2, d2_sub)
 
 
 def _slow_branch(v: np.ndarray, i: np.ndarray, fs: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -1016,17 +1105,22 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     def t_of(j: int) -> int:
         return t0_ns + int(round((j - nc) * 1e9 / fs))
 
-    n_good, kept_abs = _kept_abs(r, mask)
+    # The noise is local: a drive stopping or changing inside the span changes it (a σ per
+    # block). At most the whole span (one block): the same medians, no huge padding at
+    # absurd rates.
+    block = min(max(int(0.025 * fs), 4 * int(period or 0), 64), m)
+    if r.dtype == np.float32:                    # the block rows with the span's subsample
+        n_good, kept_abs, rows, cnt = _kept_rows(r, mask, block)
+    else:
+        (n_good, kept_abs), rows, cnt = _kept_abs(r, mask), None, None
     if n_good < 16:
         return [], st
     # The span's σ from a regular subsample of its kept samples (see _mad_sigma).
     floor = max(float(cfg["min_sigma_a"]), 1e-18)
     sigma = max(_sigma_of_abs(kept_abs), floor)
     st.noise_a = sigma
-    # The noise is local: a drive stopping or changing inside the span changes it.
-    # At most the whole span (one block): the same medians, no huge padding at absurd rates.
-    block = min(max(int(0.025 * fs), 4 * int(period or 0), 64), m)
-    local = _block_sigma(r, mask, block, sigma, floor)   # per block
+    local = (_sigma_of_rows(rows, cnt, sigma, floor) if rows is not None
+             else _block_sigma(r, mask, block, sigma, floor))   # per block
     if unc is None:
         idx = _over_threshold(r, mask, local, float(cfg["k_sigma"]), block)
     else:

@@ -206,6 +206,19 @@ def test_template_kernel_on_spans_without_all_neighbours(n, period):
     assert not full and np.isnan(res).any() and not spr.any()
 
 
+def test_template_kernel_edges_over_many_lengths_and_periods():
+    # The edges run by runs of samples with the same neighbours: every arrangement of the
+    # neighbours' range ends (spans shorter than a period to many periods, integer and
+    # fractional shifts, both steps) against the numpy template.
+    rng = np.random.default_rng(21)
+    for trial in range(300):
+        n = int(rng.integers(1, 1200))
+        period = float(rng.choice([rng.uniform(0.3, 400.0), float(rng.integers(1, 300))]))
+        x = drive(n, max(period, 2.0), str(rng.choice(KINDS)), rng, rng.choice([np.float32, np.float64]))
+        for step in (1, 4):
+            assert_same_template(x, period, step, bool(trial % 2))
+
+
 def test_template_kernel_takes_only_its_two_steps():
     with pytest.raises(ValueError):
         im._template_residual(np.zeros(100, np.float32), 10.0, 3, False)
@@ -330,19 +343,27 @@ def test_over_threshold_kernel_is_the_numpy_comparison(dtype):
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_finish_mask_is_the_numpy_masks(dtype):
-    # The numpy code: core |= spread > 4 si; core |= kinks(v); dilate(core, 3).
+    # The numpy code: core |= spread > 4 si; core |= kinks(v); dilate(core, 3); core either
+    # given (scratch) or V's mismatch at every _V_STEP-th sample beyond its level, dilated.
     rng = np.random.default_rng(12)
     for n in (3, 40, 10_400):
         v = np.ascontiguousarray(100 * drive(n, 137.3, "square", rng, np.float64) / 1e-3, dtype=dtype)
         spread = np.abs(2e-5 * rng.standard_normal(n)).astype(dtype)
         spread[: n // 10] = 0                   # where not all four neighbours exist
         si = 1.1e-5
-        for core in (np.zeros(n, bool), rng.random(n) < 0.01):
-            want = core | (spread > 4 * si) | ref_kinks(v)
-            d2 = im._abs_diff2(v)
-            level = dtype(im._kink_level(im._copy_every(d2)))
-            got = im._finish_mask(core.copy(), spread, dtype(4 * si), d2, level)
-            np.testing.assert_array_equal(got, ref_dilate(want, 3))
+        rv = (1e-3 * rng.standard_normal((n + im._V_STEP - 1) // im._V_STEP)).astype(dtype)
+        d2 = im._abs_diff2(v)
+        d2_sorted = np.sort(im._copy_every(d2))
+        reach = 17
+        for lev in (dtype(2.5e-3), dtype(1e30)):
+            drive_change = np.zeros(n, dtype=bool)
+            drive_change[::im._V_STEP] = np.abs(rv) > lev
+            cores = ((np.zeros(n, bool), np.zeros(n, bool)), (rng.random(n) < 0.01,) * 2,
+                     (im._NO_MASK, ref_dilate(drive_change, reach)))
+            for core, want_core in cores:
+                want = want_core | (spread > 4 * si) | ref_kinks(v)
+                got = im._finish_mask(core.copy(), rv, lev, reach, spread, dtype(4 * si), d2, d2_sorted)
+                np.testing.assert_array_equal(got, ref_dilate(want, 3))
 
 
 # --- detect()'s entry: extremes, finite checks, the float32 spans, the cycles' period -------
@@ -479,8 +500,6 @@ def test_scratch_subsamples_are_numpys(dtype):
             st = max(1, y.size // 4096)
             np.testing.assert_array_equal(im._abs_every(y), np.abs(y[::st]))
             np.testing.assert_array_equal(im._copy_every(y), y[::st])
-            c = float(y[::st][len(y[::st]) // 2])
-            np.testing.assert_array_equal(im._abs_dev(y, dtype(c)), np.abs(np.subtract(y, c)))
             assert im._zero_sigma(y) == 1.4826 * _median_of_scratch(np.abs(y[::st]))
     assert im._zero_sigma(np.zeros(0, dtype)) == 0.0
 
@@ -498,6 +517,26 @@ def test_kink_level_from_the_partitioned_subsample_is_the_numpy_level(dtype):
         d2 = im._abs_diff2(np.ascontiguousarray(v, dtype=dtype))
         if d2.size:
             assert im._kink_level(im._copy_every(d2)) == ref_kink_level(d2)
+    for kind in KINDS:                           # ties (quantised, constant), odd and even counts
+        for n in (3, 4, 5, 40, 8193, 10_400):
+            d2 = im._abs_diff2(np.ascontiguousarray(100 * drive(n, 37.3, kind, rng) / 1e-3, dtype=dtype))
+            assert im._kink_level(im._copy_every(d2)) == ref_kink_level(d2)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_median_mad_of_a_sorted_array_is_numpys(dtype):
+    rng = np.random.default_rng(14)
+    for trial in range(400):
+        n = int(rng.integers(1, 300))
+        x = (np.round(rng.standard_normal(n) * rng.choice([1, 3, 100])) * rng.choice([1.0, 0.1])).astype(dtype)
+        if trial % 7 == 0:
+            x[:] = x[0]                          # constant
+        x.sort()
+        med = _median_of_scratch(x.copy())
+        mad = _abs_dev_median(x, med)            # numpy's |x - med| in x's type, its median
+        got = im._median_mad_sorted(x)
+        assert (float(got[0]), float(got[1])) == (med, mad)
+        assert np.median(x) == med and np.median(np.abs(x - dtype(med))) == mad
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
@@ -554,6 +593,16 @@ def test_kept_abs_is_the_numpy_span_subsample(dtype):
             np.testing.assert_array_equal(got, np.abs(sub[::max(1, sub.size // 4096)]))
             if sub.size:
                 assert im._sigma_of_abs(got) == im._zero_sigma(sub)
+            if dtype == np.float32:                # detect()'s one call for both
+                for block in (64, 800, m):
+                    n2, got2, rows, cnt = im._kept_rows(r, mask, block)
+                    rows0, cnt0 = im._block_rows(r, mask, block)
+                    assert n2 == n_good
+                    np.testing.assert_array_equal(got2, im._kept_abs(r, mask)[1])   # (got: partitioned)
+                    np.testing.assert_array_equal(rows, rows0)
+                    np.testing.assert_array_equal(cnt, cnt0)
+                    np.testing.assert_array_equal(im._sigma_of_rows(rows, cnt, 7e-5, 1e-18),
+                                                  im._block_sigma(r, mask, block, 7e-5, 1e-18))
 
 
 def test_detect_rejects_a_mains_wave_or_a_window_that_is_not_finite():
@@ -584,3 +633,21 @@ def test_detect_rejects_a_mains_wave_or_a_window_that_is_not_finite():
         vw[77] = x
         ev, st2 = im.detect(vw, i[10_000:20_000], fs, st, t0_ns=int(5e8))
         assert ev == [] and st2.tail_end_ns is None and st2.noise_a is None
+
+
+def test_order_keys_order_as_the_floats():
+    # _enter's extremes as integer keys: their order is the floats' order (-0 below +0), the
+    # map is its own inverse, and a NaN of either sign lies beyond ±inf.
+    x = np.array([-np.inf, -1e308, -1.5, -5e-324, -0.0, 0.0, 5e-324, 2.0**-1022, 1.0, 1e308, np.inf])
+    k = np.array([im._order_key(b) for b in x.view(np.int64)])
+    assert np.all(np.diff(k) > 0)
+    assert [im._from_key(c) for c in k] == x.tolist()
+    nan_keys = [im._order_key(b) for b in np.array([np.nan, -np.nan]).view(np.int64)]
+    assert max(nan_keys) > k[-1] and min(nan_keys) < k[0]
+    for dtype in (np.float32, np.float64):
+        out = np.empty(x.size, dtype)
+        hi, lo = im._keys_copy(x, out)
+        assert (im._from_key(hi), im._from_key(lo)) == (np.inf, -np.inf)
+        with np.errstate(over="ignore"):             # ±1e308 to float32: ±inf, as the kernel
+            np.testing.assert_array_equal(out, x.astype(dtype))
+    assert im._keys_copy(np.zeros(0), np.zeros(0)) == (np.iinfo(np.int64).min, np.iinfo(np.int64).max)
