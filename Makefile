@@ -14,6 +14,7 @@ $(STAMP): pyproject.toml deploy/setup-system.sh
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/python -m piezowatch.models.jit   # numba compiles the kernels once (~45 s on 2 cores), cached
 	touch $(STAMP)
 
 demo: setup

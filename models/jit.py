@@ -39,3 +39,21 @@ def kernel(signature=None, cache: bool = True):
     """``numba.njit`` with cache, nogil and numpy's error model; ``signature`` compiles eagerly."""
     opts = dict(cache=cache, nogil=True, error_model="numpy")
     return numba.njit(signature, **opts) if signature is not None else numba.njit(**opts)
+
+
+def compile_all() -> list[str]:
+    """Import every pipeline stage's module, so each kernel's signature compiles (or loads
+    from the cache) now: ``make setup`` runs it once, so the first demo, test run or
+    monitor start does not wait for the compiler. Returns the modules imported."""
+    import importlib
+
+    from piezowatch.monitor.pipeline import STAGE_REGISTRY
+
+    modules = sorted({spec.partition(":")[0] for spec in STAGE_REGISTRY.values()})
+    for name in modules:
+        importlib.import_module(name)
+    return modules
+
+
+if __name__ == "__main__":
+    print("kernels ready:", ", ".join(compile_all()))
