@@ -9,8 +9,9 @@ arrays, state in and out, as the rest of ``models``.
 Settings, and why:
 
 - ``cache=True``: compiled once per machine, into ``__pycache__`` beside the
-  source (or ``$NUMBA_CACHE_DIR``, which the systemd unit sets); a later
-  process loads the machine code in milliseconds.
+  source (or ``$NUMBA_CACHE_DIR``, which the systemd unit sets): the first
+  compile of all the kernels takes about 45 s on 2 cores (``make setup`` does
+  it, :func:`compile_all`), a later process loads them in about a second.
 - explicit signatures where the caller's dtypes are fixed: compiled (or loaded)
   when the module is imported, not inside the first window, so a live monitor
   does not stall on its first block and a benchmark does not time a compiler.
