@@ -104,8 +104,7 @@ class Frame(SampleBlock):
     @property
     def end_ns(self) -> int:
         """Event time just after the last sample (t0 of a gap-free successor)."""
-        # duration_ns written out: read per frame by the stream check.
-        return self.t0_ns + int(round(len(self.channels["voltage"]) * 1e9 / self.sample_rate_hz))
+        return self.t0_ns + self.duration_ns
 
     def t_ns(self) -> np.ndarray:
         """Event time of every sample, int64 ns."""

@@ -310,8 +310,6 @@ class CompensationStage:
         self.keepalive_ns = int(float(cfg.get("keepalive_s", 5.0)) * 1e9)
         self.fault_rule_names = tuple(cfg.get("fault_rules", DEFAULT_FAULT_RULES))
         self._fault_rules = None
-        self._env: dict[str, Any] = {}
-        self._env_for: Any = None         # the descriptor _env was built from
         self.fault_states: dict[str, dict[str, Any]] = {}
         self.pi = PIState()
         self.seq = 0
@@ -351,15 +349,8 @@ class CompensationStage:
             tables = engine.rule_tables((getattr(ctx, "config", None) or {}).get("rules"),
                                         getattr(ctx, "actuator_id", None))
             self._fault_rules = engine.compile_rules({n: t for n, t in tables.items() if n in self.fault_rule_names})
-        # The descriptor is frozen and replaced (not changed) on a meta message: its dict is
-        # built once per descriptor, not per window (evaluate only reads env).
-        d = ctx.descriptor
-        if self._env_for is not d:
-            self._env = {**d.to_dict(), "site": ctx.site, "actuator": ctx.actuator}
-            self._env_for = d
-        env = self._env
         # The rule engine runs after this stage; a mirror of the fault rules sees the same record.
-        self.fault_states, _ = engine.evaluate(self._fault_rules, self.fault_states, record, env, True)
+        self.fault_states, _ = engine.evaluate(self._fault_rules, self.fault_states, record, ctx.rule_env(), True)
         return firing + sorted(n for n, s in self.fault_states.items() if s.get("state") == "firing")
 
     # -- measured variable ------------------------------------------------------

@@ -87,7 +87,7 @@ class Forensics:
         if where is None:
             return _OTHER
         site, actuator, kind = where
-        return site, actuator, kind, self.workers == 1 or self._mine(site, actuator)
+        return site, actuator, kind, self._mine(site, actuator)
 
     def collect(self, outputs: Iterable[Output]) -> None:
         for out in outputs:
@@ -122,7 +122,8 @@ class Forensics:
         else:
             self.fleet.on_meta(site, actuator, parse_meta(data))  # a bad one is counted in fleet.bad_meta
 
-    def finish(self, inputs: list[dict[str, Any]]) -> dict[str, Any]:
+    def finish(self) -> dict[str, Any]:
+        """The report of what was fed, its ``inputs`` empty (the caller knows what it read)."""
         for aid, p in self.fleet.actuators.items():  # one by one: a stage raising loses its actuator's tail only
             try:
                 self.collect(p.finish())
@@ -137,7 +138,7 @@ class Forensics:
                               "bad_by_reason": c["bad_by_reason"], "samples": c["samples"],
                               "stream": p.stream.counters(), "descriptor": p.descriptor.to_dict(),
                               "series": rep.series(), "events": rep.events, "alerts": rep.alerts}
-        return {"version": 1, "inputs": inputs, "actuators": actuators,
+        return {"version": 1, "inputs": [], "actuators": actuators,
                 "other_messages": self.other_topics, "bad_meta": self.fleet.bad_meta,
                 "processing_errors": self.processing_errors}
 
@@ -178,7 +179,7 @@ def _analyse(files: list[Path], fleet: Fleet | None, worker: int, workers: int,
         advance(reports)
     read = [{"path": r.path, "messages": r.messages, "corrupt_records": r.corrupt_records,
              "cut_short": r.cut_short, "error": r.error} for r in reports]
-    return read, job.finish([])
+    return read, job.finish()
 
 
 def _worker(conn: Any, files: list[Path], fleet: Fleet | None, worker: int, workers: int,

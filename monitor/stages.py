@@ -34,10 +34,21 @@ class ActuatorContext:
     alerts: list[AlertEvent] = field(default_factory=list)       # transitions, drained by the pipeline
     commands: list[dict[str, Any]] = field(default_factory=list)  # cmd messages for the driver (CONTRACT section 3)
     config: dict[str, Any] = field(default_factory=dict)         # the [models]/[rules] config sections
+    _rule_env: tuple[Any, dict[str, Any]] | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def actuator_id(self) -> str:
         return f"{self.site}/{self.actuator}"
+
+    def rule_env(self) -> dict[str, Any]:
+        """What rule expressions read besides the record: the descriptor's fields, ``site`` and
+        ``actuator`` (read only). Built once per descriptor, which is frozen and replaced (not
+        changed) on a meta message, and shared by every stage that evaluates rules."""
+        cached = self._rule_env
+        if cached is None or cached[0] is not self.descriptor:
+            env = {**self.descriptor.to_dict(), "site": self.site, "actuator": self.actuator}
+            cached = self._rule_env = (self.descriptor, env)
+        return cached[1]
 
 
 class Stage(Protocol):

@@ -68,8 +68,7 @@ from piezowatch.rules.alert import SEVERITIES, AlertEvent
 
 _TOKEN = re.compile(r"\s*(?:(\d+\.?\d*(?:[eE][-+]?\d+)?|\.\d+(?:[eE][-+]?\d+)?)|([A-Za-z_][A-Za-z_0-9]*)|(==|!=|<=|>=|[-+*/()<>]))")
 _CMP: dict[str, Callable[[float, float], bool]] = {
-    ">": lambda a, b: a > b, ">=": lambda a, b: a >= b, "<": lambda a, b: a < b,
-    "<=": lambda a, b: a <= b, "==": lambda a, b: a == b, "!=": lambda a, b: a != b}
+    ">": operator.gt, ">=": operator.ge, "<": operator.lt, "<=": operator.le, "==": operator.eq, "!=": operator.ne}
 Lookup = Callable[[str], Any]
 
 
@@ -224,55 +223,17 @@ def _num(v: Any) -> float | None:
     return None if math.isnan(f) else f
 
 
-def _eval(node, lookup: Lookup):
-    kind = node[0]
-    if kind == "num":
-        return node[1]
-    if kind == "name":
-        return _num(lookup(node[1]))
-    if kind == "neg":
-        v = _eval(node[1], lookup)
-        return None if v is None else -v
-    if kind == "arith":
-        a, b = _eval(node[2], lookup), _eval(node[3], lookup)
-        if a is None or b is None:
-            return None
-        if node[1] == "+":
-            return a + b
-        if node[1] == "-":
-            return a - b
-        if node[1] == "*":
-            return a * b
-        return None if b == 0 else a / b
-    if kind == "cmp":
-        a, b = _eval(node[2], lookup), _eval(node[3], lookup)
-        return None if a is None or b is None else _CMP[node[1]](a, b)
-    if kind == "not":
-        v = _truth(_eval(node[1], lookup))
-        return None if v is None else not v
-    a = _truth(_eval(node[1], lookup))
-    if kind == "and":
-        if a is False:
-            return False
-        b = _truth(_eval(node[2], lookup))
-        return False if b is False else (None if a is None or b is None else True)
-    if a is True:  # "or"
-        return True
-    b = _truth(_eval(node[2], lookup))
-    return True if b is True else (None if a is None or b is None else False)
-
-
 def _truth(v: Any) -> bool | None:
     return None if v is None else bool(v)
 
 
 _ARITH: dict[str, Callable[[float, float], float]] = {"+": operator.add, "-": operator.sub, "*": operator.mul}
-_CMP_OP: dict[str, Callable[[float, float], bool]] = {
-    ">": operator.gt, ">=": operator.ge, "<": operator.lt, "<=": operator.le, "==": operator.eq, "!=": operator.ne}
 
 
 def _compile(node) -> Callable[[Lookup], Any]:
-    """The tree as a closure of ``lookup`` with exactly :func:`_eval`'s values (three-valued)."""
+    """The tree as a closure of ``lookup``, three-valued: None (unknown) for a missing or
+    non-numeric name, and for arithmetic on an unknown or a division by zero; ``and``/``or``
+    as Kleene's (tests/test_rules_engine.py pins it against a plain walk of the tree)."""
     kind = node[0]
     if kind == "num":
         c = node[1]
@@ -300,7 +261,7 @@ def _compile(node) -> Callable[[Lookup], Any]:
                 a, b = fa(lookup), fb(lookup)
                 return None if a is None or b is None or b == 0 else a / b
             return fdiv
-        op = _ARITH[node[1]] if kind == "arith" else _CMP_OP[node[1]]
+        op = _ARITH[node[1]] if kind == "arith" else _CMP[node[1]]
 
         def fbin(lookup):
             a, b = fa(lookup), fb(lookup)
@@ -664,20 +625,11 @@ class RuleEngineStage:
         aid = ctx.actuator_id if ctx is not None else None
         self.rules = compile_rules(rule_tables(cfg, aid, defaults))
         self.states: dict[str, dict[str, Any]] = {}
-        self._env: dict[str, Any] = {}
-        self._env_for: Any = None         # the descriptor _env was built from
 
     def process(self, window: Any, record: dict[str, Any], ctx: Any) -> None:
         if "t_ns" not in record:
             record["t_ns"] = window.mid_ns
-        # The descriptor is frozen and replaced (not changed) on a meta message: its dict is
-        # built once per descriptor, not per window (evaluate only reads env).
-        d = ctx.descriptor
-        if self._env_for is not d:
-            self._env = {**d.to_dict(), "site": ctx.site, "actuator": ctx.actuator}
-            self._env_for = d
-        env = self._env
-        self.states, events = evaluate(self.rules, self.states, record, env, self.emit_pending)
+        self.states, events = evaluate(self.rules, self.states, record, ctx.rule_env(), self.emit_pending)
         ctx.alerts.extend(events)
         firing = pending = 0
         for s in self.states.values():

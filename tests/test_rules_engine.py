@@ -7,6 +7,7 @@ import pytest
 
 from piezowatch.models.descriptor import Descriptor
 from piezowatch.monitor.stages import ActuatorContext
+from piezowatch.rules import engine
 from piezowatch.rules.engine import (Expr, RuleEngineStage, RuleError, compile_rules, evaluate, load_defaults,
                                      rule_tables)
 
@@ -189,11 +190,49 @@ def test_stage_healthy_record_stream_raises_nothing():
     assert ctx.alerts == []
 
 
+def _eval(node, lookup):
+    """The reference semantics: a plain walk of the tree (the engine compiles it to closures)."""
+    kind = node[0]
+    if kind == "num":
+        return node[1]
+    if kind == "name":
+        return engine._num(lookup(node[1]))
+    if kind == "neg":
+        v = _eval(node[1], lookup)
+        return None if v is None else -v
+    if kind == "arith":
+        a, b = _eval(node[2], lookup), _eval(node[3], lookup)
+        if a is None or b is None:
+            return None
+        if node[1] == "+":
+            return a + b
+        if node[1] == "-":
+            return a - b
+        if node[1] == "*":
+            return a * b
+        return None if b == 0 else a / b
+    if kind == "cmp":
+        a, b = _eval(node[2], lookup), _eval(node[3], lookup)
+        return None if a is None or b is None else engine._CMP[node[1]](a, b)
+    if kind == "not":
+        v = engine._truth(_eval(node[1], lookup))
+        return None if v is None else not v
+    a = engine._truth(_eval(node[1], lookup))
+    if kind == "and":
+        if a is False:
+            return False
+        b = engine._truth(_eval(node[2], lookup))
+        return False if b is False else (None if a is None or b is None else True)
+    if a is True:  # "or"
+        return True
+    b = engine._truth(_eval(node[2], lookup))
+    return True if b is True else (None if a is None or b is None else False)
+
+
 def test_compiled_expressions_match_the_tree_walk():
     # Expr compiles its tree to closures; the values (three-valued, None for unknown) must be
     # exactly the tree walk's, the reference semantics, for every operator and unknown input.
     import itertools
-    from piezowatch.rules.engine import _eval
     srcs = ["a > b", "a >= 1 and b < 2", "not a or b == 0", "a / b > 1", "-a + b * 2 - 1", "a != b",
             "(a > 0 or b > 0) and not (a <= b)", "a - b / 0", "true and a", "false or b", "a",
             "(a < b) < 3", "a + 1 > b and b > 0 or a == 2"]
