@@ -738,14 +738,14 @@ def window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[flo
     """All features of one window (see the module docstring for the keys).
 
     ``derived``, when given (the stage passes ``Window.derived``), receives arrays later
-    stages of the same window may reuse instead of recomputing: ``dvdt_v_per_s``
-    (:func:`dvdt` of the whole window), ``cycles`` (the window's
-    :class:`~piezowatch.models.cycles.Cycles`, once segmented), and when the cycle fit ran ``fit_span`` (first
-    and end sample of the complete cycles it covered), ``mains_wave_a`` (the fitted
-    mains pickup over that span) and ``current_fit``: the fit for the diagnostics stage
+    stages of the same window may reuse instead of recomputing: once the window is known
+    finite, ``dvdt_v_per_s`` (:func:`dvdt` of the whole window, slow drives included) and
+    ``cycles`` (the window's :class:`~piezowatch.models.cycles.Cycles`), and when the cycle
+    fit ran ``current_fit``: the fit for the diagnostics stage
     (:func:`piezowatch.models.diagnostics.fit_from_features`): its ``coef``, ``mains_hz``
-    fitted (of ``mains_considered_hz``), ``span``, ``v_mean_span_v``, ``model_rms_a``,
-    ``residual_rms_a``, ``mains_wave_span_a`` (= ``mains_wave_a``), the window's ``n``,
+    fitted (of ``mains_considered_hz``), ``span`` (first and end sample of the complete
+    cycles it covered), ``v_mean_span_v``, ``model_rms_a``, ``residual_rms_a``,
+    ``mains_wave_span_a`` (the fitted mains pickup over that span), the window's ``n``,
     ``fs``, ``v_sum`` and its V and i smoothed by the fit's 3-tap kernel (``v_smooth``,
     ``i_smooth``), ``dvdt_ss_fitted`` (the sum of ``dvdt_v_per_s``² over samples 2..n-3)
     and ``v_smooth_ss`` (that of ``v_smooth``² over all n); and whenever every sample is
@@ -775,6 +775,7 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
         return _none_features(v[np.isfinite(v)], i[np.isfinite(i)])
     cyc = _segment(v, fs, 0.1, min_vpp_v)       # v is float64 and finite (above)
     if derived is not None:
+        derived["dvdt_v_per_s"] = dv
         derived["cycles"] = cyc
         derived["window_extremes"] = ((v_hi, v_lo), (i_hi, i_lo))
     if cyc.n_cycles < 2:
@@ -784,8 +785,6 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
     hz = cyc.drive_hz
     fit = fit_current_model(vs, is_, fs, hz, mains_hz)
     if derived is not None:
-        derived["dvdt_v_per_s"] = dv
-        derived["fit_span"], derived["mains_wave_a"] = (b0, b1), fit["mains_wave_a"]
         derived["current_fit"] = {
             "n": v.size, "fs": fs, "span": (b0, b1), "mains_considered_hz": tuple(mains_hz),
             "mains_hz": tuple(fit["mains_hz"]), "coef": fit["coef"], "v_mean_span_v": fit["v_mean_v"],
