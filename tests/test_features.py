@@ -12,7 +12,7 @@ import pytest
 
 from piezowatch.models.cycles import per_cycle_range, segment_cycles
 from piezowatch.models.descriptor import Descriptor
-from piezowatch.models.features import FEATURE_KEYS, FeatureStage, cycle_features, window_features
+from piezowatch.models.features import FEATURE_KEYS, FeatureStage, _moving_mean, cycle_features, window_features
 from piezowatch.models.window import Window
 from piezowatch.monitor.stages import ActuatorContext
 
@@ -175,8 +175,8 @@ def _median3_reference(v):
 
 
 def test_segmentation_matches_the_filtered_signal_reference():
-    # segment_cycles never forms the 3-sample median whole (majority of thresholds, median at
-    # the crossings only): its cycles must be those of the filtered signal, crossing by crossing.
+    # segment_cycles never stores the 3-sample median (it takes it sample by sample as it codes
+    # each sample's level): its cycles must be those of the filtered signal, crossing by crossing.
     rng = np.random.default_rng(7)
     for kind, hz in (("sine", 100.0), ("triangle", 333.0), ("trapezoid", 17.0)):
         v, _ = actuator(kind, hz, 200.0)
@@ -204,8 +204,17 @@ def test_segmentation_matches_the_filtered_signal_reference():
         assert np.allclose(seg.crossings_s, [cross[n] for n in keep], rtol=0, atol=1e-12)
 
 
+def _moving_average(x, n):
+    """Mean of each n samples, as long as x, the ends padded by the first and last mean."""
+    if n <= 1:
+        return x
+    y = _moving_mean(np.ascontiguousarray(x, dtype=np.float64), n)
+    pad = n - 1
+    return np.concatenate((np.full(pad // 2, y[0]), y, np.full(pad - pad // 2, y[-1])))
+
+
 def test_cycle_ipp_is_the_range_of_the_padded_moving_average():
-    from piezowatch.models.features import _moving_average
+    assert _moving_average(np.array([0.0, 3.0, 6.0, 9.0, 12.0]), 3).tolist() == [3.0, 3.0, 6.0, 9.0, 9.0]
     v, i = actuator("triangle", 150.0, 180.0, c_f=1e-6, noise_a=1e-3, seed=4)
     seg = segment_cycles(v, FS)
     c = cycle_features(v, i, FS, seg)

@@ -28,7 +28,8 @@ def _majority(x):
 
 
 def segment_reference(v, fs, hysteresis_frac=0.1, min_vpp_v=1.0):
-    """The vectorised segmentation (bounds, crossings, mid, half) the kernel replaced."""
+    """The segmentation (bounds, crossings, mid, half) in numpy, from an intermediate rewrite
+    before the kernel: the reference the kernel is pinned to."""
     n = v.size
     vp = np.empty(n + 2)
     vp[1:-1] = v
@@ -263,7 +264,7 @@ def test_small_kernels_are_their_numpy_rules():
         for w in (1, 2, 3, 8, 9, 40):
             if w <= n:
                 want = np.convolve(x, np.full(w, 1.0 / w), mode="valid")
-                np.testing.assert_allclose(fe._moving_average(x, w, pad=False), want, rtol=1e-12, atol=1e-13)
+                np.testing.assert_allclose(fe._moving_mean(x, w), want, rtol=1e-12, atol=1e-13)
     g = rng.standard_normal((7, 7))
     g = g @ g.T * np.outer(np.logspace(-6, 6, 7), np.logspace(-6, 6, 7))
     r = rng.standard_normal(7)
@@ -326,9 +327,9 @@ def test_cycle_kernel_is_the_numpy_rule(k):
             np.testing.assert_allclose(got[3], want[3], rtol=1e-12, atol=tol)
             assert abs(got[4][3] - want[4][3]) <= 1e-12 * abs(want[4][3]) + tol
             np.testing.assert_allclose(got[4][7:], want[4][7:], rtol=1e-9, atol=1e-18)
-    c = fe.cycle_features(v, i, FS, seg)                           # the public wrapper, same values
-    assert np.array_equal(c["vpp_v"], fe._cycle_kernel(v, i, np.zeros(v.size), seg.bounds, seg.crossings_s, 0, FS,
-                                                       fe._average_len(FS, seg.drive_hz, v.size))[2])
+    c = fe.cycle_features(v, i, FS, seg)                           # the public wrapper: the numpy rule's Vpp
+    assert np.array_equal(c["vpp_v"], cycle_summary_reference(v, i, np.zeros(v.size), seg.bounds, seg.crossings_s, 0,
+                                                              FS, fe._average_len(FS, seg.drive_hz, v.size))[2])
 
 
 def test_short_moving_mean_sums_in_sample_order():

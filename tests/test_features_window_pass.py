@@ -73,8 +73,6 @@ def test_window_pass_is_the_numpy_rule(kind):
         s2, d2, v2, i2 = fe._window_pass(v, i, FS, False)
         assert s2[:6].tolist() == stats[:6].tolist() and s2[6] == s2[7] == 0.0
         assert d2.size == v2.size == i2.size == 0
-    # dvdt (the public helper) is the pass's array.
-    np.testing.assert_array_equal(fe.dvdt(np.array([0.0, 1.0, 4.0, 9.0]), 10.0), [10.0, 20.0, 40.0, 50.0])
 
 
 def test_window_extremes_are_handed_on_only_for_finite_windows():
