@@ -73,8 +73,8 @@ def select_kth(a, k):
     pseudo-random pivot (fixed seed: deterministic; a drive's samples come in order) whose
     passes have no data-dependent branch: a count of the values below and equal to the
     pivot, then a compaction of the side holding rank k to the front. Comparisons that
-    branch (Hoare's scheme) mispredict on about half of a noisy signal's samples, and
-    quantised samples (many equal values) end at the first pivot of their value.
+    branch (Hoare's scheme) mispredict often on a noisy signal (which side a sample falls
+    on is random from one sample to the next), and quantised samples (many equal values) end at the first pivot of their value.
 
     >>> float(select_kth(np.array([5.0, 1.0, 4.0, 2.0, 3.0]), 1))
     2.0
@@ -166,6 +166,12 @@ def _sift_down(heap, q, h):
 
 
 @kernel
+def _med3(a, b, c):
+    """The median of a, b and c: max(min(a, b), min(max(a, b), c))."""
+    return max(min(a, b), min(max(a, b), c))
+
+
+@kernel
 def _med3_at(v, k):
     """The 3-sample median of ``v`` at k, ``v`` padded by its end values (the median of (a, a, b)
     is a: the ends are kept)."""
@@ -173,7 +179,7 @@ def _med3_at(v, k):
     a = v[k - 1] if k > 0 else v[0]
     b = v[k]
     c = v[k + 1] if k < n - 1 else v[n - 1]
-    return max(min(a, b), min(max(a, b), c))
+    return _med3(a, b, c)
 
 
 _HIGH, _LOW, _NEG = 1, 2, 4                      # above mid + h, below mid - h, at or below mid
@@ -196,7 +202,10 @@ def _segment_kernel(v, sample_rate_hz, hysteresis_frac, min_vpp_v):
     thresholds).
     """
     n = v.size
-    st = max(1, n // 4096)                       # levels from a subsample: same answer, 4x cheaper
+    # The levels from every st-th median sample (all of them below 8192 samples, else 4096 to
+    # 6144 of them): the subsample's 0.5 and 99.5 percentiles, an estimate of the whole
+    # window's (exact when st is 1) at a fraction of the selection's cost.
+    st = max(1, n // 4096)
     sub = np.empty((n + st - 1) // st)
     for s in range(sub.size):
         sub[s] = _med3_at(v, s * st)
@@ -210,9 +219,8 @@ def _segment_kernel(v, sample_rate_hz, hysteresis_frac, min_vpp_v):
     up_v, down_v = mid + h, mid - h
     code = np.empty(n, dtype=np.uint8)
     code[0] = _level_code(_med3_at(v, 0), up_v, down_v, mid)
-    for k in range(1, n - 1):                    # no end clamps inside: a loop the compiler vectorises
-        a, b, c = v[k - 1], v[k], v[k + 1]
-        code[k] = _level_code(max(min(a, b), min(max(a, b), c)), up_v, down_v, mid)
+    for k in range(1, n - 1):                    # no end clamps inside: no branch, vectorisable
+        code[k] = _level_code(_med3(v[k - 1], v[k], v[k + 1]), up_v, down_v, mid)
     code[n - 1] = _level_code(_med3_at(v, n - 1), up_v, down_v, mid)
     # An edge: the first sample above mid + h after the last sample beyond a threshold was
     # below mid - h (the state before the first such sample is unknown). The cycle starts
@@ -239,7 +247,7 @@ def _segment_kernel(v, sample_rate_hz, hysteresis_frac, min_vpp_v):
                 x0, x1 = _med3_at(v, j) - mid, _med3_at(v, j + 1) - mid
                 frac = min(max(-x0 / (x1 - x0), 0.0), 1.0)
                 b = j + 1
-                if n_edges == 0 or b - prev_bound > 1:
+                if b - prev_bound > 1:          # prev_bound starts at -2: the first is kept
                     bounds[n_kept] = b
                     cross[n_kept] = (j + frac) / sample_rate_hz
                     n_kept += 1
@@ -252,7 +260,10 @@ def _segment_kernel(v, sample_rate_hz, hysteresis_frac, min_vpp_v):
     return bounds[:n_kept].copy(), cross[:n_kept].copy(), mid, half
 
 
-def segment_cycles(voltage_v: np.ndarray, sample_rate_hz: float, hysteresis_frac: float = 0.1,
+HYSTERESIS_FRAC = 0.1                            # of the half-amplitude (module docstring)
+
+
+def segment_cycles(voltage_v: np.ndarray, sample_rate_hz: float, hysteresis_frac: float = HYSTERESIS_FRAC,
                    min_vpp_v: float = 1.0) -> Cycles:
     """Cut ``voltage_v`` into complete cycles at its rising mid-level crossings."""
     v = np.ascontiguousarray(voltage_v, dtype=np.float64)

@@ -51,8 +51,8 @@ from typing import Any
 
 import numpy as np
 
-from piezowatch.models.cycles import (Cycles, _segment, ranges_padded, segment_cycles,
-                                      select_extreme, select_kth)
+from piezowatch.models.cycles import (HYSTERESIS_FRAC, Cycles, _med3, _segment, ranges_padded,
+                                      segment_cycles, select_extreme, select_kth)
 from piezowatch.models.jit import kernel
 from piezowatch.models.window import Window
 
@@ -65,6 +65,12 @@ def _tap3(a, b, c):
     """The 3-tap kernel (1/6, 2/3, 1/6): it matches the central difference's response on V to
     second order, so a current smoothed by it and dV/dt agree."""
     return a * (1 / 6) + b * (2 / 3) + c * (1 / 6)
+
+
+@kernel
+def _d2(vp, vt, vn):
+    """|d²V| [V] at a sample from V there (``vt``) and at its neighbours: |(vn - vt) - vt + vp|."""
+    return abs(((vn - vt) - vt) + vp)
 
 
 @kernel("float64[::1](float64[::1])")
@@ -96,8 +102,9 @@ def _moving_mean(x, n):
     y = np.empty(max(m, 0))
     if n <= 8:
         # Always 8 terms, those past the n-th weighted 0 (a finite x·0 added changes no sum):
-        # a fixed expression the compiler vectorises over the samples, where a loop over the n
-        # terms per sample was not. Each mean is still summed in the order of its samples.
+        # a fixed expression per sample, no inner loop over the n terms, so the compiler is
+        # free to vectorise over the samples. Each mean is still summed in the order of its
+        # samples.
         w = 1.0 / n
         c = np.zeros(8)
         c[:n] = w
@@ -119,22 +126,6 @@ def _moving_mean(x, n):
     for t in range(m):
         y[t] = (c[t + n] - c[t]) / n
     return y
-
-
-def _moving_average(x: np.ndarray, n: int, pad: bool = True) -> np.ndarray:
-    """Mean of each n samples; ``pad``: as long as x, the ends padded by the first and last
-    mean (else the n - 1 shorter "valid" part).
-
-    >>> _moving_average(np.array([0.0, 3.0, 6.0, 9.0, 12.0]), 3)
-    array([3., 3., 6., 9., 9.])
-    """
-    if n <= 1:
-        return x
-    y = _moving_mean(np.ascontiguousarray(x, dtype=np.float64), n)
-    if not pad:
-        return y
-    pad = n - 1
-    return np.concatenate((np.full(pad // 2, y[0]), y, np.full(pad - pad // 2, y[-1])))
 
 
 def _mains_terms(drive_hz: float, mains_hz: tuple[float, ...], span_s: float, fs: float) -> list[float]:
@@ -213,13 +204,13 @@ def _mains_block(n: int, fs: float, mains: tuple[float, ...]) -> tuple[np.ndarra
     return hit
 
 
-@kernel("Tuple((float64[::1], int64))(float64[:, ::1], float64[::1], float64[::1])")
+@kernel("Tuple((float64[::1], int64, float64[::1]))(float64[:, ::1], float64[::1], float64[::1])")
 def _solve_scaled(gram, rhs, scale):
     """Solve ``gram @ x = rhs`` with the columns divided by ``scale`` (empty: the root of the
     diagonal, 1 where it is 0) by Gaussian elimination with partial pivoting (LAPACK gesv's
-    method); (x, status): 0 solved, 1 exactly singular, 2 a non-finite scaled entry (no
-    answer). A kernel: 3..7 unknowns, where a LAPACK call's wrapper costs more than the
-    elimination.
+    method); (x, status, 1 / scale): status 0 solved, 1 exactly singular, 2 a non-finite
+    scaled entry (no answer). A kernel: 3..7 unknowns are so little arithmetic that a LAPACK
+    call through numpy would be mostly the call's own overhead.
     """
     k = rhs.size
     s = np.empty(k)
@@ -239,14 +230,14 @@ def _solve_scaled(gram, rhs, scale):
         b[r] = rhs[r] * s[r]
         finite &= np.isfinite(b[r])
     if not finite:
-        return b, 2
+        return b, 2, s
     for c in range(k):
         p = c                                    # the largest pivot of the column
         for r in range(c + 1, k):
             if abs(g[r, c]) > abs(g[p, c]):
                 p = r
         if g[p, c] == 0.0:
-            return b, 1
+            return b, 1, s
         if p != c:
             for q in range(k):
                 g[c, q], g[p, q] = g[p, q], g[c, q]
@@ -262,7 +253,7 @@ def _solve_scaled(gram, rhs, scale):
         for q in range(r + 1, k):
             acc -= g[r, q] * x[q]
         x[r] = acc / g[r, r]
-    return x * s, 0
+    return x * s, 0, s
 
 
 _NO_SCALE = np.zeros(0)
@@ -278,16 +269,12 @@ def solve_normal(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray | None = N
     """
     gram = np.ascontiguousarray(gram, dtype=np.float64)
     rhs = np.ascontiguousarray(rhs, dtype=np.float64)
-    x, status = _solve_scaled(gram, rhs, _NO_SCALE if scale is None else np.ascontiguousarray(scale, dtype=np.float64))
+    x, status, s = _solve_scaled(gram, rhs, _NO_SCALE if scale is None else np.ascontiguousarray(scale, dtype=np.float64))
     if status == 2:
         # Overflowed sums (absurd sample rates or values): no answer, and LAPACK's lstsq can
         # loop for ever on NaN input.
         return np.full(rhs.shape, np.nan)
-    if status == 1:
-        if scale is None:
-            scale = np.sqrt(gram.diagonal())
-            scale[scale == 0] = 1.0
-        s = 1.0 / scale
+    if status == 1:                              # s: the kernel's column scaling
         x = np.linalg.lstsq(gram * np.multiply.outer(s, s), rhs * s, rcond=None)[0] * s
     return x
 
@@ -297,9 +284,8 @@ def _subsample(v, i, t, half_fs, inv_fs, dev4, d24, step4):
     """At sample t (entry (t - 2) / 4) of the fit's subsamples: the current's distance from
     its 3-sample median [A], |d²V| [V] and the half two-sample step [V]."""
     q = (t - 2) // 4
-    ip, ic, inx = i[t - 1], i[t], i[t + 1]
-    dev4[q] = abs(ic - max(min(ip, ic), min(max(ip, ic), inx)))
-    d24[q] = abs(((v[t + 1] - v[t]) - v[t]) + v[t - 1])
+    dev4[q] = abs(i[t] - _med3(i[t - 1], i[t], i[t + 1]))
+    d24[q] = _d2(v[t - 1], v[t], v[t + 1])
     step4[q] = abs((v[t + 1] - v[t - 1]) * half_fs) * inv_fs
 
 
@@ -362,7 +348,7 @@ def _fit_rows(v, i, fs, offset, a):
     step99 = select_extreme(step4, ns - 1 - int(0.99 * (ns - 1)), True)
     thr2 = max(0.5 * step99, 8 * (1.4826 * select_kth(d24, ns // 2)), 1e-12)
     # Pass 2: the rows, and each row's flag (a spike or a corner at its sample) as a byte: no
-    # reduction and no branch in the loop, so the compiler vectorises it.
+    # reduction and no branch in the loop, so the compiler is free to vectorise it.
     for r in range(4):
         a[r, 0] = a[r, 1] = a[r, n - 2] = a[r, n - 1] = 0.0
     bad = np.empty(m, dtype=np.uint8)
@@ -374,9 +360,7 @@ def _fit_rows(v, i, fs, offset, a):
         a[1, t] = _tap3(vp, vt, vn) - v_mean
         a[2, t] = offset
         a[3, t] = _tap3(ip, ic, inx)
-        dev = abs(ic - max(min(ip, ic), min(max(ip, ic), inx)))
-        d2 = abs(((vn - vt) - vt) + vp)
-        bad[u] = (dev > thr) | (d2 > thr2)
+        bad[u] = (abs(ic - _med3(ip, ic, inx)) > thr) | (_d2(vp, vt, vn) > thr2)
     # The smoothed V's sum of squares about its mean, in 4 interleaved partial sums.
     w0 = w1 = w2 = w3 = 0.0
     vc = a[1]
@@ -436,8 +420,9 @@ def _normal_equations(a, rows, bb, out, offset):
             bj = rows[j, u + 2]
             for c in range(nm):
                 pm[j, c] += bj * rows[c, u + 2]
-    # a[:3] @ a.T: a product of two different shapes runs as a general product; a @ a.T
-    # would be BLAS's symmetric rank-k update, 5x slower on a thin matrix.
+    # a[:3] @ a.T: a product of two different shapes runs as a general product (gemm); a @ a.T
+    # can be taken for BLAS's symmetric rank-k update (syrk), which suits a thin matrix
+    # like this one (4 rows, thousands of columns) worse.
     g3 = np.dot(a[:3], a.T)                      # (dV/dt, V, 1) x (dV/dt, V, 1, i)
     gram = np.empty((k, k))
     rhs = np.empty(k)
@@ -582,8 +567,7 @@ def _average_len(fs: float, drive_hz: float, n: int) -> int:
     return min(max(1, int(round(fs / max(drive_hz, 1e-9) / 40))), n)
 
 
-def cycle_features(v: np.ndarray, i: np.ndarray, fs: float, cycles: Cycles | None = None,
-                   i_clean: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def cycle_features(v: np.ndarray, i: np.ndarray, fs: float, cycles: Cycles | None = None) -> dict[str, np.ndarray]:
     """Per drive cycle: start time [s from window start], period, Vpp, Ipp (arrays).
 
     >>> fs = 10_000.0; t = np.arange(5000) / fs
@@ -596,7 +580,7 @@ def cycle_features(v: np.ndarray, i: np.ndarray, fs: float, cycles: Cycles | Non
     if cyc.n_cycles < 1:
         z = np.zeros(0)
         return {"t_s": z, "period_s": z, "vpp_v": z, "ipp_a": z}
-    ic = np.ascontiguousarray(i if i_clean is None else i_clean, dtype=np.float64)
+    ic = np.ascontiguousarray(i, dtype=np.float64)
     t_s, period, vpp, ipp, _ = _cycle_kernel(np.ascontiguousarray(v, dtype=np.float64), ic, np.zeros(ic.size),
                                              np.ascontiguousarray(cyc.bounds, dtype=np.int64),
                                              np.ascontiguousarray(cyc.crossings_s, dtype=np.float64), 0,
@@ -773,7 +757,7 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
     exact = math.isfinite(sv + si)
     if not (exact or (bool(np.all(np.isfinite(v))) and bool(np.all(np.isfinite(i))))):
         return _none_features(v[np.isfinite(v)], i[np.isfinite(i)])
-    cyc = _segment(v, fs, 0.1, min_vpp_v)       # v is float64 and finite (above)
+    cyc = _segment(v, fs, HYSTERESIS_FRAC, min_vpp_v)   # v is float64 and finite (above)
     if derived is not None:
         derived["dvdt_v_per_s"] = dv
         derived["cycles"] = cyc
