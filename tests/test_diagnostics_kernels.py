@@ -284,13 +284,12 @@ def test_window_mains_matches_numpy(kind):
             for used in ([], [0, 1], [2, 3], [0, 1, 2, 3]):
                 idx = np.array(used, dtype=np.intp)
                 r = rng.standard_normal(idx.size) * 1e-3
-                span = rng.standard_normal(b1 - b0) * 1e-3 if used else np.zeros(b1 - b0)
-                if not used:
-                    b0 = b1 = 0
-                    span = dg._EMPTY
+                # Local names: every (span, used) case runs (no rows: no span, as the caller has it).
+                s0, s1 = (b0, b1) if used else (0, 0)
+                span = rng.standard_normal(s1 - s0) * 1e-3 if used else dg._EMPTY
                 i0 = 1e-4 if kind != "constant" else 0.0123
-                w, ic, ss = dg._window_mains(isf, span, b0, b1, r, idx, mains.rows, i0)
-                wr, icr, ssr = _window_mains_numpy(isf, span, b0, b1, r, idx, mains.rows, i0)
+                w, ic, ss = dg._window_mains(isf, span, s0, s1, r, idx, mains.rows, i0)
+                wr, icr, ssr = _window_mains_numpy(isf, span, s0, s1, r, idx, mains.rows, i0)
                 np.testing.assert_allclose(w, wr, rtol=1e-13, atol=1e-18)
                 np.testing.assert_allclose(ic, icr, rtol=1e-13, atol=1e-15)
                 assert ss == pytest.approx(ssr, rel=1e-12, abs=1e-30)
