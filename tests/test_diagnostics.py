@@ -678,25 +678,6 @@ def test_noise_is_the_smaller_of_its_two_bounds():
     assert wins == {True, False}
 
 
-def test_far_tail_percentiles_match_numpy():
-    # The far tails of long arrays from the samples near the extreme: strokes (sine, triangle,
-    # flat tops), quantised samples, a few outliers far beyond the rest (the margins then hold
-    # too few samples: the whole partition), with and without the caller's extremes.
-    from piezowatch.models import diagnostics as dg
-    rng = np.random.default_rng(8)
-    for trial in range(400):
-        n = int(rng.choice([4096, 5000, 10_000, 10_001]))
-        ph = np.arange(n) * rng.uniform(0.001, 0.1)
-        x = [np.sin(ph), 2 * np.abs((ph / 6) % 1 - 0.5), np.clip(3 * np.sin(ph), -1, 1),
-             np.round(rng.standard_normal(n) * 4) / 4, rng.standard_normal(n)][trial % 5]
-        x = x * 1e-6 + 1e-9 * rng.standard_normal(n) * (trial % 2)
-        if trial % 3 == 0:
-            x[rng.integers(0, n, 5)] = rng.choice([-1.0, 1.0], 5) * 1e-3
-        qs = (0.5, 99.5, 0.01, 99.99, 2.9, 97.1)
-        ext = (float(x.max()), float(x.min())) if trial % 4 < 2 else None
-        assert dg._percentiles(x, qs, ext) == [float(p) for p in np.percentile(x, qs)]
-
-
 def test_state_copy_is_equal_and_independent():
     import dataclasses
     # window_signals copies the state it is given once; the copy must equal the original

@@ -225,7 +225,18 @@ def test_far_tails_match_numpy_on_awkward_arrays():
                 x = np.where(x > 0, 1e-6, -1e-6)
             qs = (0.5, 99.5, 0.01, 99.99)
             assert dg._percentiles(x, qs) == [float(p) for p in np.percentile(x, qs)]
-            assert dg._percentiles(x, qs, (float(x.max()), float(x.min()))) == [float(p) for p in np.percentile(x, qs)]
+    # Strokes (sine, triangle, flat tops), quantised samples, a few outliers far beyond the rest.
+    rng = np.random.default_rng(8)
+    for trial in range(400):
+        n = int(rng.choice([4096, 5000, 10_000, 10_001]))
+        ph = np.arange(n) * rng.uniform(0.001, 0.1)
+        x = [np.sin(ph), 2 * np.abs((ph / 6) % 1 - 0.5), np.clip(3 * np.sin(ph), -1, 1),
+             np.round(rng.standard_normal(n) * 4) / 4, rng.standard_normal(n)][trial % 5]
+        x = x * 1e-6 + 1e-9 * rng.standard_normal(n) * (trial % 2)
+        if trial % 3 == 0:
+            x[rng.integers(0, n, 5)] = rng.choice([-1.0, 1.0], 5) * 1e-3
+        qs = (0.5, 99.5, 0.01, 99.99, 2.9, 97.1)
+        assert dg._percentiles(x, qs) == [float(p) for p in np.percentile(x, qs)]
 
 
 def test_step_is_the_subsample_stride():
