@@ -88,6 +88,7 @@ from piezowatch.models.cycles import select_extreme
 from piezowatch.models.jit import kernel
 
 # _smooth3: the 3-tap kernel matching the central difference's response on V (2nd order).
+from piezowatch.models.features import _mains_block as _features_mains_block
 from piezowatch.models.features import _section, _smooth3, solve_normal
 
 DEFAULTS: dict[str, Any] = {
@@ -182,19 +183,21 @@ _MAINS_BLOCKS: dict[tuple, _Mains] = {}
 
 
 def _mains_block(n: int, fs: float, mains_hz: tuple) -> _Mains:
-    """The mains rows for n samples at fs (cached: windows repeat sizes)."""
+    """The mains rows for n samples at fs (cached: windows repeat sizes): the features stage's
+    block (:func:`piezowatch.models.features._mains_block`: the same rows and Gram) of the
+    frequencies below Nyquist, and what the fit here needs of it besides."""
     key = (n, fs, mains_hz)
     hit = _MAINS_BLOCKS.get(key)
     if hit is None:
-        ph = [2 * np.pi * m * (np.arange(n) / fs) for m in mains_hz if m < fs / 2]
-        rows = np.array([f(p) for p in ph for f in (np.sin, np.cos)]).reshape(-1, n)
+        rows_f, gram_u = _features_mains_block(n, fs, tuple(m for m in mains_hz if m < fs / 2))
+        rows = rows_f.view()                     # read-only here, the features stage's untouched
         rms = np.array([math.sqrt(float(r @ r) / n) if n else 0.0 for r in rows])
         ru = np.ascontiguousarray(rows[:, 2:n - 2])
         ends_idx = np.r_[np.arange(min(2, n)), np.arange(max(2, n - 2), n)]
-        hit = _Mains(rows, ru, rms, ru @ ru.T, ru.sum(axis=1), ends_idx, rows[:, ends_idx])
+        hit = _Mains(rows, ru, rms, gram_u.view(), ru.sum(axis=1), ends_idx, rows[:, ends_idx])
         for f in dataclasses.fields(hit):
             getattr(hit, f.name).flags.writeable = False
-        if len(_MAINS_BLOCKS) > 16:           # ~0.6 MB each at 10k samples
+        if len(_MAINS_BLOCKS) > 16:           # each holds the rows' fitted samples again (rows_u)
             _MAINS_BLOCKS.clear()
         _MAINS_BLOCKS[key] = hit
     return hit
