@@ -368,8 +368,8 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     computed (the features stage's ``dvdt_v_per_s``).
 
     Returns ``c_f``, ``g_s``, ``i0_a``, ``i0_fitted``, ``noise_a``, ``dv``
-    (dV/dt), ``vac`` (the smoothed V - V̄, the column G multiplies; also
-    ``vcol``), ``i_clean`` (smoothed current less the mains wave),
+    (dV/dt), ``rms_dv`` (its rms over the fitted samples), ``vac`` (the smoothed V - V̄,
+    the column G multiplies), ``i_clean`` (smoothed current less the mains wave),
     ``mains_wave_a`` (the fitted mains pickup, zeros without a mains column),
     ``model_rms_a`` and ``residual_rms_a`` (rms of ``C·dv + G·vac`` and of
     ``i_clean - C·dv - G·vac - I0`` over the samples the fit uses) and
@@ -499,7 +499,7 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     model_ms = float(cb @ g_bb @ cb) / m_use if m_use else 0.0
     res_ms = (float(yu @ yu) - 2 * float(coef @ rhs) + float(coef @ gram @ coef)) / m_use if m_use else 0.0
     return {"c_f": float(coef[0]), "g_s": float(coef[1]), "i0_a": i0, "i0_fitted": fit_i0, "dv": dv,
-            "vac": vac, "vcol": vac, "i_clean": isf - mains_wave, "mains_wave_a": mains_wave,
+            "rms_dv": rms_dv, "vac": vac, "i_clean": isf - mains_wave, "mains_wave_a": mains_wave,
             "noise_a": noise_a, "model_rms_a": _sqrt0(model_ms), "residual_rms_a": _sqrt0(res_ms),
             "v_mean_v": sum_v / n if n else 0.0}
 
@@ -923,7 +923,8 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     dv, ic = fit["dv"], fit["i_clean"]
     out.update(diag_capacitance_f=c_fit, diag_conductance_s=g, current_noise_a=noise)
     # rms of dV/dt over the fitted samples and of the column G multiplies (the smoothed V - V̄).
-    rms_dv = fit["rms_dv"] if "rms_dv" in fit else _rms(dv[2:-2])
+    # (fit_capacitor's rms of V - V̄ from its normal equations differs in the last bits: not used.)
+    rms_dv = fit["rms_dv"]
     rms_vac = fit["rms_vac"] if "rms_vac" in fit else _rms(fit["vac"])
     w_eff = rms_dv / rms_vac if rms_vac > 0 else 0.0
     c_ref = st.c_ref_f if st.c_ref_f is not None else c_nominal_f
