@@ -743,12 +743,31 @@ def _stuck(x: np.ndarray, extremes: tuple[float, float] | None = None) -> bool:
     return hi - lo == 0.0
 
 
+@kernel("intp(float64[::1], float64, float64, intp)")
+def _samples_in_runs(x, level, tol, min_run):
+    """Samples of ``x`` within ``tol`` of ``level`` (``|x - level| <= tol``; ``tol`` 0: equal to
+    it, for finite ``x``) in runs of at least ``min_run``. A kernel: one pass, no masks."""
+    tot = 0
+    run = 0
+    for e in x:
+        if abs(e - level) <= tol:
+            run += 1
+        else:
+            if run >= min_run:
+                tot += run
+            run = 0
+    if run >= min_run:
+        tot += run
+    return tot
+
+
 @kernel("intp(float64[::1], float64, float64)")
 def _rail_samples(x, hi, lo):
     """Samples of finite ``x`` sitting exactly at its max ``hi`` or min ``lo`` in runs >= 3
     (an ADC or amplifier rail); 0 below 8 samples or for a constant channel. Why a kernel:
-    one counting pass (vectorised), and the run search only when an extreme is held by 3
-    samples or more (rarely: a rail), where numpy made two masks, two counts and a search."""
+    one counting pass (vectorised), and the run search (:func:`_samples_in_runs`) only for
+    an extreme held by 3 samples or more (rarely: a rail), where numpy made two masks, two
+    counts and a search."""
     n = x.size
     if n < 8 or hi - lo == 0.0:
         return 0
@@ -756,43 +775,20 @@ def _rail_samples(x, hi, lo):
     for j in range(n):
         at_hi += np.intp(x[j] == hi)
         at_lo += np.intp(x[j] == lo)
-    if at_hi < 3 and at_lo < 3:
-        return 0                                 # no run of 3 possible (the usual case)
     tot = 0
-    run_hi = run_lo = 0
-    for j in range(n + 1):
-        e = x[j] if j < n else np.nan            # a NaN past the end closes the last runs
-        if e == hi:
-            run_hi += 1
-        else:
-            if run_hi >= 3:
-                tot += run_hi
-            run_hi = 0
-        if e == lo:
-            run_lo += 1
-        else:
-            if run_lo >= 3:
-                tot += run_lo
-            run_lo = 0
+    if at_hi >= 3:                               # else no run of 3 possible (the usual case)
+        tot += _samples_in_runs(x, hi, 0.0, 3)
+    if at_lo >= 3:
+        tot += _samples_in_runs(x, lo, 0.0, 3)
     return tot
 
 
-@kernel("intp(float64[::1], float64)")
-def _flat_at_limit(i, lim):
+def _flat_at_limit(i: np.ndarray, lim: float) -> int:
     """Samples of ``i`` [A] within 3 % of the driver's current limit ``lim`` [A] (either sign)
-    in runs >= 3: the current held at the limit, not passing through it. A kernel: one pass."""
-    tot = 0
-    run = 0
-    for e in i:
-        if abs(abs(e) / lim - 1.0) <= 0.03:
-            run += 1
-        else:
-            if run >= 3:
-                tot += run
-            run = 0
-    if run >= 3:
-        tot += run
-    return tot
+    in runs >= 3: the current held at the limit, not passing through it."""
+    q = np.abs(i)
+    q /= lim                                     # |i| / lim, as the run test takes it
+    return int(_samples_in_runs(q, 1.0, 0.03, 3))
 
 
 def _bin_key(vpp: float, w_eff: float) -> str:
