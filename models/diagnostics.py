@@ -527,6 +527,25 @@ def _noise(i: np.ndarray, y: np.ndarray, mains_wave: np.ndarray, dv: np.ndarray,
     return min(1.4826 * _abs_dev_median(d, med) / math.sqrt(2), noise_2)
 
 
+@kernel("float64[::1](float64[::1], float64, float64, boolean)")
+def _second_diffs_sub(x, c, k0, affine):
+    """The regular subsample ``e[j + 2] - 2·e[j + 1] + e[j]``, j = 0, k, 2k, ... (k =
+    ``_step(n - 2)``) of the second differences of ``e = x`` or (``affine``) ``e = c·x + k0``
+    (never materialised), the values numpy gave from ``e`` (the same operations in the same
+    order): ``np.diff(e, 2)[::k]``."""
+    n = x.size
+    k = _step(n - 2)
+    m2 = (n - 2 + k - 1) // k if n > 2 else 0
+    d2 = np.empty(m2)
+    for j in range(m2):
+        b = j * k
+        if affine:
+            d2[j] = (c * x[b + 2] + k0) - 2 * (c * x[b + 1] + k0) + (c * x[b] + k0)
+        else:
+            d2[j] = x[b + 2] - 2 * x[b + 1] + x[b]
+    return d2
+
+
 @kernel("UniTuple(float64[::1], 3)(float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], "
         "float64, float64, boolean)")
 def _noise_diffs(i, y, mains_wave, dv, vac, c, g, model):
@@ -554,13 +573,7 @@ def _noise_diffs(i, y, mains_wave, dv, vac, c, g, model):
             e -= g * (vac[a0 + 1] - vac[a0])
         d[j] = e
         scratch[j] = e
-    k = _step(n - 2)
-    m2 = (n - 2 + k - 1) // k if n > 2 else 0
-    d2 = np.empty(m2)
-    for j in range(m2):
-        b = j * k
-        d2[j] = i[b + 2] - 2 * i[b + 1] + i[b]
-    return d, scratch, d2
+    return d, scratch, _second_diffs_sub(i, 1.0, 0.0, False)
 
 
 @kernel("intp(float64[::1], float64, float64)")
@@ -1079,13 +1092,7 @@ def _expectation(dv, c_ref, k0):
         e0 = c_ref * dv[j] + k0
         s0 += e0 * e0
     exp_rms = math.sqrt(((s0 + s1) + (s2 + s3)) / n) if n else 0.0
-    k = _step(n - 2)
-    m2 = (n - 2 + k - 1) // k if n > 2 else 0
-    d2 = np.empty(m2)
-    for j in range(m2):
-        b = j * k
-        d2[j] = (c_ref * dv[b + 2] + k0) - 2 * (c_ref * dv[b + 1] + k0) + (c_ref * dv[b] + k0)
-    return exp_rms, d2
+    return exp_rms, _second_diffs_sub(dv, c_ref, k0, True)
 
 
 @kernel("boolean(intp, intp, intp, float64, float64, float64, boolean)")
