@@ -627,7 +627,7 @@ def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, An
     mains_hz = tuple(float(m) for m in mains_hz)
     coef = fit.get("coef")
     if (fit.get("n") != n or fit.get("fs") != fs or tuple(fit.get("mains_considered_hz", ())) != mains_hz
-            or coef is None or not math.isfinite(float(coef.sum())) or n < 16
+            or coef is None or not math.isfinite(float(coef.sum()))
             or not fit["residual_rms_a"] <= _SHARED_MAX_RESIDUAL * fit["model_rms_a"]):
         return None
     dv = dvdt_v_per_s
@@ -749,10 +749,11 @@ def _extremes(x: np.ndarray) -> tuple[float, float]:
     return (float(x.max()), float(x.min())) if x.size else (0.0, 0.0)
 
 
-def _stuck(x: np.ndarray, extremes: tuple[float, float] | None = None) -> bool:
+def _stuck(x: np.ndarray, extremes: tuple[float, float]) -> bool:
+    """A channel reading one value (``extremes``: its (max, min)) over 8 samples or more."""
     if x.size < 8:
         return False
-    hi, lo = extremes if extremes is not None else (float(x.max()), float(x.min()))
+    hi, lo = extremes
     return hi - lo == 0.0
 
 
