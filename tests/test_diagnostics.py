@@ -448,21 +448,6 @@ def test_the_features_stages_dvdt_gives_the_same_signals():
         assert s == ref and s["sensor_fault"] == 4.0
 
 
-def test_order_statistics_helpers_match_numpy():
-    from piezowatch.models import diagnostics as dg
-    rng = np.random.default_rng(7)
-    for n in (1, 2, 3, 4, 5, 10, 199, 1000, 10_000, 10_001):
-        for step in (None, 0.5):           # continuous, and quantised (many ties)
-            x = rng.standard_normal(n)
-            if step:
-                x = np.round(x / step) * step
-            assert dg._median(x) == float(np.median(x))
-            assert dg._mad(x) == float(np.median(np.abs(x - np.median(x))))
-            for qs in ((0.5, 99.5), (0.0, 100.0), (50.0,), (1.0, 25.0, 99.99)):
-                assert dg._percentiles(x, qs) == [float(p) for p in np.percentile(x, qs)]
-    # (the run searches are kernels now: tests/test_diagnostics_kernels.py pins them)
-
-
 def _sim_windows(preset, faults, seconds, seed):
     """The physical simulator's 0.5 s windows (models/sim), a randomised actuator of ``preset``."""
     from piezowatch.models import window as windowing
@@ -597,85 +582,6 @@ def test_fit_from_features_is_fit_capacitors_answer_on_a_clean_window():
     assert fit_from_features(v, i, FS, ff, (50.0,), derived["dvdt_v_per_s"]) is None
     assert fit_from_features(v, i, FS, {**ff, "residual_rms_a": ff["model_rms_a"]}, (50.0, 60.0),
                              derived["dvdt_v_per_s"]) is None
-
-
-def _dropouts_by_gathering(i, off, i_exp, noise, fs, cfg, st):
-    """The drop-out count as first written: the samples looked at gathered, runs among them."""
-    from piezowatch.models import diagnostics as dg
-    exp_rms = dg._rms(i_exp)
-    if exp_rms < cfg["snr_min"] * max(noise, 1e-18):
-        st.ended_silent = False
-        return 0
-    d2 = np.diff(i_exp, 2)[::dg._step(i_exp.size - 2)]
-    floor = max(exp_rms, 5 * noise)
-    e_noise = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / np.sqrt(6) if d2.size else 0.0
-    a_exp = np.abs(i_exp)
-    idx = np.flatnonzero(a_exp > max(floor, 5 * e_noise))
-    if idx.size < 3:
-        return 0
-    silent = np.abs(i[idx] - off) < np.maximum(cfg["silent_frac"] * a_exp[idx], 3 * noise)
-    d = np.diff(np.concatenate(([0], silent.astype(np.int8), [0])))
-    s, e = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
-    if s.size == 0:
-        st.ended_silent = False
-        return 0
-    span_s = (idx[e - 1] - idx[s]) / fs
-    real = (span_s >= cfg["dropout_min_s"]) & ((e - s) >= 5) & ~(span_s >= 0.8 * i.size / fs)
-    if st.ended_silent and s[0] == 0:
-        real[0] = False
-    st.ended_silent = bool(e[-1] == idx.size)
-    return int(real.sum())
-
-
-def test_dropout_count_matches_the_gathering_rule():
-    # Drop-outs of every length at random places (the window's start and end included), gaps
-    # in the expectation (near its zero crossings) inside and between them, a continued one.
-    from piezowatch.models import diagnostics as dg
-    rng = np.random.default_rng(11)
-    cfg = dict(dg.DEFAULTS)
-    fs, n = 20_000.0, 10_000
-    t = np.arange(n) / fs
-    for trial in range(300):
-        i_exp = 0.01 * np.sin(2 * np.pi * rng.uniform(20, 400) * t + rng.uniform(0, 6))
-        i = i_exp + 1e-5 * rng.standard_normal(n)
-        for _ in range(rng.integers(0, 6)):
-            a = int(rng.integers(-200, n))
-            i[max(a, 0):max(a + int(rng.integers(1, 2000)), 0)] = 1e-5 * rng.standard_normal()
-        if trial % 7 == 0:
-            i[:] = 1e-5 * rng.standard_normal(n)            # all silent: a broken wire
-        for ended in (False, True):
-            sa, sb = DiagState(ended_silent=ended), DiagState(ended_silent=ended)
-            off = float(rng.choice([0.0, 3e-6]))
-            # the kernel's expectation is c_ref·dv + i0_a - off: here i_exp·1 + 0, exactly
-            count, sa.ended_silent = dg._dropouts(i, i_exp, 1.0, off, off, 1e-5, fs, cfg, sa.ended_silent)
-            assert count == _dropouts_by_gathering(i, off, i_exp, 1e-5, fs, cfg, sb)
-            assert sa.ended_silent == sb.ended_silent
-
-
-def test_noise_is_the_smaller_of_its_two_bounds():
-    # The residual differences' bound skips its second partition when a count shows it above
-    # the raw second differences' bound: the same value as computing both.
-    from piezowatch.models import diagnostics as dg
-    rng = np.random.default_rng(5)
-    wins = set()
-    for trial in range(200):
-        n = int(rng.choice([17, 100, 5001, 10_000]))
-        i = rng.standard_normal(n) * 10 ** rng.uniform(-3, 0)
-        if trial % 3 == 0:
-            i = np.round(i * 100) / 100                  # quantised: ties
-        y = i + rng.standard_normal(n) * 10 ** rng.uniform(-4, 0)
-        dv, vs = rng.standard_normal(n), rng.standard_normal(n)
-        c, g = float(rng.uniform(-1, 1)), float(rng.uniform(-1, 1)) * 0.1
-        st = dg._step(n - 5)
-        a0, a1 = slice(2, n - 3, st), slice(3, n - 2, st)
-        d = (y[a1] - y[a0]) - c * (dv[a1] - dv[a0]) - g * (vs[a1] - vs[a0])
-        r = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / np.sqrt(2)
-        d2 = np.diff(i, 2)[::dg._step(n - 2)]
-        b = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / np.sqrt(6)
-        got = dg._noise(i, y, np.zeros(0), dv, vs, c, g, True)
-        assert got == pytest.approx(min(r, b), rel=1e-12, abs=0)
-        wins.add(r < b)
-    assert wins == {True, False}
 
 
 def test_state_copy_is_equal_and_independent():

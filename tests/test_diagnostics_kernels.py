@@ -34,7 +34,7 @@ SIZES = [0, 1, 2, 3, 5, 6, 7, 16, 100, 2053, 10_000, 10_001]
 def _noise_diffs_numpy(i, y, mains_wave, dv, vac, c, g, model):
     """The differences as diagnostics._noise formed them with numpy (before the kernel)."""
     n = i.size
-    st = dg._step(n - 5)
+    st = max(1, (n - 5) // 2048)                 # the subsample's stride
     a0, a1 = slice(2, n - 3, st), slice(3, n - 2, st)
     d = y[a1] - y[a0]
     if model:
@@ -42,7 +42,7 @@ def _noise_diffs_numpy(i, y, mains_wave, dv, vac, c, g, model):
             d -= mains_wave[a1] - mains_wave[a0]
         d -= c * (dv[a1] - dv[a0])
         d -= g * (vac[a1] - vac[a0])
-    k = dg._step(n - 2)
+    k = max(1, (n - 2) // 2048)
     d2 = i[2::k] - 2 * i[1:-1:k] + i[:-2:k]
     return d, d2
 
@@ -82,10 +82,33 @@ def test_noise_differences_and_noise_match_numpy(kind):
                 assert dg._noise(i, y, mw, dv, vac, c, g, model) == _noise_numpy(i, y, mw, dv, vac, c, g, model)
 
 
+def test_noise_is_the_smaller_of_its_two_bounds():
+    # The residual differences' bound skips its second partition when a count shows it above
+    # the raw second differences' bound: the same value as computing both.
+    rng = np.random.default_rng(5)
+    wins = set()
+    for trial in range(200):
+        n = int(rng.choice([17, 100, 5001, 10_000]))
+        i = rng.standard_normal(n) * 10 ** rng.uniform(-3, 0)
+        if trial % 3 == 0:
+            i = np.round(i * 100) / 100                  # quantised: ties
+        y = i + rng.standard_normal(n) * 10 ** rng.uniform(-4, 0)
+        dv, vs = rng.standard_normal(n), rng.standard_normal(n)
+        c, g = float(rng.uniform(-1, 1)), float(rng.uniform(-1, 1)) * 0.1
+        d, d2 = _noise_diffs_numpy(i, y, np.zeros(0), dv, vs, c, g, True)
+        r = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / np.sqrt(2)
+        b = 1.4826 * float(np.median(np.abs(d2 - np.median(d2)))) / np.sqrt(6)
+        got = dg._noise(i, y, np.zeros(0), dv, vs, c, g, True)
+        assert got == pytest.approx(min(r, b), rel=1e-12, abs=0)
+        assert got == _noise_numpy(i, y, np.zeros(0), dv, vs, c, g, True)
+        wins.add(r < b)
+    assert wins == {True, False}
+
+
 def _expectation_numpy(dv, c_ref, k0):
     i_exp = c_ref * dv + k0
     rms = math.sqrt(float(i_exp @ i_exp) / i_exp.size) if i_exp.size else 0.0
-    k = dg._step(i_exp.size - 2)
+    k = max(1, (i_exp.size - 2) // 2048)
     return rms, i_exp[2::k] - 2 * i_exp[1:-1:k] + i_exp[:-2:k]   # the old _diff2_sub(i_exp)
 
 
@@ -108,7 +131,7 @@ def _dropouts_numpy(i, off, i_exp, noise, fs, cfg, ended, exp_rms=None):
         exp_rms = math.sqrt(float(i_exp @ i_exp) / i_exp.size) if i_exp.size else 0.0
     if exp_rms < cfg["snr_min"] * max(noise, 1e-18):
         return 0, False
-    k = dg._step(i_exp.size - 2)
+    k = max(1, (i_exp.size - 2) // 2048)
     d2 = i_exp[2::k] - 2 * i_exp[1:-1:k] + i_exp[:-2:k]
     floor = max(exp_rms, 5 * noise)
     e_noise = 0.0
@@ -171,6 +194,26 @@ def test_dropouts_match_numpy_on_awkward_windows():
             for off in (0.0, 3e-6):
                 got = dg._dropouts(i, i_exp, 1.0, off, off, 1e-5, FS, cfg, ended)  # expectation 1·i_exp + 0
                 assert got == _dropouts_numpy(i, off, i_exp, 1e-5, FS, cfg, ended, exp_rms)
+    # Drop-outs of every length at random places (the window's start and end included), gaps
+    # in the expectation (near its zero crossings) inside and between them, a continued one.
+    rng = np.random.default_rng(11)
+    fs, n = 20_000.0, 10_000
+    t = np.arange(n) / fs
+    for trial in range(300):
+        i_exp = 0.01 * np.sin(2 * np.pi * rng.uniform(20, 400) * t + rng.uniform(0, 6))
+        i = i_exp + 1e-5 * rng.standard_normal(n)
+        for _ in range(rng.integers(0, 6)):
+            a = int(rng.integers(-200, n))
+            i[max(a, 0):max(a + int(rng.integers(1, 2000)), 0)] = 1e-5 * rng.standard_normal()
+        if trial % 7 == 0:
+            i[:] = 1e-5 * rng.standard_normal(n)            # all silent: a broken wire
+        for ended in (False, True):
+            off = float(rng.choice([0.0, 3e-6]))
+            # the kernel's expectation is c_ref·dv + i0_a - off: here i_exp·1 + 0, exactly
+            count, ended_after = dg._dropouts(i, i_exp, 1.0, off, off, 1e-5, fs, cfg, ended)
+            ref_count, ref_ended = _dropouts_numpy(i, off, i_exp, 1e-5, fs, cfg, ended)
+            assert count == ref_count
+            assert ended_after == ref_ended
 
 
 def _run_total_numpy(mask):
@@ -216,7 +259,19 @@ def test_flat_at_limit_matches_numpy():
                 assert dg._flat_at_limit(i, lim) == ref
 
 
-def test_far_tails_match_numpy_on_awkward_arrays():
+def test_order_statistics_match_numpy():
+    # The medians, MADs and percentiles against numpy's: short to long, continuous and
+    # quantised (many ties), and the far tails of long arrays.
+    rng = np.random.default_rng(7)
+    for n in (1, 2, 3, 4, 5, 10, 199, 1000, 10_000, 10_001):
+        for step in (None, 0.5):           # continuous, and quantised (many ties)
+            x = rng.standard_normal(n)
+            if step:
+                x = np.round(x / step) * step
+            assert dg._median(x) == float(np.median(x))
+            assert dg._mad(x) == float(np.median(np.abs(x - np.median(x))))
+            for qs in ((0.5, 99.5), (0.0, 100.0), (50.0,), (1.0, 25.0, 99.99)):
+                assert dg._percentiles(x, qs) == [float(p) for p in np.percentile(x, qs)]
     rng = np.random.default_rng(6)
     for n in (4096, 10_000):
         for kind in KINDS + ["two_levels"]:
@@ -237,11 +292,6 @@ def test_far_tails_match_numpy_on_awkward_arrays():
             x[rng.integers(0, n, 5)] = rng.choice([-1.0, 1.0], 5) * 1e-3
         qs = (0.5, 99.5, 0.01, 99.99, 2.9, 97.1)
         assert dg._percentiles(x, qs) == [float(p) for p in np.percentile(x, qs)]
-
-
-def test_step_is_the_subsample_stride():
-    for size in (-5, -1, 0, 1, 2047, 2048, 4095, 4096, 10_000, 10**7):
-        assert dg._step(size) == max(1, size // 2048)
 
 
 @pytest.mark.parametrize("kind", KINDS + ["two_levels", "offset", "ties_at_median"])
