@@ -140,7 +140,8 @@ class DiagState:
     def copy(self) -> "DiagState":
         # Lists and dicts are only ever replaced or appended to, never edited in place
         # element-wise, so a one-level copy keeps the input state untouched. Built on the
-        # instance dict: __init__ with its default factories costs ~10x more, every window;
+        # instance dict: __init__ would build every default factory's container only for it
+        # to be replaced, every window;
         # only the list and dict fields copied (the others are numbers, strings or None).
         new = object.__new__(DiagState)
         d = new.__dict__
@@ -205,9 +206,8 @@ def _mains_block(n: int, fs: float, mains_hz: tuple) -> _Mains:
 
 def _median_of_scratch(d: np.ndarray) -> float:
     """np.median's value, partitioning ``d`` in place (no dispatch overhead). One pivot: the
-    lower middle of an even count is the largest value left of the upper one, and
-    partitioning at both middles at once is 5-10x slower on samples with many ties (an
-    ADC's quantised current)."""
+    lower middle of an even count is the largest value left of the upper one, a max over
+    that side (one pass), where a partition at both middles at once selects each of them."""
     n = d.size
     h = n // 2
     d.partition(h)
@@ -235,8 +235,8 @@ def _mad(x: np.ndarray) -> float:
 
 def _mad_of_scratch(d: np.ndarray) -> float:
     """``np.median(np.abs(d - np.median(d)))`` (the same value; 0 for no samples), sorting ``d``
-    (finite, float64, contiguous) in place: one sort (~2x a partition) gives both medians,
-    where each cost a partition and the deviations a pass of their own."""
+    (finite, float64, contiguous) in place: one sort gives both medians, where each cost a
+    partition and the deviations a pass of their own."""
     if not d.size:
         return 0.0
     d.sort()
@@ -283,9 +283,10 @@ def _sorted_mad(s):
 
 
 # Robust scales come from a regular subsample of >= _SUB_MIN samples: the same estimate
-# within its statistical error (~2 % at 2k samples, against ~1 % from all 10k of a 0.5 s
-# window, whose neighbouring differences are correlated anyway), at a quarter of the
-# partitions' cost. (models/impacts.py _mad_sigma does the same.)
+# within its statistical error (a MAD's relative error falls as 1/sqrt(samples), and a
+# window's neighbouring differences are correlated anyway), for a fraction of the
+# partitions' work (which grows with the samples). (models/impacts.py _mad_sigma also
+# subsamples, by its own rule: at least 4096 samples.)
 _SUB_MIN = 2048
 
 
@@ -312,8 +313,7 @@ def _small_median(xs: list[float]) -> float:
 def _percentiles(x: np.ndarray, qs: tuple[float, ...]) -> list[float]:
     """np.percentile(x, qs) of finite samples (its default linear method, the same values)
     without its overhead: each neighbouring pair of order statistics by one single-rank
-    partition (one partition at several ranks costs the sum of theirs and more) and the
-    extreme of the short side; for a far tail of a long array (``x`` float64 contiguous), the
+    partition and the extreme of the short side; for a far tail of a long array (``x`` float64 contiguous), the
     pair by :func:`piezowatch.models.cycles.select_extreme` (exact, one pass each, no
     partition of the whole array)."""
     n = x.size
@@ -407,7 +407,7 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     y[:] = isf
     # The normal equations by blocks: the mains (and constant) columns' own products are
     # fixed for a window size (cached); those of dV/dt and V with each other are dot
-    # products of contiguous rows (a matmul of the strided views costs 2-3x more).
+    # products of contiguous rows (a matmul of the strided views would first copy them).
     dvu, vacu = dv[u], vac[u]
     ss_dv = float(dvu @ dvu)
     g_bb = np.array([[ss_dv, float(dvu @ vacu)], [0.0, float(vacu @ vacu)]])
@@ -555,9 +555,8 @@ def _noise_diffs(i, y, mains_wave, dv, vac, c, g, model):
     the second differences ``i[j + 2] - 2·i[j + 1] + i[j]``, j = 0, k, 2k, ... (k =
     ``_step(n - 2)``), the values numpy gave (the same operations in the same order). Why a
     kernel: only the subsampled differences are formed, in one pass each, where numpy made
-    ten strided passes and their temporaries. The medians stay numpy's: its partition is
-    branch-free (SIMD), where a compiled quickselect on a fresh window mispredicts its
-    comparisons and took 2-3x longer."""
+    ten strided passes and their temporaries. The medians are taken by numpy's partition and
+    sort (:func:`_noise`), not here."""
     n = i.size
     st = _step(n - 5)
     m = (n - 5 + st - 1) // st if n > 5 else 0  # len(range(2, n - 3, st))
@@ -589,8 +588,9 @@ def _count_near(d, c, t):
 _EMPTY = np.zeros(0)
 
 
-# A healthy periodic drive's fit leaves 0.5-3 % of the model's rms; a drop-out, a broken
-# wire, a breakdown's onset or a drive step inside the window leave 8-100 %.
+# A healthy periodic drive's fit leaves a residual well below this fraction of the model's
+# rms; a drop-out, a broken wire, a breakdown's onset or a drive step inside the window
+# leave a larger one (up to all of it: a broken wire).
 _SHARED_MAX_RESIDUAL = 0.05
 
 
@@ -1117,7 +1117,7 @@ def _silent_runs(i, dv, c_ref, k0, off, big_min, q_min, silent_frac, fs, min_s, 
     passes, where numpy made ten (masks, their product, two index searches, the runs)."""
     n = i.size
     # Whether a sample is looked at is a coin toss on a triangle's flat |dV/dt|, and a
-    # branch on it is mispredicted half the time (~20 cycles each). So the first pass has
+    # branch on it is mispredicted about half the time. So the first pass has
     # no branch (it vectorises): a flag per sample, 1 looked at, 2 silent too, and their
     # counts; the second pass, only when a sample is silent, branches on the rare ones.
     flag = np.empty(n, dtype=np.uint8)
