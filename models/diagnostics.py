@@ -85,10 +85,10 @@ import numba
 import numpy as np
 
 from piezowatch.models.cycles import select_extreme
+from piezowatch.models.features import _mains_block as _features_mains_block
 from piezowatch.models.jit import kernel
 
 # _smooth3: the 3-tap kernel matching the central difference's response on V (2nd order).
-from piezowatch.models.features import _mains_block as _features_mains_block
 from piezowatch.models.features import _section, _smooth3, solve_normal
 
 DEFAULTS: dict[str, Any] = {
@@ -313,9 +313,9 @@ def _small_median(xs: list[float]) -> float:
 def _percentiles(x: np.ndarray, qs: tuple[float, ...]) -> list[float]:
     """np.percentile(x, qs) of finite samples (its default linear method, the same values)
     without its overhead: each neighbouring pair of order statistics by one single-rank
-    partition and the extreme of the short side; for a far tail of a long array (``x`` float64 contiguous), the
-    pair by :func:`piezowatch.models.cycles.select_extreme` (exact, one pass each, no
-    partition of the whole array)."""
+    partition and the extreme of the short side; for a far tail of a long array (``x``
+    float64, contiguous), the pair by :func:`piezowatch.models.cycles.select_extreme`
+    (exact, one pass each, no partition of the whole array)."""
     n = x.size
     if n < 2:
         return [float(v) for v in np.percentile(x, qs)]
