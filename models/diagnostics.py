@@ -84,6 +84,8 @@ from typing import Any
 import numba
 import numpy as np
 
+from piezowatch.models.cycles import select_extreme
+from piezowatch.models.features import _mains_block as _features_mains_block
 from piezowatch.models.jit import kernel
 
 # _smooth3: the 3-tap kernel matching the central difference's response on V (2nd order).
@@ -138,7 +140,8 @@ class DiagState:
     def copy(self) -> "DiagState":
         # Lists and dicts are only ever replaced or appended to, never edited in place
         # element-wise, so a one-level copy keeps the input state untouched. Built on the
-        # instance dict: __init__ with its default factories costs ~10x more, every window;
+        # instance dict: __init__ would build every default factory's container only for it
+        # to be replaced, every window;
         # only the list and dict fields copied (the others are numbers, strings or None).
         new = object.__new__(DiagState)
         d = new.__dict__
@@ -181,19 +184,21 @@ _MAINS_BLOCKS: dict[tuple, _Mains] = {}
 
 
 def _mains_block(n: int, fs: float, mains_hz: tuple) -> _Mains:
-    """The mains rows for n samples at fs (cached: windows repeat sizes)."""
+    """The mains rows for n samples at fs (cached: windows repeat sizes): the features stage's
+    block (:func:`piezowatch.models.features._mains_block`: the same rows and Gram) of the
+    frequencies below Nyquist, and what the fit here needs of it besides."""
     key = (n, fs, mains_hz)
     hit = _MAINS_BLOCKS.get(key)
     if hit is None:
-        ph = [2 * np.pi * m * (np.arange(n) / fs) for m in mains_hz if m < fs / 2]
-        rows = np.array([f(p) for p in ph for f in (np.sin, np.cos)]).reshape(-1, n)
+        rows_f, gram_u = _features_mains_block(n, fs, tuple(m for m in mains_hz if m < fs / 2))
+        rows = rows_f.view()                     # read-only here, the features stage's untouched
         rms = np.array([math.sqrt(float(r @ r) / n) if n else 0.0 for r in rows])
         ru = np.ascontiguousarray(rows[:, 2:n - 2])
         ends_idx = np.r_[np.arange(min(2, n)), np.arange(max(2, n - 2), n)]
-        hit = _Mains(rows, ru, rms, ru @ ru.T, ru.sum(axis=1), ends_idx, rows[:, ends_idx])
+        hit = _Mains(rows, ru, rms, gram_u.view(), ru.sum(axis=1), ends_idx, rows[:, ends_idx])
         for f in dataclasses.fields(hit):
             getattr(hit, f.name).flags.writeable = False
-        if len(_MAINS_BLOCKS) > 16:           # ~0.6 MB each at 10k samples
+        if len(_MAINS_BLOCKS) > 16:           # each holds the rows' fitted samples again (rows_u)
             _MAINS_BLOCKS.clear()
         _MAINS_BLOCKS[key] = hit
     return hit
@@ -201,9 +206,8 @@ def _mains_block(n: int, fs: float, mains_hz: tuple) -> _Mains:
 
 def _median_of_scratch(d: np.ndarray) -> float:
     """np.median's value, partitioning ``d`` in place (no dispatch overhead). One pivot: the
-    lower middle of an even count is the largest value left of the upper one, and
-    partitioning at both middles at once is 5-10x slower on samples with many ties (an
-    ADC's quantised current)."""
+    lower middle of an even count is the largest value left of the upper one, a max over
+    that side (one pass), where a partition at both middles at once selects each of them."""
     n = d.size
     h = n // 2
     d.partition(h)
@@ -231,8 +235,8 @@ def _mad(x: np.ndarray) -> float:
 
 def _mad_of_scratch(d: np.ndarray) -> float:
     """``np.median(np.abs(d - np.median(d)))`` (the same value; 0 for no samples), sorting ``d``
-    (finite, float64, contiguous) in place: one sort (~2x a partition) gives both medians,
-    where each cost a partition and the deviations a pass of their own."""
+    (finite, float64, contiguous) in place: one sort gives both medians, where each cost a
+    partition and the deviations a pass of their own."""
     if not d.size:
         return 0.0
     d.sort()
@@ -279,9 +283,10 @@ def _sorted_mad(s):
 
 
 # Robust scales come from a regular subsample of >= _SUB_MIN samples: the same estimate
-# within its statistical error (~2 % at 2k samples, against ~1 % from all 10k of a 0.5 s
-# window, whose neighbouring differences are correlated anyway), at a quarter of the
-# partitions' cost. (models/impacts.py _mad_sigma does the same.)
+# within its statistical error (a MAD's relative error falls as 1/sqrt(samples), and a
+# window's neighbouring differences are correlated anyway), for a fraction of the
+# partitions' work (which grows with the samples). (models/impacts.py _mad_sigma also
+# subsamples, by its own rule: at least 4096 samples.)
 _SUB_MIN = 2048
 
 
@@ -305,14 +310,12 @@ def _small_median(xs: list[float]) -> float:
     return float(s[h]) if len(s) % 2 else float((s[h - 1] + s[h]) / 2)
 
 
-def _percentiles(x: np.ndarray, qs: tuple[float, ...],
-                 extremes: tuple[float, float] | None = None) -> list[float]:
+def _percentiles(x: np.ndarray, qs: tuple[float, ...]) -> list[float]:
     """np.percentile(x, qs) of finite samples (its default linear method, the same values)
     without its overhead: each neighbouring pair of order statistics by one single-rank
-    partition (ranks at once cost the sum of their partitions and more, ~2x here) and the
-    extreme of the short side; for a far tail of a long array, the partition of only the
-    samples within a margin of the extreme (``extremes``: (max, min) of ``x`` when the caller
-    has them) once a count shows the margin holds the ranks wanted."""
+    partition and the extreme of the short side; for a far tail of a long array (``x``
+    float64, contiguous), the pair by :func:`piezowatch.models.cycles.select_extreme`
+    (exact, one pass each, no partition of the whole array)."""
     n = x.size
     if n < 2:
         return [float(v) for v in np.percentile(x, qs)]
@@ -322,59 +325,18 @@ def _percentiles(x: np.ndarray, qs: tuple[float, ...],
         if vi >= n - 1:
             out.append(float(np.max(x)))
             continue
-        if vi < 0:
-            out.append(float(np.min(x)))
-            continue
         lo = int(math.floor(vi))
         top = n - 2 - lo                           # x_(lo + 1)'s rank from the top
-        ab = None
         if n >= 4096 and min(lo, top) + 2 <= n // 32:
-            if extremes is None:
-                extremes = (float(x.max()), float(x.min()))
-            ab = _far_tail_pair(x, lo, top, extremes)
-        a, b = ab if ab is not None else _pair(x, lo)
+            if lo <= top:
+                a, b = float(select_extreme(x, lo, False)), float(select_extreme(x, lo + 1, False))
+            else:
+                a, b = float(select_extreme(x, top + 1, True)), float(select_extreme(x, top, True))
+        else:
+            a, b = _pair(x, lo)
         t = vi - lo
         out.append(b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t)   # numpy's _lerp
     return out
-
-
-def _far_tail_pair(x: np.ndarray, lo: int, top: int, extremes: tuple[float, float]):
-    """x_(lo), x_(lo + 1) from the samples within a widening margin of the near extreme, once
-    they are at least the lo + 2 (from the bottom) or top + 2 (from the top) wanted (ties
-    included: every sample up to the threshold is taken); None if no margin tried holds them."""
-    near, rank = _near_extreme(np.ascontiguousarray(x, dtype=np.float64), lo, top, *extremes)
-    return _pair(near, rank) if near.size else None
-
-
-@kernel("Tuple((float64[::1], intp))(float64[::1], intp, intp, float64, float64)")
-def _near_extreme(x, lo, top, hi, mn):
-    """The samples of ``x`` (max ``hi``, min ``mn``) within the first margin of the near
-    extreme (1/64, 1/16, 1/4 of the span) that holds the lo + 2 lowest (lo <= top) or the
-    top + 2 highest, and the rank of x_(lo) among them; empty if none does. Why a kernel:
-    a count and a gather per margin, where numpy made a mask, a count and a copy. The
-    upper end is the lower one of -x (negation is exact), so each loop has one comparison
-    (the count vectorises, the gather's branch is taken on the few samples near the extreme)."""
-    span = hi - mn
-    n = x.size
-    below = lo <= top
-    want = lo + 2 if below else top + 2
-    sign = 1.0 if below else -1.0
-    base = mn if below else -hi
-    for frac in (1 / 64, 1 / 16, 1 / 4):
-        thr = base + frac * span                 # on sign·x: mn + margin, or -(hi - margin)
-        m = 0
-        for j in range(n):
-            m += np.intp(sign * x[j] <= thr)
-        if m < want:
-            continue
-        near = np.empty(m)
-        k = 0
-        for j in range(n):
-            if sign * x[j] <= thr:
-                near[k] = x[j]
-                k += 1
-        return near, (lo if below else m - 2 - top)
-    return np.empty(0), 0
 
 
 def _pair(x: np.ndarray, lo: int) -> tuple[float, float]:
@@ -406,8 +368,8 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     computed (the features stage's ``dvdt_v_per_s``).
 
     Returns ``c_f``, ``g_s``, ``i0_a``, ``i0_fitted``, ``noise_a``, ``dv``
-    (dV/dt), ``vac`` (the smoothed V - V̄, the column G multiplies; also
-    ``vcol``), ``i_clean`` (smoothed current less the mains wave),
+    (dV/dt), ``rms_dv`` (its rms over the fitted samples), ``vac`` (the smoothed V - V̄,
+    the column G multiplies), ``i_clean`` (smoothed current less the mains wave),
     ``mains_wave_a`` (the fitted mains pickup, zeros without a mains column),
     ``model_rms_a`` and ``residual_rms_a`` (rms of ``C·dv + G·vac`` and of
     ``i_clean - C·dv - G·vac - I0`` over the samples the fit uses) and
@@ -445,7 +407,7 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     y[:] = isf
     # The normal equations by blocks: the mains (and constant) columns' own products are
     # fixed for a window size (cached); those of dV/dt and V with each other are dot
-    # products of contiguous rows (a matmul of the strided views costs 2-3x more).
+    # products of contiguous rows (a matmul of the strided views would first copy them).
     dvu, vacu = dv[u], vac[u]
     ss_dv = float(dvu @ dvu)
     g_bb = np.array([[ss_dv, float(dvu @ vacu)], [0.0, float(vacu @ vacu)]])
@@ -537,7 +499,7 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     model_ms = float(cb @ g_bb @ cb) / m_use if m_use else 0.0
     res_ms = (float(yu @ yu) - 2 * float(coef @ rhs) + float(coef @ gram @ coef)) / m_use if m_use else 0.0
     return {"c_f": float(coef[0]), "g_s": float(coef[1]), "i0_a": i0, "i0_fitted": fit_i0, "dv": dv,
-            "vac": vac, "vcol": vac, "i_clean": isf - mains_wave, "mains_wave_a": mains_wave,
+            "rms_dv": rms_dv, "vac": vac, "i_clean": isf - mains_wave, "mains_wave_a": mains_wave,
             "noise_a": noise_a, "model_rms_a": _sqrt0(model_ms), "residual_rms_a": _sqrt0(res_ms),
             "v_mean_v": sum_v / n if n else 0.0}
 
@@ -565,6 +527,25 @@ def _noise(i: np.ndarray, y: np.ndarray, mains_wave: np.ndarray, dv: np.ndarray,
     return min(1.4826 * _abs_dev_median(d, med) / math.sqrt(2), noise_2)
 
 
+@kernel("float64[::1](float64[::1], float64, float64, boolean)")
+def _second_diffs_sub(x, c, k0, affine):
+    """The regular subsample ``e[j + 2] - 2·e[j + 1] + e[j]``, j = 0, k, 2k, ... (k =
+    ``_step(n - 2)``) of the second differences of ``e = x`` or (``affine``) ``e = c·x + k0``
+    (never materialised), the values numpy gave from ``e`` (the same operations in the same
+    order): ``np.diff(e, 2)[::k]``."""
+    n = x.size
+    k = _step(n - 2)
+    m2 = (n - 2 + k - 1) // k if n > 2 else 0
+    d2 = np.empty(m2)
+    for j in range(m2):
+        b = j * k
+        if affine:
+            d2[j] = (c * x[b + 2] + k0) - 2 * (c * x[b + 1] + k0) + (c * x[b] + k0)
+        else:
+            d2[j] = x[b + 2] - 2 * x[b + 1] + x[b]
+    return d2
+
+
 @kernel("UniTuple(float64[::1], 3)(float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], "
         "float64, float64, boolean)")
 def _noise_diffs(i, y, mains_wave, dv, vac, c, g, model):
@@ -574,9 +555,8 @@ def _noise_diffs(i, y, mains_wave, dv, vac, c, g, model):
     the second differences ``i[j + 2] - 2·i[j + 1] + i[j]``, j = 0, k, 2k, ... (k =
     ``_step(n - 2)``), the values numpy gave (the same operations in the same order). Why a
     kernel: only the subsampled differences are formed, in one pass each, where numpy made
-    ten strided passes and their temporaries. The medians stay numpy's: its partition is
-    branch-free (SIMD), where a compiled quickselect on a fresh window mispredicts its
-    comparisons and took 2-3x longer."""
+    ten strided passes and their temporaries. The medians are taken by numpy's partition and
+    sort (:func:`_noise`), not here."""
     n = i.size
     st = _step(n - 5)
     m = (n - 5 + st - 1) // st if n > 5 else 0  # len(range(2, n - 3, st))
@@ -592,13 +572,7 @@ def _noise_diffs(i, y, mains_wave, dv, vac, c, g, model):
             e -= g * (vac[a0 + 1] - vac[a0])
         d[j] = e
         scratch[j] = e
-    k = _step(n - 2)
-    m2 = (n - 2 + k - 1) // k if n > 2 else 0
-    d2 = np.empty(m2)
-    for j in range(m2):
-        b = j * k
-        d2[j] = i[b + 2] - 2 * i[b + 1] + i[b]
-    return d, scratch, d2
+    return d, scratch, _second_diffs_sub(i, 1.0, 0.0, False)
 
 
 @kernel("intp(float64[::1], float64, float64)")
@@ -614,8 +588,9 @@ def _count_near(d, c, t):
 _EMPTY = np.zeros(0)
 
 
-# A healthy periodic drive's fit leaves 0.5-3 % of the model's rms; a drop-out, a broken
-# wire, a breakdown's onset or a drive step inside the window leave 8-100 %.
+# A healthy periodic drive's fit leaves a residual well below this fraction of the model's
+# rms; a drop-out, a broken wire, a breakdown's onset or a drive step inside the window
+# leave a larger one (up to all of it: a broken wire).
 _SHARED_MAX_RESIDUAL = 0.05
 
 
@@ -652,7 +627,7 @@ def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, An
     mains_hz = tuple(float(m) for m in mains_hz)
     coef = fit.get("coef")
     if (fit.get("n") != n or fit.get("fs") != fs or tuple(fit.get("mains_considered_hz", ())) != mains_hz
-            or coef is None or not math.isfinite(float(coef.sum())) or n < 16
+            or coef is None or not math.isfinite(float(coef.sum()))
             or not fit["residual_rms_a"] <= _SHARED_MAX_RESIDUAL * fit["model_rms_a"]):
         return None
     dv = dvdt_v_per_s
@@ -774,19 +749,39 @@ def _extremes(x: np.ndarray) -> tuple[float, float]:
     return (float(x.max()), float(x.min())) if x.size else (0.0, 0.0)
 
 
-def _stuck(x: np.ndarray, extremes: tuple[float, float] | None = None) -> bool:
+def _stuck(x: np.ndarray, extremes: tuple[float, float]) -> bool:
+    """A channel reading one value (``extremes``: its (max, min)) over 8 samples or more."""
     if x.size < 8:
         return False
-    hi, lo = extremes if extremes is not None else (float(x.max()), float(x.min()))
+    hi, lo = extremes
     return hi - lo == 0.0
+
+
+@kernel("intp(float64[::1], float64, float64, intp)")
+def _samples_in_runs(x, level, tol, min_run):
+    """Samples of ``x`` within ``tol`` of ``level`` (``|x - level| <= tol``; ``tol`` 0: equal to
+    it, for finite ``x``) in runs of at least ``min_run``. A kernel: one pass, no masks."""
+    tot = 0
+    run = 0
+    for e in x:
+        if abs(e - level) <= tol:
+            run += 1
+        else:
+            if run >= min_run:
+                tot += run
+            run = 0
+    if run >= min_run:
+        tot += run
+    return tot
 
 
 @kernel("intp(float64[::1], float64, float64)")
 def _rail_samples(x, hi, lo):
     """Samples of finite ``x`` sitting exactly at its max ``hi`` or min ``lo`` in runs >= 3
     (an ADC or amplifier rail); 0 below 8 samples or for a constant channel. Why a kernel:
-    one counting pass (vectorised), and the run search only when an extreme is held by 3
-    samples or more (rarely: a rail), where numpy made two masks, two counts and a search."""
+    one counting pass (vectorised), and the run search (:func:`_samples_in_runs`) only for
+    an extreme held by 3 samples or more (rarely: a rail), where numpy made two masks, two
+    counts and a search."""
     n = x.size
     if n < 8 or hi - lo == 0.0:
         return 0
@@ -794,43 +789,20 @@ def _rail_samples(x, hi, lo):
     for j in range(n):
         at_hi += np.intp(x[j] == hi)
         at_lo += np.intp(x[j] == lo)
-    if at_hi < 3 and at_lo < 3:
-        return 0                                 # no run of 3 possible (the usual case)
     tot = 0
-    run_hi = run_lo = 0
-    for j in range(n + 1):
-        e = x[j] if j < n else np.nan            # a NaN past the end closes the last runs
-        if e == hi:
-            run_hi += 1
-        else:
-            if run_hi >= 3:
-                tot += run_hi
-            run_hi = 0
-        if e == lo:
-            run_lo += 1
-        else:
-            if run_lo >= 3:
-                tot += run_lo
-            run_lo = 0
+    if at_hi >= 3:                               # else no run of 3 possible (the usual case)
+        tot += _samples_in_runs(x, hi, 0.0, 3)
+    if at_lo >= 3:
+        tot += _samples_in_runs(x, lo, 0.0, 3)
     return tot
 
 
-@kernel("intp(float64[::1], float64)")
-def _flat_at_limit(i, lim):
+def _flat_at_limit(i: np.ndarray, lim: float) -> int:
     """Samples of ``i`` [A] within 3 % of the driver's current limit ``lim`` [A] (either sign)
-    in runs >= 3: the current held at the limit, not passing through it. A kernel: one pass."""
-    tot = 0
-    run = 0
-    for e in i:
-        if abs(abs(e) / lim - 1.0) <= 0.03:
-            run += 1
-        else:
-            if run >= 3:
-                tot += run
-            run = 0
-    if run >= 3:
-        tot += run
-    return tot
+    in runs >= 3: the current held at the limit, not passing through it."""
+    q = np.abs(i)
+    q /= lim                                     # |i| / lim, as the run test takes it
+    return int(_samples_in_runs(q, 1.0, 0.03, 3))
 
 
 def _bin_key(vpp: float, w_eff: float) -> str:
@@ -961,7 +933,8 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     dv, ic = fit["dv"], fit["i_clean"]
     out.update(diag_capacitance_f=c_fit, diag_conductance_s=g, current_noise_a=noise)
     # rms of dV/dt over the fitted samples and of the column G multiplies (the smoothed V - V̄).
-    rms_dv = fit["rms_dv"] if "rms_dv" in fit else _rms(dv[2:-2])
+    # (fit_capacitor's rms of V - V̄ from its normal equations differs in the last bits: not used.)
+    rms_dv = fit["rms_dv"]
     rms_vac = fit["rms_vac"] if "rms_vac" in fit else _rms(fit["vac"])
     w_eff = rms_dv / rms_vac if rms_vac > 0 else 0.0
     c_ref = st.c_ref_f if st.c_ref_f is not None else c_nominal_f
@@ -1046,7 +1019,7 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     # Displacement: stroke per charge (depolarisation) and per volt (wear).
     spv = None
     if displacement is not None and c_fit > 0:
-        p_lo, p_hi = _percentiles(displacement, (0.5, 99.5), ext_d)
+        p_lo, p_hi = _percentiles(displacement, (0.5, 99.5))
         stroke = float(p_hi - p_lo)
         q_pp = c_fit * vpp
         spc = stroke / q_pp if q_pp > 0 else None
@@ -1120,13 +1093,7 @@ def _expectation(dv, c_ref, k0):
         e0 = c_ref * dv[j] + k0
         s0 += e0 * e0
     exp_rms = math.sqrt(((s0 + s1) + (s2 + s3)) / n) if n else 0.0
-    k = _step(n - 2)
-    m2 = (n - 2 + k - 1) // k if n > 2 else 0
-    d2 = np.empty(m2)
-    for j in range(m2):
-        b = j * k
-        d2[j] = (c_ref * dv[b + 2] + k0) - 2 * (c_ref * dv[b + 1] + k0) + (c_ref * dv[b] + k0)
-    return exp_rms, d2
+    return exp_rms, _second_diffs_sub(dv, c_ref, k0, True)
 
 
 @kernel("boolean(intp, intp, intp, float64, float64, float64, boolean)")
@@ -1150,7 +1117,7 @@ def _silent_runs(i, dv, c_ref, k0, off, big_min, q_min, silent_frac, fs, min_s, 
     passes, where numpy made ten (masks, their product, two index searches, the runs)."""
     n = i.size
     # Whether a sample is looked at is a coin toss on a triangle's flat |dV/dt|, and a
-    # branch on it is mispredicted half the time (~20 cycles each). So the first pass has
+    # branch on it is mispredicted about half the time. So the first pass has
     # no branch (it vectorises): a flag per sample, 1 looked at, 2 silent too, and their
     # counts; the second pass, only when a sample is silent, branches on the rare ones.
     flag = np.empty(n, dtype=np.uint8)
