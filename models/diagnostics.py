@@ -239,12 +239,13 @@ def _mad_of_scratch(d: np.ndarray) -> float:
     return _sorted_mad(d)
 
 
-@kernel("float64(float64[::1], intp, float64, intp)")
+@kernel([f"{t}({t}[::1], intp, {t}, intp)" for t in ("float32", "float64")])
 def _kth_of_two(s, p, m, k):
     """The k-th smallest (from 0) of the deviations from ``m`` of sorted ``s``: of the two
-    ascending runs ``a[t] = m - s[p - 1 - t]`` (t < p) and ``b[t] = s[p + t] - m``. Bisects
-    on how many of the k + 1 smallest come from ``a``: the least count ``i`` whose next
-    ``a[i]`` is not below the last ``b`` taken."""
+    ascending runs ``a[t] = m - s[p - 1 - t]`` (t < p) and ``b[t] = s[p + t] - m`` (a rounded
+    subtraction is monotonic), in s's type. Bisects on how many of the k + 1 smallest come
+    from ``a``: the least count ``i`` whose next ``a[i]`` is not below the last ``b`` taken.
+    (models/impacts.py reads its block σ's and kink level's deviations with it.)"""
     na, nb = p, s.size - p
     lo, hi = max(0, k + 1 - nb), min(k + 1, na)
     while lo < hi:
@@ -254,28 +255,30 @@ def _kth_of_two(s, p, m, k):
         else:
             lo = i + 1
     j = k + 1 - lo
-    a = m - s[p - lo] if lo > 0 else -np.inf      # a[lo - 1]
-    b = s[p + j - 1] - m if j > 0 else -np.inf    # b[j - 1]
+    none = s.dtype.type(-np.inf)
+    a = m - s[p - lo] if lo > 0 else none        # a[lo - 1]
+    b = s[p + j - 1] - m if j > 0 else none      # b[j - 1]
     return a if a > b else b
 
 
-@kernel("float64(float64[::1])")
+@kernel([f"{t}({t}[::1])" for t in ("float32", "float64")])
 def _sorted_mad(s):
     """The median of ``|s - m|``, ``m`` the median of ``s`` (sorted ascending, finite, not
     empty), both as np.median takes them (the mean of the two middle values of an even
-    count). The deviations of the samples below ``m``, read from there down, and those of
+    count), in s's type. The deviations of the samples below ``m``, read from there down, and those of
     the rest, read up, are two ascending runs (``m - s[j]`` is ``|s[j] - m|`` exactly:
     rounding is symmetric); the middle ones of both together by bisection (:func:`_kth_of_two`).
     Why a kernel: a few dozen scalar steps, where numpy formed the deviations and
     partitioned them."""
     n = s.size
     h = n // 2
-    m = s[h] if n % 2 else (s[h - 1] + s[h]) / 2
+    two = s.dtype.type(2)
+    m = s[h] if n % 2 else (s[h - 1] + s[h]) / two
     p = np.searchsorted(s, m)                    # samples below the median
     upper = _kth_of_two(s, p, m, h)
     if n % 2:
         return upper
-    return (_kth_of_two(s, p, m, h - 1) + upper) / 2
+    return (_kth_of_two(s, p, m, h - 1) + upper) / two
 
 
 # Robust scales come from a regular subsample of >= _SUB_MIN samples: the same estimate

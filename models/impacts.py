@@ -56,7 +56,8 @@ from typing import Any
 
 import numpy as np
 
-from piezowatch.models.diagnostics import _abs_dev_median, _median, _median_of_scratch, fit_capacitor
+from piezowatch.models.diagnostics import (_abs_dev_median, _kth_of_two, _median, _median_of_scratch, _sorted_mad,
+                                           fit_capacitor)
 from piezowatch.models.features import _section
 from piezowatch.models.jit import kernel
 
@@ -109,14 +110,6 @@ def _mad_sigma(x: np.ndarray) -> float:
 # (the frame codec's samples), the slow branch and out-of-range samples in float64.
 # Order statistics stay numpy's (partition and sort are SIMD code a scalar kernel loses to).
 _F = ("float32", "float64")
-
-
-def _zero_sigma(x: np.ndarray) -> float:
-    """:func:`_mad_sigma` of a residual zero-centred by construction (a cycle template or a
-    baseline subtracted): 1.4826 median |x|, its MAD about zero rather than about its median
-    (~1e-4 apart on a bench window; the window σ moved by < 1 % with the masks built from
-    it), one partition instead of two, in x's type (a float32 order statistic is exact)."""
-    return _sigma_of_abs(_abs_every(np.ascontiguousarray(x)))
 
 
 def _sigma_of_abs(a: np.ndarray) -> float:
@@ -199,8 +192,6 @@ def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | Non
     med = float(srt[h]) if per.size % 2 else float((srt[h - 1] + srt[h]) / 2)   # np.median's value
     return med if np.all(np.abs(per - med) < 0.05 * med + 2) else None
 
-
-_NO_MASK = np.zeros(0, dtype=bool)   # _finish_mask: build the drive-change mask itself
 
 # V's template mismatch is looked for at every _V_STEP-th sample: a drive change lasts
 # longer, and its mask reaches two cycles around it anyway (widened by the step).
@@ -379,58 +370,6 @@ def _block_rows(r, mask, block):
     return rows, cnt
 
 
-@kernel([f"{t}({t}[::1], int64, int64, {t}, int64)" for t in _F])
-def _kth_deviation(row, j0, n, med, t):
-    """The t-th smallest (from 0) |row[.] - med| of sorted row[:n], med - row[j0 - 1 - s] (s =
-    0, 1, ...) below it and row[j0 + s] - med from it, both runs non-decreasing (a rounded
-    subtraction is monotonic): the k-th of two sorted runs by bisection on how many of the
-    t + 1 smallest come from below."""
-    na = j0
-    nb = n - j0
-    x_lo = max(0, t + 1 - nb)
-    x_hi = min(t + 1, na)
-    while True:
-        x = (x_lo + x_hi) // 2                   # from below; t + 1 - x from above
-        y = t + 1 - x
-        if x > 0 and y < nb and med - row[j0 - x] > row[j0 + y] - med:
-            x_hi = x - 1                         # too many from below
-        elif y > 0 and x < na and row[j0 + y - 1] - med > med - row[j0 - 1 - x]:
-            x_lo = x + 1                         # too few from below
-        else:
-            a = med - row[j0 - x] if x > 0 else med - med
-            c = row[j0 + y - 1] - med if y > 0 else med - med
-            return a if a > c else c
-
-
-@kernel([f"UniTuple({t}, 2)({t}[::1], int64, {t})" for t in _F])
-def _middle_deviations(row, n, med):
-    """The middle two (ranks (n - 1) // 2 and n // 2, from 0) of |row[.] - med| over sorted
-    row[:n] (n >= 1), in the row's type: the MAD's picks without a second sort or partition."""
-    lo, hi = 0, n                                # j0: the first sample >= med
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if row[mid] < med:
-            lo = mid + 1
-        else:
-            hi = mid
-    k_lo, k_hi = (n - 1) // 2, n // 2
-    d_lo = _kth_deviation(row, lo, n, med, k_lo)
-    d_hi = _kth_deviation(row, lo, n, med, k_hi) if k_hi != k_lo else d_lo
-    return d_lo, d_hi
-
-
-@kernel([f"UniTuple({t}, 2)({t}[::1])" for t in _F])
-def _median_mad_sorted(x):
-    """(median, MAD) of sorted x (not empty) as numpy computes them in x's type: np.median's
-    mean of the middle two, then the median of |x - median| (rounded in x's type), the same
-    mean of its middle two (:func:`_middle_deviations`)."""
-    n = x.size
-    two = x.dtype.type(2)
-    med = (x[(n - 1) // 2] + x[n // 2]) / two
-    d_lo, d_hi = _middle_deviations(x, n, med)
-    return med, (d_lo + d_hi) / two
-
-
 @kernel([f"float64[::1]({t}[:, ::1], int64[::1], float64, float64)" for t in _F])
 def _block_sigma_sorted(rows, cnt, fallback, floor):
     """1.4826 × the median absolute deviation from the median of each row's first ``cnt``
@@ -438,8 +377,10 @@ def _block_sigma_sorted(rows, cnt, fallback, floor):
     deviations in the rows' type), ``fallback`` for rows with fewer than 32 (or a σ not
     finite); then each row's σ the largest of it and its neighbours' and ``floor``.
 
-    The deviations need no second sort (:func:`_kth_deviation`). Why a kernel: numpy's
-    passes (deviations, their |.|, a second sort, the picks) become a few reads per row."""
+    The deviations need no second sort: the two middle ones by bisection over the two sorted
+    runs below and above the median (:func:`~piezowatch.models.diagnostics._kth_of_two`). Why
+    a kernel: numpy's passes (deviations, their |.|, a second sort, the picks) become a few
+    reads per row."""
     nb = rows.shape[0]
     sig = np.empty(nb, np.float64)
     for b in range(nb):
@@ -451,7 +392,10 @@ def _block_sigma_sorted(rows, cnt, fallback, floor):
         k_lo = (n - 1) // 2
         k_hi = n // 2
         med = rows.dtype.type((np.float64(row[k_lo]) + row[k_hi]) / 2)
-        d_lo, d_hi = _middle_deviations(row, n, med)
+        kept = row[:n]
+        p = np.searchsorted(kept, med)           # the samples below the median
+        d_hi = _kth_of_two(kept, p, med, k_hi)
+        d_lo = _kth_of_two(kept, p, med, k_lo) if k_lo != k_hi else d_hi
         s = 1.4826 * ((np.float64(d_lo) + d_hi) / 2)
         sig[b] = s if math.isfinite(s) else fallback
     # A block's σ is the largest of it and its neighbours: at the edge between a quiet and a
@@ -770,9 +714,13 @@ def _abs_diff2(v):
 
 @kernel([f"float64({t}[::1])" for t in _F])
 def _kink_level_sorted(sub):
-    """:func:`_kink_level` of its subsample sorted: median + 10·1.4826·MAD + 1e-12 (the
-    medians in sub's type, :func:`_median_mad_sorted`; the sum in float64)."""
-    med, mad = _median_mad_sorted(sub)
+    """:func:`_kink_level` of its subsample sorted (not empty): median + 10·1.4826·MAD + 1e-12
+    (the medians in sub's type as np.median takes them, the MAD by
+    :func:`~piezowatch.models.diagnostics._sorted_mad`; the sum in float64)."""
+    n = sub.size
+    h = n // 2
+    med = sub[h] if n % 2 else (sub[h - 1] + sub[h]) / sub.dtype.type(2)
+    mad = _sorted_mad(sub)
     return np.float64(med) + 10 * 1.4826 * np.float64(mad) + 1e-12
 
 
@@ -822,18 +770,16 @@ def _v_mismatch(rv, level, n, reach):
     return _dilate(core, reach) if hit else core
 
 
-@kernel([f"boolean[::1](boolean[::1], {s}[::1], {s}, int64, {s}[::1], {s}, {d}[::1], {d}[::1])"
-         for s in _F for d in _F])
-def _finish_mask(core, rv, rv_level, reach, spread, spread_max, d2, d2_sorted):
-    """The template branch's mask: the drive changes (``core``, scratch: overwritten; when
-    empty, :func:`_v_mismatch` of ``rv`` beyond ``rv_level``, dilated by ``reach``), or the
-    template's spread beyond ``spread_max`` (sample by sample, ``spread`` as long as the
-    mask), or a kink of V (``d2``: its |second difference|, beyond :func:`_kink_level_sorted`
-    of ``d2_sorted``, its subsample sorted (empty with d2): sample j + 1 for d2[j]), all
-    dilated by 3 samples. Why a kernel: one call and one pass and the dilation's, where numpy
+@kernel([f"boolean[::1]({t}[::1], {t}, int64, {t}[::1], {t}, {t}[::1], {t}[::1])" for t in _F])
+def _finish_mask(rv, rv_level, reach, spread, spread_max, d2, d2_sorted):
+    """The template branch's mask: the drive changes (:func:`_v_mismatch` of ``rv`` beyond
+    ``rv_level``, dilated by ``reach``), or the template's spread beyond ``spread_max`` (sample
+    by sample, ``spread`` as long as the mask), or a kink of V (``d2``: its |second
+    difference|, beyond :func:`_kink_level_sorted` of ``d2_sorted``, its subsample sorted
+    (empty with d2): sample j + 1 for d2[j]), all dilated by 3 samples; all in one type (the
+    template pass's). Why a kernel: one call and one pass and the dilation's, where numpy
     made five passes (and the pieces three calls)."""
-    if core.size == 0:
-        core = _v_mismatch(rv, rv_level, spread.size, reach)
+    core = _v_mismatch(rv, rv_level, spread.size, reach)
     for j in range(spread.size):
         core[j] = core[j] | (spread[j] > spread_max)
     if d2.size:
@@ -880,25 +826,17 @@ def _template_branch(v: np.ndarray, i_clean: np.ndarray, period: float, ptp: flo
     r, spread, full, rv, d2, a_rv, a_r, d2_sub = _template_pass(i_clean, v, period)
     # A drive change anywhere in the template's reach (two cycles) spoils it. The three
     # masks' common 3-sample dilation is taken once (dilations compose and distribute over OR).
-    if full:
-        # Every sample has a neighbour cycle (always, with 5 cycles in the span): all finite.
-        # The drive-change mask from V's mismatch is built in _finish_mask.
-        sv, si = _sigma_of_abs(a_rv), _sigma_of_abs(a_r)
-        core = _NO_MASK
-    else:
-        rv, _, _ = _template_residual(v, period, 1, False)
-        ok = np.isfinite(rv) & np.isfinite(r)
-        sv = _zero_sigma(rv[ok]) if ok.any() else 0.0
-        si = _zero_sigma(r[ok]) if ok.any() else 0.0
-        bad = ~ok | (np.abs(np.nan_to_num(rv)) > 6 * sv + 1e-9 * ptp)
-        r = np.nan_to_num(r)
-        core = _dilate(bad, int(2 * period))
+    # Every sample has a neighbour cycle (_template_period lets through only spans of >= 5
+    # periods of >= 8 samples): all finite. The drive-change mask from V's mismatch is built
+    # in _finish_mask.
+    assert full
+    sv, si = _sigma_of_abs(a_rv), _sigma_of_abs(a_r)
     # The template's spread (zero where not all four neighbours exist) and the kinks of V
     # (waveform corners: the current jumps there and a fractional cycle shift smears the
     # jump), thresholds compared in the arrays' types as numpy compares a float with them.
     if d2.size:
         d2_sub.sort()                            # the kink level's (numpy's SIMD sort)
-    return r, _finish_mask(core, rv, rv.dtype.type(6 * sv + 1e-9 * ptp), int(2 * period) + _V_STEP - 1,
+    return r, _finish_mask(rv, rv.dtype.type(6 * sv + 1e-9 * ptp), int(2 * period) + _V_STEP - 1,
                            spread, spread.dtype.type(4 * si), d2, d2_sub)
 
 

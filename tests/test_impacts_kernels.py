@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from piezowatch.models import impacts as im
-from piezowatch.models.diagnostics import _abs_dev_median, _median_of_scratch
+from piezowatch.models.diagnostics import _abs_dev_median, _kth_of_two, _median_of_scratch, _sorted_mad
 
 
 # --- references: the replaced numpy code ------------------------------------------------
@@ -270,7 +270,8 @@ def test_block_sigma_on_awkward_residuals(kind):
                                           ref_block_sigma(x, mask, block, 7e-5))
 
 
-def test_kth_deviation_is_the_sorted_deviations():
+def test_kth_of_two_is_the_sorted_deviations():
+    # diagnostics' bisection, which impacts' block σ reads its deviations with (float32 rows)
     rng = np.random.default_rng(5)
     for trial in range(300):
         n = int(rng.integers(1, 400))
@@ -279,7 +280,7 @@ def test_kth_deviation_is_the_sorted_deviations():
         j0 = int(np.searchsorted(row, med, side="left"))
         want = np.sort(np.abs(row - med))
         for t in {0, n // 2, (n - 1) // 2, n - 1}:
-            assert im._kth_deviation(row, j0, n, med, t) == want[t]
+            assert _kth_of_two(row, j0, med, t) == want[t]
 
 
 # --- masks and kinks ---------------------------------------------------------------------
@@ -343,8 +344,8 @@ def test_over_threshold_kernel_is_the_numpy_comparison(dtype):
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_finish_mask_is_the_numpy_masks(dtype):
-    # The numpy code: core |= spread > 4 si; core |= kinks(v); dilate(core, 3); core either
-    # given (scratch) or V's mismatch at every _V_STEP-th sample beyond its level, dilated.
+    # The numpy code: core |= spread > 4 si; core |= kinks(v); dilate(core, 3); core V's
+    # mismatch at every _V_STEP-th sample beyond its level, dilated.
     rng = np.random.default_rng(12)
     for n in (3, 40, 10_400):
         v = np.ascontiguousarray(100 * drive(n, 137.3, "square", rng, np.float64) / 1e-3, dtype=dtype)
@@ -358,12 +359,9 @@ def test_finish_mask_is_the_numpy_masks(dtype):
         for lev in (dtype(2.5e-3), dtype(1e30)):
             drive_change = np.zeros(n, dtype=bool)
             drive_change[::im._V_STEP] = np.abs(rv) > lev
-            cores = ((np.zeros(n, bool), np.zeros(n, bool)), (rng.random(n) < 0.01,) * 2,
-                     (im._NO_MASK, ref_dilate(drive_change, reach)))
-            for core, want_core in cores:
-                want = want_core | (spread > 4 * si) | ref_kinks(v)
-                got = im._finish_mask(core.copy(), rv, lev, reach, spread, dtype(4 * si), d2, d2_sorted)
-                np.testing.assert_array_equal(got, ref_dilate(want, 3))
+            want = ref_dilate(drive_change, reach) | (spread > 4 * si) | ref_kinks(v)
+            got = im._finish_mask(rv, lev, reach, spread, dtype(4 * si), d2, d2_sorted)
+            np.testing.assert_array_equal(got, ref_dilate(want, 3))
 
 
 # --- detect()'s entry: extremes, finite checks, the float32 spans, the cycles' period -------
@@ -500,8 +498,8 @@ def test_scratch_subsamples_are_numpys(dtype):
             st = max(1, y.size // 4096)
             np.testing.assert_array_equal(im._abs_every(y), np.abs(y[::st]))
             np.testing.assert_array_equal(im._copy_every(y), y[::st])
-            assert im._zero_sigma(y) == 1.4826 * _median_of_scratch(np.abs(y[::st]))
-    assert im._zero_sigma(np.zeros(0, dtype)) == 0.0
+            assert im._sigma_of_abs(im._abs_every(y)) == 1.4826 * _median_of_scratch(np.abs(y[::st]))
+    assert im._sigma_of_abs(im._abs_every(np.zeros(0, dtype))) == 0.0
 
 
 def ref_kink_level(d2):
@@ -534,8 +532,9 @@ def test_median_mad_of_a_sorted_array_is_numpys(dtype):
         x.sort()
         med = _median_of_scratch(x.copy())
         mad = _abs_dev_median(x, med)            # numpy's |x - med| in x's type, its median
-        got = im._median_mad_sorted(x)
-        assert (float(got[0]), float(got[1])) == (med, mad)
+        # the MAD (diagnostics' kernel, in x's type) and the kink level's median with it
+        assert float(_sorted_mad(x)) == mad
+        assert im._kink_level_sorted(x) == np.float64(dtype(med)) + 10 * 1.4826 * np.float64(dtype(mad)) + 1e-12
         assert np.median(x) == med and np.median(np.abs(x - dtype(med))) == mad
 
 
@@ -551,10 +550,12 @@ def test_template_pass_is_its_kernels_and_the_numpy_masks(dtype):
         i[4000] += dtype(1e-3)
         for x in (i, np.full(v.size, dtype(2e-6)), np.zeros(v.size, dtype)):
             r, spread, full, rv, d2, a_rv, a_r, d2_sub = im._template_pass(x, v, period)
-            r0, sp0, f0 = im._template_residual(x, period, 1, True)
-            rv0, _, f1 = im._template_residual(v, period, im._V_STEP, False)
+            r0, (q0, sp0), f0 = ref_template_residual(x, period)
+            rv0, _, f1 = ref_template_residual(v, period, spread=False, step=im._V_STEP)
             np.testing.assert_array_equal(r, r0)
-            np.testing.assert_array_equal(spread, sp0)
+            want_spread = np.zeros(r0.size, dtype=dtype)
+            want_spread[q0:q0 + sp0.size] = sp0
+            np.testing.assert_array_equal(spread, want_spread)
             np.testing.assert_array_equal(rv, rv0)
             assert full == (f0 and f1)
             np.testing.assert_array_equal(d2, im._abs_diff2(v))
@@ -563,7 +564,7 @@ def test_template_pass_is_its_kernels_and_the_numpy_masks(dtype):
             np.testing.assert_array_equal(d2_sub, d2[::max(1, d2.size // 4096)])
             # the drive-change mask as numpy built it
             ptp = float(v.max()) - float(v.min())
-            sv = im._zero_sigma(rv)
+            sv = 1.4826 * _median_of_scratch(np.abs(rv[::max(1, rv.size // 4096)]))
             level = 6 * sv + 1e-9 * ptp
             for lev in (level, 0.0, 1e30):
                 bad_s = np.abs(rv) > lev
@@ -575,7 +576,7 @@ def test_template_pass_is_its_kernels_and_the_numpy_masks(dtype):
                 np.testing.assert_array_equal(im._v_mismatch(rv, dtype(lev), v.size, reach), want)
     short = np.arange(40, dtype=dtype)                        # a very short span, 5 cycles of 8
     r, spread, full, *_ = im._template_pass(short, short, 8.0)
-    np.testing.assert_array_equal(r, im._template_residual(short, 8.0, 1, True)[0])
+    np.testing.assert_array_equal(r, ref_template_residual(short, 8.0)[0])
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
@@ -592,7 +593,7 @@ def test_kept_abs_is_the_numpy_span_subsample(dtype):
             sub = r[::step][~mask[::step]]                     # detect()'s numpy subsample
             np.testing.assert_array_equal(got, np.abs(sub[::max(1, sub.size // 4096)]))
             if sub.size:
-                assert im._sigma_of_abs(got) == im._zero_sigma(sub)
+                assert im._sigma_of_abs(got) == 1.4826 * _median_of_scratch(np.abs(sub[::max(1, sub.size // 4096)]))
             if dtype == np.float32:                # detect()'s one call for both
                 for block in (64, 800, m):
                     n2, got2, rows, cnt = im._kept_rows(r, mask, block)
@@ -602,7 +603,7 @@ def test_kept_abs_is_the_numpy_span_subsample(dtype):
                     np.testing.assert_array_equal(rows, rows0)
                     np.testing.assert_array_equal(cnt, cnt0)
                     np.testing.assert_array_equal(im._sigma_of_rows(rows, cnt, 7e-5, 1e-18),
-                                                  im._block_sigma(r, mask, block, 7e-5, 1e-18))
+                                                  np.maximum(ref_block_sigma(r, mask, block, 7e-5), 1e-18))
 
 
 def test_detect_rejects_a_mains_wave_or_a_window_that_is_not_finite():
