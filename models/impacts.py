@@ -52,7 +52,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -185,12 +185,8 @@ def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | Non
     k = np.where(pos >= 0, z[np.maximum(pos, 0)], up)
     x0, x1 = v[k] - mean, v[np.minimum(k + 1, n - 1)] - mean
     frac = np.where(x1 != x0, -x0 / np.where(x1 != x0, x1 - x0, 1.0), 0.0)
-    tc = k + frac
-    per = np.diff(tc)
-    srt = np.sort(per)
-    h = per.size // 2
-    med = float(srt[h]) if per.size % 2 else float((srt[h - 1] + srt[h]) / 2)   # np.median's value
-    return med if np.all(np.abs(per - med) < 0.05 * med + 2) else None
+    med = _crossings_period(np.ascontiguousarray(k + frac, dtype=np.float64), 1.0)
+    return med if med >= 0 else None
 
 
 # V's template mismatch is looked for at every _V_STEP-th sample: a drive change lasts
@@ -789,21 +785,18 @@ def _finish_mask(rv, rv_level, reach, spread, spread_max, d2, d2_sorted):
     return _dilate(core, 3)
 
 
-def _template_period(v: Any, ptp: float, cycles: Any = None, fs: float | None = None,
-                     size: int | None = None) -> float | None:
+def _template_period(v_of: Callable[[], np.ndarray], ptp: float, size: int, cycles: Any = None,
+                     fs: float | None = None) -> float | None:
     """The drive period [samples] when the template branch applies (>= 5 cycles, >= 8 samples each).
     ``cycles``: the window's :class:`~piezowatch.models.cycles.Cycles` (rising mid-level crossings
-    with hysteresis, as ours) when an earlier stage segmented it, sampled at ``fs``. ``v``: the
-    span's V, or a function giving it (called only when the cycles do not tell), of ``size``
-    samples."""
+    with hysteresis, as ours) when an earlier stage segmented it, sampled at ``fs``. ``v_of``: a
+    function giving the span's V (``size`` samples, ``ptp`` its peak-to-peak), called only when
+    the cycles do not tell."""
     period = _cycles_period(cycles, fs)
     if period is None:
-        if callable(v):
-            v = v()
-        period = drive_period_samples(v, ptp) if ptp > 0 else None
+        period = drive_period_samples(v_of(), ptp) if ptp > 0 else None
     elif period < 0:
         period = None                            # the crossings disagree: no steady drive
-    size = v.size if size is None else size
     return period if period is not None and 5 * period <= size and period >= 8 else None
 
 
@@ -871,8 +864,7 @@ def _slow_branch(v: np.ndarray, i: np.ndarray, fs: float) -> tuple[np.ndarray, n
     return r, mask, np.abs(b2 - b0)
 
 
-def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0), *,
-             i_clean: np.ndarray | None = None
+def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
              ) -> tuple[np.ndarray, np.ndarray, float | None, np.ndarray]:
     """The current the drive does not explain, the mask of samples not to trust, the period
     used (None: slow branch) and the baseline's uncertainty per sample [A].
@@ -880,8 +872,7 @@ def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0), *,
     A periodic drive with >= 5 cycles in the window: cycle-synchronous
     template (the measured voltage's derivative is too noisy at high sample
     rates to explain the current sample by sample) of the current less its
-    mains pickup (``i_clean`` when given, else the capacitor fit's mains wave
-    is subtracted); drive changes show as a template mismatch of V itself and
+    mains pickup (the capacitor fit's mains wave subtracted); drive changes show as a template mismatch of V itself and
     are masked. Otherwise (slow drives, no drive): a robust 20 ms cubic
     Savitzky-Golay baseline of the current, kinks of V masked, and the
     baseline's uncertainty (its disagreement with a running median).
@@ -900,14 +891,11 @@ def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0), *,
     """
     v = np.ascontiguousarray(v, dtype=np.float64)   # the kernels' contiguous float64 (or float32)
     i = np.ascontiguousarray(i, dtype=np.float64)
-    if i_clean is not None and not (i_clean.dtype == np.float32 and i_clean.flags.c_contiguous):
-        i_clean = np.ascontiguousarray(i_clean, dtype=np.float64)
     ptp = float(v.max()) - float(v.min()) if v.size else 0.0
-    period = _template_period(v, ptp)
+    period = _template_period(lambda: v, ptp, v.size)
     if period is not None:
-        if i_clean is None:
-            # Mains pickup is not cycle-synchronous with the drive: remove it first.
-            i_clean = i - fit_capacitor(v, i, fs, mains_hz, noise=False)["mains_wave_a"]
+        # Mains pickup is not cycle-synchronous with the drive: remove it first.
+        i_clean = i - fit_capacitor(v, i, fs, mains_hz, noise=False)["mains_wave_a"]
         r, mask = _template_branch(v, i_clean, period, ptp)
         return r, mask, period, np.zeros(v.size)
     r, mask, unc = _slow_branch(v, i, fs)
@@ -990,7 +978,7 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     # The raw current over the span: only the slow branch (or a refit) needs it whole.
     xi = None if nc else i
     ptp = v_hi - v_lo
-    period = _template_period(span_v, ptp, cycles, fs, m)
+    period = _template_period(span_v, ptp, m, cycles, fs)
 
     def raw_span() -> np.ndarray:
         return np.concatenate((np.asarray(st.tail_i, dtype=np.float64), i)) if nc else i

@@ -226,15 +226,15 @@ def test_period_from_cycles_follows_the_acceptance_rule():
     v = 80 * np.sin(2 * np.pi * 137.0 * t)
     cyc = segment_cycles(v, fs)
     assert _cycles_period(cyc, fs) == pytest.approx(fs / 137.0, rel=1e-4)
-    assert _template_period(v, float(np.ptp(v)), cyc, fs) == pytest.approx(drive_period_samples(v), rel=1e-4)
+    assert _template_period(lambda: v, float(np.ptp(v)), v.size, cyc, fs) == pytest.approx(drive_period_samples(v), rel=1e-4)
     # A period 10 % off among them: no steady drive (not a fallback to the own crossings).
     cr = np.arange(20) * 0.01
     cr[10:] += 0.001
     assert _cycles_period(SimpleNamespace(crossings_s=cr), fs) == -1.0
-    assert _template_period(v, float(np.ptp(v)), SimpleNamespace(crossings_s=cr), fs) is None
+    assert _template_period(lambda: v, float(np.ptp(v)), v.size, SimpleNamespace(crossings_s=cr), fs) is None
     # Fewer than 3 crossings, or no Cycles: the detector's own crossings.
     assert _cycles_period(SimpleNamespace(crossings_s=cr[:2]), fs) is None
-    assert _template_period(v, float(np.ptp(v)), None, fs) == drive_period_samples(v)
+    assert _template_period(lambda: v, float(np.ptp(v)), v.size, None, fs) == drive_period_samples(v)
 
 
 def test_detect_takes_the_period_from_the_cycles_given():

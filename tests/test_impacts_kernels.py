@@ -368,13 +368,10 @@ def test_finish_mask_is_the_numpy_masks(dtype):
 
 def ref_cycles_period(cr, fs):
     per = np.diff(cr) * fs
-    srt = np.sort(per)
-    h = per.size // 2
-    med = float(srt[h]) if per.size % 2 else float((srt[h - 1] + srt[h]) / 2)
+    med = float(np.median(per))
     if not math.isfinite(med):
         return None
-    tol = 0.05 * med + 2
-    return med if float(srt[-1]) - med < tol and med - float(srt[0]) < tol else -1.0
+    return med if np.all(np.abs(per - med) < 0.05 * med + 2) else -1.0
 
 
 def _awkward_signals(rng):
