@@ -84,6 +84,10 @@ class ImpactState:
     tail_fs: float | None = None
     tail_unreported: int = 0
 
+    def drop_context(self) -> None:
+        """Forget the template context (the tails): the next window starts afresh."""
+        self.tail_v, self.tail_i, self.tail_i_clean, self.tail_unreported, self.tail_end_ns = [], [], [], 0, None
+
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         for k in ("tail_v", "tail_i", "tail_i_clean"):
@@ -935,7 +939,7 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     i = np.ascontiguousarray(i, dtype=np.float64)
     n = v.size
     if n < 32:
-        st.tail_v, st.tail_i, st.tail_i_clean, st.tail_unreported, st.tail_end_ns = [], [], [], 0, None
+        st.drop_context()
         return [], st
     contiguous = (st.tail_end_ns is not None and st.tail_fs == fs and len(st.tail_v)
                   and len(st.tail_i) == len(st.tail_v) and abs(st.tail_end_ns - t0_ns) <= 0.5e9 / fs)
@@ -960,7 +964,7 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     finite, v_hi, v_lo, i_hi, i_lo, t_hi, t_lo, mains_finite = _enter(
         tv, v, tc, i, mains if mains is not None else _EMPTY, xvw, xic32)
     if not finite:
-        st.tail_v, st.tail_i, st.tail_i_clean, st.tail_unreported, st.tail_end_ns = [], [], [], 0, None
+        st.drop_context()
         return [], st
     if not mains_finite:                         # a sample not finite: no usable mains wave
         mains, guess_clean = None, False
@@ -1021,10 +1025,8 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     hi = max(lo, m - hold)
     keep = min(m, 2 * hold)
     # Tails as arrays (copies, not views of the span); to_dict makes them lists.
-    if xi is None and keep > n:
-        xi = raw_span()
     st.tail_v = v[n - keep:].copy() if keep <= n else span_v()[m - keep:].copy()
-    st.tail_i = xi[m - keep:].copy() if xi is not None else i[n - keep:].copy()
+    st.tail_i = i[n - keep:].copy() if keep <= n else (xi if xi is not None else raw_span())[m - keep:].copy()
     st.tail_i_clean = xic[m - keep:].copy() if xic is not None else _EMPTY
     st.tail_unreported, st.tail_end_ns, st.tail_fs = m - hi, t0_ns + int(round(n * 1e9 / fs)), fs
 
@@ -1098,9 +1100,8 @@ class ImpactStage:
     def process(self, window: Any, record: dict[str, Any], ctx: Any) -> None:
         if window.after_discontinuity:
             # No template context across a hole in the data.
-            self.state.last_end_ns, self.state.tail_end_ns = None, None
-            self.state.tail_v, self.state.tail_i, self.state.tail_i_clean = [], [], []
-            self.state.tail_unreported = 0
+            self.state.last_end_ns = None
+            self.state.drop_context()
         derived = getattr(window, "derived", None) or {}
         ev, self.state = detect(window.voltage_v, window.current_a, window.sample_rate_hz, self.state,
                                 t0_ns=window.t0_ns, d_eff_c_per_n=ctx.descriptor.d_eff_c_per_n,
