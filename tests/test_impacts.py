@@ -15,28 +15,35 @@ from piezowatch.monitor.stages import ActuatorContext
 T0 = 1_700_000_000_000_000_000
 
 
+def windows(sim, duration_s):
+    """The simulator's 0.5 s windows over ``duration_s`` (the first frame after a discontinuity)."""
+    ws = windowing.WindowerState(0.5)
+    for n in range(int(round(duration_s / sim.frame_s))):
+        ws, done = windowing.push(ws, sim.next_frame(), discontinuity=n == 0)
+        yield from done
+
+
+def context(p):
+    return ActuatorContext("s", "a", Descriptor.merge(p.meta("s", "a")))
+
+
 def run(preset, drive, duration_s, seed, restore_every=None, features=False, **kw):
     """``features``: the features stage runs first, handing its Cycles over in Window.derived."""
     rng = np.random.default_rng(seed)
     p = ActuatorParams.randomised(rng, preset)
     sim = Simulator(p, drive, [], seed=seed, t0_ns=T0, **kw)
-    ctx = ActuatorContext("s", "a", Descriptor.merge(p.meta("s", "a")))
+    ctx = context(p)
     stage = ImpactStage(ctx)
     feat = FeatureStage(ctx) if features else None
-    ws = windowing.WindowerState(0.5)
-    k = 0
-    for n in range(int(round(duration_s / sim.frame_s))):
-        ws, done = windowing.push(ws, sim.next_frame(), discontinuity=n == 0)
-        for w in done:
-            if feat is not None:
-                feat.process(w, {}, ctx)
-                assert "cycles" in w.derived
-            stage.process(w, {}, ctx)
-            k += 1
-            if restore_every and k % restore_every == 0:   # a monitor restart: state through JSON
-                fresh = ImpactStage(ctx)
-                fresh.load(json.loads(json.dumps(stage.to_dict())))
-                stage = fresh
+    for k, w in enumerate(windows(sim, duration_s), 1):
+        if feat is not None:
+            feat.process(w, {}, ctx)
+            assert "cycles" in w.derived
+        stage.process(w, {}, ctx)
+        if restore_every and k % restore_every == 0:   # a monitor restart: state through JSON
+            fresh = ImpactStage(ctx)
+            fresh.load(json.loads(json.dumps(stage.to_dict())))
+            stage = fresh
     return ctx.events, sim.truth["impacts"], p
 
 
@@ -125,18 +132,15 @@ def test_a_mains_wave_from_the_diagnostics_stage_gives_the_same_events():
         rng = np.random.default_rng(6)
         p = ActuatorParams.randomised(rng, "piezo1", mains_a=0.01)
         sim = Simulator(p, None, [], seed=6, t0_ns=T0, impact_rate_hz=2.0, impact_force_n=(1.0, 100.0))
-        ctx = ActuatorContext("s", "a", Descriptor.merge(p.meta("s", "a")))
+        ctx = context(p)
         stage = ImpactStage(ctx)
-        ws = windowing.WindowerState(0.5)
-        for n in range(int(round(20.0 / sim.frame_s))):
-            ws, done = windowing.push(ws, sim.next_frame(), discontinuity=n == 0)
-            for w in done:
-                if derive == "fit":
-                    w.derived["window_mains_a"] = fit_capacitor(w.voltage_v, w.current_a,
-                                                                w.sample_rate_hz)["mains_wave_a"]
-                elif derive == "zeros":
-                    w.derived["window_mains_a"] = np.zeros(w.n)
-                stage.process(w, {}, ctx)
+        for w in windows(sim, 20.0):
+            if derive == "fit":
+                w.derived["window_mains_a"] = fit_capacitor(w.voltage_v, w.current_a,
+                                                            w.sample_rate_hz)["mains_wave_a"]
+            elif derive == "zeros":
+                w.derived["window_mains_a"] = np.zeros(w.n)
+            stage.process(w, {}, ctx)
         return ctx.events, sim.truth["impacts"], p, 1e9 / w.sample_rate_hz
 
     own, truth, p, dt_ns = events(None)
@@ -160,18 +164,15 @@ def test_a_checkpoint_without_the_cleaned_context_resumes_with_the_same_events()
     runs = []
     for strip in (False, True):
         sim = Simulator(p, None, [], seed=7, t0_ns=T0, impact_rate_hz=4.0, impact_force_n=(10.0, 100.0))
-        ctx = ActuatorContext("s", "a", Descriptor.merge(p.meta("s", "a")))
+        ctx = context(p)
         stage = ImpactStage(ctx)
-        ws = windowing.WindowerState(0.5)
-        for n in range(int(round(6.0 / sim.frame_s))):
-            ws, done = windowing.push(ws, sim.next_frame(), discontinuity=n == 0)
-            for w in done:
-                stage.process(w, {}, ctx)
-                if strip:                       # every window restored from an old checkpoint
-                    d = json.loads(json.dumps(stage.to_dict()))
-                    assert len(d.pop("tail_i_clean")) == len(d["tail_v"]) > 0
-                    stage = ImpactStage(ctx)
-                    stage.load(d)
+        for w in windows(sim, 6.0):
+            stage.process(w, {}, ctx)
+            if strip:                           # every window restored from an old checkpoint
+                d = json.loads(json.dumps(stage.to_dict()))
+                assert len(d.pop("tail_i_clean")) == len(d["tail_v"]) > 0
+                stage = ImpactStage(ctx)
+                stage.load(d)
         runs.append(ctx.events)
     assert len(runs[0]) == len(runs[1]) >= 15
     assert all(abs(a["t_ns"] - b["t_ns"]) <= 50_000 for a, b in zip(*runs))
