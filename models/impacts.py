@@ -117,7 +117,7 @@ _F = ("float32", "float64")
 
 
 def _sigma_of_abs(a: np.ndarray) -> float:
-    """1.4826 × the median of ``a`` (:func:`_abs_every`'s subsample, scratch: partitioned by
+    """1.4826 × the median of ``a`` (:func:`_subsample`'s |.|, scratch: partitioned by
     numpy, whose SIMD partition a scalar kernel loses to), 0 for none."""
     return 1.4826 * _median_of_scratch(a) if a.size else 0.0
 
@@ -128,24 +128,16 @@ def _every(n):
     return max(1, n // 4096)
 
 
-@kernel([f"{t}[::1]({t}[::1])" for t in _F])
-def _abs_every(x):
-    """|x[::_every(x.size)]| as a new array (a median's scratch). Why a kernel: numpy's
-    strided |.| is a slow gather; here the subsample and |.| in one pass."""
+@kernel([f"{t}[::1]({t}[::1], boolean)" for t in _F])
+def _subsample(x, absolute):
+    """x[::_every(x.size)], or its |.| when ``absolute``, as a new array (a median's scratch).
+    Why a kernel: numpy's strided |.| is a slow gather; here the subsample and |.| in one
+    pass (a select on the flag, not a branch: as fast as a kernel for each, as measured)."""
     st = _every(x.size)
     out = np.empty((x.size + st - 1) // st, x.dtype)
     for j in range(out.size):
-        out[j] = abs(x[j * st])
-    return out
-
-
-@kernel([f"{t}[::1]({t}[::1])" for t in _F])
-def _copy_every(x):
-    """x[::_every(x.size)] as a new array (a median's scratch), as :func:`_abs_every`."""
-    st = _every(x.size)
-    out = np.empty((x.size + st - 1) // st, x.dtype)
-    for j in range(out.size):
-        out[j] = x[j * st]
+        y = x[j * st]
+        out[j] = abs(y) if absolute else y
     return out
 
 
@@ -624,7 +616,7 @@ def _group_events(r, idx, gap, pad, echo_reach, fs):
 
 @kernel([f"Tuple((int64, {t}[::1]))({t}[::1], boolean[::1])" for t in _F])
 def _kept_abs(r, mask):
-    """(n_good: the samples not ``mask``ed; the span σ's scratch: :func:`_abs_every` of
+    """(n_good: the samples not ``mask``ed; the span σ's scratch: :func:`_subsample` |.| of
     r[::step][~mask[::step]], step = max(1, n_good // 4096)). Why a kernel: a byte count and
     one compacting pass (stored always, advanced when kept: no branch) where numpy made a
     count, an inverted mask, two strided views, a gather and |.|."""
@@ -726,7 +718,7 @@ def _kink_level_sorted(sub):
 
 def _kink_level(sub: np.ndarray) -> float:
     """The level above which V's |second difference| marks a kink: its median + 10·1.4826·MAD,
-    from a subsample (see :func:`_mad_sigma`; ``sub``: :func:`_copy_every` of it, not empty,
+    from a subsample (see :func:`_mad_sigma`; ``sub``: :func:`_subsample` of it, not empty,
     scratch), in its type. One sort (numpy's SIMD sort, in place) gives both: the median's
     picks and the deviations' by bisection (:func:`_kink_level_sorted`), where two partitions
     and a pass for the deviations cost twice as much."""
@@ -739,7 +731,7 @@ def _kinks(v: np.ndarray) -> np.ndarray:
     d2 = _abs_diff2(v)
     kink = np.zeros(v.size, dtype=bool)
     if d2.size:
-        np.greater(d2, _kink_level(_copy_every(d2)), out=kink[1:-1])
+        np.greater(d2, _kink_level(_subsample(d2, False)), out=kink[1:-1])
     return kink
 
 
@@ -748,12 +740,13 @@ def _kinks(v: np.ndarray) -> np.ndarray:
 def _template_pass(i_clean, v, period):
     """The template branch's samples in one call: (r, spread, full: :func:`_template_residual`
     of ``i_clean`` at step 1 with its spread, and of ``v`` at ``_V_STEP``; rv; d2:
-    :func:`_abs_diff2` of v; the medians' scratch subsamples |rv|, |r| (:func:`_abs_every`)
-    and d2's (:func:`_copy_every`))."""
+    :func:`_abs_diff2` of v; the medians' scratch subsamples |rv|, |r| and d2's
+    (:func:`_subsample`))."""
     r, spread, full_i = _template_residual(i_clean, period, 1, True)
     rv, _, full_v = _template_residual(v, period, _V_STEP, False)
     d2 = _abs_diff2(v)
-    return r, spread, full_i and full_v, rv, d2, _abs_every(rv), _abs_every(r), _copy_every(d2)
+    return (r, spread, full_i and full_v, rv, d2, _subsample(rv, True), _subsample(r, True),
+            _subsample(d2, False))
 
 
 @kernel([f"boolean[::1]({t}[::1], {t}, int64, int64)" for t in _F])

@@ -354,7 +354,7 @@ def test_finish_mask_is_the_numpy_masks(dtype):
         si = 1.1e-5
         rv = (1e-3 * rng.standard_normal((n + im._V_STEP - 1) // im._V_STEP)).astype(dtype)
         d2 = im._abs_diff2(v)
-        d2_sorted = np.sort(im._copy_every(d2))
+        d2_sorted = np.sort(im._subsample(d2, False))
         reach = 17
         for lev in (dtype(2.5e-3), dtype(1e30)):
             drive_change = np.zeros(n, dtype=bool)
@@ -493,10 +493,10 @@ def test_scratch_subsamples_are_numpys(dtype):
         for y in (x, np.tile(x, 5000 // x.size + 2)):         # short and > 8192 (stride 2+)
             y = np.ascontiguousarray(y.astype(dtype) - dtype(0.5))
             st = max(1, y.size // 4096)
-            np.testing.assert_array_equal(im._abs_every(y), np.abs(y[::st]))
-            np.testing.assert_array_equal(im._copy_every(y), y[::st])
-            assert im._sigma_of_abs(im._abs_every(y)) == 1.4826 * _median_of_scratch(np.abs(y[::st]))
-    assert im._sigma_of_abs(im._abs_every(np.zeros(0, dtype))) == 0.0
+            np.testing.assert_array_equal(im._subsample(y, True), np.abs(y[::st]))
+            np.testing.assert_array_equal(im._subsample(y, False), y[::st])
+            assert im._sigma_of_abs(im._subsample(y, True)) == 1.4826 * _median_of_scratch(np.abs(y[::st]))
+    assert im._sigma_of_abs(im._subsample(np.zeros(0, dtype), True)) == 0.0
 
 
 def ref_kink_level(d2):
@@ -511,11 +511,11 @@ def test_kink_level_from_the_partitioned_subsample_is_the_numpy_level(dtype):
     for v in _awkward_signals(rng):
         d2 = im._abs_diff2(np.ascontiguousarray(v, dtype=dtype))
         if d2.size:
-            assert im._kink_level(im._copy_every(d2)) == ref_kink_level(d2)
+            assert im._kink_level(im._subsample(d2, False)) == ref_kink_level(d2)
     for kind in KINDS:                           # ties (quantised, constant), odd and even counts
         for n in (3, 4, 5, 40, 8193, 10_400):
             d2 = im._abs_diff2(np.ascontiguousarray(100 * drive(n, 37.3, kind, rng) / 1e-3, dtype=dtype))
-            assert im._kink_level(im._copy_every(d2)) == ref_kink_level(d2)
+            assert im._kink_level(im._subsample(d2, False)) == ref_kink_level(d2)
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
