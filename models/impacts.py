@@ -23,9 +23,10 @@ detector subtracts what the drive explains and looks for what is left:
   threshold;
 - waveform corners (outliers of V's second difference) are masked too; an
   impact under voltage drive leaves V alone;
-- noise ``σ``: 1.4826·MAD of the residual per 25 ms block (the larger of a
-  block and its neighbours; the window's, and the masks' levels, as 1.4826·
-  median |residual|: it is zero-centred by construction); samples beyond ``k_sigma`` (6) σ are impact
+- noise ``σ``: per block of 25 ms (or 4 drive periods when longer), 1.4826·MAD
+  of the residual, each block's the larger of its own and its neighbours'; the
+  window's σ and the masks' levels as 1.4826·median |residual| (the residual is
+  zero-centred by construction). Samples beyond ``k_sigma`` (6) σ are impact
   candidates, grouped when closer than ``merge_s`` (4 ms).
 
 Each event: ``t_ns`` (first sample over the threshold: the pulse's onset,
@@ -102,8 +103,8 @@ class ImpactState:
 
 def _mad_sigma(x: np.ndarray) -> float:
     """Robust σ (1.4826 MAD) from a regular subsample of at least 4096 samples: the same
-    estimate within its own statistical error (~1 %), a third of the partitions' cost on a
-    window with its context."""
+    estimate within its own statistical error, and on a window with its context fewer samples
+    for the partitions."""
     if not x.size:
         return 0.0
     x = x[::max(1, x.size // 4096)]
@@ -193,7 +194,8 @@ _V_STEP = 4
 @kernel()
 def _mn(a, b):
     """np.minimum of two scalars (NaN propagates) as selects, not branches: numba's min()
-    branches, and on noise every other branch is mispredicted."""
+    branches, and on noise which way it goes is unpredictable (and a branch keeps the loop
+    from vectorising)."""
     m = a if a < b else b
     return a if a != a else m
 
@@ -287,9 +289,9 @@ def _template_residual(x, period, step, spread):
                 ss[i] = abs(u - p)
     # The edges: the neighbours each sample has (fewer than four), constant over runs of
     # samples between the neighbours' range ends: per run its set of neighbours, then a loop
-    # without a branch per sample (a per-sample test of the four made the edges, 4 of a
-    # 100 Hz window's ~50 cycles, cost half the kernel). Views from the run's first sample's
-    # neighbours, as the interior's.
+    # without a branch per sample (a per-sample test of which of the four exist made the
+    # edges, a few cycles of the span, cost far more than their share of its samples). Views
+    # from the run's first sample's neighbours, as the interior's.
     full = True
     cs = np.empty(3, np.int64)
     for part in range(2):
@@ -409,7 +411,8 @@ def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float,
     least ``floor``): the rows of :func:`_block_rows`, sorted by numpy, read by
     :func:`_block_sigma_sorted`."""
     # In float32 (for residuals within its range): its sort is twice as fast, and σ comes
-    # out within ~1e-7 (relative) of the float64 one.
+    # out within ~1e-7 (relative) of the float64 one (measured on 10810-sample residuals in
+    # 500-sample blocks: 15 against 34 µs a sort; 1.06e-7 at most over 200 noise scales).
     if r.dtype != np.float32 and max(-float(r.min()), float(r.max())) < 1e30:
         r = r.astype(np.float32)
     rows, cnt = _block_rows(np.ascontiguousarray(r), np.ascontiguousarray(mask), block)
@@ -521,7 +524,7 @@ def _enter(tv, v, tail_clean, i, mains, out_v, out_clean):
     The extremes as integer keys (:func:`_order_key`): a NaN or an inf shows as an extreme
     beyond the finite floats, so they are the finite checks too. Why a kernel: the finite
     checks, V's swing, the float32 range test and the float32 spans in one vectorised read
-    of each input, where numpy made eleven passes and two copies."""
+    of each input, where numpy made a pass per check and a copy per span."""
     nc = tv.size
     if out_v.size:
         for j in range(nc):
@@ -721,7 +724,8 @@ def _kink_level(sub: np.ndarray) -> float:
     from a subsample (see :func:`_mad_sigma`; ``sub``: :func:`_subsample` of it, not empty,
     scratch), in its type. One sort (numpy's SIMD sort, in place) gives both: the median's
     picks and the deviations' by bisection (:func:`_kink_level_sorted`), where two partitions
-    and a pass for the deviations cost twice as much."""
+    and a pass for the deviations cost more (1.5x in float32, 1.3x in float64, as measured
+    on a 10810-sample window's 5404-sample subsample)."""
     sub.sort()
     return _kink_level_sorted(sub)
 
@@ -947,8 +951,8 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     tc = tail_clean if tail_clean is not None else _EMPTY
     # The template works in float32 when the samples fit it: they came as float32 (the frame
     # codec's samples), so it holds them exactly, and half the bytes make every pass over
-    # them cheaper. (The mains wave subtracted rounds to ~1e-7 of the current's scale, far
-    # below its noise.) The float32 spans are filled in the first pass, then checked.
+    # them cheaper. (The mains wave subtracted rounds to float32's precision, 6e-8 of the
+    # current's scale, far below its noise.) The float32 spans are filled in the first pass, then checked.
     guess_clean = mains is not None and clean_ok
     xvw = np.empty(m, dtype=np.float32)
     xic32 = np.empty(m, dtype=np.float32) if guess_clean else _EMPTY32
