@@ -555,7 +555,7 @@ def test_template_pass_is_its_kernels_and_the_numpy_masks(dtype):
             np.testing.assert_array_equal(spread, want_spread)
             np.testing.assert_array_equal(rv, rv0)
             assert full == (f0 and f1)
-            np.testing.assert_array_equal(d2, im._abs_diff2(v))
+            np.testing.assert_array_equal(d2, np.abs(np.diff(np.diff(v))))
             np.testing.assert_array_equal(a_rv, np.abs(rv[::max(1, rv.size // 4096)]))
             np.testing.assert_array_equal(a_r, np.abs(r[::max(1, r.size // 4096)]))
             np.testing.assert_array_equal(d2_sub, d2[::max(1, d2.size // 4096)])
