@@ -265,9 +265,10 @@ def _kth_of_two(s, p, m, k):
 def _sorted_mad(s):
     """The median of ``|s - m|``, ``m`` the median of ``s`` (sorted ascending, finite, not
     empty), both as np.median takes them (the mean of the two middle values of an even
-    count), in s's type. The deviations of the samples below ``m``, read from there down, and those of
-    the rest, read up, are two ascending runs (``m - s[j]`` is ``|s[j] - m|`` exactly:
-    rounding is symmetric); the middle ones of both together by bisection (:func:`_kth_of_two`).
+    count), in s's type. The deviations of the samples below ``m``, read from there down, and
+    those of the rest, read up, are two ascending runs (``m - s[j]`` is ``|s[j] - m|``
+    exactly: rounding is symmetric); the middle ones of both together by bisection
+    (:func:`_kth_of_two`).
     Why a kernel: a few dozen scalar steps, where numpy formed the deviations and
     partitioned them."""
     n = s.size
