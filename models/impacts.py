@@ -23,9 +23,10 @@ detector subtracts what the drive explains and looks for what is left:
   threshold;
 - waveform corners (outliers of V's second difference) are masked too; an
   impact under voltage drive leaves V alone;
-- noise ``σ``: 1.4826·MAD of the residual per 25 ms block (the larger of a
-  block and its neighbours; the window's, and the masks' levels, as 1.4826·
-  median |residual|: it is zero-centred by construction); samples beyond ``k_sigma`` (6) σ are impact
+- noise ``σ``: per block of 25 ms (or 4 drive periods when longer), 1.4826·MAD
+  of the residual, each block's the larger of its own and its neighbours'; the
+  window's σ and the masks' levels as 1.4826·median |residual| (the residual is
+  zero-centred by construction). Samples beyond ``k_sigma`` (6) σ are impact
   candidates, grouped when closer than ``merge_s`` (4 ms).
 
 Each event: ``t_ns`` (first sample over the threshold: the pulse's onset,
@@ -52,11 +53,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
-from piezowatch.models.diagnostics import _abs_dev_median, _median, _median_of_scratch, fit_capacitor
+from piezowatch.models.diagnostics import (_abs_dev_median, _kth_of_two, _median, _median_of_scratch, _sorted_mad,
+                                           fit_capacitor)
 from piezowatch.models.features import _section
 from piezowatch.models.jit import kernel
 
@@ -83,6 +85,10 @@ class ImpactState:
     tail_fs: float | None = None
     tail_unreported: int = 0
 
+    def drop_context(self) -> None:
+        """Forget the template context (the tails): the next window starts afresh."""
+        self.tail_v, self.tail_i, self.tail_i_clean, self.tail_unreported, self.tail_end_ns = [], [], [], 0, None
+
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         for k in ("tail_v", "tail_i", "tail_i_clean"):
@@ -97,8 +103,8 @@ class ImpactState:
 
 def _mad_sigma(x: np.ndarray) -> float:
     """Robust σ (1.4826 MAD) from a regular subsample of at least 4096 samples: the same
-    estimate within its own statistical error (~1 %), a third of the partitions' cost on a
-    window with its context."""
+    estimate within its own statistical error, and on a window with its context fewer samples
+    for the partitions."""
     if not x.size:
         return 0.0
     x = x[::max(1, x.size // 4096)]
@@ -111,16 +117,8 @@ def _mad_sigma(x: np.ndarray) -> float:
 _F = ("float32", "float64")
 
 
-def _zero_sigma(x: np.ndarray) -> float:
-    """:func:`_mad_sigma` of a residual zero-centred by construction (a cycle template or a
-    baseline subtracted): 1.4826 median |x|, its MAD about zero rather than about its median
-    (~1e-4 apart on a bench window; the window σ moved by < 1 % with the masks built from
-    it), one partition instead of two, in x's type (a float32 order statistic is exact)."""
-    return _sigma_of_abs(_abs_every(np.ascontiguousarray(x)))
-
-
 def _sigma_of_abs(a: np.ndarray) -> float:
-    """1.4826 × the median of ``a`` (:func:`_abs_every`'s subsample, scratch: partitioned by
+    """1.4826 × the median of ``a`` (:func:`_subsample`'s |.|, scratch: partitioned by
     numpy, whose SIMD partition a scalar kernel loses to), 0 for none."""
     return 1.4826 * _median_of_scratch(a) if a.size else 0.0
 
@@ -131,24 +129,16 @@ def _every(n):
     return max(1, n // 4096)
 
 
-@kernel([f"{t}[::1]({t}[::1])" for t in _F])
-def _abs_every(x):
-    """|x[::_every(x.size)]| as a new array (a median's scratch). Why a kernel: numpy's
-    strided |.| is a slow gather; here the subsample and |.| in one pass."""
+@kernel([f"{t}[::1]({t}[::1], boolean)" for t in _F])
+def _subsample(x, absolute):
+    """x[::_every(x.size)], or its |.| when ``absolute``, as a new array (a median's scratch).
+    Why a kernel: numpy's strided |.| is a slow gather; here the subsample and |.| in one
+    pass (a select on the flag, not a branch: as fast as a kernel for each, as measured)."""
     st = _every(x.size)
     out = np.empty((x.size + st - 1) // st, x.dtype)
     for j in range(out.size):
-        out[j] = abs(x[j * st])
-    return out
-
-
-@kernel([f"{t}[::1]({t}[::1])" for t in _F])
-def _copy_every(x):
-    """x[::_every(x.size)] as a new array (a median's scratch), as :func:`_abs_every`."""
-    st = _every(x.size)
-    out = np.empty((x.size + st - 1) // st, x.dtype)
-    for j in range(out.size):
-        out[j] = x[j * st]
+        y = x[j * st]
+        out[j] = abs(y) if absolute else y
     return out
 
 
@@ -192,15 +182,9 @@ def drive_period_samples(v: np.ndarray, ptp: float | None = None) -> float | Non
     k = np.where(pos >= 0, z[np.maximum(pos, 0)], up)
     x0, x1 = v[k] - mean, v[np.minimum(k + 1, n - 1)] - mean
     frac = np.where(x1 != x0, -x0 / np.where(x1 != x0, x1 - x0, 1.0), 0.0)
-    tc = k + frac
-    per = np.diff(tc)
-    srt = np.sort(per)
-    h = per.size // 2
-    med = float(srt[h]) if per.size % 2 else float((srt[h - 1] + srt[h]) / 2)   # np.median's value
-    return med if np.all(np.abs(per - med) < 0.05 * med + 2) else None
+    med = _crossings_period(np.ascontiguousarray(k + frac, dtype=np.float64), 1.0)
+    return med if med >= 0 else None
 
-
-_NO_MASK = np.zeros(0, dtype=bool)   # _finish_mask: build the drive-change mask itself
 
 # V's template mismatch is looked for at every _V_STEP-th sample: a drive change lasts
 # longer, and its mask reaches two cycles around it anyway (widened by the step).
@@ -210,7 +194,8 @@ _V_STEP = 4
 @kernel()
 def _mn(a, b):
     """np.minimum of two scalars (NaN propagates) as selects, not branches: numba's min()
-    branches, and on noise every other branch is mispredicted."""
+    branches, and on noise which way it goes is unpredictable (and a branch keeps the loop
+    from vectorising)."""
     m = a if a < b else b
     return a if a != a else m
 
@@ -304,9 +289,9 @@ def _template_residual(x, period, step, spread):
                 ss[i] = abs(u - p)
     # The edges: the neighbours each sample has (fewer than four), constant over runs of
     # samples between the neighbours' range ends: per run its set of neighbours, then a loop
-    # without a branch per sample (a per-sample test of the four made the edges, 4 of a
-    # 100 Hz window's ~50 cycles, cost half the kernel). Views from the run's first sample's
-    # neighbours, as the interior's.
+    # without a branch per sample (a per-sample test of which of the four exist made the
+    # edges, a few cycles of the span, cost far more than their share of its samples). Views
+    # from the run's first sample's neighbours, as the interior's.
     full = True
     cs = np.empty(3, np.int64)
     for part in range(2):
@@ -379,58 +364,6 @@ def _block_rows(r, mask, block):
     return rows, cnt
 
 
-@kernel([f"{t}({t}[::1], int64, int64, {t}, int64)" for t in _F])
-def _kth_deviation(row, j0, n, med, t):
-    """The t-th smallest (from 0) |row[.] - med| of sorted row[:n], med - row[j0 - 1 - s] (s =
-    0, 1, ...) below it and row[j0 + s] - med from it, both runs non-decreasing (a rounded
-    subtraction is monotonic): the k-th of two sorted runs by bisection on how many of the
-    t + 1 smallest come from below."""
-    na = j0
-    nb = n - j0
-    x_lo = max(0, t + 1 - nb)
-    x_hi = min(t + 1, na)
-    while True:
-        x = (x_lo + x_hi) // 2                   # from below; t + 1 - x from above
-        y = t + 1 - x
-        if x > 0 and y < nb and med - row[j0 - x] > row[j0 + y] - med:
-            x_hi = x - 1                         # too many from below
-        elif y > 0 and x < na and row[j0 + y - 1] - med > med - row[j0 - 1 - x]:
-            x_lo = x + 1                         # too few from below
-        else:
-            a = med - row[j0 - x] if x > 0 else med - med
-            c = row[j0 + y - 1] - med if y > 0 else med - med
-            return a if a > c else c
-
-
-@kernel([f"UniTuple({t}, 2)({t}[::1], int64, {t})" for t in _F])
-def _middle_deviations(row, n, med):
-    """The middle two (ranks (n - 1) // 2 and n // 2, from 0) of |row[.] - med| over sorted
-    row[:n] (n >= 1), in the row's type: the MAD's picks without a second sort or partition."""
-    lo, hi = 0, n                                # j0: the first sample >= med
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if row[mid] < med:
-            lo = mid + 1
-        else:
-            hi = mid
-    k_lo, k_hi = (n - 1) // 2, n // 2
-    d_lo = _kth_deviation(row, lo, n, med, k_lo)
-    d_hi = _kth_deviation(row, lo, n, med, k_hi) if k_hi != k_lo else d_lo
-    return d_lo, d_hi
-
-
-@kernel([f"UniTuple({t}, 2)({t}[::1])" for t in _F])
-def _median_mad_sorted(x):
-    """(median, MAD) of sorted x (not empty) as numpy computes them in x's type: np.median's
-    mean of the middle two, then the median of |x - median| (rounded in x's type), the same
-    mean of its middle two (:func:`_middle_deviations`)."""
-    n = x.size
-    two = x.dtype.type(2)
-    med = (x[(n - 1) // 2] + x[n // 2]) / two
-    d_lo, d_hi = _middle_deviations(x, n, med)
-    return med, (d_lo + d_hi) / two
-
-
 @kernel([f"float64[::1]({t}[:, ::1], int64[::1], float64, float64)" for t in _F])
 def _block_sigma_sorted(rows, cnt, fallback, floor):
     """1.4826 × the median absolute deviation from the median of each row's first ``cnt``
@@ -438,8 +371,10 @@ def _block_sigma_sorted(rows, cnt, fallback, floor):
     deviations in the rows' type), ``fallback`` for rows with fewer than 32 (or a σ not
     finite); then each row's σ the largest of it and its neighbours' and ``floor``.
 
-    The deviations need no second sort (:func:`_kth_deviation`). Why a kernel: numpy's
-    passes (deviations, their |.|, a second sort, the picks) become a few reads per row."""
+    The deviations need no second sort: the two middle ones by bisection over the two sorted
+    runs below and above the median (:func:`~piezowatch.models.diagnostics._kth_of_two`). Why
+    a kernel: numpy's passes (deviations, their |.|, a second sort, the picks) become a few
+    reads per row."""
     nb = rows.shape[0]
     sig = np.empty(nb, np.float64)
     for b in range(nb):
@@ -451,7 +386,10 @@ def _block_sigma_sorted(rows, cnt, fallback, floor):
         k_lo = (n - 1) // 2
         k_hi = n // 2
         med = rows.dtype.type((np.float64(row[k_lo]) + row[k_hi]) / 2)
-        d_lo, d_hi = _middle_deviations(row, n, med)
+        kept = row[:n]
+        p = np.searchsorted(kept, med)           # the samples below the median
+        d_hi = _kth_of_two(kept, p, med, k_hi)
+        d_lo = _kth_of_two(kept, p, med, k_lo) if k_lo != k_hi else d_hi
         s = 1.4826 * ((np.float64(d_lo) + d_hi) / 2)
         sig[b] = s if math.isfinite(s) else fallback
     # A block's σ is the largest of it and its neighbours: at the edge between a quiet and a
@@ -473,7 +411,8 @@ def _block_sigma(r: np.ndarray, mask: np.ndarray, block: int, fallback: float,
     least ``floor``): the rows of :func:`_block_rows`, sorted by numpy, read by
     :func:`_block_sigma_sorted`."""
     # In float32 (for residuals within its range): its sort is twice as fast, and σ comes
-    # out within ~1e-7 (relative) of the float64 one.
+    # out within ~1e-7 (relative) of the float64 one (measured on 10810-sample residuals in
+    # 500-sample blocks: 15 against 34 µs a sort; 1.06e-7 at most over 200 noise scales).
     if r.dtype != np.float32 and max(-float(r.min()), float(r.max())) < 1e30:
         r = r.astype(np.float32)
     rows, cnt = _block_rows(np.ascontiguousarray(r), np.ascontiguousarray(mask), block)
@@ -585,7 +524,7 @@ def _enter(tv, v, tail_clean, i, mains, out_v, out_clean):
     The extremes as integer keys (:func:`_order_key`): a NaN or an inf shows as an extreme
     beyond the finite floats, so they are the finite checks too. Why a kernel: the finite
     checks, V's swing, the float32 range test and the float32 spans in one vectorised read
-    of each input, where numpy made eleven passes and two copies."""
+    of each input, where numpy made a pass per check and a copy per span."""
     nc = tv.size
     if out_v.size:
         for j in range(nc):
@@ -680,7 +619,7 @@ def _group_events(r, idx, gap, pad, echo_reach, fs):
 
 @kernel([f"Tuple((int64, {t}[::1]))({t}[::1], boolean[::1])" for t in _F])
 def _kept_abs(r, mask):
-    """(n_good: the samples not ``mask``ed; the span σ's scratch: :func:`_abs_every` of
+    """(n_good: the samples not ``mask``ed; the span σ's scratch: :func:`_subsample` |.| of
     r[::step][~mask[::step]], step = max(1, n_good // 4096)). Why a kernel: a byte count and
     one compacting pass (stored always, advanced when kept: no branch) where numpy made a
     count, an inverted mask, two strided views, a gather and |.|."""
@@ -770,18 +709,23 @@ def _abs_diff2(v):
 
 @kernel([f"float64({t}[::1])" for t in _F])
 def _kink_level_sorted(sub):
-    """:func:`_kink_level` of its subsample sorted: median + 10·1.4826·MAD + 1e-12 (the
-    medians in sub's type, :func:`_median_mad_sorted`; the sum in float64)."""
-    med, mad = _median_mad_sorted(sub)
+    """:func:`_kink_level` of its subsample sorted (not empty): median + 10·1.4826·MAD + 1e-12
+    (the medians in sub's type as np.median takes them, the MAD by
+    :func:`~piezowatch.models.diagnostics._sorted_mad`; the sum in float64)."""
+    n = sub.size
+    h = n // 2
+    med = sub[h] if n % 2 else (sub[h - 1] + sub[h]) / sub.dtype.type(2)
+    mad = _sorted_mad(sub)
     return np.float64(med) + 10 * 1.4826 * np.float64(mad) + 1e-12
 
 
 def _kink_level(sub: np.ndarray) -> float:
     """The level above which V's |second difference| marks a kink: its median + 10·1.4826·MAD,
-    from a subsample (see :func:`_mad_sigma`; ``sub``: :func:`_copy_every` of it, not empty,
+    from a subsample (see :func:`_mad_sigma`; ``sub``: :func:`_subsample` of it, not empty,
     scratch), in its type. One sort (numpy's SIMD sort, in place) gives both: the median's
     picks and the deviations' by bisection (:func:`_kink_level_sorted`), where two partitions
-    and a pass for the deviations cost twice as much."""
+    and a pass for the deviations cost more (1.5x in float32, 1.3x in float64, as measured
+    on a 10810-sample window's 5404-sample subsample)."""
     sub.sort()
     return _kink_level_sorted(sub)
 
@@ -791,7 +735,7 @@ def _kinks(v: np.ndarray) -> np.ndarray:
     d2 = _abs_diff2(v)
     kink = np.zeros(v.size, dtype=bool)
     if d2.size:
-        np.greater(d2, _kink_level(_copy_every(d2)), out=kink[1:-1])
+        np.greater(d2, _kink_level(_subsample(d2, False)), out=kink[1:-1])
     return kink
 
 
@@ -800,12 +744,13 @@ def _kinks(v: np.ndarray) -> np.ndarray:
 def _template_pass(i_clean, v, period):
     """The template branch's samples in one call: (r, spread, full: :func:`_template_residual`
     of ``i_clean`` at step 1 with its spread, and of ``v`` at ``_V_STEP``; rv; d2:
-    :func:`_abs_diff2` of v; the medians' scratch subsamples |rv|, |r| (:func:`_abs_every`)
-    and d2's (:func:`_copy_every`))."""
+    :func:`_abs_diff2` of v; the medians' scratch subsamples |rv|, |r| and d2's
+    (:func:`_subsample`))."""
     r, spread, full_i = _template_residual(i_clean, period, 1, True)
     rv, _, full_v = _template_residual(v, period, _V_STEP, False)
     d2 = _abs_diff2(v)
-    return r, spread, full_i and full_v, rv, d2, _abs_every(rv), _abs_every(r), _copy_every(d2)
+    return (r, spread, full_i and full_v, rv, d2, _subsample(rv, True), _subsample(r, True),
+            _subsample(d2, False))
 
 
 @kernel([f"boolean[::1]({t}[::1], {t}, int64, int64)" for t in _F])
@@ -822,18 +767,16 @@ def _v_mismatch(rv, level, n, reach):
     return _dilate(core, reach) if hit else core
 
 
-@kernel([f"boolean[::1](boolean[::1], {s}[::1], {s}, int64, {s}[::1], {s}, {d}[::1], {d}[::1])"
-         for s in _F for d in _F])
-def _finish_mask(core, rv, rv_level, reach, spread, spread_max, d2, d2_sorted):
-    """The template branch's mask: the drive changes (``core``, scratch: overwritten; when
-    empty, :func:`_v_mismatch` of ``rv`` beyond ``rv_level``, dilated by ``reach``), or the
-    template's spread beyond ``spread_max`` (sample by sample, ``spread`` as long as the
-    mask), or a kink of V (``d2``: its |second difference|, beyond :func:`_kink_level_sorted`
-    of ``d2_sorted``, its subsample sorted (empty with d2): sample j + 1 for d2[j]), all
-    dilated by 3 samples. Why a kernel: one call and one pass and the dilation's, where numpy
+@kernel([f"boolean[::1]({t}[::1], {t}, int64, {t}[::1], {t}, {t}[::1], {t}[::1])" for t in _F])
+def _finish_mask(rv, rv_level, reach, spread, spread_max, d2, d2_sorted):
+    """The template branch's mask: the drive changes (:func:`_v_mismatch` of ``rv`` beyond
+    ``rv_level``, dilated by ``reach``), or the template's spread beyond ``spread_max`` (sample
+    by sample, ``spread`` as long as the mask), or a kink of V (``d2``: its |second
+    difference|, beyond :func:`_kink_level_sorted` of ``d2_sorted``, its subsample sorted
+    (empty with d2): sample j + 1 for d2[j]), all dilated by 3 samples; all in one type (the
+    template pass's). Why a kernel: one call and one pass and the dilation's, where numpy
     made five passes (and the pieces three calls)."""
-    if core.size == 0:
-        core = _v_mismatch(rv, rv_level, spread.size, reach)
+    core = _v_mismatch(rv, rv_level, spread.size, reach)
     for j in range(spread.size):
         core[j] = core[j] | (spread[j] > spread_max)
     if d2.size:
@@ -843,21 +786,18 @@ def _finish_mask(core, rv, rv_level, reach, spread, spread_max, d2, d2_sorted):
     return _dilate(core, 3)
 
 
-def _template_period(v: Any, ptp: float, cycles: Any = None, fs: float | None = None,
-                     size: int | None = None) -> float | None:
+def _template_period(v_of: Callable[[], np.ndarray], ptp: float, size: int, cycles: Any = None,
+                     fs: float | None = None) -> float | None:
     """The drive period [samples] when the template branch applies (>= 5 cycles, >= 8 samples each).
     ``cycles``: the window's :class:`~piezowatch.models.cycles.Cycles` (rising mid-level crossings
-    with hysteresis, as ours) when an earlier stage segmented it, sampled at ``fs``. ``v``: the
-    span's V, or a function giving it (called only when the cycles do not tell), of ``size``
-    samples."""
+    with hysteresis, as ours) when an earlier stage segmented it, sampled at ``fs``. ``v_of``: a
+    function giving the span's V (``size`` samples, ``ptp`` its peak-to-peak), called only when
+    the cycles do not tell."""
     period = _cycles_period(cycles, fs)
     if period is None:
-        if callable(v):
-            v = v()
-        period = drive_period_samples(v, ptp) if ptp > 0 else None
+        period = drive_period_samples(v_of(), ptp) if ptp > 0 else None
     elif period < 0:
         period = None                            # the crossings disagree: no steady drive
-    size = v.size if size is None else size
     return period if period is not None and 5 * period <= size and period >= 8 else None
 
 
@@ -880,25 +820,17 @@ def _template_branch(v: np.ndarray, i_clean: np.ndarray, period: float, ptp: flo
     r, spread, full, rv, d2, a_rv, a_r, d2_sub = _template_pass(i_clean, v, period)
     # A drive change anywhere in the template's reach (two cycles) spoils it. The three
     # masks' common 3-sample dilation is taken once (dilations compose and distribute over OR).
-    if full:
-        # Every sample has a neighbour cycle (always, with 5 cycles in the span): all finite.
-        # The drive-change mask from V's mismatch is built in _finish_mask.
-        sv, si = _sigma_of_abs(a_rv), _sigma_of_abs(a_r)
-        core = _NO_MASK
-    else:
-        rv, _, _ = _template_residual(v, period, 1, False)
-        ok = np.isfinite(rv) & np.isfinite(r)
-        sv = _zero_sigma(rv[ok]) if ok.any() else 0.0
-        si = _zero_sigma(r[ok]) if ok.any() else 0.0
-        bad = ~ok | (np.abs(np.nan_to_num(rv)) > 6 * sv + 1e-9 * ptp)
-        r = np.nan_to_num(r)
-        core = _dilate(bad, int(2 * period))
+    # Every sample has a neighbour cycle (_template_period lets through only spans of >= 5
+    # periods of >= 8 samples): all finite. The drive-change mask from V's mismatch is built
+    # in _finish_mask.
+    assert full
+    sv, si = _sigma_of_abs(a_rv), _sigma_of_abs(a_r)
     # The template's spread (zero where not all four neighbours exist) and the kinks of V
     # (waveform corners: the current jumps there and a fractional cycle shift smears the
     # jump), thresholds compared in the arrays' types as numpy compares a float with them.
     if d2.size:
         d2_sub.sort()                            # the kink level's (numpy's SIMD sort)
-    return r, _finish_mask(core, rv, rv.dtype.type(6 * sv + 1e-9 * ptp), int(2 * period) + _V_STEP - 1,
+    return r, _finish_mask(rv, rv.dtype.type(6 * sv + 1e-9 * ptp), int(2 * period) + _V_STEP - 1,
                            spread, spread.dtype.type(4 * si), d2, d2_sub)
 
 
@@ -933,8 +865,7 @@ def _slow_branch(v: np.ndarray, i: np.ndarray, fs: float) -> tuple[np.ndarray, n
     return r, mask, np.abs(b2 - b0)
 
 
-def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0), *,
-             i_clean: np.ndarray | None = None
+def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
              ) -> tuple[np.ndarray, np.ndarray, float | None, np.ndarray]:
     """The current the drive does not explain, the mask of samples not to trust, the period
     used (None: slow branch) and the baseline's uncertainty per sample [A].
@@ -942,8 +873,7 @@ def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0), *,
     A periodic drive with >= 5 cycles in the window: cycle-synchronous
     template (the measured voltage's derivative is too noisy at high sample
     rates to explain the current sample by sample) of the current less its
-    mains pickup (``i_clean`` when given, else the capacitor fit's mains wave
-    is subtracted); drive changes show as a template mismatch of V itself and
+    mains pickup (the capacitor fit's mains wave subtracted); drive changes show as a template mismatch of V itself and
     are masked. Otherwise (slow drives, no drive): a robust 20 ms cubic
     Savitzky-Golay baseline of the current, kinks of V masked, and the
     baseline's uncertainty (its disagreement with a running median).
@@ -962,14 +892,11 @@ def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0), *,
     """
     v = np.ascontiguousarray(v, dtype=np.float64)   # the kernels' contiguous float64 (or float32)
     i = np.ascontiguousarray(i, dtype=np.float64)
-    if i_clean is not None and not (i_clean.dtype == np.float32 and i_clean.flags.c_contiguous):
-        i_clean = np.ascontiguousarray(i_clean, dtype=np.float64)
     ptp = float(v.max()) - float(v.min()) if v.size else 0.0
-    period = _template_period(v, ptp)
+    period = _template_period(lambda: v, ptp, v.size)
     if period is not None:
-        if i_clean is None:
-            # Mains pickup is not cycle-synchronous with the drive: remove it first.
-            i_clean = i - fit_capacitor(v, i, fs, mains_hz, noise=False)["mains_wave_a"]
+        # Mains pickup is not cycle-synchronous with the drive: remove it first.
+        i_clean = i - fit_capacitor(v, i, fs, mains_hz, noise=False)["mains_wave_a"]
         r, mask = _template_branch(v, i_clean, period, ptp)
         return r, mask, period, np.zeros(v.size)
     r, mask, unc = _slow_branch(v, i, fs)
@@ -1009,7 +936,7 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     i = np.ascontiguousarray(i, dtype=np.float64)
     n = v.size
     if n < 32:
-        st.tail_v, st.tail_i, st.tail_i_clean, st.tail_unreported, st.tail_end_ns = [], [], [], 0, None
+        st.drop_context()
         return [], st
     contiguous = (st.tail_end_ns is not None and st.tail_fs == fs and len(st.tail_v)
                   and len(st.tail_i) == len(st.tail_v) and abs(st.tail_end_ns - t0_ns) <= 0.5e9 / fs)
@@ -1024,8 +951,8 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     tc = tail_clean if tail_clean is not None else _EMPTY
     # The template works in float32 when the samples fit it: they came as float32 (the frame
     # codec's samples), so it holds them exactly, and half the bytes make every pass over
-    # them cheaper. (The mains wave subtracted rounds to ~1e-7 of the current's scale, far
-    # below its noise.) The float32 spans are filled in the first pass, then checked.
+    # them cheaper. (The mains wave subtracted rounds to float32's precision, 6e-8 of the
+    # current's scale, far below its noise.) The float32 spans are filled in the first pass, then checked.
     guess_clean = mains is not None and clean_ok
     xvw = np.empty(m, dtype=np.float32)
     xic32 = np.empty(m, dtype=np.float32) if guess_clean else _EMPTY32
@@ -1034,7 +961,7 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     finite, v_hi, v_lo, i_hi, i_lo, t_hi, t_lo, mains_finite = _enter(
         tv, v, tc, i, mains if mains is not None else _EMPTY, xvw, xic32)
     if not finite:
-        st.tail_v, st.tail_i, st.tail_i_clean, st.tail_unreported, st.tail_end_ns = [], [], [], 0, None
+        st.drop_context()
         return [], st
     if not mains_finite:                         # a sample not finite: no usable mains wave
         mains, guess_clean = None, False
@@ -1052,7 +979,7 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     # The raw current over the span: only the slow branch (or a refit) needs it whole.
     xi = None if nc else i
     ptp = v_hi - v_lo
-    period = _template_period(span_v, ptp, cycles, fs, m)
+    period = _template_period(span_v, ptp, m, cycles, fs)
 
     def raw_span() -> np.ndarray:
         return np.concatenate((np.asarray(st.tail_i, dtype=np.float64), i)) if nc else i
@@ -1095,10 +1022,8 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     hi = max(lo, m - hold)
     keep = min(m, 2 * hold)
     # Tails as arrays (copies, not views of the span); to_dict makes them lists.
-    if xi is None and keep > n:
-        xi = raw_span()
     st.tail_v = v[n - keep:].copy() if keep <= n else span_v()[m - keep:].copy()
-    st.tail_i = xi[m - keep:].copy() if xi is not None else i[n - keep:].copy()
+    st.tail_i = i[n - keep:].copy() if keep <= n else (xi if xi is not None else raw_span())[m - keep:].copy()
     st.tail_i_clean = xic[m - keep:].copy() if xic is not None else _EMPTY
     st.tail_unreported, st.tail_end_ns, st.tail_fs = m - hi, t0_ns + int(round(n * 1e9 / fs)), fs
 
@@ -1172,9 +1097,8 @@ class ImpactStage:
     def process(self, window: Any, record: dict[str, Any], ctx: Any) -> None:
         if window.after_discontinuity:
             # No template context across a hole in the data.
-            self.state.last_end_ns, self.state.tail_end_ns = None, None
-            self.state.tail_v, self.state.tail_i, self.state.tail_i_clean = [], [], []
-            self.state.tail_unreported = 0
+            self.state.last_end_ns = None
+            self.state.drop_context()
         derived = getattr(window, "derived", None) or {}
         ev, self.state = detect(window.voltage_v, window.current_a, window.sample_rate_hz, self.state,
                                 t0_ns=window.t0_ns, d_eff_c_per_n=ctx.descriptor.d_eff_c_per_n,
