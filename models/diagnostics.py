@@ -84,7 +84,6 @@ from typing import Any
 import numba
 import numpy as np
 
-from piezowatch.models.cycles import select_extreme
 from piezowatch.models.features import _mains_block as _features_mains_block
 from piezowatch.models.jit import kernel
 
@@ -314,12 +313,14 @@ def _small_median(xs: list[float]) -> float:
     return float(s[h]) if len(s) % 2 else float((s[h - 1] + s[h]) / 2)
 
 
-def _percentiles(x: np.ndarray, qs: tuple[float, ...]) -> list[float]:
+def _percentiles(x: np.ndarray, qs: tuple[float, ...],
+                 extremes: tuple[float, float] | None = None) -> list[float]:
     """np.percentile(x, qs) of finite samples (its default linear method, the same values)
     without its overhead: each neighbouring pair of order statistics by one single-rank
-    partition and the extreme of the short side; for a far tail of a long array (``x``
-    float64, contiguous), the pair by :func:`piezowatch.models.cycles.select_extreme`
-    (exact, one pass each, no partition of the whole array)."""
+    partition (several ranks in one call cost more than a partition each) and the
+    extreme of the short side; for a far tail of a long array, the partition of only the
+    samples within a margin of the extreme (``extremes``: (max, min) of ``x`` when the caller
+    has them) once a count shows the margin holds the ranks wanted."""
     n = x.size
     if n < 2:
         return [float(v) for v in np.percentile(x, qs)]
@@ -329,18 +330,59 @@ def _percentiles(x: np.ndarray, qs: tuple[float, ...]) -> list[float]:
         if vi >= n - 1:
             out.append(float(np.max(x)))
             continue
+        if vi < 0:
+            out.append(float(np.min(x)))
+            continue
         lo = int(math.floor(vi))
         top = n - 2 - lo                           # x_(lo + 1)'s rank from the top
+        ab = None
         if n >= 4096 and min(lo, top) + 2 <= n // 32:
-            if lo <= top:
-                a, b = float(select_extreme(x, lo, False)), float(select_extreme(x, lo + 1, False))
-            else:
-                a, b = float(select_extreme(x, top + 1, True)), float(select_extreme(x, top, True))
-        else:
-            a, b = _pair(x, lo)
+            if extremes is None:
+                extremes = (float(x.max()), float(x.min()))
+            ab = _far_tail_pair(x, lo, top, extremes)
+        a, b = ab if ab is not None else _pair(x, lo)
         t = vi - lo
         out.append(b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t)   # numpy's _lerp
     return out
+
+
+def _far_tail_pair(x: np.ndarray, lo: int, top: int, extremes: tuple[float, float]):
+    """x_(lo), x_(lo + 1) from the samples within a widening margin of the near extreme, once
+    they are at least the lo + 2 (from the bottom) or top + 2 (from the top) wanted (ties
+    included: every sample up to the threshold is taken); None if no margin tried holds them."""
+    near, rank = _near_extreme(np.ascontiguousarray(x, dtype=np.float64), lo, top, *extremes)
+    return _pair(near, rank) if near.size else None
+
+
+@kernel("Tuple((float64[::1], intp))(float64[::1], intp, intp, float64, float64)")
+def _near_extreme(x, lo, top, hi, mn):
+    """The samples of ``x`` (max ``hi``, min ``mn``) within the first margin of the near
+    extreme (1/64, 1/16, 1/4 of the span) that holds the lo + 2 lowest (lo <= top) or the
+    top + 2 highest, and the rank of x_(lo) among them; empty if none does. Why a kernel:
+    a count and a gather per margin, where numpy made a mask, a count and a copy. The
+    upper end is the lower one of -x (negation is exact), so each loop has one comparison
+    (the count vectorises, the gather's branch is taken on the few samples near the extreme)."""
+    span = hi - mn
+    n = x.size
+    below = lo <= top
+    want = lo + 2 if below else top + 2
+    sign = 1.0 if below else -1.0
+    base = mn if below else -hi
+    for frac in (1 / 64, 1 / 16, 1 / 4):
+        thr = base + frac * span                 # on sign·x: mn + margin, or -(hi - margin)
+        m = 0
+        for j in range(n):
+            m += np.intp(sign * x[j] <= thr)
+        if m < want:
+            continue
+        near = np.empty(m)
+        k = 0
+        for j in range(n):
+            if sign * x[j] <= thr:
+                near[k] = x[j]
+                k += 1
+        return near, (lo if below else m - 2 - top)
+    return np.empty(0), 0
 
 
 def _pair(x: np.ndarray, lo: int) -> tuple[float, float]:
@@ -1023,7 +1065,7 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     # Displacement: stroke per charge (depolarisation) and per volt (wear).
     spv = None
     if displacement is not None and c_fit > 0:
-        p_lo, p_hi = _percentiles(displacement, (0.5, 99.5))
+        p_lo, p_hi = _percentiles(displacement, (0.5, 99.5), ext_d)
         stroke = float(p_hi - p_lo)
         q_pp = c_fit * vpp
         spc = stroke / q_pp if q_pp > 0 else None

@@ -280,6 +280,7 @@ def test_order_statistics_match_numpy():
                 x = np.where(x > 0, 1e-6, -1e-6)
             qs = (0.5, 99.5, 0.01, 99.99)
             assert dg._percentiles(x, qs) == [float(p) for p in np.percentile(x, qs)]
+            assert dg._percentiles(x, qs, (float(x.max()), float(x.min()))) == [float(p) for p in np.percentile(x, qs)]
     # Strokes (sine, triangle, flat tops), quantised samples, a few outliers far beyond the rest.
     rng = np.random.default_rng(8)
     for trial in range(400):
@@ -292,6 +293,7 @@ def test_order_statistics_match_numpy():
             x[rng.integers(0, n, 5)] = rng.choice([-1.0, 1.0], 5) * 1e-3
         qs = (0.5, 99.5, 0.01, 99.99, 2.9, 97.1)
         assert dg._percentiles(x, qs) == [float(p) for p in np.percentile(x, qs)]
+        assert dg._percentiles(x, qs, (float(x.max()), float(x.min()))) == [float(p) for p in np.percentile(x, qs)]
 
 
 @pytest.mark.parametrize("kind", KINDS + ["two_levels", "offset", "ties_at_median"])
