@@ -20,6 +20,7 @@ is the same; the CLI uses one worker per available core.
 from __future__ import annotations
 
 import functools
+import importlib
 import logging
 import multiprocessing
 import os
@@ -35,7 +36,7 @@ import orjson
 from piezowatch.ingest import mcap_io
 from piezowatch.ingest.keys import valid_name
 from piezowatch.monitor import html_report
-from piezowatch.monitor.pipeline import Fleet, Output, parse_meta
+from piezowatch.monitor.pipeline import STAGE_REGISTRY, Fleet, Output, parse_meta
 from piezowatch.monitor.report import ActuatorReport, write_atomic_many
 
 EXIT_OK, EXIT_NOTHING_READ, EXIT_PARTIAL = 0, 2, 3
@@ -218,6 +219,8 @@ def _widen(conn: Any) -> None:
 def _run_workers(files: list[Path], fleet: Fleet | None, jobs: int,
                  bar: "_progress") -> tuple[list[dict[str, Any]], dict[str, Any]]:
     ctx = multiprocessing.get_context("fork")   # the fleet (config, defaults) is inherited, not pickled
+    for spec in STAGE_REGISTRY.values():   # imported (numba kernels loaded) once, shared by the forks
+        importlib.import_module(spec.partition(":")[0])
     procs, feeds, results_in = [], [], []
     for _ in range(jobs):
         feed_out, feed_in = ctx.Pipe(duplex=False)
