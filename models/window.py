@@ -191,11 +191,16 @@ def push(state: WindowerState, frame: Frame, discontinuity: bool) -> tuple[Windo
     t0 = frame.t0_ns
     step = 1e9 / fs
     last_off = (n - 1) * step
-    # The common case inline (this runs per frame): the whole frame in the open window's cell.
-    if (state.t0_ns is not None and last_off < 2.0**62 and t0 // wn == state.t0_ns // wn
-            and (t0 + round(last_off)) // wn == state.t0_ns // wn):
+    # The common case inline (this runs per frame, the first of a window too): the whole
+    # frame in one cell, so one piece, and the loop below on it.
+    cell = t0 // wn
+    if last_off < 2.0**62 and (t0 + round(last_off)) // wn == cell:
+        if state.t0_ns is not None and state.t0_ns // wn != cell:
+            out.append(_emit(state, complete=True))
+        if state.t0_ns is None:
+            state.t0_ns, state.sample_rate_hz = t0, fs
         state.pieces.append(dict(frame.channels))
-        if (t0 + round(n * step)) // wn != state.t0_ns // wn:
+        if (t0 + round(n * step)) // wn != cell:
             out.append(_emit(state, complete=True))
         return state, out
     bounds = _bounds(t0, n, fs, wn)
