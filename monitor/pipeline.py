@@ -135,8 +135,9 @@ class ActuatorPipeline:
             return []
         self.frames += 1
         self.samples += frame.n
-        self.windower, windows = windowing.push(self.windower, frame, discontinuity=verdict.discontinuity)
-        return [self._run_stages(w) for w in windows]
+        self.windower, windows = windowing.push(self.windower, frame, verdict.discontinuity)
+        # Nine frames in ten complete no window: no comprehension for them.
+        return [self._run_stages(w) for w in windows] if windows else []
 
     def finish(self) -> list[Output]:
         self.windower, windows = windowing.flush(self.windower)
