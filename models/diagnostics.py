@@ -763,10 +763,13 @@ def _window_mains(isf, span_wave, b0, b1, r, idx, rows, i0):
     n = isf.size
     wave = np.empty(n)
     ic = np.empty(n)
-    for t in range(b0, b1):                      # the span: the features fit's wave
-        w = span_wave[t - b0]
-        wave[t] = w
-        ic[t] = isf[t] - w
+    # The span: the features fit's wave. Views from b0, so every index is the loop counter
+    # itself (no negative-index check on t - b0): the loop vectorises (half the time).
+    wv, icv, isv = wave[b0:b1], ic[b0:b1], isf[b0:b1]
+    for t in range(b1 - b0):
+        w = span_wave[t]
+        wv[t] = w
+        icv[t] = isv[t] - w
     _rows_wave(isf, r, idx, rows, 0, b0, wave, ic)       # the partial cycles at either end
     _rows_wave(isf, r, idx, rows, b1, n, wave, ic)
     s0 = s1 = s2 = s3 = 0.0
