@@ -270,13 +270,16 @@ def solve_normal(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray | None = N
     gram = np.ascontiguousarray(gram, dtype=np.float64)
     rhs = np.ascontiguousarray(rhs, dtype=np.float64)
     x, status, s = _solve_scaled(gram, rhs, _NO_SCALE if scale is None else np.ascontiguousarray(scale, dtype=np.float64))
+    return _unsolved(gram, rhs, status, s) if status else x
+
+
+def _unsolved(gram: np.ndarray, rhs: np.ndarray, status: int, s: np.ndarray) -> np.ndarray:
+    """The answer :func:`_solve_scaled` gave up on (``status`` 1 or 2; ``s`` its column scaling)."""
     if status == 2:
         # Overflowed sums (absurd sample rates or values): no answer, and LAPACK's lstsq can
         # loop for ever on NaN input.
         return np.full(rhs.shape, np.nan)
-    if status == 1:                              # s: the kernel's column scaling
-        x = np.linalg.lstsq(gram * np.multiply.outer(s, s), rhs * s, rcond=None)[0] * s
-    return x
+    return np.linalg.lstsq(gram * np.multiply.outer(s, s), rhs * s, rcond=None)[0] * s
 
 
 @kernel
@@ -483,6 +486,29 @@ def _fit_summary(coef, gram, rhs, yy, rows):
     return max(yy - 2.0 * cr + cgc, 0.0), max(model, 0.0), wave
 
 
+@kernel("Tuple((float64[::1], int64, float64[:, ::1], float64[::1], float64[::1], float64, int64, float64, float64,"
+        " float64, float64, float64, float64[::1]))(float64[::1], float64[::1], float64, boolean, float64[:, ::1],"
+        " float64[:, ::1])")
+def _fit_kernel(v, i, fs, offset, rows, bb):
+    """:func:`fit_current_model`'s arithmetic in one call: :func:`_fit_rows` into a fresh array,
+    :func:`_normal_equations` (spikes and corners leave them), :func:`_solve_scaled` with
+    Jacobi scaling and, when that solved them (status 0), :func:`_fit_summary`. Returns
+    (coef, status, gram, rhs, the column scaling, the current's sum of squares, the rows left
+    out, the smoothed V's mean and sum of squares, ``step99_v``, the residual and model sums
+    of squares, the mains wave); for a status other than 0 the last three are 0, 0 and empty
+    and the caller finishes as :func:`solve_normal` does. One kernel call where Python made
+    four, each checking its arguments.
+    """
+    a = np.empty((4, v.size))
+    v_mean, ss_v, step99, out = _fit_rows(v, i, fs, 1.0 if offset else 0.0, a)
+    gram, rhs, yy, n_out = _normal_equations(a, rows, bb, out, offset)
+    coef, status, s = _solve_scaled(gram, rhs, np.empty(0))
+    if status:
+        return coef, status, gram, rhs, s, yy, n_out, v_mean, ss_v, step99, 0.0, 0.0, np.empty(0)
+    rss, model_ss, wave = _fit_summary(coef, gram, rhs, yy, rows)
+    return coef, status, gram, rhs, s, yy, n_out, v_mean, ss_v, step99, rss, model_ss, wave
+
+
 def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
                       mains_hz: tuple[float, ...] = (50.0, 60.0), offset: bool = True) -> dict[str, Any]:
     """Fit ``i = C·dV/dt + G·(V - V̄) + I0 + mains`` by robust least squares (see module doc).
@@ -512,14 +538,13 @@ def fit_current_model(v: np.ndarray, i: np.ndarray, fs: float, drive_hz: float,
     # design matrix); the cached mains columns enter by blocks. Without the offset (a single
     # ramp: dV/dt constant, an offset indistinguishable from C·dV/dt) the constant row is 0
     # and its equation pinned.
-    a = np.empty((4, n))
-    v_mean, ss_v, step99, out = _fit_rows(v, i, float(fs), 1.0 if offset else 0.0, a)
     rows, bb = _mains_block(n, fs, mains)
-    # Spikes and corners (see _fit_rows) leave the normal equations.
-    gram, rhs, yy, n_out = _normal_equations(a, rows, bb, out, offset)
-    coef = solve_normal(gram, rhs)
+    coef, status, gram, rhs, s, yy, n_out, v_mean, ss_v, step99, rss, model_ss, mains_wave = _fit_kernel(
+        v, i, float(fs), bool(offset), rows, bb)
+    if status:                                   # singular or overflowed: solve_normal's answer
+        coef = _unsolved(gram, rhs, status, s)
+        rss, model_ss, mains_wave = _fit_summary(coef, gram, rhs, yy, rows)
     n_keep = max(m - n_out, 1)
-    rss, model_ss, mains_wave = _fit_summary(coef, gram, rhs, yy, rows)
     rms_i = math.sqrt(yy / n_keep) or 1.0
     var_v = ss_v / n                             # of the smoothed V over all n samples
     model_ms = model_ss / n_keep

@@ -7,6 +7,8 @@ or to rounding (sums taken in another order).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -246,6 +248,39 @@ def test_fit_kernels_are_the_least_squares_rule(k):
         tol = 1e-6 * want["y_rms"]
         assert got["residual_rms_a"] == pytest.approx(want["residual_rms_a"], abs=tol)
         np.testing.assert_allclose(got["mains_wave_a"], want["mains_wave_a"], rtol=0, atol=1e-9 * want["y_rms"])
+
+
+def _fit_by_steps(v, i, fs, hz, offset):
+    """fit_current_model's arithmetic one kernel at a time (as Python called them before
+    _fit_kernel): (coef, v_mean, ss_v, step99, n_out, rss, model_ss, wave)."""
+    n = v.size
+    rows, bb = fe._mains_block(n, fs, tuple(fe._mains_terms(hz, (50.0, 60.0), n / fs, fs)))
+    a = np.empty((4, n))
+    v_mean, ss_v, step99, out = fe._fit_rows(v, i, fs, 1.0 if offset else 0.0, a)
+    gram, rhs, yy, n_out = fe._normal_equations(a, rows, bb, out, offset)
+    coef = fe.solve_normal(gram, rhs)
+    return (coef, v_mean, ss_v, step99, n_out) + fe._fit_summary(coef, gram, rhs, yy, rows)
+
+
+@pytest.mark.parametrize("k", range(len(_fit_inputs()) + 2))
+def test_fit_kernel_is_the_kernels_one_by_one(k):
+    # Exactly, bit for bit: the one call runs the same kernels in the same order. The last two
+    # inputs leave the solver without an answer (a constant V: singular, status 1; samples so
+    # large the sums overflow: status 2), where fit_current_model finishes as solve_normal does.
+    if k < len(_fit_inputs()):
+        v, i, hz = _fit_inputs()[k]
+    else:
+        v, hz = actuator("triangle", 100.0, 200.0)[0], 100.0
+        v, i = (np.full(400, 5.0), np.zeros(400)) if k == len(_fit_inputs()) else (v * 1e305, v * 1e300)
+    for offset in (True, False):
+        coef, v_mean, ss_v, step99, n_out, rss, model_ss, wave = _fit_by_steps(v, i, FS, hz, offset)
+        got = fe.fit_current_model(v, i, FS, hz, offset=offset)
+        n_keep = max(v.size - 4 - n_out, 1)
+        np.testing.assert_array_equal(got["coef"], coef)
+        np.testing.assert_array_equal(got["mains_wave_a"], wave)
+        want = {"v_mean_v": v_mean, "var_v": ss_v / v.size, "step99_v": step99,
+                "residual_rms_a": math.sqrt(rss / n_keep), "model_rms_a": math.sqrt(model_ss / n_keep)}
+        assert {key: got[key] for key in want} == pytest.approx(want, rel=0, abs=0, nan_ok=True)
 
 
 def test_fit_of_a_constant_voltage_does_not_crash():
