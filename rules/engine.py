@@ -95,7 +95,8 @@ def _tokenize(src: str) -> list[tuple[str, str]]:
 
 
 class Expr:
-    """A compiled expression; ``evaluate(lookup)`` returns a float, a bool or None (unknown).
+    """A compiled expression; ``evaluate(lookup)`` returns a float, a bool or None (unknown),
+    ``lookup`` giving a name's value (None when unknown).
 
     >>> e = Expr("temp_c > curie_c - 50 and drive_present")
     >>> e.evaluate({"temp_c": 280.0, "curie_c": 320.0, "drive_present": 1.0}.get)
@@ -116,8 +117,9 @@ class Expr:
             raise RuleError(f"unexpected {self._toks[self._i][1]!r} in {self.src!r}")
         del self._toks
         # The tree compiled once to nested closures: a window's evaluation is then a few
-        # calls, not a walk dispatching on node kinds (the rules run on every window).
-        self._fn = _compile(self._tree)
+        # calls, not a walk dispatching on node kinds (the rules run on every window). The
+        # closure is the instance's ``evaluate`` itself: no method call in between.
+        self.evaluate: Callable[[Lookup], Any] = _compile(self._tree)
         node = self._tree
         while node[0] in ("and", "or"):
             node = node[1]
@@ -195,9 +197,6 @@ class Expr:
             return ("name", tok[1])
         raise RuleError(f"unexpected {tok[1]!r} in {self.src!r}")
 
-    def evaluate(self, lookup: Lookup) -> Any:
-        return self._fn(lookup)
-
     def left_value(self, lookup: Lookup) -> float | None:
         """The left operand of a top-level comparison (the alert's ``value``)."""
         v = self._left(lookup)
@@ -247,6 +246,8 @@ def _compile(node) -> Callable[[Lookup], Any]:
                 return None if v != v else v
             return _num(v)
         return fname
+    if kind == "cmp" and node[2][0] == "name" and node[3][0] in ("name", "num"):
+        return _compile_cmp_name(_CMP[node[1]], node[2][1], node[3])
     if kind == "neg":
         fa = _compile(node[1])
 
@@ -288,6 +289,36 @@ def _compile(node) -> Callable[[Lookup], Any]:
         b = None if b is None else bool(b)
         return dominant if b is dominant else (None if a is None or b is None else not dominant)
     return fandor
+
+
+def _compile_cmp_name(op: Callable[[float, float], bool], name: str, right) -> Callable[[Lookup], Any]:
+    """``name op number`` or ``name op name``, the rules' usual comparisons, as one closure:
+    :func:`_compile`'s semantics without a call per operand."""
+    if right[0] == "num":
+        c = right[1]
+
+        def fcmp_num(lookup):
+            a = lookup(name)
+            if type(a) is not float:
+                a = _num(a)
+                if a is None:
+                    return None
+            elif a != a:
+                return None
+            return op(a, c)
+        return fcmp_num
+    other = right[1]
+
+    def fcmp_name(lookup):
+        a, b = lookup(name), lookup(other)
+        if type(a) is not float or type(b) is not float:     # None, int, bool, str...
+            a, b = _num(a), _num(b)
+            if a is None or b is None:
+                return None
+        elif a != a or b != b:
+            return None
+        return op(a, b)
+    return fcmp_name
 
 
 # ---------------------------------------------------------------------------
@@ -520,8 +551,16 @@ def evaluate(rules: list[Rule], states: dict[str, dict[str, Any]], record: dict[
         # The guard first: while it is not true the condition is not needed; the alert's
         # value only when an event is emitted or the alert is not inactive (evaluation is pure,
         # so the order and the skipping change nothing).
-        guard = True if rule.when is None else _truth(rule.when.evaluate(lookup))
-        active = _truth(rule.expr.evaluate(lookup)) if guard is True else None
+        if rule.when is None:                    # (_truth written out: two calls a rule fewer)
+            guard = True
+        else:
+            g = rule.when.evaluate(lookup)
+            guard = None if g is None else bool(g)
+        if guard is True:
+            a = rule.expr.evaluate(lookup)
+            active = None if a is None else bool(a)
+        else:
+            active = None
         state = st["state"]
         if state == "inactive" and not active:
             # The common case: nothing held, nothing starts (guard false or unknown included).

@@ -235,7 +235,8 @@ def test_compiled_expressions_match_the_tree_walk():
     import itertools
     srcs = ["a > b", "a >= 1 and b < 2", "not a or b == 0", "a / b > 1", "-a + b * 2 - 1", "a != b",
             "(a > 0 or b > 0) and not (a <= b)", "a - b / 0", "true and a", "false or b", "a",
-            "(a < b) < 3", "a + 1 > b and b > 0 or a == 2"]
+            "(a < b) < 3", "a + 1 > b and b > 0 or a == 2",
+            "a < 0.5", "b >= a", "not b <= 0", "1 < a"]   # name op number / name: one closure each
     vals = [None, float("nan"), 0.0, 1.0, -2.5, 3, True, "x"]
     for src in srcs:
         e = Expr(src)
