@@ -479,7 +479,12 @@ class CompensationStage:
             cmds, alerts = self._silence_fallback(ctx, self.last_t_ns + self.timeout_ns)
             ctx.commands.extend(cmds)
             ctx.alerts.extend(alerts)
-        key, y, why = self.measure(window, record, ctx)
+        if enabled or self.mode == "model" or self.setpoints:
+            key, y, why = self.measure(window, record, ctx)
+        else:
+            # Off in ipp mode nothing reads the measurement (model mode's identifies k_d on the
+            # way) but its setpoint key, and there is no setpoint to show.
+            key = y = why = None
         # Off in the configuration, no actuator table or meta can turn it on (enabled_for): nothing
         # reads the faults, so the mirror of the fault rules is not evaluated (a third of the stage).
         faults = self._faults(record, ctx) if self.cfg.get("enabled", False) else []
@@ -530,13 +535,12 @@ class CompensationStage:
             cmd = self._command(t, scale, reason or (self.mode if enabled else "disabled"))
             if cmd is not None:
                 ctx.commands.append(cmd)
-        kd, kd_src = self.disp_coeff(ctx)
+        kd, kd_src = self.disp_coeff(ctx) if self.mode == "model" else (None, None)
         record.update({"amplitude_scale": scale, "comp_setpoint": self.setpoints.get(key) if key else None,
                        "comp_measured": measured, "comp_error": err, "comp_mode": self.mode,
                        "comp_status": status, "comp_fallback": 1.0 if status.startswith("fallback") else 0.0,
                        "comp_fallback_reason": reason,
-                       "comp_disp_coeff_per_c": kd if self.mode == "model" else None,
-                       "comp_disp_coeff_source": kd_src if self.mode == "model" else None,
+                       "comp_disp_coeff_per_c": kd, "comp_disp_coeff_source": kd_src,
                        "comp_seq": float(self.seq)})
 
     def on_silence(self, now_ns: int, silent_since_ns: int) -> tuple[list[dict[str, Any]], list[AlertEvent]]:
