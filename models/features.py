@@ -587,6 +587,14 @@ def _cycle_kernel(v, i, mains_wave, bounds, crossings_s, b0, fs, nav):
     return t_s, period, vpp, ipp, stats
 
 
+@kernel("float64[::1](float64[::1], float64[::1], float64[::1], int64[::1], float64[::1], int64, float64, int64)")
+def _cycle_summary(v, i, mains_wave, bounds, crossings_s, b0, fs, nav):
+    """:func:`_cycle_kernel`'s summary alone, for the features stage, which reads none of the
+    per-cycle arrays: returning them to Python (four arrays made) cost more than a microsecond
+    a window."""
+    return _cycle_kernel(v, i, mains_wave, bounds, crossings_s, b0, fs, nav)[4]
+
+
 def _average_len(fs: float, drive_hz: float, n: int) -> int:
     """Samples of the current's moving average: 1/40 of a drive cycle, at least 1, at most n."""
     return min(max(1, int(round(fs / max(drive_hz, 1e-9) / 40))), n)
@@ -802,8 +810,8 @@ def _window_features(v: np.ndarray, i: np.ndarray, fs: float, mains_hz: tuple[fl
             "dvdt_ss_fitted": ss_dv, "v_smooth_ss": ss_vs}
     # Sampling cuts a sharp peak short, by a cycle-to-cycle varying amount: the 90th
     # percentile of Vpp over the cycles is near the true peak, still immune to a few spikes.
-    vpp, lo, hi, ipp, plo, phi, pmed, i_sd, mains_ms = _cycle_kernel(
-        vs, is_, fit["mains_wave_a"], cyc.bounds, cyc.crossings_s, b0, float(fs), _average_len(fs, hz, is_.size))[4].tolist()
+    vpp, lo, hi, ipp, plo, phi, pmed, i_sd, mains_ms = _cycle_summary(
+        vs, is_, fit["mains_wave_a"], cyc.bounds, cyc.crossings_s, b0, float(fs), _average_len(fs, hz, is_.size)).tolist()
     # Sampling misses a sharp peak by up to half a sample's slope: allow for it. The fit's
     # 99th percentile of the half two-sample step |v[k+1] - v[k-1]|/2, doubled: a two-sample
     # step, twice a one-sample step, the allowance wanted.

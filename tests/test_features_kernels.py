@@ -362,6 +362,7 @@ def test_cycle_kernel_is_the_numpy_rule(k):
             np.testing.assert_allclose(got[3], want[3], rtol=1e-12, atol=tol)
             assert abs(got[4][3] - want[4][3]) <= 1e-12 * abs(want[4][3]) + tol
             np.testing.assert_allclose(got[4][7:], want[4][7:], rtol=1e-9, atol=1e-18)
+            assert np.array_equal(fe._cycle_summary(*args), got[4])   # the stage's call: the same, bit for bit
     c = fe.cycle_features(v, i, FS, seg)                           # the public wrapper: the numpy rule's Vpp
     assert np.array_equal(c["vpp_v"], cycle_summary_reference(v, i, np.zeros(v.size), seg.bounds, seg.crossings_s, 0,
                                                               FS, fe._average_len(FS, seg.drive_hz, v.size))[2])
