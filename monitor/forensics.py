@@ -9,12 +9,12 @@ fatal), 3 when some input was cut short or unreadable in part, 2 when no
 input could be read at all. A message a stage raises on is skipped, counted
 in ``processing_errors`` and logged, as in the live monitor.
 
-Actuators are independent, so ``jobs`` worker processes share them: the
-parent reads and inflates the inputs once, in the merged order, and deals
-each actuator's messages to one worker (the k-th actuator to appear goes to
-worker k mod jobs), in batches through a pipe. Each actuator sees exactly
-the messages, in exactly the order, of a single-process run, so the report
-is the same; the CLI uses one worker per available core.
+Actuators are independent, so ``jobs`` worker processes share them: every
+worker streams all inputs in the same merged order and keeps the actuators
+dealt to it (the k-th actuator to appear goes to worker k mod jobs: every
+worker deals the same way without talking to the others). Each actuator
+sees exactly the messages, in exactly the order, of a single-process run,
+so the report is the same; the CLI uses one worker per available core.
 """
 
 from __future__ import annotations
@@ -58,15 +58,37 @@ def split_topic(key: str) -> tuple[str, str, str] | None:
     return (site, actuator, parts[-1]) if valid_name(site) and valid_name(actuator) else None
 
 
+_OTHER = object()   # a topic of no actuator
+
+
 class Forensics:
     """Feeds recorded messages to a fleet and collects the report."""
 
-    def __init__(self, fleet: Fleet | None = None):
+    def __init__(self, fleet: Fleet | None = None, worker: int = 0, workers: int = 1):
         self.fleet = fleet or Fleet()
         self.reports: dict[str, ActuatorReport] = {}
         self.other_topics = 0
         self.processing_errors = 0  # messages a stage raised on (the live monitor counts them the same)
-        self._topics: dict[str, tuple[str, str, str]] = {}
+        # This worker's share: actuators dealt round-robin in order of first appearance;
+        # messages of no actuator are counted by worker 0 only.
+        self.worker, self.workers = worker, workers
+        self._dealt: dict[tuple[str, str], bool] = {}
+        self._topics: dict[str, Any] = {}
+
+    def _mine(self, site: str, actuator: str) -> bool:
+        key = (site, actuator)
+        mine = self._dealt.get(key)
+        if mine is None:
+            mine = self._dealt[key] = len(self._dealt) % self.workers == self.worker
+        return mine
+
+    def _route(self, key: str) -> tuple[str, str, str, bool] | object:
+        """(site, actuator, kind, whether this worker takes it) of a topic, or _OTHER."""
+        where = split_topic(key)
+        if where is None:
+            return _OTHER
+        site, actuator, kind = where
+        return site, actuator, kind, self._mine(site, actuator)
 
     def collect(self, outputs: Iterable[Output]) -> None:
         for out in outputs:
@@ -80,13 +102,16 @@ class Forensics:
     def on_message(self, key: str, data: bytes) -> None:
         """One recorded message; the topic decides what it is (the channel encoding is not needed)."""
         where = self._topics.get(key)
-        if where is None:   # an actuator's topic is parsed once (others are not kept)
-            where = split_topic(key)
-            if where is None:
-                self.other_topics += 1
-                return
-            self._topics[key] = where
-        site, actuator, kind = where
+        if where is None:   # an actuator's topic is parsed and dealt once (others are not kept)
+            where = self._route(key)
+            if where is not _OTHER:
+                self._topics[key] = where
+        if where is _OTHER:
+            self.other_topics += self.worker == 0
+            return
+        site, actuator, kind, mine = where
+        if not mine:
+            return
         if kind == "iv":
             try:
                 outputs = self.fleet.on_iv(site, actuator, data)
@@ -133,7 +158,7 @@ def run_forensics(paths: list[str], out_dir: str | os.PathLike, progress: bool =
     if jobs > 1 and files and "fork" in multiprocessing.get_all_start_methods():
         read, report = _run_workers(files, fleet, jobs, bar)
     else:
-        read, report = _analyse(files, fleet, bar.advance)
+        read, report = _analyse(files, fleet, 0, 1, bar.advance)
     bar.close()
     inputs += read
     report["inputs"] = inputs
@@ -146,74 +171,37 @@ def run_forensics(paths: list[str], out_dir: str | os.PathLike, progress: bool =
     return exit_status(inputs), report
 
 
-def _analyse(files: list[Path], fleet: Fleet | None,
+def _analyse(files: list[Path], fleet: Fleet | None, worker: int, workers: int,
              advance: Any) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """The recordings in this process: (what reading each file found, report)."""
-    job = Forensics(fleet)
+    """One worker's share of the recordings: (what reading each file found, partial report)."""
+    job = Forensics(fleet, worker, workers)
     reports: list[mcap_io.ReadReport] = []
     # Merged by log time across files, so one actuator split over several files stays in order.
     for msg in mcap_io.read_many(files, reports):
         job.on_message(msg.key, msg.data)
         advance(reports)
-    return _read_dicts(reports), job.finish()
-
-
-def _read_dicts(reports: list[mcap_io.ReadReport]) -> list[dict[str, Any]]:
-    return [{"path": r.path, "messages": r.messages, "corrupt_records": r.corrupt_records,
+    read = [{"path": r.path, "messages": r.messages, "corrupt_records": r.corrupt_records,
              "cut_short": r.cut_short, "error": r.error} for r in reports]
+    return read, job.finish()
 
 
-class Dealer:
-    """Which worker takes a topic: actuators dealt round-robin in order of first appearance.
+def _worker(conn: Any, files: list[Path], fleet: Fleet | None, worker: int, workers: int,
+            bytes_read: Any) -> None:
+    """A forked worker: its share's result (or the error) back through ``conn``."""
+    calls = 0
 
-    >>> d = Dealer(2)
-    >>> [d.route(k) for k in ("piezo/s/a/meta", "piezo/s/b/iv", "piezo/s/a/iv", "other/x", "piezo/s/c/iv")]
-    [0, 1, 0, None, 0]
-    """
+    def advance(reports: list[mcap_io.ReadReport]) -> None:
+        nonlocal calls
+        calls += 1
+        if worker == 0 and calls % 256 == 0:   # every worker reads every byte: one reports it
+            bytes_read.value = sum(r.bytes_read for r in reports)
 
-    def __init__(self, workers: int):
-        self.workers = workers
-        self._dealt: dict[tuple[str, str], int] = {}
-        self._topics: dict[str, int] = {}   # an actuator's topic is dealt once (others are not kept)
-
-    def route(self, key: str) -> int | None:
-        """The worker of this topic's actuator; None for a topic of no actuator."""
-        worker = self._topics.get(key)
-        if worker is None:
-            where = split_topic(key)
-            if where is None:
-                return None
-            worker = self._topics[key] = self._dealt.setdefault(where[:2], len(self._dealt) % self.workers)
-        return worker
-
-
-# Messages go to a worker in batches of about this many bytes: one pipe write per ~20 frames,
-# and the 1 MiB pipe holds a few batches, so the reader rarely waits on a worker.
-_BATCH_BYTES = 1 << 18
-_PIPE_BYTES = 1 << 20
-
-
-def _worker(feed: Any, result: Any, fleet: Fleet | None) -> None:
-    """A forked worker: the batches of its actuators' messages until None, then its report (or the error)."""
     try:
-        job = Forensics(fleet)
-        while (batch := feed.recv()) is not None:
-            for key, data in batch:
-                job.on_message(key, data)
-        out = ("ok", job.finish())
+        conn.send(("ok", _analyse(files, fleet, worker, workers, advance)))
     except BaseException:  # noqa: BLE001 - reported to the parent, which raises it
-        out = ("error", traceback.format_exc())
-    result.send(out)
-    result.close()
-
-
-def _widen(conn: Any) -> None:
-    """A bigger pipe buffer where Linux allows it (best effort: only fewer waits)."""
-    try:
-        import fcntl
-        fcntl.fcntl(conn.fileno(), fcntl.F_SETPIPE_SZ, _PIPE_BYTES)
-    except (ImportError, AttributeError, OSError):   # not Linux, or over /proc/sys/fs/pipe-max-size
-        pass
+        conn.send(("error", traceback.format_exc()))
+    finally:
+        conn.close()
 
 
 def _run_workers(files: list[Path], fleet: Fleet | None, jobs: int,
@@ -221,58 +209,27 @@ def _run_workers(files: list[Path], fleet: Fleet | None, jobs: int,
     ctx = multiprocessing.get_context("fork")   # the fleet (config, defaults) is inherited, not pickled
     for spec in STAGE_REGISTRY.values():   # imported (numba kernels loaded) once, shared by the forks
         importlib.import_module(spec.partition(":")[0])
-    procs, feeds, results_in = [], [], []
-    for _ in range(jobs):
-        feed_out, feed_in = ctx.Pipe(duplex=False)
-        result_out, result_in = ctx.Pipe(duplex=False)
-        p = ctx.Process(target=_worker, args=(feed_out, result_in, fleet), daemon=True)
+    bytes_read = ctx.Value("q", 0, lock=False)
+    procs, conns = [], []
+    for k in range(jobs):
+        parent_end, child_end = ctx.Pipe(duplex=False)
+        p = ctx.Process(target=_worker, args=(child_end, files, fleet, k, jobs, bytes_read), daemon=True)
         p.start()
-        feed_out.close()
-        result_in.close()
-        _widen(feed_in)
+        child_end.close()
         procs.append(p)
-        feeds.append(feed_in)
-        results_in.append(result_out)
-    dealer = Dealer(jobs)
-    reports: list[mcap_io.ReadReport] = []
-    other = 0
-    batches: list[list[tuple[str, bytes]]] = [[] for _ in range(jobs)]
-    filled = [0] * jobs
-    gone: set[int] = set()   # workers whose pipe broke: they died, their result says so
-
-    def send(k: int, item: Any) -> None:
-        if k not in gone:
-            try:
-                feeds[k].send(item)
-            except OSError:
-                gone.add(k)
-
+        conns.append(parent_end)
     results: dict[int, Any] = {}
     try:
-        for msg in mcap_io.read_many(files, reports):
-            bar.advance(reports)
-            k = dealer.route(msg.key)
-            if k is None:
-                other += 1
-                continue
-            batches[k].append((msg.key, msg.data))
-            filled[k] += len(msg.data)
-            if filled[k] >= _BATCH_BYTES:
-                send(k, batches[k])
-                batches[k], filled[k] = [], 0
-        for k in range(jobs):
-            send(k, batches[k])
-            send(k, None)
-            feeds[k].close()
         while len(results) < jobs:
             # Results are received as they come (a worker blocks until its result is read).
-            for c in wait_for([c for k, c in enumerate(results_in) if k not in results]):
-                k = results_in.index(c)
+            for c in wait_for([c for k, c in enumerate(conns) if k not in results], timeout=0.2):
+                k = conns.index(c)
                 try:
                     results[k] = c.recv()
                 except EOFError:
-                    procs[k].join(timeout=5)
+                    procs[k].join(timeout=5)   # its exit code is known once it is reaped
                     results[k] = ("error", f"forensics worker {k} died (exit code {procs[k].exitcode})")
+            bar.set_completed(bytes_read.value)
     finally:
         for p in procs:
             p.join(timeout=5)
@@ -281,15 +238,14 @@ def _run_workers(files: list[Path], fleet: Fleet | None, jobs: int,
     errors = [r[1] for r in results.values() if r[0] != "ok"]
     if errors:
         raise RuntimeError("forensics worker failed:\n" + errors[0])
-    report = results[0][1]
-    for k in range(1, jobs):
-        part = results[k][1]
+    parts = [results[k][1] for k in range(jobs)]
+    read, report = parts[0]
+    for _, part in parts[1:]:
         report["actuators"].update(part["actuators"])
         report["bad_meta"] += part["bad_meta"]
         report["processing_errors"] += part["processing_errors"]
     report["actuators"] = dict(sorted(report["actuators"].items()))
-    report["other_messages"] = other
-    return _read_dicts(reports), report
+    return read, report
 
 
 def default_jobs() -> int:
@@ -328,6 +284,10 @@ class _progress:
             self._calls += 1
             if self._calls % 256 == 0:  # a refresh per message would cost more than the decode
                 self.bar.update(self.task, completed=sum(r.bytes_read for r in reports))
+
+    def set_completed(self, done: int) -> None:
+        if self.bar is not None:
+            self.bar.update(self.task, completed=done)
 
     def close(self) -> None:
         if self.bar is not None:

@@ -196,28 +196,22 @@ def test_worker_processes_give_the_single_process_report(tmp_path):
     assert sum(a["bad_frames"] for a in rep["actuators"].values()) == len(bad_vectors())
     assert two == one and three == one
     assert (tmp_path / "two" / "report.json").read_bytes() == (tmp_path / "one" / "report.json").read_bytes()
-    # Each worker's share: disjoint, together everything; messages of no actuator go to none.
-    from piezowatch.ingest.mcap_io import read_many
-    from piezowatch.monitor.forensics import Dealer
-    dealer, shares, others = Dealer(2), (set(), set()), 0
-    for msg in read_many(paths[:2]):
-        k = dealer.route(msg.key)
-        if k is None:
-            others += 1
-        else:
-            shares[k].add("/".join(msg.key.split("/")[-3:-1]))
-    assert shares[0] and shares[1] and not shares[0] & shares[1]
-    assert shares[0] | shares[1] == set(rep["actuators"]) | {"plant/a9"}  # a9 sent only a bad meta: dealt, no actuator
-    assert others == rep["other_messages"] == 1
+    # Each worker's share: disjoint, together everything; messages of no actuator counted once.
+    from pathlib import Path as P
+    from piezowatch.monitor.forensics import _analyse
+    files = [P(p) for p in paths[:2]]
+    shares = [_analyse(files, None, k, 2, lambda reports: None)[1] for k in range(2)]
+    a0, a1 = set(shares[0]["actuators"]), set(shares[1]["actuators"])
+    assert a0 and a1 and not a0 & a1 and a0 | a1 == set(rep["actuators"])
+    assert (shares[0]["other_messages"], shares[1]["other_messages"]) == (1, 0)
 
 
 def test_a_worker_that_dies_is_an_error_not_a_hang(tmp_path, monkeypatch):
-    """A worker process killed mid-run (here: it exits at its first message, while the reader
-    still has batches for it) makes run_forensics raise, naming the exit code; it does not hang."""
+    """A worker process killed mid-run (here: it exits at its first actuator message) makes
+    run_forensics raise, naming the exit code; it does not hang or return a partial report."""
     from piezowatch.monitor import forensics
 
-    independent_recording(tmp_path / "rec.mcap", actuators=("a1", "a2", "a3", "a4"), frames=600)  # > the pipe holds
-    paths = [str(tmp_path / "rec.mcap")]
-    monkeypatch.setattr(forensics.Forensics, "on_message", lambda self, key, data: os._exit(7))
+    independent_recording(tmp_path / "rec.mcap", actuators=("a1", "a2", "a3", "a4"), frames=600)
+    monkeypatch.setattr(forensics.Fleet, "on_iv", lambda self, site, actuator, data: os._exit(7))
     with pytest.raises(RuntimeError, match=r"died \(exit code 7\)"):
-        forensics.run_forensics(paths, tmp_path / "out", jobs=2)
+        forensics.run_forensics([str(tmp_path / "rec.mcap")], tmp_path / "out", jobs=2)
