@@ -115,6 +115,9 @@ class Verdict:
     gap_ns: int = 0
 
 
+_new_state = object.__new__   # a StreamState without running __init__ (its fields are copied in)
+
+
 def _replace(state: StreamState, **changes: Any) -> StreamState:
     """``dataclasses.replace`` without its per-call field introspection (this runs per frame)."""
     fields = state.__dict__.copy()  # one copy handed to the new object, not two updates of its own
@@ -122,9 +125,6 @@ def _replace(state: StreamState, **changes: Any) -> StreamState:
     new = _new_state(StreamState)
     new.__dict__ = fields
     return new
-
-
-_new_state = object.__new__
 
 
 def _rate_changed(a: float, b: float) -> bool:

@@ -482,8 +482,8 @@ class CompensationStage:
         if enabled or self.mode == "model" or self.setpoints:
             key, y, why = self.measure(window, record, ctx)
         else:
-            # Off in ipp mode nothing reads the measurement (model mode's identifies k_d on the
-            # way) but its setpoint key, and there is no setpoint to show.
+            # Off, in ipp mode, with no setpoint yet: nothing reads the measurement (model mode
+            # always measures, it identifies k_d on the way; a setpoint is shown by its key).
             key = y = why = None
         # Off in the configuration, no actuator table or meta can turn it on (enabled_for): nothing
         # reads the faults, so the mirror of the fault rules is not evaluated (a third of the stage).
