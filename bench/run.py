@@ -8,7 +8,8 @@ pipeline = `piezowatch forensics` on the same recording (every stage), in one
 Each measurement runs in its own process so peak RSS is its own; the floor
 and the pipelines run ``--repeat`` times, interleaved, and the fastest run of
 each counts (as ``timeit`` does: on a shared machine the slower runs measure
-the neighbours, not the code). The stage
+the neighbours, not the code; the ratios of the median runs are printed
+beside, to show how much the host moved them). The stage
 modules (numpy, scipy) are imported before the clock starts and their import
 time is printed apart: a fixed start-up cost, not throughput. Memory is
 compared between a recording and one 4x as long: streaming means the peak
@@ -24,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -110,6 +112,10 @@ def main() -> None:
     print(f"forensics, {par['jobs']} worker(s):      {rate_par / 1e6:8.2f} M samples/s   "
           f"{rate_floor / rate_par:6.2f} x the floor   (budget 3x; the CLI's default)")
     print(f"(fastest of {max(1, args.repeat)} runs each; stage modules imported first, in {pipe['import_s']:.2f} s, not counted)")
+    if args.repeat > 1:   # how far a noisy host moves it: the same ratios from the median runs
+        med = {kind: statistics.median(r["seconds"] for r in got) for kind, got in runs.items()}
+        print(f"ratios of the median runs: one process {med['pipeline'] / med['floor']:.2f} x, "
+              f"{par['jobs']} worker(s) {med['parallel'] / med['floor']:.2f} x")
     for name, a, b in (("one process", pipe, pipe_long), (f"{par['jobs']} worker(s)", par, par_long)):
         print(f"peak RSS, {name}, {args.seconds:g} s / {4 * args.seconds:g} s recording: {a['peak_rss_mb']:.0f} / "
               f"{b['peak_rss_mb']:.0f} MB, ratio {b['peak_rss_mb'] / a['peak_rss_mb']:.2f} (4x the data)")
