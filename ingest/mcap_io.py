@@ -58,7 +58,7 @@ import zlib
 from array import array
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, Iterable, Iterator, NamedTuple
+from typing import IO, Any, Callable, Iterable, Iterator, NamedTuple
 
 from mcap.opcode import Opcode
 from mcap.writer import MCAP0_MAGIC as MAGIC
@@ -404,8 +404,12 @@ def _parse_channel(buf: bytes, body: int, end: int) -> tuple[int, str, str]:
     return cid, topic, encoding
 
 
+# A channel whose messages the caller does not want (``want``): counted, never copied out.
+_UNWANTED = ("", "", "")
+
+
 class _Channels(dict):
-    """channel id -> (topic, key, encoding), with the summary as a last resort.
+    """channel id -> (topic, key, encoding) (or :data:`_UNWANTED`), with the summary as a last resort.
 
     Writers that put Channel records inside chunks (the ``mcap`` library does)
     lose them with a damaged chunk; the summary repeats them. It is consulted
@@ -413,14 +417,15 @@ class _Channels(dict):
     streaming read is not disturbed.
     """
 
-    def __init__(self, fd: int | None = None, size: int = 0):
+    def __init__(self, fd: int | None = None, size: int = 0, want: Callable[[str], bool] | None = None):
         super().__init__()
-        self._fd, self._size = fd, size
+        self._fd, self._size, self._want = fd, size, want
 
     def define(self, buf: bytes, body: int, end: int, replace: bool = True) -> None:
         cid, topic, encoding = _parse_channel(buf, body, end)
         if replace or cid not in self:
-            self[cid] = (topic, topic[1:] if topic.startswith("/") else topic, encoding)
+            key = topic[1:] if topic.startswith("/") else topic
+            self[cid] = (topic, key, encoding) if self._want is None or self._want(key) else _UNWANTED
 
     def missing(self, cid: int) -> tuple[str, str, str] | None:
         if self._fd is not None:
@@ -467,6 +472,8 @@ def _records(buf: bytes, pos: int, end: int, channels: _Channels, report: ReadRe
                     ch = channels.missing(cid)
                 if ch is None:
                     report.corrupt_records += 1
+                elif ch is _UNWANTED:
+                    n_msg += 1                   # read and counted; its bytes are not copied out
                 else:
                     n_msg += 1
                     yield _new_message(Message, (ch[0], ch[1], ch[2], log_t, pub_t, buf[pos + 31:nxt]))
@@ -510,8 +517,8 @@ def _plausible_chunk(head: bytes, i: int, abs_pos: int, size: int) -> bool:
 class _FileReader:
     """Top-level record walk over one open file with a bounded read buffer."""
 
-    def __init__(self, f: IO[bytes], size: int, report: ReadReport):
-        self.f, self.size, self.report = f, size, report
+    def __init__(self, f: IO[bytes], size: int, report: ReadReport, want: Callable[[str], bool] | None = None):
+        self.f, self.size, self.report, self.want = f, size, report, want
         self.buf = b""
         self.base = 0          # file offset of buf[0]
         self.pos = 0           # index into buf
@@ -595,7 +602,7 @@ class _FileReader:
 
     def run(self) -> Iterator[Message]:
         rep = self.report
-        channels = _Channels(self.f.fileno(), self.size)
+        channels = _Channels(self.f.fileno(), self.size, self.want)
         if not self.need(8) or self.buf[:8] != MAGIC:
             head = self.buf[:8]
             if len(head) < 8 and MAGIC.startswith(head):
@@ -675,12 +682,15 @@ class _FileReader:
         return op == Opcode.FOOTER and length == 20 and tail[-8:] == MAGIC
 
 
-def read_messages(path: str | os.PathLike, report: ReadReport | None = None) -> Iterator[Message]:
+def read_messages(path: str | os.PathLike, report: ReadReport | None = None,
+                  want: Callable[[str], bool] | None = None) -> Iterator[Message]:
     """Stream the messages of one MCAP file in file order; never raises for bad input.
 
     ``report`` (a :class:`ReadReport`, optional) is filled in as reading goes
     and is final once the iterator is exhausted. Memory stays bounded by the
-    largest chunk, whatever the file length.
+    largest chunk, whatever the file length. ``want`` (optional) is asked once
+    per channel, with its key: the messages of a channel it refuses are
+    counted in the report but not yielded (nor copied out of their chunk).
     """
     rep = report if report is not None else ReadReport()
     rep.path = rep.path or os.fspath(path)
@@ -692,7 +702,7 @@ def read_messages(path: str | os.PathLike, report: ReadReport | None = None) -> 
     with f:
         try:
             size = os.fstat(f.fileno()).st_size
-            yield from _FileReader(f, size, rep).run()
+            yield from _FileReader(f, size, rep, want).run()
         except OSError as e:
             rep.error = f"read error: {e.strerror or e}"
             rep.cut_short = True
@@ -700,20 +710,22 @@ def read_messages(path: str | os.PathLike, report: ReadReport | None = None) -> 
             rep.error = f"unreadable: {type(e).__name__}: {e}"
 
 
-def read_many(paths: Iterable[str | os.PathLike], reports: list[ReadReport] | None = None) -> Iterator[Message]:
+def read_many(paths: Iterable[str | os.PathLike], reports: list[ReadReport] | None = None,
+              want: Callable[[str], bool] | None = None) -> Iterator[Message]:
     """Stream the messages of several files merged by ``log_time_ns``.
 
     A k-way heap merge: each file is read in its own order, so the relative
     order of one file's messages (one actuator's frames) is kept, and files of
     one recording following each other in time come out one after the other.
     One :class:`ReadReport` per path is appended to ``reports`` (in the order
-    of ``paths``) before the first message is yielded.
+    of ``paths``) before the first message is yielded. ``want`` as in
+    :func:`read_messages`.
     """
     paths = list(paths)
     reps = [ReadReport(os.fspath(p)) for p in paths]
     if reports is not None:
         reports.extend(reps)
-    its = [read_messages(p, r) for p, r in zip(paths, reps)]
+    its = [read_messages(p, r, want) for p, r in zip(paths, reps)]
     if len(its) == 1:
         yield from its[0]
         return

@@ -11,8 +11,9 @@ in ``processing_errors`` and logged, as in the live monitor.
 
 Actuators are independent, so ``jobs`` worker processes share them: every
 worker streams all inputs in the same merged order and keeps the actuators
-dealt to it (the k-th actuator to appear goes to worker k mod jobs: every
-worker deals the same way without talking to the others). Each actuator
+dealt to it (the k-th actuator whose channel appears goes to worker k mod
+jobs: every worker deals the same way without talking to the others; the
+others' messages are counted, not copied out of their chunks). Each actuator
 sees exactly the messages, in exactly the order, of a single-process run,
 so the report is the same; the CLI uses one worker per available core.
 """
@@ -89,6 +90,12 @@ class Forensics:
             return _OTHER
         site, actuator, kind = where
         return site, actuator, kind, self._mine(site, actuator)
+
+    def wants(self, key: str) -> bool:
+        """Whether this worker reads a topic's messages at all (the reader skips the others'
+        unread): its actuators', and the other topics' in worker 0, which counts them."""
+        where = self._route(key)
+        return self.worker == 0 if where is _OTHER else where[3]
 
     def collect(self, outputs: Iterable[Output]) -> None:
         for out in outputs:
@@ -177,7 +184,9 @@ def _analyse(files: list[Path], fleet: Fleet | None, worker: int, workers: int,
     job = Forensics(fleet, worker, workers)
     reports: list[mcap_io.ReadReport] = []
     # Merged by log time across files, so one actuator split over several files stays in order.
-    for msg in mcap_io.read_many(files, reports):
+    # A worker of several asks the reader for its share only: the others' messages are counted
+    # unread (actuators are then dealt in the order their channels appear, the same in every worker).
+    for msg in mcap_io.read_many(files, reports, job.wants if workers > 1 else None):
         job.on_message(msg.key, msg.data)
         advance(reports)
     read = [{"path": r.path, "messages": r.messages, "corrupt_records": r.corrupt_records,

@@ -471,6 +471,25 @@ def test_read_many_merges_by_log_time_and_reports_each_file(tmp_path):
         (50, False, True), (50, True, True), (0, False, False)]
 
 
+def test_want_skips_refused_channels_but_counts_their_messages(tmp_path):
+    """``want`` is asked once per channel; a refused channel's messages are counted in the
+    report, never yielded; the wanted ones come out exactly as without ``want``, in order."""
+    sent = our_file(tmp_path / "w.mcap", count=600)
+    asked = []
+
+    def want(key):
+        asked.append(key)
+        return key.split("/")[2] in ("a0", "a2")
+
+    rep = ReadReport()
+    got = list(read_messages(tmp_path / "w.mcap", rep, want))
+    assert sorted(asked) == sorted({k for k, _, _ in sent})             # once per channel
+    assert rep.ok and rep.messages == len(sent)                         # the refused ones counted
+    wanted = [(k, t, d) for k, t, d in sent if k.split("/")[2] in ("a0", "a2")]
+    assert [(m.key, m.log_time_ns, m.data) for m in got] == wanted
+    assert [m.key for m in read_many([tmp_path / "w.mcap"], None, want)] == [k for k, _, _ in wanted]
+
+
 def test_flushed_recording_is_readable_while_still_open(tmp_path):
     path = tmp_path / "live.mcap"
     w = RecordingWriter(path, chunk_size=1 << 20)
