@@ -16,6 +16,7 @@ jobs: every worker deals the same way without talking to the others; the
 others' messages are counted, not copied out of their chunks). Each actuator
 sees exactly the messages, in exactly the order, of a single-process run,
 so the report is the same; the CLI uses one worker per available core.
+Worker 0 is the calling process itself, so only ``jobs - 1`` are forked.
 """
 
 from __future__ import annotations
@@ -162,19 +163,28 @@ def run_forensics(paths: list[str], out_dir: str | os.PathLike, progress: bool =
     inputs: list[dict[str, Any]] = [{"path": str(p), "messages": 0, "corrupt_records": 0,
                                      "cut_short": False, "error": err} for p, err in missing]
     bar = _progress(progress, sum(f.stat().st_size for f in files))
-    if jobs > 1 and files and "fork" in multiprocessing.get_all_start_methods():
-        read, report = _run_workers(files, fleet, jobs, bar)
-    else:
-        read, report = _analyse(files, fleet, 0, 1, bar.advance)
-    bar.close()
-    inputs += read
-    report["inputs"] = inputs
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    # orjson: the report's series are the serial tail of a parallel run, and json.dumps takes 10x longer
-    # (18 vs 1.6 ms for 6 actuators x 60 s). Same values (shortest round-trip floats); numpy scalars allowed.
-    write_atomic_many([(out / "report.json", orjson.dumps(report, option=orjson.OPT_SERIALIZE_NUMPY)),
-                       (out / "report.html", html_report.render(report).encode())])
+    # Forked workers are reaped once the report is written: a forked process takes 10-15 ms to
+    # exit (its copy of this process's memory map is torn down), time the writing can overlap.
+    forked: list[Any] = []
+    try:
+        if jobs > 1 and files and "fork" in multiprocessing.get_all_start_methods():
+            read, report = _run_workers(files, fleet, jobs, bar, forked)
+        else:
+            read, report = _analyse(files, fleet, 0, 1, bar.advance)
+        bar.close()
+        inputs += read
+        report["inputs"] = inputs
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        # orjson: the report's series are the serial tail of a parallel run, and json.dumps takes 10x
+        # longer (18 vs 1.6 ms for 6 actuators x 60 s). Same values (shortest round-trip floats).
+        write_atomic_many([(out / "report.json", orjson.dumps(report, option=orjson.OPT_SERIALIZE_NUMPY)),
+                           (out / "report.html", html_report.render(report).encode())])
+    finally:
+        for p in forked:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.kill()
     return exit_status(inputs), report
 
 
@@ -194,62 +204,55 @@ def _analyse(files: list[Path], fleet: Fleet | None, worker: int, workers: int,
     return read, job.finish()
 
 
-def _worker(conn: Any, files: list[Path], fleet: Fleet | None, worker: int, workers: int,
-            bytes_read: Any) -> None:
+def _worker(conn: Any, files: list[Path], fleet: Fleet | None, worker: int, workers: int) -> None:
     """A forked worker: its share's result (or the error) back through ``conn``."""
-    calls = 0
-
-    def advance(reports: list[mcap_io.ReadReport]) -> None:
-        nonlocal calls
-        calls += 1
-        if worker == 0 and calls % 256 == 0:   # every worker reads every byte: one reports it
-            bytes_read.value = sum(r.bytes_read for r in reports)
-
     try:
-        conn.send(("ok", _analyse(files, fleet, worker, workers, advance)))
+        conn.send(("ok", _analyse(files, fleet, worker, workers, lambda reports: None)))
     except BaseException:  # noqa: BLE001 - reported to the parent, which raises it
         conn.send(("error", traceback.format_exc()))
     finally:
         conn.close()
 
 
-def _run_workers(files: list[Path], fleet: Fleet | None, jobs: int,
-                 bar: "_progress") -> tuple[list[dict[str, Any]], dict[str, Any]]:
+def _run_workers(files: list[Path], fleet: Fleet | None, jobs: int, bar: "_progress",
+                 procs: list[Any]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Worker 0 is this process (it drives the progress bar); workers 1.. are forked, appended
+    to ``procs`` for the caller to reap."""
     ctx = multiprocessing.get_context("fork")   # the fleet (config, defaults) is inherited, not pickled
     for spec in STAGE_REGISTRY.values():   # imported (numba kernels loaded) once, shared by the forks
         importlib.import_module(spec.partition(":")[0])
-    bytes_read = ctx.Value("q", 0, lock=False)
-    procs, conns = [], []
-    for k in range(jobs):
-        parent_end, child_end = ctx.Pipe(duplex=False)
-        p = ctx.Process(target=_worker, args=(child_end, files, fleet, k, jobs, bytes_read), daemon=True)
-        p.start()
-        child_end.close()
-        procs.append(p)
-        conns.append(parent_end)
-    results: dict[int, Any] = {}
+    conns = []
     try:
-        while len(results) < jobs:
+        for k in range(1, jobs):
+            parent_end, child_end = ctx.Pipe(duplex=False)
+            p = ctx.Process(target=_worker, args=(child_end, files, fleet, k, jobs), daemon=True)
+            p.start()
+            child_end.close()
+            procs.append(p)
+            conns.append(parent_end)
+        read, report = _analyse(files, fleet, 0, jobs, bar.advance)
+        results: dict[int, Any] = {}
+        while len(results) < len(conns):
             # Results are received as they come (a worker blocks until its result is read).
-            for c in wait_for([c for k, c in enumerate(conns) if k not in results], timeout=0.2):
+            for c in wait_for([c for k, c in enumerate(conns) if k not in results]):
                 k = conns.index(c)
                 try:
                     results[k] = c.recv()
                 except EOFError:
                     procs[k].join(timeout=5)   # its exit code is known once it is reaped
-                    results[k] = ("error", f"forensics worker {k} died (exit code {procs[k].exitcode})")
-            bar.set_completed(bytes_read.value)
+                    results[k] = ("error", f"forensics worker {k + 1} died (exit code {procs[k].exitcode})")
+    except BaseException:
+        for p in procs:   # this process failed or was interrupted: the others' work is moot
+            p.kill()
+        raise
     finally:
-        for p in procs:
-            p.join(timeout=5)
-            if p.is_alive():
-                p.kill()
+        for c in conns:
+            c.close()
     errors = [r[1] for r in results.values() if r[0] != "ok"]
     if errors:
         raise RuntimeError("forensics worker failed:\n" + errors[0])
-    parts = [results[k][1] for k in range(jobs)]
-    read, report = parts[0]
-    for _, part in parts[1:]:
+    for k in range(len(conns)):
+        part = results[k][1][1]
         report["actuators"].update(part["actuators"])
         report["bad_meta"] += part["bad_meta"]
         report["processing_errors"] += part["processing_errors"]
@@ -293,10 +296,6 @@ class _progress:
             self._calls += 1
             if self._calls % 256 == 0:  # a refresh per message would cost more than the decode
                 self.bar.update(self.task, completed=sum(r.bytes_read for r in reports))
-
-    def set_completed(self, done: int) -> None:
-        if self.bar is not None:
-            self.bar.update(self.task, completed=done)
 
     def close(self) -> None:
         if self.bar is not None:

@@ -207,11 +207,37 @@ def test_worker_processes_give_the_single_process_report(tmp_path):
 
 
 def test_a_worker_that_dies_is_an_error_not_a_hang(tmp_path, monkeypatch):
-    """A worker process killed mid-run (here: it exits at its first actuator message) makes
-    run_forensics raise, naming the exit code; it does not hang or return a partial report."""
+    """A worker process killed mid-run (here: a forked one exits at its first actuator message)
+    makes run_forensics raise, naming the exit code; it does not hang or return a partial report."""
     from piezowatch.monitor import forensics
 
     independent_recording(tmp_path / "rec.mcap", actuators=("a1", "a2", "a3", "a4"), frames=600)
-    monkeypatch.setattr(forensics.Fleet, "on_iv", lambda self, site, actuator, data: os._exit(7))
+    parent, on_iv = os.getpid(), forensics.Fleet.on_iv
+    monkeypatch.setattr(forensics.Fleet, "on_iv", lambda self, site, actuator, data: os._exit(7)
+                        if os.getpid() != parent else on_iv(self, site, actuator, data))   # forked workers only
     with pytest.raises(RuntimeError, match=r"died \(exit code 7\)"):
         forensics.run_forensics([str(tmp_path / "rec.mcap")], tmp_path / "out", jobs=2)
+
+
+@pytest.mark.timeout(4)   # a worker left to run would hold the caller 5 s per worker, then be killed
+def test_this_process_failing_stops_the_forked_workers(tmp_path, monkeypatch):
+    """Worker 0 is the calling process: when it raises (a bug, a KeyboardInterrupt), the forked
+    workers are killed and reaped at once, not waited for (here they would never finish)."""
+    import multiprocessing
+    import time
+
+    from piezowatch.monitor import forensics
+
+    independent_recording(tmp_path / "rec.mcap", actuators=("a1", "a2", "a3", "a4"), frames=600)
+    parent = os.getpid()
+
+    def fail_here(self, key, data):
+        if os.getpid() == parent:
+            raise KeyboardInterrupt
+        time.sleep(3600)                 # a forked worker stuck in its first message
+
+    monkeypatch.setattr(forensics.Forensics, "on_message", fail_here)
+    with pytest.raises(KeyboardInterrupt):
+        forensics.run_forensics([str(tmp_path / "rec.mcap")], tmp_path / "out", jobs=3)
+    assert multiprocessing.active_children() == []
+    assert not (tmp_path / "out" / "report.json").exists()
