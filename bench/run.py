@@ -43,15 +43,13 @@ def make_recording(path: Path, actuators: int, seconds: float, fs: float = 20_00
 
 
 def measure(kind: str, path: str) -> dict:
-    import importlib
     from piezowatch.ingest import mcap_io
     from piezowatch.ingest.frame import FrameError, decode
+    from piezowatch.models.jit import compile_all
     from piezowatch.monitor.forensics import default_jobs, run_forensics
-    from piezowatch.monitor.pipeline import STAGE_REGISTRY
     start = time.perf_counter()
     if kind != "floor":
-        for spec in STAGE_REGISTRY.values():
-            importlib.import_module(spec.partition(":")[0])
+        compile_all()
     import_s = time.perf_counter() - start
     start = time.perf_counter()
     samples = rejected = 0

@@ -115,16 +115,18 @@ class Verdict:
     gap_ns: int = 0
 
 
-_new_state = object.__new__   # a StreamState without running __init__ (its fields are copied in)
+def _state_of(fields: dict[str, Any]) -> StreamState:
+    """A StreamState holding ``fields`` (a fresh dict, not copied again), without __init__."""
+    new = object.__new__(StreamState)
+    new.__dict__ = fields
+    return new
 
 
 def _replace(state: StreamState, **changes: Any) -> StreamState:
     """``dataclasses.replace`` without its per-call field introspection (this runs per frame)."""
-    fields = state.__dict__.copy()  # one copy handed to the new object, not two updates of its own
+    fields = state.__dict__.copy()
     fields.update(changes)
-    new = _new_state(StreamState)
-    new.__dict__ = fields
-    return new
+    return _state_of(fields)
 
 
 def _rate_changed(a: float, b: float) -> bool:
@@ -175,9 +177,7 @@ def check_frame(state: StreamState, frame) -> tuple[StreamState, Verdict]:
         fields["accepted"] = state.accepted + 1
         fields["last_seq"], fields["last_t0_ns"], fields["last_end_ns"] = seq, t0, end
         fields["sample_rate_hz"], fields["recent"] = rate, recent
-        new = _new_state(StreamState)
-        new.__dict__ = fields
-        return new, (_CONTINUES if gap_ns == 0 else Verdict(True, (), False, gap_ns))
+        return _state_of(fields), (_CONTINUES if gap_ns == 0 else Verdict(True, (), False, gap_ns))
 
     events: list[str] = []
     changes: dict[str, int] = {}

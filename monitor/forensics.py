@@ -22,7 +22,6 @@ Worker 0 is the calling process itself, so only ``jobs - 1`` are forked.
 from __future__ import annotations
 
 import functools
-import importlib
 import logging
 import multiprocessing
 import os
@@ -38,7 +37,8 @@ import orjson
 from piezowatch.ingest import mcap_io
 from piezowatch.ingest.keys import valid_name
 from piezowatch.monitor import html_report
-from piezowatch.monitor.pipeline import STAGE_REGISTRY, Fleet, Output, parse_meta
+from piezowatch.models.jit import compile_all
+from piezowatch.monitor.pipeline import Fleet, Output, parse_meta
 from piezowatch.monitor.report import ActuatorReport, write_atomic_many
 
 EXIT_OK, EXIT_NOTHING_READ, EXIT_PARTIAL = 0, 2, 3
@@ -219,8 +219,7 @@ def _run_workers(files: list[Path], fleet: Fleet | None, jobs: int, bar: "_progr
     """Worker 0 is this process (it drives the progress bar); workers 1.. are forked, appended
     to ``procs`` for the caller to reap."""
     ctx = multiprocessing.get_context("fork")   # the fleet (config, defaults) is inherited, not pickled
-    for spec in STAGE_REGISTRY.values():   # imported (numba kernels loaded) once, shared by the forks
-        importlib.import_module(spec.partition(":")[0])
+    compile_all()   # the stage modules imported (numba kernels loaded) once, shared by the forks
     conns = []
     try:
         for k in range(1, jobs):
