@@ -140,8 +140,8 @@ class DiagState:
         # Lists and dicts are only ever replaced or appended to, never edited in place
         # element-wise, so a one-level copy keeps the input state untouched. Built on the
         # instance dict: __init__ would build every default factory's container only for it
-        # to be replaced, every window;
-        # only the list and dict fields copied (the others are numbers, strings or None).
+        # to be replaced, every window; only the list and dict fields copied (the others are
+        # numbers, strings or None).
         new = object.__new__(DiagState)
         d = new.__dict__
         d.update(self.__dict__)
@@ -764,7 +764,8 @@ def _window_mains(isf, span_wave, b0, b1, r, idx, rows, i0):
     wave = np.empty(n)
     ic = np.empty(n)
     # The span: the features fit's wave. Views from b0, so every index is the loop counter
-    # itself (no negative-index check on t - b0): the loop vectorises (half the time).
+    # itself (no negative-index check on t - b0): the loop vectorises (the call measured
+    # 15.2 -> 9.7 us on a captured window).
     wv, icv, isv = wave[b0:b1], ic[b0:b1], isf[b0:b1]
     for t in range(b1 - b0):
         w = span_wave[t]
@@ -981,8 +982,9 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     c_fit, g, noise = fit["c_f"], fit["g_s"], fit["noise_a"]
     dv, ic = fit["dv"], fit["i_clean"]
     out.update(diag_capacitance_f=c_fit, diag_conductance_s=g, current_noise_a=noise)
-    # rms of dV/dt over the fitted samples and of the column G multiplies (the smoothed V - V̄).
-    # (fit_capacitor's rms of V - V̄ from its normal equations differs in the last bits: not used.)
+    # rms of dV/dt over the fitted samples and of the column G multiplies (the smoothed V - V̄);
+    # the latter from fit_capacitor's vac (its normal equations' rms of it differs in the last
+    # bits: not used).
     rms_dv = fit["rms_dv"]
     rms_vac = fit["rms_vac"] if "rms_vac" in fit else _rms(fit["vac"])
     w_eff = rms_dv / rms_vac if rms_vac > 0 else 0.0
