@@ -966,7 +966,8 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
         st.i_offset_a = med_i if st.i_offset_a is None else 0.9 * st.i_offset_a + 0.1 * med_i
         st.ended_silent = False
         k = _step(n - 1)
-        out["current_noise_a"] = 1.4826 * _mad(i[1::k] - i[:-1:k]) / math.sqrt(2)   # np.diff(i)[::k]
+        # np.diff(i)[::k], a fresh array: sorted in place, no copy (_mad's)
+        out["current_noise_a"] = 1.4826 * _mad_of_scratch(i[1::k] - i[:-1:k]) / math.sqrt(2)
         return _finish(out, st, t_mid, cfg), st
 
     dvdt = derived.get("dvdt_v_per_s") if derived is not None and all_finite else None
