@@ -725,10 +725,13 @@ def fit_from_features(v: np.ndarray, i: np.ndarray, fs: float, fit: dict[str, An
             span_wave = np.ascontiguousarray(sw_, dtype=np.float64)
     mains_wave, ic, ss_meas = _window_mains(np.ascontiguousarray(isf, dtype=np.float64), span_wave, int(b0), int(b1),
                                             np.array(rot, dtype=np.float64), np.array(idx, dtype=np.intp), rows, i0)
-    # The noise from the residual's differences, in which V̄ and the mains' split cancel.
+    # The noise from the residual's differences, in which V̄ and the mains' split cancel (the
+    # kernel's dtypes made sure of, as fit_capacitor does: a direct caller may pass float32).
+    f64 = np.float64
+    noise_a = _noise(np.ascontiguousarray(i, dtype=f64), ic, _EMPTY, np.ascontiguousarray(dv, dtype=f64),
+                     np.ascontiguousarray(vs, dtype=f64), c, g, True)
     return {"c_f": c, "g_s": g, "i0_a": i0, "i0_fitted": True, "dv": dv, "vac": None,
-            "i_clean": ic, "mains_wave_a": mains_wave,
-            "noise_a": _noise(i, ic, _EMPTY, np.ascontiguousarray(dv), np.ascontiguousarray(vs), c, g, True),
+            "i_clean": ic, "mains_wave_a": mains_wave, "noise_a": noise_a,
             "model_rms_a": fit["model_rms_a"], "residual_rms_a": fit["residual_rms_a"], "v_mean_v": v_mean,
             "rms_dv": rms_dv, "rms_vac": _sqrt0(ms_vac), "i_meas_ss": ss_meas}
 

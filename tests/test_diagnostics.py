@@ -576,6 +576,12 @@ def test_fit_from_features_is_fit_capacitors_answer_on_a_clean_window():
     np.testing.assert_allclose(fa["i_clean"], fb["i_clean"], rtol=0, atol=1e-4)
     np.testing.assert_array_equal(fa["dv"], derived["dvdt_v_per_s"])
     assert fa["noise_a"] == pytest.approx(fb["noise_a"], rel=0.05)
+    # The current as float32 (its values exact in float32 here) or strided: the same answer.
+    i32 = i.astype(np.float32)
+    f64 = fit_from_features(v, i32.astype(np.float64), FS, derived["current_fit"], (50.0, 60.0), derived["dvdt_v_per_s"])
+    for i_as in (i32, np.repeat(i32.astype(np.float64), 2)[::2]):
+        got = fit_from_features(v, i_as, FS, derived["current_fit"], (50.0, 60.0), derived["dvdt_v_per_s"])
+        assert got["noise_a"] == f64["noise_a"] and got["c_f"] == f64["c_f"]
     # Not this window's fit, other mains candidates, a poor fit: None (the caller fits).
     ff = derived["current_fit"]
     assert fit_from_features(v[:-1], i[:-1], FS, ff, (50.0, 60.0), derived["dvdt_v_per_s"][:-1]) is None
