@@ -526,24 +526,17 @@ def _enter(tv, v, tail_clean, i, mains, out_v, out_clean):
     checks, V's swing, the float32 range test and the float32 spans in one vectorised read
     of each input, where numpy made a pass per check and a copy per span."""
     nc = tv.size
-    if out_v.size:
-        for j in range(nc):
-            out_v[j] = tv[j]
-        v_hk, v_lk = _keys_copy(v, out_v[nc:])
-    else:
-        v_hk, v_lk = _keys_copy(v, out_v)
+    t_hk, t_lk = _keys_copy(tv, out_v[:nc])     # (empty slices of empty outputs: no copy)
+    v_hk, v_lk = _keys_copy(v, out_v[nc:])
     if out_clean.size:
         for j in range(nc):
             out_clean[j] = tail_clean[j]
-        i_hk, i_lk, bad_mains = _keys_sub(i, mains, out_clean[nc:])
-    else:
-        i_hk, i_lk, bad_mains = _keys_sub(i, mains, out_clean)
+    i_hk, i_lk, bad_mains = _keys_sub(i, mains, out_clean[nc:])
     v_hi, v_lo, i_hi, i_lo = _from_key(v_hk), _from_key(v_lk), _from_key(i_hk), _from_key(i_lk)
     finite = (math.isfinite(v_hi) and math.isfinite(v_lo) and math.isfinite(i_hi)
               and math.isfinite(i_lo))
     t_hi, t_lo = -np.inf, np.inf
     if nc:
-        t_hk, t_lk = _keys_copy(tv, out_v[:0])
         t_hi, t_lo = _from_key(t_hk), _from_key(t_lk)
         if t_hi != t_hi or t_lo != t_lo:         # a NaN in a restored context propagates
             t_hi = t_lo = np.nan
@@ -620,7 +613,7 @@ def _group_events(r, idx, gap, pad, echo_reach, fs):
 @kernel([f"Tuple((int64, {t}[::1]))({t}[::1], boolean[::1])" for t in _F])
 def _kept_abs(r, mask):
     """(n_good: the samples not ``mask``ed; the span σ's scratch: :func:`_subsample` |.| of
-    r[::step][~mask[::step]], step = max(1, n_good // 4096)). Why a kernel: a byte count and
+    r[::step][~mask[::step]], step = _every(n_good)). Why a kernel: a byte count and
     one compacting pass (stored always, advanced when kept: no branch) where numpy made a
     count, an inverted mask, two strided views, a gather and |.|."""
     m8 = mask.view(np.uint8)
@@ -628,7 +621,7 @@ def _kept_abs(r, mask):
     for j in range(m8.size):
         c += m8[j]
     n_good = r.size - c
-    step = max(1, n_good // 4096)
+    step = _every(n_good)
     ns = (r.size + step - 1) // step
     buf = np.empty(ns + 1, r.dtype)
     k = 0
