@@ -866,8 +866,9 @@ def residual(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     A periodic drive with >= 5 cycles in the window: cycle-synchronous
     template (the measured voltage's derivative is too noisy at high sample
     rates to explain the current sample by sample) of the current less its
-    mains pickup (the capacitor fit's mains wave subtracted); drive changes show as a template mismatch of V itself and
-    are masked. Otherwise (slow drives, no drive): a robust 20 ms cubic
+    mains pickup (the capacitor fit's mains wave subtracted); drive changes
+    show as a template mismatch of V itself and are masked. Otherwise (slow
+    drives, no drive): a robust 20 ms cubic
     Savitzky-Golay baseline of the current, kinks of V masked, and the
     baseline's uncertainty (its disagreement with a running median).
 

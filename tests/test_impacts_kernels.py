@@ -490,7 +490,7 @@ def test_group_events_is_the_numpy_grouping(dtype):
 def test_scratch_subsamples_are_numpys(dtype):
     rng = np.random.default_rng(11)
     for x in _awkward_signals(rng):
-        for y in (x, np.tile(x, 5000 // x.size + 2)):         # short and > 8192 (stride 2+)
+        for y in (x, np.tile(x, 9000 // x.size + 2)):         # short and > 8192 (stride 2+)
             y = np.ascontiguousarray(y.astype(dtype) - dtype(0.5))
             st = max(1, y.size // 4096)
             np.testing.assert_array_equal(im._subsample(y, True), np.abs(y[::st]))
