@@ -463,7 +463,9 @@ def _fit_summary(coef, gram, rhs, yy, rows):
     nm = rows.shape[0]
     # The wave sample by sample, its terms added in the rows' order to 0 (the same sums as
     # a pass per row adding to a zeroed wave, in one write of it): one or two mains
-    # frequencies (2 or 4 rows) as fixed expressions the compiler vectorises.
+    # frequencies (2 or 4 rows) as fixed expressions, no inner loop over the rows. Measured
+    # on 9,800 samples, fastest of 9 x 3000 calls: 3.3-3.5 us (2 rows) and 4.4-5.7 us (4)
+    # against 6.4-7.0 and 9.5-11.0 for the pass per row.
     if nm == 4:
         c0, c1, c2, c3 = coef[3], coef[4], coef[5], coef[6]
         r0, r1, r2, r3 = rows[0], rows[1], rows[2], rows[3]
