@@ -162,6 +162,8 @@ from piezowatch.models import features as fe  # noqa: E402
 
 
 def _smooth3_reference(x):
+    if x.size < 3:                                        # ends only (convolve pads to 3)
+        return x.copy()
     y = np.convolve(x, np.array([1 / 6, 2 / 3, 1 / 6]), mode="same")
     y[0], y[-1] = x[0], x[-1]
     return y

@@ -16,6 +16,7 @@ from piezowatch.models import diagnostics as dg
 from piezowatch.models import features as fe
 from piezowatch.models.diagnostics import DiagState, window_signals
 from piezowatch.models.features import window_features
+from test_features_kernels import _smooth3_reference
 
 FS = 20_000.0
 KINDS = ["noise", "constant", "cycle", "quantised"]
@@ -35,14 +36,6 @@ def _pair(n, kind, rng):
     if kind == "quantised":                               # a 12-bit ADC: many ties
         i = np.round(i / 6.1e-5) * 6.1e-5
     return v, i
-
-
-def _smooth3_reference(x):
-    if x.size < 3:                                        # ends only (convolve pads to 3)
-        return x.copy()
-    y = np.convolve(x, np.array([1 / 6, 2 / 3, 1 / 6]), mode="same")
-    y[0], y[-1] = x[0], x[-1]
-    return y
 
 
 @pytest.mark.parametrize("kind", KINDS)
