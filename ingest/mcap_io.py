@@ -517,12 +517,15 @@ def _plausible_chunk(head: bytes, i: int, abs_pos: int, size: int) -> bool:
 class _FileReader:
     """Top-level record walk over one open file with a bounded read buffer."""
 
-    def __init__(self, f: IO[bytes], size: int, report: ReadReport, want: Callable[[str], bool] | None = None):
+    def __init__(self, f: IO[bytes], size: int, report: ReadReport, want: Callable[[str], bool] | None = None,
+                 share: Any = None):
         self.f, self.size, self.report, self.want = f, size, report, want
         self.buf = b""
         self.base = 0          # file offset of buf[0]
         self.pos = 0           # index into buf
         self._zstd = None
+        self.share = share     # a mcap_share.FileShare: chunks inflated once among workers
+        self._ahead: dict[int, bytes] = {}   # this worker's shared chunks inflated ahead of the walk
 
     def need(self, n: int) -> bool:
         """Make ``n`` bytes from the current position available; False at EOF."""
@@ -579,6 +582,15 @@ class _FileReader:
 
     def chunk(self, body: memoryview) -> bytes | None:
         """The verified, inflated records of a Chunk record body; None (counted) when damaged."""
+        raw = self._inflated(body)
+        if raw is None:
+            self.report.corrupt_records += 1
+        else:
+            self.report.chunks += 1
+        return raw
+
+    def _inflated(self, body: memoryview) -> bytes | None:
+        """:meth:`chunk`'s answer, not counted."""
         try:
             _start, _stop, usize, crc, clen = _CHUNK_HEAD.unpack_from(body, 0)
             comp = bytes(body[32:32 + clen])
@@ -592,12 +604,29 @@ class _FileReader:
             if len(raw) != usize:
                 raise ValueError("uncompressed size differs")
         except Exception:  # zstd/lz4 raise their own error types on garbage
-            self.report.corrupt_records += 1
             return None
         if crc and zlib.crc32(raw) != crc:
-            self.report.corrupt_records += 1
             return None
-        self.report.chunks += 1
+        return raw
+
+    def shared_chunk(self, ordinal: int) -> bytes | None:
+        """Shared chunk ``ordinal`` (its record at the read position, its fixed fields in the
+        buffer) without inflating it here when another worker did, or this one did ahead;
+        None when it must be read and inflated as any chunk. First this worker's own chunks
+        due are inflated and published (read with ``pread``: the walk is not moved)."""
+        sh = self.share
+        for k, offset, length in sh.due(ordinal):
+            if sh.has(k):             # a worker ahead of this one inflated it already
+                continue
+            body = os.pread(self.f.fileno(), length, offset + 9)
+            raw = self._inflated(memoryview(body)) if len(body) == length else None
+            if raw is not None:       # a damaged one is not published: each reader counts it
+                sh.publish(k, raw)
+                self._ahead[k] = raw
+        raw = self._ahead.pop(ordinal, None)
+        if raw is None:
+            _start, _end, usize, crc, _clen = _CHUNK_HEAD.unpack_from(self.buf, self.pos + 9)
+            raw = sh.take(ordinal, usize, crc)
         return raw
 
     def run(self) -> Iterator[Message]:
@@ -644,10 +673,21 @@ class _FileReader:
                         break
                     self.seek(nxt)
                     continue
+                ordinal = self.share.ordinal(at) if self.share is not None else None
+                raw = self.shared_chunk(ordinal) if ordinal is not None else None
+                if raw is not None:   # its body is not read: the walk goes on past it
+                    rep.chunks += 1
+                    yield from _records(raw, 0, len(raw), channels, rep)
+                    del raw
+                    self.seek(at + 9 + length)
+                    rep.bytes_read = at + 9 + length
+                    continue
                 if not self.need(9 + length):
                     break
                 with memoryview(self.buf) as mv, mv[self.pos + 9:self.pos + 9 + length] as body:
                     raw = self.chunk(body)
+                if raw is not None and ordinal is not None:
+                    self.share.publish(ordinal, raw)   # for a worker behind this one
                 if raw is not None:
                     yield from _records(raw, 0, len(raw), channels, rep)
                     del raw
@@ -683,7 +723,7 @@ class _FileReader:
 
 
 def read_messages(path: str | os.PathLike, report: ReadReport | None = None,
-                  want: Callable[[str], bool] | None = None) -> Iterator[Message]:
+                  want: Callable[[str], bool] | None = None, share: Any = None) -> Iterator[Message]:
     """Stream the messages of one MCAP file in file order; never raises for bad input.
 
     ``report`` (a :class:`ReadReport`, optional) is filled in as reading goes
@@ -691,6 +731,8 @@ def read_messages(path: str | os.PathLike, report: ReadReport | None = None,
     largest chunk, whatever the file length. ``want`` (optional) is asked once
     per channel, with its key: the messages of a channel it refuses are
     counted in the report but not yielded (nor copied out of their chunk).
+    ``share`` (optional, a :class:`piezowatch.ingest.mcap_share.FileShare` of this
+    file): chunks another worker inflated are taken from it, not inflated again.
     """
     rep = report if report is not None else ReadReport()
     rep.path = rep.path or os.fspath(path)
@@ -702,7 +744,7 @@ def read_messages(path: str | os.PathLike, report: ReadReport | None = None,
     with f:
         try:
             size = os.fstat(f.fileno()).st_size
-            yield from _FileReader(f, size, rep, want).run()
+            yield from _FileReader(f, size, rep, want, share).run()
         except OSError as e:
             rep.error = f"read error: {e.strerror or e}"
             rep.cut_short = True
@@ -711,7 +753,7 @@ def read_messages(path: str | os.PathLike, report: ReadReport | None = None,
 
 
 def read_many(paths: Iterable[str | os.PathLike], reports: list[ReadReport] | None = None,
-              want: Callable[[str], bool] | None = None) -> Iterator[Message]:
+              want: Callable[[str], bool] | None = None, shares: list[Any] | None = None) -> Iterator[Message]:
     """Stream the messages of several files merged by ``log_time_ns``.
 
     A k-way heap merge: each file is read in its own order, so the relative
@@ -719,13 +761,14 @@ def read_many(paths: Iterable[str | os.PathLike], reports: list[ReadReport] | No
     one recording following each other in time come out one after the other.
     One :class:`ReadReport` per path is appended to ``reports`` (in the order
     of ``paths``) before the first message is yielded. ``want`` as in
-    :func:`read_messages`.
+    :func:`read_messages`; ``shares`` (optional) one ``share`` per path, or None.
     """
     paths = list(paths)
     reps = [ReadReport(os.fspath(p)) for p in paths]
     if reports is not None:
         reports.extend(reps)
-    its = [read_messages(p, r, want) for p, r in zip(paths, reps)]
+    shares = shares or [None] * len(paths)
+    its = [read_messages(p, r, want, sh) for p, r, sh in zip(paths, reps, shares)]
     if len(its) == 1:
         yield from its[0]
         return

@@ -17,6 +17,9 @@ others' messages are counted, not copied out of their chunks). Each actuator
 sees exactly the messages, in exactly the order, of a single-process run,
 so the report is the same; the CLI uses one worker per available core.
 Worker 0 is the calling process itself, so only ``jobs - 1`` are forked.
+Every worker walks every chunk (a chunk holds all actuators' messages), but
+each chunk is inflated by one of them and copied by the others from memory
+they share (:mod:`piezowatch.ingest.mcap_share`).
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ import orjson
 
 from piezowatch.ingest import mcap_io
 from piezowatch.ingest.keys import valid_name
+from piezowatch.ingest.mcap_share import ChunkShare
 from piezowatch.monitor import html_report
 from piezowatch.models.jit import compile_all
 from piezowatch.monitor.pipeline import Fleet, Output, parse_meta
@@ -189,14 +193,16 @@ def run_forensics(paths: list[str], out_dir: str | os.PathLike, progress: bool =
 
 
 def _analyse(files: list[Path], fleet: Fleet | None, worker: int, workers: int,
-             advance: Any) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """One worker's share of the recordings: (what reading each file found, partial report)."""
+             advance: Any, chunks: ChunkShare | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """One worker's share of the recordings: (what reading each file found, partial report).
+    ``chunks``: the workers' shared inflated chunks (:mod:`piezowatch.ingest.mcap_share`)."""
     job = Forensics(fleet, worker, workers)
     reports: list[mcap_io.ReadReport] = []
     # Merged by log time across files, so one actuator split over several files stays in order.
     # A worker of several asks the reader for its share only: the others' messages are counted
     # unread (actuators are then dealt in the order their channels appear, the same in every worker).
-    for msg in mcap_io.read_many(files, reports, job.wants if workers > 1 else None):
+    shares = [chunks.reader(k, worker) for k in range(len(files))] if chunks is not None else None
+    for msg in mcap_io.read_many(files, reports, job.wants if workers > 1 else None, shares):
         job.on_message(msg.key, msg.data)
         advance(reports)
     read = [{"path": r.path, "messages": r.messages, "corrupt_records": r.corrupt_records,
@@ -204,10 +210,11 @@ def _analyse(files: list[Path], fleet: Fleet | None, worker: int, workers: int,
     return read, job.finish()
 
 
-def _worker(conn: Any, files: list[Path], fleet: Fleet | None, worker: int, workers: int) -> None:
+def _worker(conn: Any, files: list[Path], fleet: Fleet | None, worker: int, workers: int,
+            chunks: ChunkShare) -> None:
     """A forked worker: its share's result (or the error) back through ``conn``."""
     try:
-        conn.send(("ok", _analyse(files, fleet, worker, workers, lambda reports: None)))
+        conn.send(("ok", _analyse(files, fleet, worker, workers, lambda reports: None, chunks)))
     except BaseException:  # noqa: BLE001 - reported to the parent, which raises it
         conn.send(("error", traceback.format_exc()))
     finally:
@@ -220,16 +227,18 @@ def _run_workers(files: list[Path], fleet: Fleet | None, jobs: int, bar: "_progr
     to ``procs`` for the caller to reap."""
     ctx = multiprocessing.get_context("fork")   # the fleet (config, defaults) is inherited, not pickled
     compile_all()   # the stage modules imported (numba kernels loaded) once, shared by the forks
+    # Each chunk inflated by one worker, taken by the others (every worker walks every chunk).
+    chunks = ChunkShare(files, jobs)
     conns = []
     try:
         for k in range(1, jobs):
             parent_end, child_end = ctx.Pipe(duplex=False)
-            p = ctx.Process(target=_worker, args=(child_end, files, fleet, k, jobs), daemon=True)
+            p = ctx.Process(target=_worker, args=(child_end, files, fleet, k, jobs, chunks), daemon=True)
             p.start()
             child_end.close()
             procs.append(p)
             conns.append(parent_end)
-        read, report = _analyse(files, fleet, 0, jobs, bar.advance)
+        read, report = _analyse(files, fleet, 0, jobs, bar.advance, chunks)
         results: dict[int, Any] = {}
         while len(results) < len(conns):
             # Results are received as they come (a worker blocks until its result is read).
@@ -247,6 +256,7 @@ def _run_workers(files: list[Path], fleet: Fleet | None, jobs: int, bar: "_progr
     finally:
         for c in conns:
             c.close()
+        chunks.close()
     errors = [r[1] for r in results.values() if r[0] != "ok"]
     if errors:
         raise RuntimeError("forensics worker failed:\n" + errors[0])
