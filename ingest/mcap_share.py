@@ -106,7 +106,7 @@ class ChunkShare:
     """The chunk maps of ``paths`` and the shared slots, for ``workers`` processes; made before
     they fork (the mapping is inherited, shared). ``slots`` per worker, at most ``max_bytes`` in
     all (fewer slots for big chunks; none, so no sharing, when not even 3 fit); each worker
-    inflates its chunks ``ahead`` of its own chunks past where it reads."""
+    inflates its own chunks up to ``ahead`` of them past where it reads."""
 
     def __init__(self, paths: list[str | os.PathLike], workers: int, *, slots: int = 8, ahead: int = 2,
                  max_bytes: int = 64 << 20):
@@ -117,7 +117,10 @@ class ChunkShare:
         self.slots = min(slots, max_bytes // (max(workers, 1) * self.slot_bytes)) if biggest else 0
         self._mm = None
         if workers > 1 and self.slots >= 3:
-            self._mm = mmap.mmap(-1, workers * self.slots * self.slot_bytes)   # MAP_SHARED | MAP_ANONYMOUS
+            try:
+                self._mm = mmap.mmap(-1, workers * self.slots * self.slot_bytes)   # MAP_SHARED | MAP_ANONYMOUS
+            except OSError:   # no memory for it: each worker inflates every chunk, as without sharing
+                self._mm = None
 
     @property
     def enabled(self) -> bool:
