@@ -1,7 +1,7 @@
 """Throughput of the features + temperature estimator, against the decode floor of the same run.
 
 floor     = decode every frame (``ingest.frame.decode``) of a simulated recording held in memory;
-stream    = decode + per-actuator stream checks + windowing (the default 1 s) (the pipeline with no stage);
+stream    = decode + per-actuator stream checks + 0.5 s windowing (the pipeline with no stage);
 estimator = the same plus the ``features`` and ``temperature`` stages.
 
 Prints samples per second of each and the ratios estimator/floor and
@@ -43,7 +43,7 @@ def run(frames: list[bytes], meta: dict, stages: list[str]) -> float:
         for b in frames:
             decode(b)
     else:
-        pipe = pl.ActuatorPipeline("bench", "a0", Descriptor.merge(meta), stage_names=stages, config={"models": {}})
+        pipe = pl.ActuatorPipeline("bench", "a0", Descriptor.merge(meta), 0.5, stages, {"models": {}})
         for b in frames:
             pipe.on_bytes(b)
         pipe.finish()

@@ -2,7 +2,7 @@
 
 Runs the forensics pipeline in this process on the bench fleet's recording
 (``models.sim.bench_fleet``), times every stage of every window, and prints
-milliseconds per window (the pipeline's, 1 s) and each as a multiple of the floor (reading
+milliseconds per 0.5 s window and each as a multiple of the floor (reading
 the MCAP and decoding the same frames, measured in the same run). The budget
 of the whole pipeline is 3x the floor; this says which stage spends it.
 

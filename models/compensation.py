@@ -70,8 +70,7 @@ Config (``[compensation]``, in ``ctx.config["compensation"]`` or
 ``ctx.config["models"]["compensation"]``): ``enabled`` (false), ``mode``
 ("ipp" | "model"), ``min_scale`` (0.5), ``max_scale`` (1.1), ``rate_per_s``
 (0.02), ``kp`` (0.2), ``ki`` (0.4 1/s), ``fallback`` ("hold" | "nominal"),
-``timeout_s`` (3.0), ``capture_windows`` (2: windows averaged for a setpoint, 2 s of
-1 s windows: the actuator heats meanwhile, so a longer capture biases the setpoint),
+``timeout_s`` (3.0), ``capture_windows`` (4: windows averaged for a setpoint),
 ``fault_rules`` (list of rule names), ``keepalive_s`` (5: a command is
 re-sent this often even when the scale does not move), ``probe_depth``
 (0.05; 0 turns the identification step off), ``probe_s`` (3),
@@ -85,13 +84,13 @@ with ``enabled``.
 >>> ctx = ActuatorContext("s", "a", Descriptor.merge({}), config={"compensation": {"enabled": True}})
 >>> stage = CompensationStage(ctx)
 >>> base = dict(drive_on=1.0, drive_hz=100.0, vpp_v=200.0, ipp_a=0.205, shape_factor=0.577, capacitance_f=2.5e-6)
->>> for k in range(20):  # two windows capture the setpoint, then Ipp is 4 % high (warmer)
-...     hot = 1.04 if k >= 2 else 1.0
+>>> for k in range(40):  # four windows capture the setpoint, then Ipp is 4 % high (warmer)
+...     hot = 1.04 if k >= 4 else 1.0
 ...     s = stage.pi.scale                                  # the driver applies commands at once
-...     rec = dict(base, t_ns=k * 1_000_000_000, vpp_v=200.0 * s, ipp_a=0.205 * hot * s)
+...     rec = dict(base, t_ns=k * 500_000_000, vpp_v=200.0 * s, ipp_a=0.205 * hot * s)
 ...     stage.process(None, rec, ctx)
 >>> rec["comp_status"], round(rec["amplitude_scale"], 3), ctx.commands[-1]["seq"], ctx.commands[-1]["type"]
-('active', 0.962, 19, 'amplitude_scale')
+('active', 0.962, 37, 'amplitude_scale')
 """
 
 from __future__ import annotations
@@ -213,7 +212,7 @@ class CoeffFit:
     sy: float = 0.0
     sxx: float = 0.0
     sxy: float = 0.0
-    forget: float = 0.999         # per window: a memory of ~1000 s at 1 s windows
+    forget: float = 0.9995        # per window: a memory of ~1000 s at 0.5 s windows
     min_span_c: float = 5.0
 
     def update(self, x: float, y: float) -> "CoeffFit":
@@ -307,7 +306,7 @@ class CompensationStage:
                                min_scale=float(cfg.get("min_scale", 0.5)), max_scale=float(cfg.get("max_scale", 1.1)),
                                rate_per_s=float(cfg.get("rate_per_s", 0.02)))
         self.timeout_ns = int(float(cfg.get("timeout_s", 3.0)) * 1e9)
-        self.capture_windows = max(1, int(cfg.get("capture_windows", 2)))
+        self.capture_windows = max(1, int(cfg.get("capture_windows", 4)))
         self.keepalive_ns = int(float(cfg.get("keepalive_s", 5.0)) * 1e9)
         self.fault_rule_names = tuple(cfg.get("fault_rules", DEFAULT_FAULT_RULES))
         self._fault_rules = None

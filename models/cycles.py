@@ -8,9 +8,8 @@ hysteresis of ``hysteresis_frac`` of the half-amplitude keeps noise from
 making false crossings, and a 3-sample median filter removes isolated
 spikes before the thresholds are applied. Crossing times are interpolated to
 a fraction of a sample, so the frequency is exact to ~1e-5 over a 0.5 s
-window (the pipeline's are 1 s). Works for triangle, sine, square,
-trapezoid, unipolar or bipolar drives: any waveform crossing its mid level
-once upwards per period.
+window. Works for triangle, sine, square, trapezoid, unipolar or bipolar
+drives: any waveform crossing its mid level once upwards per period.
 
 Parameters: ``hysteresis_frac`` (0.1), ``min_vpp_v`` (below it there is no
 drive, 1 V).

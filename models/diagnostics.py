@@ -23,8 +23,7 @@ Signals (record keys, None when they cannot be known):
 - ``loss_tangent``: ``G / (ω_eff·C)`` with ``ω_eff = rms(dV/dt)/rms(V - V̄)``
   (exactly ω for a sine): dielectric loss makes it tan δ whatever the
   frequency, leakage adds ``G_leak/(ω C)``; ``insulation_ac_decades`` is
-  log10 of its median over the last 3 windows (``insulation_median_windows``)
-  over its learned baseline.
+  log10 of its median over the last 5 windows over its learned baseline.
 - ``dc_conductance_s``: with a DC bias (|V̄| > 0.2 Vpp), ``(I0 - offset)/V̄``
   (offset: the current learned with the drive off, else 0);
   ``insulation_dc_decades`` its rise over its learned baseline, counted only
@@ -59,10 +58,8 @@ Signals (record keys, None when they cannot be known):
 
 Parameters (``ctx.config["models"]["diagnostics"]``): ``drive_min_vpp_v``
 (1.0), ``snr_min`` (5), ``silent_frac`` (0.2), ``dropout_min_s`` (0.005),
-``learn_windows`` (3), ``idle_gap_s`` (20), ``cold_windows`` (2),
-``insulation_median_windows`` (3; the counts are of the pipeline's 1 s windows:
-3 s to learn, 2 s of cold-start reference), ``mains_hz`` ([50, 60]),
-``driver_current_limit_a``, ``coercive_voltage_v``,
+``learn_windows`` (6), ``idle_gap_s`` (20), ``cold_windows`` (4),
+``mains_hz`` ([50, 60]), ``driver_current_limit_a``, ``coercive_voltage_v``,
 ``wear_cusum_k`` (0.01), ``wear_cusum_h`` (0.03), ``wear_end_of_life_frac`` (0.2).
 
 >>> fs = 20_000.0; t = np.arange(10_000) / fs
@@ -95,10 +92,10 @@ from piezowatch.models.features import _section, _smooth3, solve_normal
 
 DEFAULTS: dict[str, Any] = {
     "drive_min_vpp_v": 1.0, "snr_min": 5.0, "silent_frac": 0.2, "dropout_min_s": 0.005,
-    "dropout_window_s": 10.0, "learn_windows": 3, "idle_gap_s": 20.0, "cold_windows": 2,
+    "dropout_window_s": 10.0, "learn_windows": 6, "idle_gap_s": 20.0, "cold_windows": 4,
     "mains_hz": [50.0, 60.0], "driver_current_limit_a": None, "coercive_voltage_v": None,
     "wear_cusum_k": 0.01, "wear_cusum_h": 0.03, "wear_end_of_life_frac": 0.2,
-    "insulation_median_windows": 3,
+    "insulation_median_windows": 5,
 }
 
 
@@ -406,7 +403,7 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     (correlation with the other columns below 0.3); the current is smoothed
     with the kernel matching the central difference so C is unbiased. When
     the window holds too little of a cycle for ``dV/dt`` to differ from a
-    constant (a bender's 0.5 Hz triangle: one ramp per 1 s window), I0 is not
+    constant (a bender's 1 Hz triangle: one ramp per 0.5 s window), I0 is not
     fitted but taken as ``offset_a`` (the drive-off current, else 0), or the
     offset would swallow the capacitive current. ``noise=False`` skips the noise
     estimate (``noise_a`` None) for a caller that needs the fit only. The normal

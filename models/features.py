@@ -1,6 +1,6 @@
 """Window and drive-cycle features of an actuator's voltage and current.
 
-Per window (<= 1 s, the pipeline's 1 s event-time windows) over the
+Per window (<= 1 s, the pipeline's 0.5 s event-time windows) over the
 complete drive cycles it holds (:mod:`piezowatch.models.cycles`):
 
 - ``drive_on`` (1.0/0.0: a periodic drive of at least ``min_vpp_v`` and two

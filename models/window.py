@@ -6,13 +6,8 @@ the same windows (CONTRACT section 1). A discontinuity (gap, driver restart,
 sample-rate change, reported by :mod:`piezowatch.ingest.stream`) closes the
 open window early: no window ever spans a hole in the data.
 
-Parameters: ``window_s`` (default :data:`DEFAULT_WINDOW_S`, 1 s: the contract
-wants <= 1 s per series point). A 1 s window holds whole cycles of drives down
-to 1 Hz and twice the cycles of a 0.5 s one for the per-cycle medians; it also
-halves what every stage costs per window that does not grow with samples
-(measured on the bench recording, one process, fastest of 4: 0.64-0.74 s
-against 0.77-0.85 s for 0.5 s windows, 1.10-1.22 s for 0.25 s). A fault is
-seen in the first window wholly after its onset: within 1.5 windows.
+Parameters: ``window_s`` (default 0.5 s; the contract wants <= 1 s per
+series point, the fault rules want <= 1 s detection delay).
 
 >>> import numpy as np
 >>> from piezowatch.ingest.frame import make_frame
@@ -69,12 +64,9 @@ class Window(SampleBlock):
         return (self.t0_ns + self.end_ns) // 2
 
 
-DEFAULT_WINDOW_S = 1.0
-
-
 @dataclass
 class WindowerState:
-    window_s: float = DEFAULT_WINDOW_S
+    window_s: float = 0.5
     t0_ns: int | None = None            # event time of the first pending sample
     sample_rate_hz: float | None = None
     pieces: list[dict[str, np.ndarray]] = field(default_factory=list)  # pending samples, joined on emit

@@ -92,7 +92,7 @@ class Output:
 class ActuatorPipeline:
     """One actuator: stream checks, windows, stages; state is JSON-serialisable."""
 
-    def __init__(self, site: str, actuator: str, descriptor: Descriptor, window_s: float = windowing.DEFAULT_WINDOW_S,
+    def __init__(self, site: str, actuator: str, descriptor: Descriptor, window_s: float = 0.5,
                  stage_names: list[str] | None = None, config: dict[str, Any] | None = None):
         self.site, self.actuator = site, actuator
         self.ctx = ActuatorContext(site=site, actuator=actuator, descriptor=descriptor, config=config or {})
@@ -202,7 +202,7 @@ class Fleet:
     """Every actuator seen, created on first frame or meta."""
 
     def __init__(self, actuator_defaults: dict[str, dict] | None = None, models_config: dict | None = None,
-                 rules_config: dict | None = None, window_s: float = windowing.DEFAULT_WINDOW_S, stage_names: list[str] | None = None,
+                 rules_config: dict | None = None, window_s: float = 0.5, stage_names: list[str] | None = None,
                  compensation_config: dict | None = None):
         self.actuator_defaults = actuator_defaults or {}
         # One dict shared by every actuator's context: stages read their own section.

@@ -48,7 +48,6 @@ import click
 
 from piezowatch.ingest import keys
 from piezowatch.ingest import zenoh_io
-from piezowatch.models.window import DEFAULT_WINDOW_S
 from piezowatch.monitor.config import Config, ConfigError, load_config
 from piezowatch.monitor.report import jsonable, write_atomic
 from piezowatch.rules.alert import AlertEvent
@@ -148,11 +147,11 @@ class Monitor:
     Parameters: ``config`` (validated :class:`~piezowatch.monitor.config.Config`),
     ``alert_sink`` (the alert service; default :func:`default_alert_sink`),
     ``stage_names`` (pipeline stages, default the pipeline's own list),
-    ``window_s`` (event-time window, :data:`~piezowatch.models.window.DEFAULT_WINDOW_S`).
+    ``window_s`` (event-time window, 0.5 s).
     """
 
     def __init__(self, config: Config, alert_sink: AlertSink | None = None,
-                 stage_names: list[str] | None = None, window_s: float = DEFAULT_WINDOW_S):
+                 stage_names: list[str] | None = None, window_s: float = 0.5):
         from piezowatch.monitor.pipeline import Fleet, parse_meta  # imported here: the pipeline pulls in every model
 
         self._fleet_cls = Fleet

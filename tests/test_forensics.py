@@ -154,14 +154,14 @@ class _Boom:
 
 def test_a_stage_raising_is_counted_and_the_run_goes_on(tmp_path):
     from piezowatch.monitor.pipeline import Fleet
-    independent_recording(tmp_path / "rec.mcap", actuators=("a1",), frames=80)  # 4 s: 4 windows of 1 s
+    independent_recording(tmp_path / "rec.mcap", actuators=("a1",), frames=40)  # 2 s: 4 windows of 0.5 s
     fleet = Fleet(stage_names=["features"])
     fleet.pipeline("plant", "a1").stages.append(_Boom())
     status, report = run_forensics([str(tmp_path / "rec.mcap")], tmp_path / "out", fleet=fleet)
     assert status == 0
     assert report["processing_errors"] == 1
     a1 = report["actuators"]["plant/a1"]
-    assert a1["frames"] == 80
+    assert a1["frames"] == 40
     assert len(a1["series"]["t_ns"]) == 3  # the window the stage raised on is lost, the others kept
     assert json.loads((tmp_path / "out" / "report.json").read_text())["processing_errors"] == 1
 

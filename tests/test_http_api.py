@@ -72,7 +72,7 @@ def monitor(tmp_path_factory, receiver):
         "webhook": [{"url": receiver, "secret": SECRET, "name": "ops", "initial_backoff_s": 0.05}]})
     m = Monitor(cfg)
     m.start()
-    for seq in range(11):         # 1.1 s: one complete 1 s window
+    for seq in range(6):          # 0.6 s: one complete 0.5 s window
         m.handle("piezo/s1/a1/iv", frame(seq), time.time_ns())
     m.handle("piezo/s1/a1/iv", b"PZIV" + bytes(10), time.time_ns())
     m.handle("piezo/s1/a1/meta", json.dumps({"actuator": "a1", "max_temp_c": 80}).encode(), time.time_ns())
@@ -94,10 +94,10 @@ def test_health_and_actuators(api):
     acts = api.get("/api/v1/actuators").json()
     assert [(a["site"], a["actuator"]) for a in acts] == [("s1", "a1")]
     one = api.get("/api/v1/actuators/s1/a1").json()
-    assert one["counters"]["frames"] == 11
+    assert one["counters"]["frames"] == 6
     assert one["counters"]["bad_by_reason"] == {"length": 1}
-    assert one["record"]["n_samples"] == 10_000
-    assert one["record"]["t_ns"] == T0_NS + 500_000_000
+    assert one["record"]["n_samples"] == 5000
+    assert one["record"]["t_ns"] == T0_NS + 250_000_000
     assert one["descriptor"]["max_temp_c"] == 80.0
     assert api.get("/api/v1/actuators/s1/nope").status_code == 404
     assert api.get("/api/v1/actuators/s1/bad name").status_code == 422
@@ -166,16 +166,16 @@ def test_deliveries_and_metrics(api, monitor):
         m = re.search(r"^" + pattern + r" ([0-9.e+-]+)$", text, re.M)
         assert m, pattern
         return float(m.group(1))
-    assert value(r'piezowatch_frames_total\{actuator="a1",site="s1"\}') == 11
-    assert value(r'piezowatch_samples_total\{actuator="a1",site="s1"\}') == 11_000
+    assert value(r'piezowatch_frames_total\{actuator="a1",site="s1"\}') == 6
+    assert value(r'piezowatch_samples_total\{actuator="a1",site="s1"\}') == 6000
     assert value(r'piezowatch_bad_frames_total\{actuator="a1",reason="length",site="s1"\}') == 1
-    assert value(r'piezowatch_actuator_n_samples\{actuator="a1",site="s1"\}') == 10_000
+    assert value(r'piezowatch_actuator_n_samples\{actuator="a1",site="s1"\}') == 5000
     assert value(r'piezowatch_alerts\{rule="broken_wire",state="firing"\}') == 1
     assert value(r'piezowatch_delivery_attempts_total\{endpoint="ops",outcome="delivered"\}') >= 1
     assert value(r'piezowatch_delivery_failures_total\{endpoint="ops"\}') == 0
     n = value(r'piezowatch_delivery_latency_seconds_count\{endpoint="ops"\}')
     assert n >= 1 and value(r'piezowatch_delivery_latency_seconds_bucket\{endpoint="ops",le="\+Inf"\}') == n
-    assert value(r'piezowatch_messages_total\{kind="iv"\}') == 12
+    assert value(r'piezowatch_messages_total\{kind="iv"\}') == 7
 
 
 def test_no_token_configured_means_read_only(tmp_path):
@@ -237,5 +237,5 @@ def test_dashboard_renders_actuators_in_a_real_browser(monitor, tmp_path):
     dom = out.stdout
     row = re.search(r"<tr><td class=\"l\">s1/a1</td><td>(\d+)</td><td>(\d+)</td>", dom)
     assert row is not None, dom[-2000:]
-    assert row.groups() == ("11", "1")  # frames accepted, bad frames: the same numbers as the API
+    assert row.groups() == ("6", "1")  # frames accepted, bad frames: the same numbers as the API
     assert "1 actuators" in dom

@@ -49,9 +49,9 @@ def test_windows_do_not_depend_on_how_samples_are_framed():
     v, i = capacitor_run(3.0)
     _, a = run(frames_of(v, i, [1000]))
     _, b = run(frames_of(v, i, [137, 2000, 999, 1]))
-    assert len(a) == 3  # 3 s in 1 s windows on the event-time grid
+    assert len(a) == 6  # 3 s in 0.5 s windows on the event-time grid
     assert [r["t0_ns"] for r in a] == [r["t0_ns"] for r in b]
-    assert [r["n_samples"] for r in a] == [r["n_samples"] for r in b] == [20_000] * 3
+    assert [r["n_samples"] for r in a] == [r["n_samples"] for r in b] == [10_000] * 6
     assert comparable(a) == comparable(b)
 
 

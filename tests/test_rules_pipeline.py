@@ -62,8 +62,7 @@ def test_broken_wire_through_the_pipeline_records_and_annotations():
     assert [a.rule for a in fired] == ["broken_wire"]
     a = fired[0]
     assert a.labels == {"alertname": "broken_wire", "site": "s", "actuator": "a", "severity": "critical"}
-    # The first window wholly after the onset, stamped at its middle: within 1.5 windows of 1 s.
-    assert a.t_ns - (T0 + 10.2e9) <= 1.5e9
+    assert a.t_ns - (T0 + 10.2e9) <= 1.0e9
     assert "no current" in a.annotations["summary"] and "Vpp" in a.annotations["summary"]
     last = outs[-1].record
     assert last["current_ratio"] < 0.05 and last["drive_present"] == 1.0 and last["alerts_firing"] == 1.0

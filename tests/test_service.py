@@ -25,7 +25,7 @@ pytestmark = pytest.mark.zenoh
 
 FS_HZ = 10_000.0
 N = 1000                      # 0.1 s frames
-T0_NS = 1_700_000_000_000_000_000  # on the 1 s window grid
+T0_NS = 1_700_000_000_000_000_000  # on the 0.5 s window grid
 C_F = 1.0e-6                  # capacitor: i = C dv/dt
 
 
@@ -110,7 +110,7 @@ def test_good_and_bad_input_counted_state_published(tmp_path, port):
             d = monitor.fleet.actuators["s1/a1"].descriptor
         assert (d.max_temp_c, d.curie_c, d.capacitance_f) == (80.0, 320.0, C_F)  # meta over config
 
-        # the state topic: 2.1 s of data close 2 windows of 1 s; the newest one arrives
+        # the state topic: 2.1 s of data close 4 windows of 0.5 s; the newest one arrives
         def newest_state():
             # states are rate-limited (2 Hz per actuator): the newest may come 0.5 s after the data
             last, deadline = None, time.monotonic() + 30
@@ -121,14 +121,14 @@ def test_good_and_bad_input_counted_state_published(tmp_path, port):
                     continue
                 if key == "piezowatch/s1/a1/state":
                     last = json.loads(body)
-                    if last["record"]["t_ns"] == T0_NS + 1_500_000_000:
+                    if last["record"]["t_ns"] == T0_NS + 1_750_000_000:
                         return last
             return last
         state = newest_state()
         assert state is not None, "no state message received"
         assert state["site"] == "s1" and state["actuator"] == "a1"
-        assert state["record"]["t_ns"] == T0_NS + 1_500_000_000  # mid of [1 s, 2 s)
-        assert state["record"]["n_samples"] == 10_000
+        assert state["record"]["t_ns"] == T0_NS + 1_750_000_000  # mid of [1.5 s, 2.0 s)
+        assert state["record"]["n_samples"] == 5000
         assert state["counters"]["bad_by_reason"] == {"length": 1, "magic": 1, "non_finite": 1}
         assert state["descriptor"]["max_temp_c"] == 80.0
         watcher.undeclare()
@@ -202,11 +202,11 @@ def test_commands_reach_the_driver_and_do_not_loop_back(tmp_path, port, monkeypa
         iv = zenoh_io.data_publisher(sess, "piezo/s1/a1/iv")
         wait_for(lambda: monitor.session.info.peers_zid(), what="the driver to connect")
         time.sleep(0.3)
-        for seq in range(41):                      # 4.1 s: 4 windows of 1 s closed
+        for seq in range(21):
             iv.put(frame_bytes(seq))
         cmds = [got.get(timeout=30) for _ in range(4)]
         assert [c["seq"] for c in cmds] == [1, 2, 3, 4]
-        assert [c["t_ns"] - T0_NS for c in cmds] == [500_000_000, 1_500_000_000, 2_500_000_000, 3_500_000_000]
+        assert [c["t_ns"] - T0_NS for c in cmds] == [250_000_000, 750_000_000, 1_250_000_000, 1_750_000_000]
         assert cmds[0]["scale"] == 0.962
         c = monitor.counters()
         assert c["commands"] == 4 and c.get("cmd_messages", 0) == 0
@@ -295,15 +295,15 @@ def test_run_defaults_router_on_listen_stops_on_sigterm(tmp_path):
         sess.declare_subscriber("piezowatch/s9/a9/state", lambda s: got.put(json.loads(s.payload.to_bytes())))
         iv = zenoh_io.data_publisher(sess, "piezo/s9/a9/iv")
         time.sleep(0.5)
-        for seq in range(11):                      # 1.1 s: the first window of 1 s closed
+        for seq in range(6):
             iv.put(frame_bytes(seq))
         state = got.get(timeout=30)
-        assert state["actuator"] == "a9" and state["record"]["n_samples"] == 10_000
+        assert state["actuator"] == "a9" and state["record"]["n_samples"] == 5000
         sess.close()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=60) == 0
         saved = json.loads((tmp_path / "piezowatch-state" / CHECKPOINT_FILE).read_text())
-        assert saved["actuators"]["s9/a9"]["frames"] == 11
+        assert saved["actuators"]["s9/a9"]["frames"] == 6
     finally:
         if proc.poll() is None:
             proc.kill()
