@@ -324,6 +324,9 @@ def _percentiles(x: np.ndarray, qs: tuple[float, ...],
     n = x.size
     if n < 2:
         return [float(v) for v in np.percentile(x, qs)]
+    both = _two_far_tails(x, qs, extremes)
+    if both is not None:
+        return both
     out = []
     for q in qs:
         vi = (n - 1) * (q / 100)                   # numpy's virtual index (method "linear")
@@ -341,8 +344,96 @@ def _percentiles(x: np.ndarray, qs: tuple[float, ...],
                 extremes = (float(x.max()), float(x.min()))
             ab = _far_tail_pair(x, lo, top, extremes)
         a, b = ab if ab is not None else _pair(x, lo)
-        t = vi - lo
-        out.append(b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t)   # numpy's _lerp
+        out.append(_lerp(a, b, vi - lo))
+    return out
+
+
+def _lerp(a: float, b: float, t: float) -> float:
+    return b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t   # numpy's _lerp
+
+
+def _two_far_tails(x: np.ndarray, qs: tuple[float, ...], extremes: tuple[float, float] | None) -> list[float] | None:
+    """:func:`_percentiles` of a low and a high percentile both in far tails of a long array
+    (a stroke's (0.5, 99.5)), by one :func:`_tail_pairs` call; None when ``qs`` are not such
+    a pair or no margin holds the ranks (the caller takes them one by one)."""
+    n = x.size
+    if len(qs) != 2 or n < 4096 or extremes is None:
+        return None
+    vis = [(n - 1) * (q / 100) for q in qs]
+    if not (0 <= vis[0] and vis[1] < n - 1):
+        return None
+    lo_b, lo_t = int(math.floor(vis[0])), int(math.floor(vis[1]))
+    top = n - 2 - lo_t
+    if not (lo_b + 2 <= n // 32 and top + 2 <= n // 32):
+        return None
+    got = _tail_pairs(np.ascontiguousarray(x, dtype=np.float64), lo_b, top, *extremes)
+    if not got[4]:
+        return None
+    return [_lerp(got[0], got[1], vis[0] - lo_b), _lerp(got[2], got[3], vis[1] - lo_t)]
+
+
+@kernel("float64[::1](float64[::1], intp, intp, float64, float64)")
+def _tail_pairs(x, lo, top, hi, mn):
+    """x_(lo), x_(lo + 1) and x_(n - 2 - top), x_(n - 1 - top) of ``x`` (max ``hi``, min ``mn``),
+    then 1.0 (found) or 0.0: :func:`_near_extreme` for both ends at once. One pass counts
+    the samples within each margin (1/64, 1/16, 1/4 of the span) of either extreme, one
+    gathers those of the first margin holding the lo + 2 lowest and the top + 2 highest, and
+    the pairs are taken from the two gathers: order statistics of all samples up to a
+    threshold are those of the whole array. Why a kernel: the two ends cost two count-and-gather calls and
+    two partitions (66 us per displacement window); here two passes and two partitions of
+    the gathers."""
+    n = x.size
+    span = hi - mn
+    out = np.zeros(5)
+    b0, b1, b2 = mn + span / 64, mn + span / 16, mn + span / 4          # on x
+    t0, t1, t2 = -hi + span / 64, -hi + span / 16, -hi + span / 4       # on -x (negation is exact)
+    cb0 = cb1 = cb2 = ct0 = ct1 = ct2 = 0
+    for j in range(n):
+        v = x[j]
+        w = -v
+        cb0 += np.intp(v <= b0)
+        cb1 += np.intp(v <= b1)
+        cb2 += np.intp(v <= b2)
+        ct0 += np.intp(w <= t0)
+        ct1 += np.intp(w <= t1)
+        ct2 += np.intp(w <= t2)
+    need_b, need_t = lo + 2, top + 2
+    if cb0 >= need_b:
+        tb, mb = b0, cb0
+    elif cb1 >= need_b:
+        tb, mb = b1, cb1
+    elif cb2 >= need_b:
+        tb, mb = b2, cb2
+    else:
+        return out
+    if ct0 >= need_t:
+        tt, mt = t0, ct0
+    elif ct1 >= need_t:
+        tt, mt = t1, ct1
+    elif ct2 >= need_t:
+        tt, mt = t2, ct2
+    else:
+        return out
+    low = np.empty(mb)
+    high = np.empty(mt)
+    kb = kt = 0
+    for j in range(n):
+        v = x[j]
+        if v <= tb:
+            low[kb] = v
+            kb += 1
+        if -v <= tt:
+            high[kt] = v
+            kt += 1
+    # As _pair: x_(r + 1) by one partition, x_(r) the largest below it (the near tail's
+    # gathers hold hundreds of samples for a sine's stroke: a partition, not a sort).
+    r = lo
+    p = np.partition(low, r + 1)
+    out[0], out[1] = p[:r + 1].max(), p[r + 1]
+    r = mt - 2 - top                             # x_(n - 2 - top)'s rank among the high ones
+    p = np.partition(high, r)
+    out[2], out[3] = p[r], p[r + 1:].min()
+    out[4] = 1.0
     return out
 
 

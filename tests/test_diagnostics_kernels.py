@@ -294,6 +294,23 @@ def test_order_statistics_match_numpy():
         qs = (0.5, 99.5, 0.01, 99.99, 2.9, 97.1)
         assert dg._percentiles(x, qs) == [float(p) for p in np.percentile(x, qs)]
         assert dg._percentiles(x, qs, (float(x.max()), float(x.min()))) == [float(p) for p in np.percentile(x, qs)]
+        for pair in ((0.5, 99.5), (2.9, 97.1), (0.01, 99.99)):   # both ends in one kernel call
+            assert dg._percentiles(x, pair, (float(x.max()), float(x.min()))) == [float(p) for p in np.percentile(x, pair)]
+
+
+def test_both_tails_at_once_fall_back_when_no_margin_holds_them():
+    """Ten samples far out at either end, the rest near 0: no margin of either extreme holds
+    the 0.5 % ranks, so _tail_pairs says so and the percentiles come one by one, as numpy's."""
+    rng = np.random.default_rng(9)
+    x = rng.standard_normal(10_000)
+    x[:10], x[10:20] = 1e6, -1e6
+    ext = (float(x.max()), float(x.min()))
+    assert dg._tail_pairs(x, 49, 49, *ext)[4] == 0.0
+    assert dg._percentiles(x, (0.5, 99.5), ext) == [float(p) for p in np.percentile(x, (0.5, 99.5))]
+    y = rng.standard_normal(10_000)
+    got = dg._tail_pairs(y, 49, 49, float(y.max()), float(y.min()))
+    s = np.sort(y)
+    assert got[4] == 1.0 and list(got[:4]) == [s[49], s[50], s[9949], s[9950]]
 
 
 @pytest.mark.parametrize("kind", KINDS + ["two_levels", "offset", "ties_at_median"])
