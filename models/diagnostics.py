@@ -377,11 +377,11 @@ def _tail_pairs(x, lo, top, hi, mn):
     """x_(lo), x_(lo + 1) and x_(n - 2 - top), x_(n - 1 - top) of ``x`` (max ``hi``, min ``mn``),
     then 1.0 (found) or 0.0: :func:`_near_extreme` for both ends at once. One pass counts
     the samples within each margin (1/64, 1/16, 1/4 of the span) of either extreme, one
-    gathers those of the first margin holding the lo + 2 lowest and the top + 2 highest, and
-    the pairs are taken from the two gathers: order statistics of all samples up to a
-    threshold are those of the whole array. Why a kernel: the two ends cost two count-and-gather calls and
-    two partitions (66 us per displacement window); here two passes and two partitions of
-    the gathers."""
+    gathers those of the first margin holding the lo + 2 lowest and the top + 2 highest,
+    and the pairs are taken from the two gathers: the order statistics of all samples up
+    to a threshold are those of the whole array. Why a kernel: the two ends took two
+    count-and-gather calls and two partitions of them; here two passes and two
+    partitions."""
     n = x.size
     span = hi - mn
     out = np.zeros(5)
