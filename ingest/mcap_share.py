@@ -147,7 +147,7 @@ class FileShare:
     the slots. ``taken`` / ``missed``: others' chunks found in their slot / inflated here."""
 
     def __init__(self, share: ChunkShare, file_index: int, worker: int):
-        self._share, self._worker = share, worker
+        self._share = share
         self._chunks = share._maps[file_index]
         self._ordinal = {c[0]: k for k, c in enumerate(self._chunks)}
         self._key0 = (file_index << 32) + 1
