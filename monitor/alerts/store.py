@@ -204,9 +204,11 @@ class AlertStore:
         return dict(row) if row else None
 
     def record_attempt(self, outbox_id: int, attempt: int, code: int | None, outcome: str, error: str | None,
-                       duration_s: float, status: str, next_attempt_wall_ns: int = 0) -> None:
-        """Log one attempt and move the row on, in one transaction (the log stage)."""
-        now = _wall_ns()
+                       duration_s: float, status: str, next_attempt_wall_ns: int = 0,
+                       wall_ns: int | None = None) -> None:
+        """Log one attempt and move the row on, in one transaction (the log stage). ``wall_ns``:
+        when the attempt ended (default: now)."""
+        now = _wall_ns() if wall_ns is None else int(wall_ns)
         with self.tx() as c:
             c.execute("INSERT INTO attempts(outbox_id,attempt,wall_ns,code,outcome,error,duration_s,next_attempt_wall_ns)"
                       " VALUES(?,?,?,?,?,?,?,?)", (outbox_id, attempt, now, code, outcome, error, duration_s,

@@ -173,6 +173,10 @@ class DeliveryWorker(threading.Thread):
         t0 = time.monotonic()
         res = self.sender.send(client, row)
         dur = time.monotonic() - t0
+        # The attempt's wall time, logged with it and the back-off's origin: one clock reading,
+        # so the log shows the delay scheduled (stamped when the row is written, a busy
+        # database made it look shorter, even negative).
+        done_ns = time.time_ns()
         outcome = classify(res.code)
         nxt = 0
         if outcome == "delivered":
@@ -191,8 +195,8 @@ class DeliveryWorker(threading.Thread):
             delay = self.policy.retry_after_s(res.retry_after) if res.code in (429, 503) else None
             if delay is None:
                 delay = self.policy.delay_s(attempt)
-            nxt = time.time_ns() + int(delay * 1e9)
+            nxt = done_ns + int(delay * 1e9)
         with st.tx():
-            st.record_attempt(row["id"], attempt, res.code, outcome, res.error, dur, status, nxt)
+            st.record_attempt(row["id"], attempt, res.code, outcome, res.error, dur, status, nxt, wall_ns=done_ns)
             if outcome == "gone":
                 st.set_endpoint(self.sender.name, self.sender.url, True, f"HTTP 410 at attempt {attempt} of outbox {row['id']}")
