@@ -372,11 +372,28 @@ def _two_far_tails(x: np.ndarray, qs: tuple[float, ...], extremes: tuple[float, 
     return [_lerp(got[0], got[1], vis[0] - lo_b), _lerp(got[2], got[3], vis[1] - lo_t)]
 
 
+# The margins of an extreme searched for a far tail's samples, narrowest first (fractions of
+# the span: powers of two, so span * f is exact).
+_MARGINS = (1 / 64, 1 / 16, 1 / 4)
+
+
+@kernel
+def _first_margin(want, t0, c0, t1, c1, t2, c2):
+    """(threshold, count) of the first margin whose count ``c`` reaches ``want``; (0, 0) if none."""
+    if c0 >= want:
+        return t0, c0
+    if c1 >= want:
+        return t1, c1
+    if c2 >= want:
+        return t2, c2
+    return 0.0, 0
+
+
 @kernel("float64[::1](float64[::1], intp, intp, float64, float64)")
 def _tail_pairs(x, lo, top, hi, mn):
     """x_(lo), x_(lo + 1) and x_(n - 2 - top), x_(n - 1 - top) of ``x`` (max ``hi``, min ``mn``),
     then 1.0 (found) or 0.0: :func:`_near_extreme` for both ends at once. One pass counts
-    the samples within each margin (1/64, 1/16, 1/4 of the span) of either extreme, one
+    the samples within each margin (:data:`_MARGINS`) of either extreme, one
     gathers those of the first margin holding the lo + 2 lowest and the top + 2 highest,
     and the pairs are taken from the two gathers: the order statistics of all samples up
     to a threshold are those of the whole array. Why a kernel: the two ends took two
@@ -385,8 +402,9 @@ def _tail_pairs(x, lo, top, hi, mn):
     n = x.size
     span = hi - mn
     out = np.zeros(5)
-    b0, b1, b2 = mn + span / 64, mn + span / 16, mn + span / 4          # on x
-    t0, t1, t2 = -hi + span / 64, -hi + span / 16, -hi + span / 4       # on -x (negation is exact)
+    f0, f1, f2 = _MARGINS
+    b0, b1, b2 = mn + f0 * span, mn + f1 * span, mn + f2 * span          # on x
+    t0, t1, t2 = -hi + f0 * span, -hi + f1 * span, -hi + f2 * span       # on -x (negation is exact)
     cb0 = cb1 = cb2 = ct0 = ct1 = ct2 = 0
     for j in range(n):
         v = x[j]
@@ -397,22 +415,9 @@ def _tail_pairs(x, lo, top, hi, mn):
         ct0 += np.intp(w <= t0)
         ct1 += np.intp(w <= t1)
         ct2 += np.intp(w <= t2)
-    need_b, need_t = lo + 2, top + 2
-    if cb0 >= need_b:
-        tb, mb = b0, cb0
-    elif cb1 >= need_b:
-        tb, mb = b1, cb1
-    elif cb2 >= need_b:
-        tb, mb = b2, cb2
-    else:
-        return out
-    if ct0 >= need_t:
-        tt, mt = t0, ct0
-    elif ct1 >= need_t:
-        tt, mt = t1, ct1
-    elif ct2 >= need_t:
-        tt, mt = t2, ct2
-    else:
+    tb, mb = _first_margin(lo + 2, b0, cb0, b1, cb1, b2, cb2)
+    tt, mt = _first_margin(top + 2, t0, ct0, t1, ct1, t2, ct2)
+    if mb == 0 or mt == 0:
         return out
     low = np.empty(mb)
     high = np.empty(mt)
@@ -448,7 +453,7 @@ def _far_tail_pair(x: np.ndarray, lo: int, top: int, extremes: tuple[float, floa
 @kernel("Tuple((float64[::1], intp))(float64[::1], intp, intp, float64, float64)")
 def _near_extreme(x, lo, top, hi, mn):
     """The samples of ``x`` (max ``hi``, min ``mn``) within the first margin of the near
-    extreme (1/64, 1/16, 1/4 of the span) that holds the lo + 2 lowest (lo <= top) or the
+    extreme (:data:`_MARGINS` of the span) that holds the lo + 2 lowest (lo <= top) or the
     top + 2 highest, and the rank of x_(lo) among them; empty if none does. Why a kernel:
     a count and a gather per margin, where numpy made a mask, a count and a copy. The
     upper end is the lower one of -x (negation is exact), so each loop has one comparison
@@ -459,7 +464,7 @@ def _near_extreme(x, lo, top, hi, mn):
     want = lo + 2 if below else top + 2
     sign = 1.0 if below else -1.0
     base = mn if below else -hi
-    for frac in (1 / 64, 1 / 16, 1 / 4):
+    for frac in _MARGINS:
         thr = base + frac * span                 # on sign·x: mn + margin, or -(hi - margin)
         m = 0
         for j in range(n):
