@@ -393,10 +393,10 @@ def _parse_channel(buf: bytes, body: int, end: int) -> tuple[int, str, str]:
     cid, _schema = struct.unpack_from("<HH", buf, body)
     p = body + 4
     (n,) = _U32.unpack_from(buf, p)
-    topic = buf[p + 4:p + 4 + n].decode()
+    topic = str(buf[p + 4:p + 4 + n], "utf-8")   # str(): buf may be a memoryview
     p += 4 + n
     (n,) = _U32.unpack_from(buf, p)
-    encoding = buf[p + 4:p + 4 + n].decode()
+    encoding = str(buf[p + 4:p + 4 + n], "utf-8")
     p += 4 + n
     (n,) = _U32.unpack_from(buf, p)
     if p + 4 + n > end:
@@ -455,8 +455,10 @@ class _Channels(dict):
 
 
 def _records(buf: bytes, pos: int, end: int, channels: _Channels, report: ReadReport) -> Iterator[Message]:
-    """Messages of the records in ``buf[pos:end]`` (a chunk's content or a top-level run)."""
+    """Messages of the records in ``buf[pos:end]`` (a chunk's content or a top-level run); a
+    message's bytes are its own copy (``buf`` may be a view of a buffer that is reused)."""
     msg_unpack = _MSG.unpack_from
+    own = bytes if isinstance(buf, memoryview) else None
     get = channels.get
     n_msg = 0
     try:
@@ -476,7 +478,8 @@ def _records(buf: bytes, pos: int, end: int, channels: _Channels, report: ReadRe
                     n_msg += 1                   # read and counted; its bytes are not copied out
                 else:
                     n_msg += 1
-                    yield _new_message(Message, (ch[0], ch[1], ch[2], log_t, pub_t, buf[pos + 31:nxt]))
+                    data = buf[pos + 31:nxt]
+                    yield _new_message(Message, (ch[0], ch[1], ch[2], log_t, pub_t, data if own is None else own(data)))
                 pos = nxt
                 continue
             if pos + 9 > end:
@@ -625,8 +628,8 @@ class _FileReader:
                 self._ahead[k] = raw
         raw = self._ahead.pop(ordinal, None)
         if raw is None:
-            _start, _end, usize, crc, _clen = _CHUNK_HEAD.unpack_from(self.buf, self.pos + 9)
-            raw = sh.take(ordinal, usize, crc)
+            usize = _CHUNK_HEAD.unpack_from(self.buf, self.pos + 9)[2]
+            raw = sh.take(ordinal, usize)
         return raw
 
     def run(self) -> Iterator[Message]:

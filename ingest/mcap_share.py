@@ -5,10 +5,13 @@ and every worker walks every chunk: an MCAP chunk holds all actuators'
 messages. Inflating a chunk (zstd) is half of what reading a recording costs
 (0.155 of 0.294 s for the bench recording, its CRC another 0.032), and N
 workers did it N times. With a :class:`ChunkShare` the workers leave each
-chunk they inflate in a ring of slots in memory they share (an anonymous
-shared mapping made before they fork), and a worker reaching a chunk already
-there copies it out of its slot and checks the copy against the chunk's CRC
-instead of inflating it:
+chunk they inflate (and verify against its CRC) in a ring of slots in memory
+they share (an anonymous shared mapping made before they fork), with an
+XXH3-64 hash of it, and a worker reaching a chunk already there copies it out
+of its slot and checks the copy against that hash instead of inflating it.
+(XXH3 is the check of a copy: 26 us per MB here, where the chunk's CRC32 again
+took 309; it tells a copy torn by a writer as surely, and the chunk was
+checked against the file's CRC when it was inflated.)
 
 * chunk k is worker ``k mod N``'s: each worker inflates its own a few chunks
   ahead of where it reads (``ahead``), so that workers reading in step share
@@ -19,7 +22,7 @@ instead of inflating it:
   catches up.
 
 Nothing waits: a chunk not yet (or no longer) in its slot, or whose copy fails
-its CRC, is inflated by the worker that wants it, exactly as without sharing.
+its hash, is inflated by the worker that wants it, exactly as without sharing.
 A slow or dead worker costs the others time, never data, and every worker
 reads exactly what the file holds (its own walk of the file still decides
 what is a chunk, damaged or cut short; the counts are its own).
@@ -54,14 +57,15 @@ from __future__ import annotations
 import mmap
 import os
 import struct
-import zlib
 from typing import Iterator
 
 from mcap.opcode import Opcode
+from xxhash import xxh3_64_intdigest
 
 from piezowatch.ingest.mcap_io import _CHUNK_HEAD, _KNOWN_OPCODES, _REC, MAGIC, _plausible_chunk
 
-_SLOT_HEAD = struct.Struct("<QQ")   # key of the chunk held ((file << 32 | ordinal) + 1; 0 while written), its size
+# Key of the chunk held ((file << 32 | ordinal) + 1; 0 while written), its size, its XXH3-64.
+_SLOT_HEAD = struct.Struct("<QQQ")
 _SKIM_MAX_RECORDS = 1 << 20         # bound on the skim of a file of tiny top-level records
 
 
@@ -153,6 +157,7 @@ class FileShare:
         self._key0 = (file_index << 32) + 1
         self._next = worker                       # this worker's next chunk not yet inflated ahead
         self.taken = self.missed = 0
+        self._copy = bytearray(share.slot_bytes)  # one buffer for every copy out of a slot, reused
 
     def ordinal(self, offset: int) -> int | None:
         """The shared chunk whose record starts at ``offset``, or None."""
@@ -187,23 +192,31 @@ class FileShare:
         held = _SLOT_HEAD.unpack_from(mm, at)[0]
         if held >> 32 == key >> 32 and held >= key:
             return
-        _SLOT_HEAD.pack_into(mm, at, 0, 0)        # being written: no reader takes it meanwhile
+        _SLOT_HEAD.pack_into(mm, at, 0, 0, 0)     # being written: no reader takes it meanwhile
         mm[at + _SLOT_HEAD.size:at + _SLOT_HEAD.size + len(raw)] = raw
-        _SLOT_HEAD.pack_into(mm, at, key, len(raw))
+        _SLOT_HEAD.pack_into(mm, at, key, len(raw), xxh3_64_intdigest(raw))
 
-    def take(self, ordinal: int, usize: int, crc: int) -> bytes | None:
-        """Chunk ``ordinal`` (``usize`` bytes inflated, CRC ``crc``, as this walk read them in
-        the file) copied out of its slot, or None (not there, overwritten, or the copy does not
-        match the CRC): then the caller inflates it."""
+    def take(self, ordinal: int, usize: int) -> memoryview | None:
+        """Chunk ``ordinal`` (``usize`` bytes inflated, as this walk read its record) copied out
+        of its slot, or None (not there, overwritten, or the copy does not match the hash
+        published with it): then the caller inflates it. The copy is a view of one buffer of
+        this walk's, overwritten by the next take: a fresh megabyte per chunk cost its page
+        faults, more than the copy itself."""
         mm, at = self._share._mm, self._slot(ordinal)
         key = self._key0 + ordinal
         got = None
-        if mm is not None and _SLOT_HEAD.unpack_from(mm, at) == (key, usize):
-            raw = mm[at + _SLOT_HEAD.size:at + _SLOT_HEAD.size + usize]
-            # Still the same chunk after the copy (not being overwritten), and the copy is the
-            # chunk the file holds: the CRC the walk read, over the bytes copied.
-            if _SLOT_HEAD.unpack_from(mm, at)[0] == key and zlib.crc32(raw) == crc:
+        held_key, held_size, digest = _SLOT_HEAD.unpack_from(mm, at) if mm is not None else (0, 0, 0)
+        if held_key == key and held_size == usize:
+            raw = memoryview(self._copy)[:usize]
+            with memoryview(mm) as whole, whole[at + _SLOT_HEAD.size:at + _SLOT_HEAD.size + usize] as held:
+                raw[:] = held
+            # Still the same chunk after the copy (not being overwritten), and the copy is what
+            # its writer published: a writer starting over the slot meanwhile zeroed its key
+            # first, and one that finished wrote another hash.
+            if _SLOT_HEAD.unpack_from(mm, at)[0] == key and xxh3_64_intdigest(raw) == digest:
                 got = raw
+            else:
+                raw.release()
         if got is None:
             self.missed += 1
         else:

@@ -54,9 +54,28 @@ def test_a_worker_behind_takes_what_the_ring_still_holds(tmp_path):
     share.close()
 
 
-def test_a_copy_that_does_not_match_the_crc_is_inflated_again(tmp_path):
+def test_chunks_taken_from_the_slots_give_messages_of_their_own(tmp_path):
+    """A chunk taken from a slot is copied into one buffer the reader reuses for the next:
+    every message is its own bytes, still intact after later chunks overwrote that buffer,
+    and channels defined inside the chunks (the mcap library writes them there) are read
+    from it."""
+    lib = tmp_path / "lib.mcap"
+    library_file(lib, sample_frames(300), chunk_size=2048)
+    plain = read(lib)
+    share = ChunkShare([lib], workers=2, slots=64)
+    n = share.chunks(0)
+    assert 10 < n <= 2 * share.slots
+    read(lib, share.reader(0, worker=1))
+    behind = share.reader(0, worker=0)
+    got = read(lib, behind)                     # a list: every message kept past its chunk
+    assert (behind.taken, behind.missed) == (n, 0)
+    assert got == plain and all(type(d) is bytes for _k, _t, d in got[0])
+    share.close()
+
+
+def test_a_copy_that_does_not_match_its_hash_is_inflated_again(tmp_path):
     """A slot overwritten while being copied (simulated: bytes flipped in one slot) fails the
-    chunk's CRC: the reader inflates that chunk itself, and loses nothing."""
+    hash published with it: the reader inflates that chunk itself, and loses nothing."""
     path = tmp_path / "rec.mcap"
     our_file(path, count=900, chunk_size=5000)
     plain = read(path)
