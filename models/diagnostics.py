@@ -492,7 +492,7 @@ def _pair(x: np.ndarray, lo: int) -> tuple[float, float]:
 
 def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0),
                   offset_a: float | None = None, noise: bool = True,
-                  dvdt_v_per_s: np.ndarray | None = None) -> dict[str, Any]:
+                  dvdt_v_per_s: np.ndarray | None = None, exclude: np.ndarray | None = None) -> dict[str, Any]:
     """Least squares ``i = C·dV/dt + G·(V - V̄) + I0 (+ mains)``; thesis eq. 3.10 with ch. 3's losses.
 
     Mains columns are kept only where they are separable from the drive
@@ -507,7 +507,10 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     window size), the robust refit drops its outliers by a downdate; robust
     scales (outlier cut, noise) are MADs of a regular subsample of >= 2048
     samples. ``dvdt_v_per_s``, when given, is ``np.gradient(v) * fs`` already
-    computed (the features stage's ``dvdt_v_per_s``).
+    computed (the features stage's ``dvdt_v_per_s``). ``exclude``: samples (indices) left
+    out of both fits, as the outliers are from the second (a current drop-out's: the
+    current is not the model's there, and the least squares would bend the mains
+    sinusoids to it).
 
     Returns ``c_f``, ``g_s``, ``i0_a``, ``i0_fitted``, ``noise_a``, ``dv``
     (dV/dt), ``rms_dv`` (its rms over the fitted samples), ``vac`` (the smoothed V - V̄,
@@ -600,7 +603,24 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     sc = np.array(rms_all + ([1.0] if fit_i0 else []) + mains.rms[kept].tolist())
     sc[sc == 0] = 1.0
 
-    coef = solve_normal(gram, rhs, sc)
+    def without(rows: np.ndarray) -> np.ndarray:
+        """The solution with samples ``rows`` + 2 left out (a downdate of the equations)."""
+        oi = rows + 2
+        ao = np.empty((k, rows.size))             # their rows of the design matrix
+        ao[:2] = b[:2, oi]
+        if fit_i0:
+            ao[2] = 1.0
+        if nk:
+            ao[nb:] = mk[:, oi]
+        return solve_normal(gram - ao @ ao.T, rhs - ao @ y[oi], sc)
+
+    drop = None
+    if exclude is not None and len(exclude):
+        ex = np.asarray(exclude, dtype=np.intp)
+        drop = np.unique(ex[(ex >= 2) & (ex < n - 2)]) - 2
+        if not 0 < drop.size < m_use - 0.5 * n:   # nothing to leave out, or too much
+            drop = None
+    coef = solve_normal(gram, rhs, sc) if drop is None else without(drop)
     mains_wave = coef[nb:] @ mk if nk else np.zeros(n)
     res = y - mains_wave
     res -= coef[0] * dv
@@ -611,16 +631,11 @@ def fit_capacitor(v: np.ndarray, i: np.ndarray, fs: float, mains_hz=(50.0, 60.0)
     r = res[u]
     sigma = 1.4826 * _mad_sub(r) + 1e-9 * math.sqrt(float(isf @ isf) / n)
     out = np.flatnonzero(np.abs(r) >= 6 * sigma)
+    if drop is not None:
+        out = np.union1d(out, drop)
     if m_use - out.size > 0.5 * n:
         if out.size:
-            oi = out + 2
-            ao = np.empty((k, out.size))          # the outliers' rows of the design matrix
-            ao[:2] = b[:2, oi]
-            if fit_i0:
-                ao[2] = 1.0
-            if nk:
-                ao[nb:] = mk[:, oi]
-            coef = solve_normal(gram - ao @ ao.T, rhs - ao @ y[oi], sc)
+            coef = without(out)
             res = None                           # only needed where the noise takes it
             mains_wave = coef[nb:] @ mk if nk else np.zeros(n)
     # Current noise: the smaller of two upper bounds, the residual's differences (which
@@ -987,6 +1002,10 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     mains pickup over the whole window (float64, length n; zeros when no mains
     column was separable), :func:`fit_capacitor`'s ``mains_wave_a`` with this
     window's ``mains_hz`` and drive-off offset (the impacts stage subtracts it).
+    When the window's current drops out (``dropout_count``'s test ran), ``dropouts_ns``
+    is set too: the silent spans as (start, end) event times [ns] (:func:`_silent_runs`),
+    whose edges the impacts stage does not report as impacts; ``window_mains_a`` is then
+    the mains of :func:`fit_capacitor` without those spans.
     ``features_fit`` (the stage passes ``Window.derived["current_fit"]``): the features
     stage's fit of the same model to this window, used instead of :func:`fit_capacitor`
     where :func:`fit_from_features` takes it (a periodic drive, every sample finite);
@@ -1107,9 +1126,22 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
                 # Drop-outs of tens of ms barely move the window's current; a window where
                 # it mostly vanished is a broken wire's onset, not a drop-out. The
                 # expectation is the healthy C·dV/dt: no fit to be fooled.
-                cnt, st.ended_silent = _dropouts(ic, np.ascontiguousarray(dv), c_ref, fit["i0_a"], off, noise, fs,
-                                                 cfg, st.ended_silent)
+                cnt, st.ended_silent, spans = _dropouts(ic, np.ascontiguousarray(dv), c_ref, fit["i0_a"], off,
+                                                        noise, fs, cfg, st.ended_silent)
                 out["dropout_count"] = float(cnt)
+                if derived is not None and spans.shape[0]:
+                    derived["dropouts_ns"] = _spans_ns(spans, t0_ns, fs)
+                    # The mains pickup for the impacts stage, refitted without the drop-outs
+                    # (and 1 ms either side: a run's ends are its first and last samples
+                    # looked at): the fit with them bent its sinusoids to the silence, 3-15x
+                    # the true pickup on a stack with 0.5 mA of it, which the impact
+                    # template does not cancel.
+                    widen = max(5, int(round(0.001 * fs)))
+                    skip = np.concatenate([np.arange(max(a - widen, 0), min(b + widen + 1, n))
+                                           for a, b in spans.tolist()])
+                    derived["window_mains_a"] = fit_capacitor(v, i, fs, tuple(cfg["mains_hz"]), st.i_offset_a,
+                                                              noise=False, dvdt_v_per_s=dvdt,
+                                                              exclude=skip)["mains_wave_a"]
             else:
                 st.ended_silent = False
         else:
@@ -1194,11 +1226,22 @@ def window_signals(v: np.ndarray, i: np.ndarray, fs: float, state: DiagState, *,
     return _finish(out, st, t_mid, cfg), st
 
 
+_NO_SPANS = np.empty((0, 2), dtype=np.int64)
+
+
+def _spans_ns(spans: np.ndarray, t0_ns: int, fs: float) -> list[tuple[int, int]]:
+    """Rows of (first, last) sample of a window starting at ``t0_ns`` as event times [ns]:
+    from the first sample's time to the end of the last (the time after it)."""
+    step = 1e9 / fs
+    return [(t0_ns + round(a * step), t0_ns + round((b + 1) * step)) for a, b in spans.tolist()]
+
+
 def _dropouts(i: np.ndarray, dv: np.ndarray, c_ref: float, i0_a: float, off: float, noise: float, fs: float,
-              cfg: dict[str, Any], ended_silent: bool) -> tuple[int, bool]:
-    """Current drop-outs in a window, and whether it ends inside one (state in, state out:
+              cfg: dict[str, Any], ended_silent: bool) -> tuple[int, bool, np.ndarray]:
+    """Current drop-outs in a window, whether it ends inside one (state in, state out:
     ``ended_silent``, the previous window's answer, so a drop-out across the boundary counts
-    once). A drop-out is a run of at least ``dropout_min_s`` and 5 samples where the expected
+    once) and the silent spans (:func:`_silent_runs`: rows of first and last sample). A
+    drop-out is a run of at least ``dropout_min_s`` and 5 samples where the expected
     current ``c_ref·dv + i0_a - off`` [A] (``dv``: dV/dt [V/s], float64 contiguous) is large but
     the measured one ``|i - off|`` is below ``silent_frac`` of it (and 3 noise [A]); the samples
     where the expectation is small do not break a run, a run over 80 % of the window is a
@@ -1206,7 +1249,7 @@ def _dropouts(i: np.ndarray, dv: np.ndarray, c_ref: float, i0_a: float, off: flo
     k0 = i0_a - off
     exp_rms, d2 = _expectation(dv, c_ref, k0)
     if exp_rms < cfg["snr_min"] * max(noise, 1e-18):
-        return 0, False   # the fit says there is no current at all: a broken wire, not drop-outs
+        return 0, False, _NO_SPANS   # the fit says there is no current at all: a broken wire, not drop-outs
     # "Large" must be large against the expectation's own noise too (dV/dt of a noisy
     # voltage near a slow waveform's peak is mostly noise).
     floor = max(exp_rms, 5 * noise)
@@ -1256,16 +1299,20 @@ def _is_dropout(first, last, size, fs, min_s, whole_s, continued):
     return span_s >= min_s and size >= 5 and not span_s >= whole_s and not continued
 
 
-@kernel("Tuple((intp, boolean))(float64[::1], float64[::1], float64, float64, float64, float64, float64, float64, "
-        "float64, float64, boolean)")
+@kernel("Tuple((intp, boolean, int64[:, ::1]))(float64[::1], float64[::1], float64, float64, float64, float64, "
+        "float64, float64, float64, float64, boolean)")
 def _silent_runs(i, dv, c_ref, k0, off, big_min, q_min, silent_frac, fs, min_s, ended_silent):
-    """The drop-outs of :func:`_dropouts` and the new ``ended_silent``: among the samples
-    looked at (expectation ``|c_ref·dv + k0|`` [A] above ``big_min``), runs of silent ones
-    (``|i - off|`` below ``silent_frac`` of the expectation and ``q_min``), a run one of
-    consecutive ranks among those looked at; counted when it lasts ``min_s`` [s] and 5
-    samples and is not 80 % of the window, nor (``ended_silent``) the continuation of the
-    previous window's. Fewer than 3 samples looked at: (0, unchanged). Why a kernel: two
-    passes, where numpy made ten (masks, their product, two index searches, the runs)."""
+    """The drop-outs of :func:`_dropouts`, the new ``ended_silent`` and the silent spans:
+    among the samples looked at (expectation ``|c_ref·dv + k0|`` [A] above ``big_min``), runs
+    of silent ones (``|i - off|`` below ``silent_frac`` of the expectation and ``q_min``), a
+    run one of consecutive ranks among those looked at; counted when it lasts ``min_s`` [s]
+    and 5 samples and is not 80 % of the window, nor (``ended_silent``) the continuation of
+    the previous window's. The spans (first and last sample of each run, rows in order):
+    every run that lasts ``min_s`` and 5 samples (a broken wire's too), continues the
+    previous window's, or reaches the window's end (it may continue); the impact detector
+    leaves their edges alone (:func:`piezowatch.models.impacts.detect`). Fewer than 3 samples
+    looked at: (0, unchanged, none). Why a kernel: two passes, where numpy made ten (masks,
+    their product, two index searches, the runs)."""
     n = i.size
     # Whether a sample is looked at is a coin toss on a triangle's flat |dV/dt|, and a
     # branch on it is mispredicted about half the time. So the first pass has
@@ -1281,15 +1328,18 @@ def _silent_runs(i, dv, c_ref, k0, off, big_min, q_min, silent_frac, fs, min_s, 
         flag[j] = np.uint8(big) + 2 * np.uint8(quiet)
         n_big += np.intp(big)
         n_quiet += np.intp(quiet)
+    spans = np.empty((0, 2), dtype=np.int64)
     if n_big < 3:
-        return 0, ended_silent
+        return 0, ended_silent, spans
     if n_quiet == 0:
-        return 0, False
+        return 0, False, spans
     whole_s = 0.8 * n / fs
     count = 0
     rank = 0                                     # samples looked at before this one
     in_run = False
     start = first = last = 0                     # the open run's first rank, first and last sample
+    found = np.empty((n_quiet, 2), dtype=np.int64)   # at most one run per silent sample
+    k = 0
     for j in range(n):
         f = flag[j]
         if f == 3:                               # silent
@@ -1298,12 +1348,17 @@ def _silent_runs(i, dv, c_ref, k0, off, big_min, q_min, silent_frac, fs, min_s, 
             last = j
         elif in_run and f == 1:                  # a loud sample looked at: the run ends
             in_run = False
-            count += _is_dropout(first, last, rank - start, fs, min_s, whole_s, ended_silent and start == 0)
+            continued = ended_silent and start == 0
+            count += _is_dropout(first, last, rank - start, fs, min_s, whole_s, continued)
+            if continued or ((last - first) / fs >= min_s and rank - start >= 5):
+                found[k, 0], found[k, 1] = first, last
+                k += 1
         rank += f & 1
     if in_run:                                   # the last run reaches the last sample looked at
         count += _is_dropout(first, last, rank - start, fs, min_s, whole_s, ended_silent and start == 0)
-        return count, True
-    return count, False
+        found[k, 0], found[k, 1] = first, last
+        return count, True, found[:k + 1].copy()
+    return count, False, found[:k].copy()
 
 
 def _session_drift(base: dict, key: str, cold: float | None, drift: float | None) -> float | None:

@@ -35,8 +35,21 @@ signed), ``charge_c`` (largest excursion of the integrated residual over the
 event ± 2 ms: ``d_eff·F_peak`` for a force pulse), ``force_n`` = charge /
 ``d_eff_c_per_n`` (descriptor; None without it), ``snr`` (peak / σ).
 
+A drop-out of the current (an intermittent wire, the diagnostics stage's
+``dropouts_ns``) is no impact, though its edges look like one: the current
+vanishes, and at the reconnection the driver recharges the actuator to its
+voltage in one sample, a charge pulse; and the template of the cycles around
+it takes the silent samples in. A candidate within ``dropout_guard_s`` of a
+drop-out, plus the baseline's reach (two drive periods; half the slow
+branch's 20 ms), is masked (``impact_masked_s`` per window): neither searched
+nor in the noise estimate. An impact inside a drop-out could not be seen
+anyway, with no current flowing, and near one it is missed (with an
+intermittent wire of 2 drop-outs of 30 ms a second at 100 Hz, about 15 % of
+the time).
+
 Parameters (``ctx.config["models"]["impacts"]``): ``k_sigma`` (6.0),
-``merge_s`` (0.004), ``min_sigma_a`` (0: a floor for σ, e.g. the ADC step).
+``merge_s`` (0.004), ``min_sigma_a`` (0: a floor for σ, e.g. the ADC step),
+``dropout_guard_s`` (0.002).
 
 >>> fs = 20_000.0; t = np.arange(10_000) / fs
 >>> v = 100 + 100 * np.sin(2 * np.pi * 100 * t)
@@ -62,7 +75,7 @@ from piezowatch.models.diagnostics import (_abs_dev_median, _kth_of_two, _median
 from piezowatch.models.features import _section
 from piezowatch.models.jit import kernel
 
-DEFAULTS = {"k_sigma": 6.0, "merge_s": 0.004, "min_sigma_a": 0.0, "mains_hz": [50.0, 60.0]}
+DEFAULTS = {"k_sigma": 6.0, "merge_s": 0.004, "min_sigma_a": 0.0, "mains_hz": [50.0, 60.0], "dropout_guard_s": 0.002}
 
 
 @dataclass
@@ -84,6 +97,11 @@ class ImpactState:
     tail_end_ns: int | None = None
     tail_fs: float | None = None
     tail_unreported: int = 0
+    # The current's drop-outs the diagnostics stage found lately, as [start, end] event times
+    # [ns], kept while a sample the detector searches can still lie near one; ``masked_s``:
+    # how much of the last window was masked for them [s].
+    dropouts_ns: list = field(default_factory=list)
+    masked_s: float = 0.0
 
     def drop_context(self) -> None:
         """Forget the template context (the tails): the next window starts afresh."""
@@ -909,9 +927,24 @@ _EMPTY = np.zeros(0)
 _EMPTY32 = np.zeros(0, dtype=np.float32)
 
 
+def _mask_dropouts(mask: np.ndarray, dropouts_ns: list, t0_ns: int, nc: int, fs: float, reach: float) -> int:
+    """Set ``mask`` (the span: ``nc`` context samples, then the window's from ``t0_ns``) over
+    each drop-out [start, end] (event times [ns]) widened by ``reach`` samples either side;
+    returns how many of the window's samples lie there (masked or not already)."""
+    m = mask.size
+    near = np.zeros(m, dtype=bool)
+    for d0, d1 in dropouts_ns:
+        a = max(0, math.floor((d0 - t0_ns) * fs / 1e9 - reach) + nc)
+        b = min(m, math.ceil((d1 - t0_ns) * fs / 1e9 + reach) + nc)
+        if a < b:
+            near[a:b] = True
+    mask |= near
+    return int(np.count_nonzero(near[nc:]))
+
+
 def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns: int = 0,
            d_eff_c_per_n: float | None = None, config: dict[str, Any] | None = None,
-           mains_a: np.ndarray | None = None, cycles: Any = None
+           mains_a: np.ndarray | None = None, cycles: Any = None, dropouts_ns: Any = None
            ) -> tuple[list[dict[str, Any]], ImpactState]:
     """Impact events in one window (module docstring); returns (events, new state).
 
@@ -919,13 +952,25 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
     diagnostics stage's ``window_mains_a``); without it the detector fits its own
     where the template needs it. ``cycles``: the window's drive cycles as the features
     stage segmented them (``Window.derived["cycles"]``); their crossings give the drive
-    period (without them, or with fewer than 3, the detector finds its own)."""
+    period (without them, or with fewer than 3, the detector finds its own). ``dropouts_ns``:
+    the window's current drop-outs as (start, end) event times [ns] (the diagnostics
+    stage's ``Window.derived["dropouts_ns"]``), kept in the state for the next window's
+    search of this one's last samples."""
     cfg = {**DEFAULTS, **(config or {})}
     # A shallow copy (detect rebinds the tails, never mutates them), without copy.copy's
     # reduce protocol.
     st = object.__new__(ImpactState)
     st.__dict__.update(state.__dict__)
     st.noise_a = None
+    st.masked_s = 0.0
+    guard_ns = int(round(float(cfg["dropout_guard_s"]) * 1e9))
+    if dropouts_ns or st.dropouts_ns:
+        # Only those that can reach the samples searched now: this window and the context
+        # kept from the last (its tail, before this window's start), within the baseline's
+        # reach (below the tail's length again).
+        horizon = t0_ns - int(round(2 * len(st.tail_v) * 1e9 / fs)) - guard_ns if fs > 0 else t0_ns
+        st.dropouts_ns = [d for d in st.dropouts_ns + [[int(a), int(b)] for a, b in (dropouts_ns or ())]
+                          if d[1] >= horizon]
     v = np.ascontiguousarray(v, dtype=np.float64)   # contiguous: the kernels' arrays
     i = np.ascontiguousarray(i, dtype=np.float64)
     n = v.size
@@ -1008,6 +1053,13 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
         r, mask, unc = _slow_branch(span_v(), xi, fs)
         if mains is not None and clean_ok:   # the next window's template context
             _, xic = spans(True)
+    if st.dropouts_ns:
+        # A drop-out spoils the residual as far as the baseline reaches (the template takes
+        # the cycles two periods either side, the slow branch's baseline half its width):
+        # masked, so neither searched nor in the noise estimate (the silent samples' residual,
+        # the whole drive current, would raise the σ of the blocks around).
+        reach = guard_ns * fs / 1e9 + (2 * period if period is not None else _slow_reach(fs))
+        st.masked_s = _mask_dropouts(mask, st.dropouts_ns, t0_ns, nc, fs, reach) / fs
     # Samples whose right-hand context is still to come wait for the next window.
     hold = int(math.ceil(2 * period)) + 4 if period is not None else _slow_reach(fs)
     # Without context the template (or the median) has no left-hand side: those samples
@@ -1079,7 +1131,10 @@ class ImpactStage:
 
     Record keys: ``impacts`` (events in this window), ``impact_noise_a``
     (the residual's robust σ, the detector's floor is ``k_sigma`` times it),
-    ``impacts_total``. Force from the descriptor's ``d_eff_c_per_n``.
+    ``impacts_total``, ``impact_masked_s`` (how much of the window was not searched for
+    lying near a current drop-out). Force from the descriptor's ``d_eff_c_per_n``;
+    drop-outs from the diagnostics stage's ``Window.derived["dropouts_ns"]`` (none
+    without that stage).
     """
 
     name = "impacts"
@@ -1097,11 +1152,12 @@ class ImpactStage:
         ev, self.state = detect(window.voltage_v, window.current_a, window.sample_rate_hz, self.state,
                                 t0_ns=window.t0_ns, d_eff_c_per_n=ctx.descriptor.d_eff_c_per_n,
                                 config=self.config, mains_a=derived.get("window_mains_a"),
-                                cycles=derived.get("cycles"))
+                                cycles=derived.get("cycles"), dropouts_ns=derived.get("dropouts_ns"))
         ctx.events.extend(ev)
         record["impacts"] = float(len(ev))
         record["impact_noise_a"] = self.state.noise_a
         record["impacts_total"] = float(self.state.count)
+        record["impact_masked_s"] = self.state.masked_s
 
     def to_dict(self) -> dict[str, Any]:
         return self.state.to_dict()

@@ -607,3 +607,46 @@ def test_state_copy_is_equal_and_independent():
     cp.cap_base["9:14"] = 2e-6
     assert st.c_learn == [1e-6] and st.cap_base == {"8:14": 1e-6}
     assert dg.DiagState.from_dict(st.to_dict()).copy().to_dict() == st.to_dict()
+
+
+def test_the_mains_handed_to_the_impacts_stage_leave_the_drop_outs_out():
+    # A stack with 0.5 mA of mains pickup whose wire is intermittent (the simulator: the
+    # current vanishes for 10-50 ms, the actuator holds its charge, the driver recharges it
+    # at the reconnection). The robust fit of such a window bends its mains sinusoids to the
+    # drop-outs (several times the true pickup); the wave the stage hands on
+    # (Window.derived["window_mains_a"]) is refitted without them and has the true rms
+    # within 5 %, and the drop-outs' spans come with it, inside the true ones.
+    from piezowatch.models import window as windowing
+    from piezowatch.models.features import FeatureStage
+    from piezowatch.models.sim.physics import ActuatorParams, Fault, Simulator
+
+    rng = np.random.default_rng(11)
+    p = ActuatorParams.randomised(rng, "piezo1")
+    sim = Simulator(p, None, [Fault("intermittent_wire", 2.0)], seed=11, t0_ns=0)
+    ctx = ActuatorContext("s", "a", Descriptor.merge(p.meta("s", "a")))
+    feat, diag = FeatureStage(ctx), DiagnosticsStage(ctx)
+    ws, bent, fair, spans = windowing.WindowerState(0.5), [], [], []
+    for k in range(int(round(10.0 / sim.frame_s))):
+        ws, done = windowing.push(ws, sim.next_frame(), discontinuity=k == 0)
+        for w in done:
+            rec = {}
+            feat.process(w, rec, ctx)
+            diag.process(w, rec, ctx)
+            if "dropouts_ns" in w.derived:
+                spans += w.derived["dropouts_ns"]
+                bent.append(fit_capacitor(w.voltage_v, w.current_a, w.sample_rate_hz, noise=False)["mains_wave_a"])
+                fair.append(w.derived["window_mains_a"])
+    true_rms = p.mains_a / np.sqrt(2)
+    rms = lambda x: float(np.sqrt(np.mean(np.square(x))))  # noqa: E731
+    assert len(fair) >= 10
+    assert max(rms(x) for x in bent) > 3 * true_rms
+    assert all(abs(rms(x) / true_rms - 1) < 0.05 for x in fair)
+    truth = []                                   # the true drop-outs, overlapping ones joined
+    for d in sorted(sim.truth["dropouts"], key=lambda d: d["t_ns"]):
+        a, b = d["t_ns"], d["t_ns"] + d["duration_s"] * 1e9
+        if truth and a <= truth[-1][1]:
+            truth[-1][1] = max(truth[-1][1], b)
+        else:
+            truth.append([a, b])
+    assert len(spans) >= 0.8 * len(truth)
+    assert all(any(a - 1e6 <= s0 and s1 <= b + 1e6 for a, b in truth) for s0, s1 in spans)

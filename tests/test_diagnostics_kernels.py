@@ -124,13 +124,18 @@ def test_expectation_matches_numpy(kind):
             np.testing.assert_array_equal(d2, r_d2)
 
 
+_NO_SPANS = np.empty((0, 2), dtype=np.int64)
+
+
 def _dropouts_numpy(i, off, i_exp, noise, fs, cfg, ended, exp_rms=None):
-    """The drop-out count as the numpy code of diagnostics had it (masks, ranks, runs);
+    """The drop-out count as the numpy code of diagnostics had it (masks, ranks, runs), and
+    the spans the impacts stage is given (first and last sample of every run that lasts
+    dropout_min_s and 5 samples, continues the last window's, or reaches the end);
     ``exp_rms``: the expectation's rms when given (else its dot product's)."""
     if exp_rms is None:
         exp_rms = math.sqrt(float(i_exp @ i_exp) / i_exp.size) if i_exp.size else 0.0
     if exp_rms < cfg["snr_min"] * max(noise, 1e-18):
-        return 0, False
+        return 0, False, _NO_SPANS
     k = max(1, (i_exp.size - 2) // 2048)
     d2 = i_exp[2::k] - 2 * i_exp[1:-1:k] + i_exp[:-2:k]
     floor = max(exp_rms, 5 * noise)
@@ -143,20 +148,26 @@ def _dropouts_numpy(i, off, i_exp, noise, fs, cfg, ended, exp_rms=None):
     big = a_exp > max(floor, 5 * e_noise)
     n_big = int(np.count_nonzero(big))
     if n_big < 3:
-        return 0, ended
+        return 0, ended, _NO_SPANS
     quiet = (np.abs(i - off) < np.maximum(a_exp * cfg["silent_frac"], 3 * noise)) & big
     p = np.flatnonzero(quiet)
     if p.size == 0:
-        return 0, False
+        return 0, False, _NO_SPANS
     rank = np.searchsorted(np.flatnonzero(big), p)
     cut = np.flatnonzero(rank[1:] != rank[:-1] + 1) + 1
     first, last = np.concatenate(([0], cut)), np.concatenate((cut, [p.size])) - 1
     s, e = rank[first], rank[last] + 1
     span_s = (p[last] - p[first]) / fs
-    real = (span_s >= cfg["dropout_min_s"]) & ((e - s) >= 5) & ~(span_s >= 0.8 * i.size / fs)
+    long_ = (span_s >= cfg["dropout_min_s"]) & ((e - s) >= 5)
+    real = long_ & ~(span_s >= 0.8 * i.size / fs)
+    kept = long_.copy()
     if ended and s[0] == 0:
         real[0] = False
-    return int(real.sum()), bool(e[-1] == n_big)
+        kept[0] = True
+    if e[-1] == n_big:
+        kept[-1] = True
+    spans = np.stack((p[first], p[last]), axis=1)[kept].astype(np.int64)
+    return int(real.sum()), bool(e[-1] == n_big), spans
 
 
 def test_dropouts_match_numpy_on_awkward_windows():
@@ -193,7 +204,9 @@ def test_dropouts_match_numpy_on_awkward_windows():
         for ended in (False, True):
             for off in (0.0, 3e-6):
                 got = dg._dropouts(i, i_exp, 1.0, off, off, 1e-5, FS, cfg, ended)  # expectation 1·i_exp + 0
-                assert got == _dropouts_numpy(i, off, i_exp, 1e-5, FS, cfg, ended, exp_rms)
+                ref = _dropouts_numpy(i, off, i_exp, 1e-5, FS, cfg, ended, exp_rms)
+                assert got[:2] == ref[:2]
+                assert np.array_equal(got[2], ref[2]) and got[2].dtype == np.int64
     # Drop-outs of every length at random places (the window's start and end included), gaps
     # in the expectation (near its zero crossings) inside and between them, a continued one.
     rng = np.random.default_rng(11)
@@ -210,10 +223,11 @@ def test_dropouts_match_numpy_on_awkward_windows():
         for ended in (False, True):
             off = float(rng.choice([0.0, 3e-6]))
             # the kernel's expectation is c_ref·dv + i0_a - off: here i_exp·1 + 0, exactly
-            count, ended_after = dg._dropouts(i, i_exp, 1.0, off, off, 1e-5, fs, cfg, ended)
-            ref_count, ref_ended = _dropouts_numpy(i, off, i_exp, 1e-5, fs, cfg, ended)
+            count, ended_after, spans = dg._dropouts(i, i_exp, 1.0, off, off, 1e-5, fs, cfg, ended)
+            ref_count, ref_ended, ref_spans = _dropouts_numpy(i, off, i_exp, 1e-5, fs, cfg, ended)
             assert count == ref_count
             assert ended_after == ref_ended
+            assert np.array_equal(spans, ref_spans)
 
 
 def _run_total_numpy(mask):

@@ -280,3 +280,55 @@ def test_a_noise_free_current_gives_no_impacts(shape, drive_hz):
                         t0_ns=w * 500_000_000)
         events += ev
     assert events == []
+
+
+def run_with_dropouts(seed, duration_s, keep_dropouts=True, restore_every=None):
+    """features -> diagnostics -> impacts on a stack whose wire is intermittent from 2 s
+    (drop-outs of 10-50 ms, 2 a second) while impacts strike at 2 a second."""
+    from piezowatch.models.diagnostics import DiagnosticsStage
+    from piezowatch.models.sim.physics import Fault
+
+    rng = np.random.default_rng(seed)
+    p = ActuatorParams.randomised(rng, "piezo1")
+    sim = Simulator(p, None, [Fault("intermittent_wire", 2.0)], seed=seed, t0_ns=T0, impact_rate_hz=2.0,
+                    impact_force_n=(1.0, 100.0))
+    ctx = context(p)
+    feat, diag, stage = FeatureStage(ctx), DiagnosticsStage(ctx), ImpactStage(ctx)
+    masked_s = 0.0
+    for k, w in enumerate(windows(sim, duration_s), 1):
+        rec = {}
+        feat.process(w, rec, ctx)
+        diag.process(w, rec, ctx)
+        if not keep_dropouts:
+            w.derived.pop("dropouts_ns", None)
+        stage.process(w, rec, ctx)
+        masked_s += rec["impact_masked_s"]
+        if restore_every and k % restore_every == 0:   # a monitor restart: state through JSON
+            fresh = ImpactStage(ctx)
+            fresh.load(json.loads(json.dumps(stage.to_dict())))
+            stage = fresh
+    return ctx.events, sim.truth, p, masked_s
+
+
+def test_current_drop_outs_are_not_impacts_and_impacts_away_from_them_are_found():
+    # An intermittent wire: the current vanishes for 10-50 ms, and at the reconnection the
+    # driver recharges the actuator in one sample, a charge pulse; the template of the cycles
+    # around takes the silent samples in. Without the diagnostics stage's drop-outs the
+    # detector reports dozens of impacts there; with them none, and the real impacts farther
+    # than the template's reach (2 ms + two 10 ms periods) from a drop-out are all found.
+    events, truth, p, masked_s = run_with_dropouts(11, 30.0, restore_every=7)
+    drop = [(d["t_ns"], d["t_ns"] + int(d["duration_s"] * 1e9)) for d in truth["dropouts"]]
+    assert len(drop) >= 40
+    n_strong, hits, false, dts, _ = score(events, truth["impacts"], p)
+    assert false == []
+    # The masked time: each drop-out and the reach either side, about what the truth gives.
+    reach_ns = 2_000_000 + 2 * 10_000_000 + 1_000_000
+    expect_s = sum(b - a + 2 * (reach_ns - 1_000_000) for a, b in drop) / 1e9
+    assert 0.7 * expect_s <= masked_s <= 1.1 * expect_s
+    away = [t for t in truth["impacts"] if t["peak_a"] >= 8 * p.noise_a
+            and not any(a - reach_ns <= t["t_ns"] <= b + reach_ns for a, b in drop)]
+    det = np.array([e["t_ns"] for e in events], dtype=np.int64)
+    found = sum(bool(np.any(np.abs(det - t["t_ns"]) <= 1_000_000)) for t in away)
+    assert len(away) >= 25 and found >= 0.95 * len(away)
+    unmasked, _, _, _ = run_with_dropouts(11, 30.0, keep_dropouts=False)
+    assert len(score(unmasked, truth["impacts"], p)[2]) >= 20     # what the drop-outs' mask removes
