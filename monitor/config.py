@@ -193,6 +193,70 @@ class CompensationConfig(Section):
         return self
 
 
+NonNegFloat = Annotated[float, Field(ge=0)]
+Fraction = Annotated[float, Field(gt=0, lt=1)]
+Count = Annotated[int, Field(ge=1)]
+MainsHz = Annotated[list[PositiveFloat], Field(min_length=1)]
+
+
+class FeaturesConfig(Section):
+    """``[models.features]`` (models/features.py FeatureStage); unset = its defaults."""
+
+    mains_hz: MainsHz | None = None
+    min_vpp_v: NonNegFloat | None = None
+    steady_tol: PositiveFloat | None = None
+
+
+class TemperatureConfig(Section):
+    """``[models.temperature]`` (models/temperature.py, module docstring)."""
+
+    mode: Literal["capacitance", "thesis"] | None = None
+    cap_temp_coeff_per_c: PositiveFloat | None = None
+    cold_rise_c: PositiveFloat | None = None
+    overheat_horizon_s: PositiveFloat | None = None
+    thermal_block_s: PositiveFloat | None = None
+
+
+class DiagnosticsConfig(Section):
+    """``[models.diagnostics]``: the keys of models/diagnostics.py ``DEFAULTS``."""
+
+    drive_min_vpp_v: NonNegFloat | None = None
+    snr_min: PositiveFloat | None = None
+    silent_frac: Fraction | None = None
+    dropout_min_s: PositiveFloat | None = None
+    dropout_window_s: PositiveFloat | None = None
+    learn_windows: Count | None = None
+    idle_gap_s: PositiveFloat | None = None
+    cold_windows: Count | None = None
+    mains_hz: MainsHz | None = None
+    driver_current_limit_a: PositiveFloat | None = None
+    coercive_voltage_v: PositiveFloat | None = None
+    wear_cusum_k: NonNegFloat | None = None
+    wear_cusum_h: PositiveFloat | None = None
+    wear_end_of_life_frac: Fraction | None = None
+    insulation_median_windows: Count | None = None
+
+
+class ImpactsConfig(Section):
+    """``[models.impacts]``: the keys of models/impacts.py ``DEFAULTS``."""
+
+    k_sigma: PositiveFloat | None = None
+    merge_s: PositiveFloat | None = None
+    min_sigma_a: NonNegFloat | None = None
+    mains_hz: MainsHz | None = None
+    dropout_guard_s: NonNegFloat | None = None
+
+
+class ModelsConfig(Section):
+    """``[models.<stage>]``: each stage's parameters, checked like every other section (a
+    misspelt key would otherwise be read as no setting at all)."""
+
+    features: FeaturesConfig = Field(default_factory=FeaturesConfig)
+    temperature: TemperatureConfig = Field(default_factory=TemperatureConfig)
+    diagnostics: DiagnosticsConfig = Field(default_factory=DiagnosticsConfig)
+    impacts: ImpactsConfig = Field(default_factory=ImpactsConfig)
+
+
 class ActuatorConfig(Section):
     """Per-actuator defaults: the descriptor fields of CONTRACT section 4."""
 
@@ -222,13 +286,14 @@ class Config(Section):
     alertmanager: list[AlertmanagerConfig] = Field(default_factory=list)
     compensation: CompensationConfig = Field(default_factory=CompensationConfig)
     actuators: dict[ActuatorId, ActuatorConfig] = Field(default_factory=dict)
-    models: dict[str, Any] = Field(default_factory=dict)
+    models: ModelsConfig = Field(default_factory=ModelsConfig)
     rules: dict[str, Any] = Field(default_factory=dict)
     source: str = Field(default="<defaults>", exclude=True)  # file it came from, for messages
 
     def models_config(self) -> dict[str, Any]:
         """``[models]`` plus ``[compensation]`` (as ``models.compensation``), for the pipeline."""
-        return {**self.models, "compensation": self.compensation.model_dump(exclude_none=True)}
+        stages = {name: keys for name, keys in self.models.model_dump(exclude_none=True).items() if keys}
+        return {**stages, "compensation": self.compensation.model_dump(exclude_none=True)}
 
     def actuator_defaults(self) -> dict[str, dict[str, Any]]:
         """``{"site/actuator": {descriptor fields set in the config}}`` for the pipeline."""

@@ -76,7 +76,7 @@ max_temp_c = 80
 curie_c = 320
 
 [models.temperature]
-anything = [1, 2]
+cold_rise_c = 1
 
 [rules.overheating]
 for_s = 2.0
@@ -91,7 +91,7 @@ for_s = 2.0
     assert cfg.actuator_defaults() == {"plant-1/stack.3": {
         "site": "plant-1", "actuator": "stack.3", "kind": "stack", "capacitance_f": 2.2e-6,
         "max_temp_c": 80.0, "curie_c": 320.0}}
-    assert cfg.models == {"temperature": {"anything": [1, 2]}}
+    assert cfg.models_config()["temperature"] == {"cold_rise_c": 1.0}
     assert cfg.rules["overheating"]["for_s"] == 2.0
 
 
@@ -219,11 +219,11 @@ enabled = false
 [actuators."s/b"]
 compensation = false
 [models.temperature]
-k = 1
+cold_rise_c = 1
 """)
     cfg = load_config(p)
     m = cfg.models_config()
-    assert m["temperature"] == {"k": 1}
+    assert m["temperature"] == {"cold_rise_c": 1.0}
     assert m["compensation"] == {"enabled": True, "mode": "ipp", "fallback": "nominal", "min_scale": 0.6,
                                  "max_scale": 1.05, "timeout_s": 2.0, "fault_rules": ["broken_wire"],
                                  "actuators": {"s/a": {"enabled": False}}}
@@ -233,6 +233,41 @@ k = 1
     assert error_of(p).startswith(f"{p}: compensation.min_scale: the scale bounds must satisfy")
     p = write(tmp_path, '[compensation]\nfallback = "off"\n')
     assert error_of(p).startswith(f"{p}: compensation.fallback: input should be 'hold' or 'nominal'")
+
+
+def test_model_sections_are_checked_key_by_key(tmp_path):
+    # A stage reads its section with defaults for what is missing: a misspelt key would be no
+    # setting at all, silently. Each [models.<stage>] is checked like the other sections.
+    p = write(tmp_path, "[models.impacts]\nk_sigmaa = 5.0\n")
+    assert error_of(p) == f"{p}: models.impacts.k_sigmaa: unknown key"
+    p = write(tmp_path, "[models.impact]\nk_sigma = 5.0\n")
+    assert error_of(p) == f"{p}: models.impact: unknown key"
+    p = write(tmp_path, '[models.temperature]\nmode = "magic"\n')
+    assert error_of(p).startswith(f"{p}: models.temperature.mode: input should be 'capacitance' or 'thesis'")
+    p = write(tmp_path, "[models.diagnostics]\nsilent_frac = 1.5\n")
+    assert error_of(p).startswith(f"{p}: models.diagnostics.silent_frac: input should be less than 1")
+    p = write(tmp_path, "[models.features]\nmains_hz = []\n")
+    assert error_of(p).startswith(f"{p}: models.features.mains_hz: ")
+    p = write(tmp_path, """
+[models.features]
+mains_hz = [60]
+[models.diagnostics]
+learn_windows = 8
+dropout_min_s = 0.01
+[models.impacts]
+k_sigma = 5
+dropout_guard_s = 0.003
+""")
+    m = load_config(p).models_config()
+    assert m["features"] == {"mains_hz": [60.0]}
+    assert m["diagnostics"] == {"learn_windows": 8, "dropout_min_s": 0.01}
+    assert m["impacts"] == {"k_sigma": 5.0, "dropout_guard_s": 0.003}
+    # The stages take them: the pipeline's context hands each its section.
+    from piezowatch.models.impacts import ImpactStage
+    from piezowatch.monitor.pipeline import Fleet
+    fleet = Fleet(models_config=m)
+    stage = next(s for s in fleet.pipeline("s", "a").stages if isinstance(s, ImpactStage))
+    assert stage.config == {"k_sigma": 5.0, "dropout_guard_s": 0.003}
 
 
 def test_rules_compiled_at_start_up(tmp_path):
