@@ -1290,13 +1290,19 @@ def _expectation(dv, c_ref, k0):
     return exp_rms, _second_diffs_sub(dv, c_ref, k0, True)
 
 
+@kernel("boolean(intp, intp, intp, float64, float64)")
+def _lasts(first, last, size, fs, min_s):
+    """A run of ``size`` silent samples, from sample ``first`` to ``last`` (at ``fs`` [Hz]),
+    lasts ``min_s`` [s] and 5 samples."""
+    return (last - first) / fs >= min_s and size >= 5
+
+
 @kernel("boolean(intp, intp, intp, float64, float64, float64, boolean)")
 def _is_dropout(first, last, size, fs, min_s, whole_s, continued):
-    """A run of ``size`` silent samples, from sample ``first`` to ``last`` (at ``fs`` [Hz]), is
-    a drop-out: it lasts ``min_s`` [s] and 5 samples, less than ``whole_s`` [s] (most of the
-    window: a broken wire), and does not continue the previous window's (``continued``)."""
-    span_s = (last - first) / fs
-    return span_s >= min_s and size >= 5 and not span_s >= whole_s and not continued
+    """A run (:func:`_lasts`' arguments) is a drop-out: it lasts, less than ``whole_s`` [s]
+    (most of the window: a broken wire), and does not continue the previous window's
+    (``continued``)."""
+    return _lasts(first, last, size, fs, min_s) and not (last - first) / fs >= whole_s and not continued
 
 
 @kernel("Tuple((intp, boolean, int64[:, ::1]))(float64[::1], float64[::1], float64, float64, float64, float64, "
@@ -1350,7 +1356,7 @@ def _silent_runs(i, dv, c_ref, k0, off, big_min, q_min, silent_frac, fs, min_s, 
             in_run = False
             continued = ended_silent and start == 0
             count += _is_dropout(first, last, rank - start, fs, min_s, whole_s, continued)
-            if continued or ((last - first) / fs >= min_s and rank - start >= 5):
+            if continued or _lasts(first, last, rank - start, fs, min_s):
                 found[k, 0], found[k, 1] = first, last
                 k += 1
         rank += f & 1

@@ -968,7 +968,7 @@ def detect(v: np.ndarray, i: np.ndarray, fs: float, state: ImpactState, *, t0_ns
         # Only those that can reach the samples searched now: this window and the context
         # kept from the last (its tail, before this window's start), within the baseline's
         # reach (below the tail's length again).
-        horizon = t0_ns - int(round(2 * len(st.tail_v) * 1e9 / fs)) - guard_ns if fs > 0 else t0_ns
+        horizon = t0_ns - int(round(2 * len(st.tail_v) * 1e9 / fs)) - guard_ns
         st.dropouts_ns = [d for d in st.dropouts_ns + [[int(a), int(b)] for a, b in (dropouts_ns or ())]
                           if d[1] >= horizon]
     v = np.ascontiguousarray(v, dtype=np.float64)   # contiguous: the kernels' arrays

@@ -235,19 +235,30 @@ cold_rise_c = 1
     assert error_of(p).startswith(f"{p}: compensation.fallback: input should be 'hold' or 'nominal'")
 
 
-def test_model_sections_are_checked_key_by_key(tmp_path):
+@pytest.mark.parametrize("toml, message", [
+    ("[models.impacts]\nk_sigmaa = 5.0\n", "models.impacts.k_sigmaa: unknown key"),
+    ("[models.impact]\nk_sigma = 5.0\n", "models.impact: unknown key"),
+    ('[models.temperature]\nmode = "magic"\n', "models.temperature.mode: input should be 'capacitance' or 'thesis'"),
+    ("[models.diagnostics]\nsilent_frac = 1.5\n", "models.diagnostics.silent_frac: input should be less than 1"),
+    ("[models.features]\nmains_hz = []\n", "models.features.mains_hz: "),
+])
+def test_a_bad_model_parameter_is_named(tmp_path, toml, message):
     # A stage reads its section with defaults for what is missing: a misspelt key would be no
     # setting at all, silently. Each [models.<stage>] is checked like the other sections.
-    p = write(tmp_path, "[models.impacts]\nk_sigmaa = 5.0\n")
-    assert error_of(p) == f"{p}: models.impacts.k_sigmaa: unknown key"
-    p = write(tmp_path, "[models.impact]\nk_sigma = 5.0\n")
-    assert error_of(p) == f"{p}: models.impact: unknown key"
-    p = write(tmp_path, '[models.temperature]\nmode = "magic"\n')
-    assert error_of(p).startswith(f"{p}: models.temperature.mode: input should be 'capacitance' or 'thesis'")
-    p = write(tmp_path, "[models.diagnostics]\nsilent_frac = 1.5\n")
-    assert error_of(p).startswith(f"{p}: models.diagnostics.silent_frac: input should be less than 1")
-    p = write(tmp_path, "[models.features]\nmains_hz = []\n")
-    assert error_of(p).startswith(f"{p}: models.features.mains_hz: ")
+    p = write(tmp_path, toml)
+    text = error_of(p)
+    # an unknown key's message is all of it; a bad value's goes on to quote the value
+    assert text == f"{p}: {message}" if message.endswith("unknown key") else text.startswith(f"{p}: {message}")
+
+
+def test_model_sections_hold_the_keys_their_stages_read():
+    from piezowatch.models import diagnostics, impacts
+    from piezowatch.monitor.config import DiagnosticsConfig, ImpactsConfig
+    assert set(DiagnosticsConfig.model_fields) == set(diagnostics.DEFAULTS)
+    assert set(ImpactsConfig.model_fields) == set(impacts.DEFAULTS)
+
+
+def test_model_sections_reach_the_stages(tmp_path):
     p = write(tmp_path, """
 [models.features]
 mains_hz = [60]

@@ -650,3 +650,10 @@ def test_the_mains_handed_to_the_impacts_stage_leave_the_drop_outs_out():
             truth.append([a, b])
     assert len(spans) >= 0.8 * len(truth)
     assert all(any(a - 1e6 <= s0 and s1 <= b + 1e6 for a, b in truth) for s0, s1 in spans)
+    # Nothing to leave out (or only the two samples either end, which no fit uses), or so much
+    # that fewer than half the samples would remain: the fit as without the argument.
+    n = w.n
+    plain = fit_capacitor(w.voltage_v, w.current_a, w.sample_rate_hz, noise=False)
+    for ex in (np.array([], dtype=np.intp), np.array([0, 1, n - 2, n - 1]), np.arange(n // 2, n)):
+        got = fit_capacitor(w.voltage_v, w.current_a, w.sample_rate_hz, noise=False, exclude=ex)
+        assert got["c_f"] == plain["c_f"] and np.array_equal(got["mains_wave_a"], plain["mains_wave_a"])

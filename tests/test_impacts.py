@@ -315,18 +315,18 @@ def test_current_drop_outs_are_not_impacts_and_impacts_away_from_them_are_found(
     # driver recharges the actuator in one sample, a charge pulse; the template of the cycles
     # around takes the silent samples in. Without the diagnostics stage's drop-outs the
     # detector reports dozens of impacts there; with them none, and the real impacts farther
-    # than the template's reach (2 ms + two 10 ms periods) from a drop-out are all found.
+    # than the mask's reach (the 2 ms guard + two drive periods) from a drop-out are all found.
     events, truth, p, masked_s = run_with_dropouts(11, 30.0, restore_every=7)
     drop = [(d["t_ns"], d["t_ns"] + int(d["duration_s"] * 1e9)) for d in truth["dropouts"]]
     assert len(drop) >= 40
-    n_strong, hits, false, dts, _ = score(events, truth["impacts"], p)
-    assert false == []
+    assert score(events, truth["impacts"], p)[2] == []
     # The masked time: each drop-out and the reach either side, about what the truth gives.
-    reach_ns = 2_000_000 + 2 * 10_000_000 + 1_000_000
-    expect_s = sum(b - a + 2 * (reach_ns - 1_000_000) for a, b in drop) / 1e9
+    reach_ns = 2_000_000 + 2e9 / p.default_drive_hz     # the default drive (None) runs at it
+    expect_s = sum(b - a + 2 * reach_ns for a, b in drop) / 1e9
     assert 0.7 * expect_s <= masked_s <= 1.1 * expect_s
+    near_ns = reach_ns + 1_000_000                       # and the ±1 ms a hit may be off
     away = [t for t in truth["impacts"] if t["peak_a"] >= 8 * p.noise_a
-            and not any(a - reach_ns <= t["t_ns"] <= b + reach_ns for a, b in drop)]
+            and not any(a - near_ns <= t["t_ns"] <= b + near_ns for a, b in drop)]
     det = np.array([e["t_ns"] for e in events], dtype=np.int64)
     found = sum(bool(np.any(np.abs(det - t["t_ns"]) <= 1_000_000)) for t in away)
     assert len(away) >= 25 and found >= 0.95 * len(away)
