@@ -529,6 +529,7 @@ class _FileReader:
         self._zstd = None
         self.share = share     # a mcap_share.FileShare: chunks inflated once among workers
         self._ahead: dict[int, bytes] = {}   # this worker's shared chunks inflated ahead of the walk
+        self._record = bytearray()          # a chunk record read ahead (pread into it, reused)
 
     def need(self, n: int) -> bool:
         """Make ``n`` bytes from the current position available; False at EOF."""
@@ -615,21 +616,26 @@ class _FileReader:
     def shared_chunk(self, ordinal: int) -> bytes | None:
         """Shared chunk ``ordinal`` (its record at the read position, its fixed fields in the
         buffer) without inflating it here when another worker did, or this one did ahead;
-        None when it must be read and inflated as any chunk. First this worker's own chunks
-        due are inflated and published (read with ``pread``: the walk is not moved)."""
+        None when it must be read and inflated as any chunk. First the chunks due (this one
+        and a few past it) that no other worker has claimed are claimed, inflated and
+        published (read with ``preadv``: the walk is not moved)."""
         sh = self.share
         for k, offset, length in sh.due(ordinal):
-            if sh.has(k):             # a worker ahead of this one inflated it already
+            if not sh.claim(k):       # another worker inflates it, or did already
                 continue
-            body = os.pread(self.f.fileno(), length, offset + 9)
-            raw = self._inflated(memoryview(body)) if len(body) == length else None
-            if raw is not None:       # a damaged one is not published: each reader counts it
-                sh.publish(k, raw)
+            # Read into one buffer reused for every chunk: a fresh one per chunk cost its page faults.
+            if len(self._record) < length:
+                self._record = bytearray(length)
+            with memoryview(self._record)[:length] as body:
+                got = os.preadv(self.f.fileno(), [body], offset + 9)
+                raw = self._inflated(body) if got == length else None
+            sh.finish(k, raw)         # a damaged one is not published: each reader counts it
+            if raw is not None:
                 self._ahead[k] = raw
         raw = self._ahead.pop(ordinal, None)
         if raw is None:
             usize = _CHUNK_HEAD.unpack_from(self.buf, self.pos + 9)[2]
-            raw = sh.take(ordinal, usize)
+            raw = sh.reached(ordinal, usize)
         return raw
 
     def run(self) -> Iterator[Message]:
@@ -686,11 +692,13 @@ class _FileReader:
                     rep.bytes_read = at + 9 + length
                     continue
                 if not self.need(9 + length):
+                    if ordinal is not None:
+                        self.share.release(ordinal)
                     break
                 with memoryview(self.buf) as mv, mv[self.pos + 9:self.pos + 9 + length] as body:
                     raw = self.chunk(body)
-                if raw is not None and ordinal is not None:
-                    self.share.publish(ordinal, raw)   # for a worker behind this one
+                if ordinal is not None:
+                    self.share.finish(ordinal, raw)    # published for a worker behind this one
                 if raw is not None:
                     yield from _records(raw, 0, len(raw), channels, rep)
                     del raw

@@ -13,17 +13,28 @@ of its slot and checks the copy against that hash instead of inflating it.
 took 309; it tells a copy torn by a writer as surely, and the chunk was
 checked against the file's CRC when it was inflated.)
 
-* chunk k is worker ``k mod N``'s: each worker inflates its own a few chunks
-  ahead of where it reads (``ahead``), so that workers reading in step share
-  the work evenly;
-* a worker that finds a chunk not there inflates it itself and leaves it for
-  the workers behind it, so one that falls behind (its actuators cost more,
-  or the host gave its core less time) reads at the cost of copies and
-  catches up.
+* a worker claims the chunks a few past where it reads (``ahead``) that no
+  other worker has claimed (a flag per chunk and worker in a second shared
+  mapping, each written by its worker only), inflates and publishes them: no
+  chunk is the work of a given worker, so the one ahead inflates what it
+  reaches first, and one that falls behind (its actuators cost more, or the
+  host gave its core less time) reads at the cost of copies and catches up;
+  workers in step share the inflating as they reach the chunks;
+* a worker reaching a chunk another is still inflating waits for it (at most
+  ``wait_s``), which takes less than inflating it again.
 
-Nothing waits: a chunk not yet (or no longer) in its slot, or whose copy fails
-its hash, is inflated by the worker that wants it, exactly as without sharing.
-A slow or dead worker costs the others time, never data, and every worker
+Each chunk k used to be worker ``k mod N``'s, inflated by it ahead and by any
+worker that reached it first: two workers a few chunks apart raced for a
+third of the chunks, 116-124 inflations of the bench recording's 83 (83 with
+the claims, over 4 runs with 2 workers).
+
+A chunk not yet (or no longer) in its slot and claimed by no one, or whose
+copy fails its hash, is inflated by the worker that wants it, exactly as
+without sharing. Two workers claiming a chunk at the same instant may both
+inflate it (the claims are plain stores, not atomic: the lower worker number
+wins when each sees the other's flag, and at worst both go on): it costs
+time, never data. A slow or dead worker costs the others time (a wait of at
+most ``wait_s`` per chunk it left claimed), never data, and every worker
 reads exactly what the file holds (its own walk of the file still decides
 what is a chunk, damaged or cut short; the counts are its own).
 
@@ -57,6 +68,7 @@ from __future__ import annotations
 import mmap
 import os
 import struct
+import time
 from typing import Iterator
 
 from mcap.opcode import Opcode
@@ -67,6 +79,9 @@ from piezowatch.ingest.mcap_io import _CHUNK_HEAD, _KNOWN_OPCODES, _REC, MAGIC, 
 # Key of the chunk held ((file << 32 | ordinal) + 1; 0 while written), its size, its XXH3-64.
 _SLOT_HEAD = struct.Struct("<QQQ")
 _SKIM_MAX_RECORDS = 1 << 20         # bound on the skim of a file of tiny top-level records
+# A worker's claim of a chunk: none, inflating it, done (published, or found damaged: then each
+# reader inflates and counts it itself).
+_FREE, _INFLATING, _DONE = 0, 1, 2
 
 
 def skim_chunks(path: str | os.PathLike) -> list[tuple[int, int, int]]:
@@ -107,24 +122,30 @@ def skim_chunks(path: str | os.PathLike) -> list[tuple[int, int, int]]:
 
 
 class ChunkShare:
-    """The chunk maps of ``paths`` and the shared slots, for ``workers`` processes; made before
-    they fork (the mapping is inherited, shared). ``slots`` per worker, at most ``max_bytes`` in
-    all (fewer slots for big chunks; none, so no sharing, when not even 3 fit); each worker
-    inflates its own chunks up to ``ahead`` of them past where it reads."""
+    """The chunk maps of ``paths``, the shared slots and claims, for ``workers`` processes; made
+    before they fork (the mappings are inherited, shared). ``slots`` per worker, at most
+    ``max_bytes`` in all (fewer slots for big chunks; none, so no sharing, when not even 3
+    fit); each worker claims and inflates the chunks up to ``ahead`` past where it reads that
+    no other has claimed, and waits at most ``wait_s`` for one another is inflating."""
 
-    def __init__(self, paths: list[str | os.PathLike], workers: int, *, slots: int = 8, ahead: int = 2,
-                 max_bytes: int = 64 << 20):
-        self.workers, self.ahead = workers, ahead
+    def __init__(self, paths: list[str | os.PathLike], workers: int, *, slots: int = 8, ahead: int = 3,
+                 max_bytes: int = 64 << 20, wait_s: float = 0.02):
+        self.workers, self.ahead, self.wait_s = workers, ahead, wait_s
         self._maps = [skim_chunks(p) for p in paths]
         biggest = max((c[2] for m in self._maps for c in m), default=0)
         self.slot_bytes = _SLOT_HEAD.size + biggest
         self.slots = min(slots, max_bytes // (max(workers, 1) * self.slot_bytes)) if biggest else 0
-        self._mm = None
+        # Claims: one byte per chunk and worker, the files' rows one after the other.
+        self._claim0 = [0]
+        for m in self._maps:
+            self._claim0.append(self._claim0[-1] + len(m) * workers)
+        self._mm = self._claims = None
         if workers > 1 and self.slots >= 3:
-            try:
-                self._mm = mmap.mmap(-1, workers * self.slots * self.slot_bytes)   # MAP_SHARED | MAP_ANONYMOUS
+            try:   # MAP_SHARED | MAP_ANONYMOUS, both
+                self._mm = mmap.mmap(-1, workers * self.slots * self.slot_bytes)
+                self._claims = mmap.mmap(-1, max(self._claim0[-1], 1))
             except OSError:   # no memory for it: each worker inflates every chunk, as without sharing
-                self._mm = None
+                self.close()
 
     @property
     def enabled(self) -> bool:
@@ -141,22 +162,27 @@ class ChunkShare:
         return FileShare(self, file_index, worker)
 
     def close(self) -> None:
-        if self._mm is not None:
-            self._mm.close()
-            self._mm = None
+        for mm in (self._mm, self._claims):
+            if mm is not None:
+                mm.close()
+        self._mm = self._claims = None
 
 
 class FileShare:
-    """One worker's walk of one file: which chunks are whose, the ones to inflate ahead, and
-    the slots. ``taken`` / ``missed``: others' chunks found in their slot / inflated here."""
+    """One worker's walk of one file: the chunks to inflate ahead, the claims and the slots.
+    Counts: ``taken`` (chunks reached found in their slot, ``waited``
+    of them once another worker had inflated them), ``missed`` (reached, not to be had: inflated
+    here) and ``inflated`` (here, ahead or missed)."""
 
     def __init__(self, share: ChunkShare, file_index: int, worker: int):
         self._share = share
         self._chunks = share._maps[file_index]
         self._ordinal = {c[0]: k for k, c in enumerate(self._chunks)}
         self._key0 = (file_index << 32) + 1
-        self._next = worker                       # this worker's next chunk not yet inflated ahead
-        self.taken = self.missed = 0
+        self._worker = worker
+        self._claim0 = share._claim0[file_index]
+        self._next = 0                            # the first chunk due() has not yet offered
+        self.taken = self.missed = self.waited = self.inflated = 0
         self._copy = bytearray(share.slot_bytes)  # one buffer for every copy out of a slot, reused
 
     def ordinal(self, offset: int) -> int | None:
@@ -164,14 +190,61 @@ class FileShare:
         return self._ordinal.get(offset)
 
     def due(self, ordinal: int) -> Iterator[tuple[int, int, int]]:
-        """(ordinal, file offset, record length) of this worker's chunks to inflate now, the
-        walk being at chunk ``ordinal``: those up to ``ahead`` of its own past it, once each."""
-        n = self._share.workers
-        last = min(ordinal + self._share.ahead * n, len(self._chunks) - 1)
+        """(ordinal, file offset, record length) of the chunks to claim (:meth:`claim`) and
+        inflate now, the walk being at chunk ``ordinal``: it and those up to ``ahead`` past it,
+        each once."""
+        last = min(ordinal + self._share.ahead, len(self._chunks) - 1)
         while self._next <= last:
             k = self._next
-            self._next += n
+            self._next += 1
             yield k, self._chunks[k][0], self._chunks[k][1]
+
+    def _claims(self, ordinal: int) -> tuple[bytes, int]:
+        """(every worker's claim of chunk ``ordinal``, where this worker's is in the mapping)."""
+        n = self._share.workers
+        at = self._claim0 + ordinal * n
+        return self._share._claims[at:at + n], at + self._worker
+
+    def claim(self, ordinal: int) -> bool:
+        """Claim chunk ``ordinal`` to inflate it ahead: False (nothing claimed) when another
+        worker is inflating it or has done so, or claimed it at the same instant with a lower
+        worker number."""
+        w = self._worker
+        row, mine = self._claims(ordinal)
+        if any(c != _FREE for v, c in enumerate(row) if v != w):
+            return False
+        claims = self._share._claims
+        claims[mine] = _INFLATING
+        row, _ = self._claims(ordinal)            # one claiming it at the same instant: the lower wins
+        if any(c == _INFLATING for c in row[:w]):
+            claims[mine] = _FREE
+            return False
+        return True
+
+    def finish(self, ordinal: int, raw: bytes | None) -> None:
+        """Chunk ``ordinal``, inflated here: published for the others (None: damaged, not
+        published), and this worker's claim of it done."""
+        self.inflated += 1
+        if raw is not None:
+            self.publish(ordinal, raw)
+        self.release(ordinal)
+
+    def release(self, ordinal: int) -> None:
+        """This worker's claim of chunk ``ordinal`` done (inflated, or not to be: the file ends
+        in its record): no one waits for it here."""
+        self._share._claims[self._claims(ordinal)[1]] = _DONE
+
+    def wait(self, ordinal: int) -> bool:
+        """Wait while another worker inflates chunk ``ordinal``, at most ``wait_s``; whether
+        it is in its slot now."""
+        deadline = time.monotonic() + self._share.wait_s
+        w = self._worker
+        while not self.has(ordinal):
+            row, _ = self._claims(ordinal)
+            if not any(c == _INFLATING for v, c in enumerate(row) if v != w) or time.monotonic() > deadline:
+                return False
+            time.sleep(50e-6)
+        return True
 
     def _slot(self, ordinal: int) -> int:
         sh = self._share
@@ -201,7 +274,7 @@ class FileShare:
         of its slot, or None (not there, overwritten, or the copy does not match the hash
         published with it): then the caller inflates it. The copy is a view of one buffer of
         this walk's, overwritten by the next take: a fresh megabyte per chunk cost its page
-        faults, more than the copy itself."""
+        faults, more than the copy itself. Not counted (:meth:`reached` counts)."""
         mm, at = self._share._mm, self._slot(ordinal)
         key = self._key0 + ordinal
         got = None
@@ -217,8 +290,19 @@ class FileShare:
                 got = raw
             else:
                 raw.release()
-        if got is None:
+        return got
+
+    def reached(self, ordinal: int, usize: int) -> memoryview | None:
+        """Chunk ``ordinal`` (not inflated here ahead), reached by the walk: taken from its slot,
+        waited for when another worker is inflating it, or None (counted in ``missed``): the
+        caller inflates it, claimed for it here, and hands it to :meth:`finish`."""
+        raw = self.take(ordinal, usize)
+        if raw is None and self.wait(ordinal):
+            self.waited += 1
+            raw = self.take(ordinal, usize)
+        if raw is None:
             self.missed += 1
+            self._share._claims[self._claims(ordinal)[1]] = _INFLATING
         else:
             self.taken += 1
-        return got
+        return raw

@@ -3,8 +3,11 @@ workers left in the shared slots, or failed to, every worker reads exactly what 
 with the counts a reader without sharing gives."""
 
 import multiprocessing
+import struct
+import threading
 
 import pytest
+import zstandard
 from test_mcap_io import T0, chunk_offsets, library_file, our_file, sample_frames
 
 from piezowatch.ingest.mcap_io import RecordingWriter, ReadReport, read_messages
@@ -34,9 +37,9 @@ def test_skim_finds_every_compressed_chunk_ours_and_the_mcap_librarys(tmp_path):
 
 
 def test_a_worker_behind_takes_what_the_ring_still_holds(tmp_path):
-    """Worker 1 reads the whole file first; worker 0 then takes from the slots every chunk the
-    ring of workers x slots still holds (the last ones) and inflates the older ones itself,
-    reading the same messages with the same counts either way."""
+    """Worker 1 reads the whole file first, inflating every chunk; worker 0 then takes from the
+    slots every chunk the ring of workers x slots still holds (the last ones) and inflates the
+    older ones itself, reading the same messages with the same counts either way."""
     path = tmp_path / "rec.mcap"
     our_file(path, count=3000, chunk_size=4000)
     plain = read(path)
@@ -45,13 +48,70 @@ def test_a_worker_behind_takes_what_the_ring_still_holds(tmp_path):
     assert n > 3 * 8
     first = share.reader(0, worker=1)
     assert read(path, first) == plain
-    assert (first.taken, first.missed) == (0, (n + 1) // 2)     # worker 0's chunks: not there yet
+    assert (first.taken, first.missed, first.inflated) == (0, 0, n)   # each claimed and inflated ahead
     behind = share.reader(0, worker=0)
     assert read(path, behind) == plain
-    # The ring's 2 x 4 slots hold the last 8 chunks: taken; of the older ones worker 1's are
-    # missed (worker 0 inflates its own ahead, as always).
-    assert (behind.taken, behind.missed) == (8, (n - 8) // 2)
+    # The ring's 2 x 4 slots hold the last 8 chunks: taken; the older ones are missed (worker 1
+    # had claimed and inflated them, so worker 0 did not inflate them ahead): inflated here.
+    assert (behind.taken, behind.missed, behind.inflated) == (8, n - 8, n - 8)
     share.close()
+
+
+@pytest.mark.parametrize("k", [0, 3])
+def test_a_chunk_another_worker_is_inflating_is_waited_for_and_taken(tmp_path, k):
+    """Worker 1 has claimed chunk k and publishes it only once worker 0 is waiting for it (a
+    thread plays worker 1): worker 0 neither inflates it ahead (chunk 0 is the first, reached
+    before any look ahead) nor when it reaches it, but waits and takes it (without the
+    claims it inflated it again)."""
+    path = tmp_path / "rec.mcap"
+    our_file(path, count=900, chunk_size=5000)
+    plain = read(path)[0]
+    share = ChunkShare([path], workers=2, slots=32, wait_s=30.0)
+    n = share.chunks(0)
+    ahead = share.reader(0, worker=1)
+    read(path, ahead)                                            # every chunk in its slot ...
+    share._mm[k * share.slot_bytes:k * share.slot_bytes + 8] = bytes(8)   # ... but chunk k, being written
+    zero = share.reader(0, worker=0)
+    share._claims[zero._claims(k)[1] + 1] = 1                    # worker 1's claim: inflating it
+    asked = threading.Event()
+    has = zero.has
+    zero.has = lambda q: (q == k and asked.set()) or has(q)      # worker 0 waits for chunk k
+
+    def worker_one():
+        asked.wait(30)
+        ahead.finish(k, inflated_chunk(path, k))
+    t = threading.Thread(target=worker_one)
+    t.start()
+    assert read(path, zero)[0] == plain
+    t.join()
+    assert (zero.taken, zero.waited, zero.missed, zero.inflated) == (n, 1, 0, 0)
+    share.close()
+
+
+def test_a_claim_never_finished_costs_a_wait_not_data(tmp_path):
+    """A worker that claimed a chunk and died before publishing it: the reader waits for it at
+    most wait_s, then inflates it itself."""
+    path = tmp_path / "rec.mcap"
+    our_file(path, count=900, chunk_size=5000)
+    plain = read(path)[0]
+    share = ChunkShare([path], workers=2, slots=32, wait_s=0.05)
+    n = share.chunks(0)
+    read(path, share.reader(0, worker=1))
+    share._mm[3 * share.slot_bytes:3 * share.slot_bytes + 8] = bytes(8)   # chunk 3 never published
+    zero = share.reader(0, worker=0)
+    share._claims[zero._claims(3)[1] + 1] = 1                    # worker 1 "inflating" it, forever
+    assert read(path, zero)[0] == plain
+    assert (zero.taken, zero.waited, zero.missed, zero.inflated) == (n - 1, 0, 1, 1)
+    share.close()
+
+
+def inflated_chunk(path, k):
+    """Chunk k of a zstd recording inflated here, as a worker publishes it."""
+    offset, length, usize = skim_chunks(path)[k]
+    body = path.read_bytes()[offset + 9:offset + 9 + length]
+    clen = struct.unpack_from("<I", body, 28)[0]
+    (dlen,) = struct.unpack_from("<Q", body, 32 + clen)
+    return zstandard.ZstdDecompressor().decompress(body[40 + clen:40 + clen + dlen], max_output_size=usize)
 
 
 def test_chunks_taken_from_the_slots_give_messages_of_their_own(tmp_path):
