@@ -6,10 +6,14 @@ pipeline = `piezowatch forensics` on the same recording (every stage), in one
            process per core sharing the actuators (``--jobs N``).
 
 Each measurement runs in its own process so peak RSS is its own; the floor
-and the pipelines run ``--repeat`` times, interleaved, and the fastest run of
-each counts (as ``timeit`` does: on a shared machine the slower runs measure
+and the pipelines run in rounds, interleaved, and the fastest run of each
+counts (as ``timeit`` does: on a shared machine the slower runs measure
 the neighbours, not the code; the ratios of the median runs are printed
-beside, to show how much the host moved them). The stage
+beside, to show how much the host moved them). Past ``--repeat`` rounds (5)
+the rounds go on, up to ``--max-repeat`` (15), while the last one still
+lowered a fastest run by more than 2 %: this host's vCPUs slow down by up to
+half for minutes at a time, and the workers need both fast at once, which a
+handful of rounds can miss (the floor needs one). The stage
 modules (numpy, scipy) are imported before the clock starts and their import
 time is printed apart: a fixed start-up cost, not throughput. Memory is
 compared between a recording and one 4x as long: streaming means the peak
@@ -17,7 +21,7 @@ does not grow with the length (the report's series grow by a few bytes per
 window and are the only thing that may). With workers, the peak is that of
 the parent or of the largest worker, whichever is larger.
 
-    python bench/run.py [--actuators 6] [--seconds 60] [--repeat 3]
+    python bench/run.py [--actuators 6] [--seconds 60] [--repeat 5] [--max-repeat 15]
 """
 
 from __future__ import annotations
@@ -82,7 +86,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--actuators", type=int, default=6)
     ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5, help="rounds at least")
+    ap.add_argument("--max-repeat", type=int, default=15, help="rounds at most")
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -93,9 +98,16 @@ def main() -> None:
         make_recording(short, args.actuators, args.seconds)
         make_recording(long_, args.actuators, 4 * args.seconds)
         runs: dict[str, list[dict]] = {"floor": [], "pipeline": [], "parallel": []}
-        for _ in range(max(1, args.repeat)):
+        rounds = 0
+        while True:
+            lowered = False   # did this round lower a kind's fastest run by more than 2 %?
             for kind, got in runs.items():
-                got.append(run_child(kind, short))
+                r = run_child(kind, short)
+                lowered |= bool(got) and r["seconds"] < 0.98 * min(x["seconds"] for x in got)
+                got.append(r)
+            rounds += 1
+            if rounds >= max(1, args.repeat) and (not lowered or rounds >= max(args.repeat, args.max_repeat)):
+                break
         floor, pipe, par = (min(got, key=lambda r: r["seconds"]) for got in runs.values())
         pipe_long = run_child("pipeline", long_)
         par_long = run_child("parallel", long_)
@@ -109,8 +121,8 @@ def main() -> None:
           f"{rate_floor / rate_pipe:6.2f} x the floor")
     print(f"forensics, {par['jobs']} worker(s):      {rate_par / 1e6:8.2f} M samples/s   "
           f"{rate_floor / rate_par:6.2f} x the floor   (budget 3x; the CLI's default)")
-    print(f"(fastest of {max(1, args.repeat)} runs each; stage modules imported first, in {pipe['import_s']:.2f} s, not counted)")
-    if args.repeat > 1:   # how far a noisy host moves it: the same ratios from the median runs
+    print(f"(fastest of {rounds} runs each; stage modules imported first, in {pipe['import_s']:.2f} s, not counted)")
+    if rounds > 1:   # how far a noisy host moves it: the same ratios from the median runs
         med = {kind: statistics.median(r["seconds"] for r in got) for kind, got in runs.items()}
         print(f"ratios of the median runs: one process {med['pipeline'] / med['floor']:.2f} x, "
               f"{par['jobs']} worker(s) {med['parallel'] / med['floor']:.2f} x")
