@@ -24,9 +24,11 @@ checked against the file's CRC when it was inflated.)
   ``wait_s``), which takes less than inflating it again.
 
 Each chunk k used to be worker ``k mod N``'s, inflated by it ahead and by any
-worker that reached it first: two workers a few chunks apart raced for a
-third of the chunks, 116-124 inflations of the bench recording's 83 (83 with
-the claims, over 4 runs with 2 workers).
+worker that found it missing: the worker ahead re-inflated chunks the other
+was still inflating. The bench recording's 83 chunks, two workers: 83
+inflations in 4 of 6 fresh runs and 93 in the other 2 (the slowest two), 85
+to 124 over 4 runs in one warm process; with the claims 83 in 5 of 6 fresh
+runs and 85 in one (two claims at the same instant).
 
 A chunk not yet (or no longer) in its slot and claimed by no one, or whose
 copy fails its hash, is inflated by the worker that wants it, exactly as
