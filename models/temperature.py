@@ -43,6 +43,20 @@ temperature again from the first steady window. The state
 does not re-baseline a hot actuator. While the drive is off the rise is the
 thermal model's cooling prediction (``temp_measured`` = 0.0).
 
+A depolarisation lowers C as well (a few per cent as the stroke per charge
+falls to its floor), which read as a cooling of several degrees (about −6 °C
+in simulated stacks). While the diagnostics stage's ``stroke_per_charge_ratio``
+(read from the previous window's record, ``ctx.previous``: it is written
+after this stage) is below ``spc_depolarised`` (0.95) and falls by more than
+``spc_drop_per_window`` (0.003) from one window to the next, and C reads more
+than ``spc_cool_c`` (0.05 °C) colder than the rise carried on from before the
+move (:func:`_carried_rise`), C is taken as moving for that reason: the rise
+is the one carried on (``temp_implausible`` = 1.0, ``temp_measured`` = 0.0),
+and every drive's baseline C, and the thesis' Ipp0, follow the move, so the
+temperature reads on from there once the ratio settles. A stroke per charge
+needs a displacement channel; without one a depolarisation still reads as a
+cooling.
+
 Thermal model (item 5, :mod:`piezowatch.models.thermal`) from the measured
 trajectory and ``loss_power_w``: ``thermal_tau_s``,
 ``thermal_resistance_c_per_w``, ``predicted_steady_temp_c``,
@@ -52,7 +66,8 @@ trajectory and ``loss_power_w``: ``thermal_tau_s``,
 Record keys written: ``temp_c`` (ambient + rise), ``temp_rise_c``,
 ``temp_rise_cap_c``, ``temp_rise_thesis_c``, ``temp_measured``,
 ``temp_implausible`` (1.0: the fitted C would mean a rise outside
-[−10, 400] °C, a fault not a temperature: the prediction is kept),
+[−10, 400] °C, or a depolarisation is moving it: a fault, not a temperature,
+and the prediction is kept),
 ``cold_start_baseline``, ``warm_restart``, ``baseline_capacitance_f``,
 ``baseline_ipp_a``, ``baseline_t_ns``, ``cap_amp_coeff_per_v`` (b),
 ``thermal_tau_s``, ``thermal_resistance_c_per_w``,
@@ -60,7 +75,8 @@ Record keys written: ``temp_c`` (ambient + rise), ``temp_rise_c``,
 ``linear_limit_c`` (curie_c − 50: above it the linear relation stops holding),
 ``curie_margin_c`` (linear_limit_c − temp_c), ``max_temp_c``. Inputs read from
 the record: the feature keys (``drive_on``, ``drive_steady``, ``drive_hz``,
-``vpp_v``, ``shape_factor``, ``ipp_a``, ``capacitance_f``, ``loss_power_w``).
+``vpp_v``, ``shape_factor``, ``ipp_a``, ``capacitance_f``, ``loss_power_w``);
+from the previous window's: ``stroke_per_charge_ratio``.
 
 Config (``ctx.config["models"]["temperature"]``): ``mode`` ("capacitance" | "thesis"),
 ``cap_temp_coeff_per_c``, ``cold_rise_c`` (0.5), ``overheat_horizon_s`` (600),
@@ -124,6 +140,11 @@ class Params:
     capacitance_nom_f: float | None = None   # descriptor's C: a plausibility range for the fit
     min_rise_c: float = -10.0                # outside [min, max] a reading is no temperature
     max_rise_c: float = 400.0
+    # A fall of the stroke per charge ratio between two windows that marks a depolarisation in
+    # progress; a healthy stack's drifts about 0.002 per °C, its noise is below 0.001.
+    spc_drop_per_window: float = 0.003
+    spc_cool_c: float = 0.05       # and C then reads this much colder than the rise carried on
+    spc_depolarised: float = 0.95  # below which the ratio shows a depolarisation (drop-outs jump it above 1)
 
     @classmethod
     def from_descriptor(cls, d: Descriptor, cfg: dict[str, Any] | None = None) -> "Params":
@@ -159,6 +180,9 @@ class TempState:
     rate_c_per_s: float = 0.0                    # recent measured heating rate (extrapolates steps)
     cold_pending: dict[str, float] | None = None  # the cold-start window, refined by the next one
     restart_pending: bool = False                # a (re)start seen in an unsteady window only
+    spc_ratio: float | None = None               # the last stroke per charge ratio seen
+    recent: list[list[float]] = field(default_factory=list)   # [rise_c, rise_t_ns, rate_c_per_s], last 5
+    hold_from: list[float] | None = None         # where the windows held carry the rise on from
     thermal: thermal.ThermalState | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -211,9 +235,33 @@ def _set_ref(st: TempState, n: int | None, hz: float, shape: float, vpp: float, 
     return n
 
 
+def _carried_rise(st: TempState, th: thermal.ThermalState, p: Params, end_ns: int) -> tuple[float, list[float]]:
+    """The rise at ``end_ns`` carried on from before a depolarisation's move of C, and the
+    point it is carried from (``hold_from``: rise, t_ns, rate, whether the thermal model was
+    identified). The first window held goes back 5 windows (``recent[0]``): C had begun to
+    fall a window or two before the ratio showed it (the stroke's percentiles lag a falling
+    amplitude), and one or two more before the ratio fell below ``spc_depolarised``. Every
+    later one, while the ratio still falls, carries on from the same point the same way: by
+    the thermal model when it was identified then, else by the slope measured then, slowing
+    with the thermal time constant (first order: a move takes seconds); never by the recent
+    slope (the move's)."""
+    if st.hold_from:
+        anchor = st.hold_from
+    else:
+        base = st.recent[0] if st.recent else [st.rise_c or 0.0, st.rise_t_ns or end_ns, st.rate_c_per_s]
+        anchor = [*base[:3], 1.0 if th.rth_c_per_w is not None else 0.0]
+    base, base_ns, rate, identified = anchor
+    dt_s = (end_ns - base_ns) / 1e9
+    if identified and th.rth_c_per_w is not None:
+        return thermal.predict_rise(th, base, st.power_w, dt_s, p.tau_fallback_s), anchor
+    tau_s = thermal.tau(th, p.tau_fallback_s)
+    return base + rate * tau_s * -math.expm1(-dt_s / tau_s), anchor
+
+
 def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Params,
-           discontinuity: bool = False) -> tuple[TempState, dict[str, Any]]:
-    """One window: features in, temperature keys out (module docstring)."""
+           discontinuity: bool = False, spc_ratio: float | None = None) -> tuple[TempState, dict[str, Any]]:
+    """One window: features in, temperature keys out (module docstring). ``spc_ratio``: the
+    previous window's stroke per charge ratio to its baseline (diagnostics), or None."""
     if st.thermal is None:
         st.thermal = thermal.ThermalState(block_s=p.thermal_block_s)
     th = st.thermal
@@ -237,6 +285,14 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
     if on and p.capacitance_nom_f and not 0.3 * p.capacitance_nom_f < c < 3.0 * p.capacitance_nom_f:
         on = False   # no capacitor on the wire (broken, shorted): nothing to read a temperature from
     power = float(feat.get("loss_power_w") or 0.0)
+    # A depolarisation in progress moves C (module docstring): the ratio fell between the two
+    # windows before this one, so it is taken to be falling in this one too.
+    c_moved = (spc_ratio is not None and st.spc_ratio is not None and spc_ratio < p.spc_depolarised
+               and st.spc_ratio - spc_ratio > p.spc_drop_per_window)
+    if spc_ratio is not None:
+        st.spc_ratio = float(spc_ratio)
+    if not c_moved:
+        st.hold_from = None
     rise = rise_pred
     if st.drive_was_on and not gap and st.rise_c is not None and since_s < 5.0:
         # Over a drive step the measured recent slope beats the (maybe unidentified) model.
@@ -303,7 +359,13 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
             changed = prev is not None and (abs(lv - prev["lv"]) > p.amp_step or abs(hz / prev["hz"] - 1) > 0.005
                                             or abs(shape - prev["shape"]) > 0.01)
             r = st.refs[st.active] if st.active is not None and st.active < len(st.refs) else None
-            if changed or r is None:
+            held = False
+            if c_moved and not changed and r is not None:
+                # Held only when C also reads colder than the rise carried on from before the
+                # move: a ratio that merely jitters (at its floor, say) leaves it read as usual.
+                model, anchor = _carried_rise(st, th, p, end_ns)
+                held = (c * st.amp_factor(r["vpp_v"], vpp) / r["c_f"] - 1.0) / a < model - p.spc_cool_c
+            if changed or r is None or held:
                 if changed and abs(hz / prev["hz"] - 1) <= 0.005 and abs(shape - prev["shape"]) <= 0.01:
                     dlv = lv - prev["lv"]
                     windows = max((end_ns - prev["end_ns"]) / max(dur_s * 1e9, 1.0), 1.0)
@@ -318,6 +380,16 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
                 # Temperature cannot jump across a drive step: re-reference for continuity.
                 rise = rise_pred if rise_pred is not None else 0.0
                 n = _match(st, hz, shape, vpp, p)
+                if held:
+                    # Not a temperature: every drive's baseline (and Ipp0) follows C's move.
+                    rise = model
+                    st.rate_c_per_s, st.hold_from = anchor[2], list(anchor)
+                    move = c * st.amp_factor(r["vpp_v"], vpp) / (1.0 + a * rise) / r["c_f"]
+                    for ref in st.refs:
+                        ref["c_f"] *= move
+                    if st.ipp0_a is not None:
+                        st.ipp0_a *= move
+                    out["temp_implausible"] = 1.0
                 st.active = _set_ref(st, n, hz, shape, vpp, c / (1.0 + a * rise), end_ns)
             else:
                 rise = (c * st.amp_factor(r["vpp_v"], vpp) / r["c_f"] - 1.0) / a
@@ -346,7 +418,7 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
                     lcc = lc - math.log1p(b * vpp)
                     plc = prev["lc"] - math.log1p(b * math.exp(prev["lv"]))
                     st.drift = 0.8 * st.drift + 0.2 * (lcc - plc)
-            out["temp_measured"] = 1.0
+            out["temp_measured"] = 0.0 if out["temp_implausible"] else 1.0
             thermal.observe(th, end_ns / 1e9, rise, power, dur_s)
             st.prev = {"lv": lv, "lc": lc, "hz": hz, "shape": shape, "end_ns": end_ns}
         if st.ipp0_a is not None and not restart:
@@ -361,6 +433,7 @@ def _finish(st: TempState, out: dict[str, Any], rise: float | None, end_ns: int,
     if rise is None:
         rise = 0.0
     st.rise_c, st.rise_t_ns = float(rise), int(end_ns)
+    st.recent = (st.recent + [[st.rise_c, st.rise_t_ns, st.rate_c_per_s]])[-5:]
     cap_rise = float(rise)
     thesis = out["temp_rise_thesis_c"]
     chosen = thesis if (p.mode == "thesis" and thesis is not None) else cap_rise
@@ -405,8 +478,10 @@ class TemperatureStage:
         if self._params_for is not d or self._params is None:
             self._params, self._params_for = Params.from_descriptor(d, self._cfg), d
         p = self._params
+        prev = ctx.previous
         self.state, out = update(self.state, record, window.t0_ns, window.end_ns, p,
-                                 discontinuity=window.after_discontinuity)
+                                 discontinuity=window.after_discontinuity,
+                                 spc_ratio=prev.get("stroke_per_charge_ratio") if prev else None)
         record.update(out)
 
     def to_dict(self) -> dict[str, Any]:

@@ -151,7 +151,7 @@ class ActuatorPipeline:
             stage.process(w, record, self.ctx)
         out = Output(self.site, self.actuator, record, self.ctx.events, self.ctx.alerts, self.ctx.commands)
         self.ctx.events, self.ctx.alerts, self.ctx.commands = [], [], []
-        self.latest = record
+        self.latest = self.ctx.previous = record
         return out
 
     def to_dict(self) -> dict[str, Any]:
@@ -172,6 +172,7 @@ class ActuatorPipeline:
         p.stream = stream.StreamState.from_dict(d["stream"])
         p.windower = windowing.WindowerState.from_dict(d["windower"])
         p.frames, p.samples, p.latest = d["frames"], d["samples"], d["latest"]
+        p.ctx.previous = p.latest
         p.bad_by_reason = Counter(d["bad_by_reason"])
         for s in p.stages:
             if s.name in d["stages"]:

@@ -34,6 +34,9 @@ class ActuatorContext:
     alerts: list[AlertEvent] = field(default_factory=list)       # transitions, drained by the pipeline
     commands: list[dict[str, Any]] = field(default_factory=list)  # cmd messages for the driver (CONTRACT section 3)
     config: dict[str, Any] = field(default_factory=dict)         # the [models]/[rules] config sections
+    # The previous window's record, every stage's keys (set by the pipeline once all ran): a
+    # stage may read what a later stage found a window ago. None before the first window.
+    previous: dict[str, Any] | None = None
     _rule_env: tuple[Any, dict[str, Any]] | None = field(default=None, init=False, repr=False, compare=False)
 
     @property

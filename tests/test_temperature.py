@@ -355,3 +355,31 @@ def test_robust_to_noise_quantisation_mains_and_spikes_on_the_simulator():
     for est, t in ((cap, tr), (th, tr2)):
         assert np.all(np.abs(est - t) <= 1.0 + 0.07 * t), f"max error {np.max(np.abs(est - t)):.2f} °C"
         assert np.mean(np.abs(est - t)) < 0.5
+
+
+def test_a_depolarisation_is_no_cooling(monkeypatch):
+    """A depolarisation lowers C (the simulator's c_drop, 3 %) as the stroke per charge falls to
+    its floor: read as a temperature, a cooling of about 6 °C. With the diagnostics stage's
+    stroke per charge ratio (from the window before), the estimate carries the heating on
+    through the move and reads on from the moved baseline; without that stage, the cooling."""
+    from piezowatch.models.sim.physics import Fault
+    monkeypatch.setitem(pl.STAGE_REGISTRY, "diagnostics", "piezowatch.models.diagnostics:DiagnosticsStage")
+    p = ActuatorParams.randomised(np.random.default_rng(61), "piezo1", thermal_tau_s=40.0)
+
+    def run(stages):
+        sim = Simulator(p, Drive.constant("triangle", 200.0, 180.0), faults=[Fault("depolarisation", onset_s=20.0)],
+                        seed=61, sample_rate_hz=20_000.0)
+        desc = Descriptor.merge({"site": "s", "actuator": "a"}, p.meta("s", "a"))
+        recs = feed(pl.ActuatorPipeline("s", "a", desc, 0.5, stages, {"models": {}}), sim, 50.0)
+        return recs, paired(recs, truth_rise(sim), measured_only=False)
+
+    recs, (tr, est, t) = run(["features", "temperature", "diagnostics"])
+    t = t - t[0]
+    assert tr[-1] > 1.0                                          # it heats all along
+    before, after = (t > 1.0) & (t < 19.5), t > 30.0          # the move is over in ~10 s (tau 3 s)
+    assert np.max(np.abs(est[before] - tr[before])) < 0.1
+    assert np.max(np.abs(est[after] - tr[after])) < 0.4 and abs(np.mean(est[after] - tr[after])) < 0.25
+    held = np.array([r["t0_ns"] for r in recs if r["temp_implausible"]]) / 1e9 - recs[0]["t0_ns"] / 1e9
+    assert 3 <= held.size <= 30 and held.min() >= 19.5 and held.max() < 35.0
+    _, (tr0, est0, t0) = run(["features", "temperature"])        # no stroke per charge: read as a cooling
+    assert est0[-1] - tr0[-1] < -4.0
