@@ -366,20 +366,27 @@ def test_a_depolarisation_is_no_cooling(monkeypatch):
     monkeypatch.setitem(pl.STAGE_REGISTRY, "diagnostics", "piezowatch.models.diagnostics:DiagnosticsStage")
     p = ActuatorParams.randomised(np.random.default_rng(61), "piezo1", thermal_tau_s=40.0)
 
-    def run(stages):
+    def run(stages, restart_at_s=None):
         sim = Simulator(p, Drive.constant("triangle", 200.0, 180.0), faults=[Fault("depolarisation", onset_s=20.0)],
                         seed=61, sample_rate_hz=20_000.0)
         desc = Descriptor.merge({"site": "s", "actuator": "a"}, p.meta("s", "a"))
-        recs = feed(pl.ActuatorPipeline("s", "a", desc, 0.5, stages, {"models": {}}), sim, 50.0)
+        pipe = pl.ActuatorPipeline("s", "a", desc, 0.5, stages, {"models": {}})
+        recs = []
+        if restart_at_s is not None:                             # a monitor restart in the middle of the move
+            recs = feed(pipe, sim, restart_at_s)
+            pipe = restart_pipeline(pipe)
+        recs += feed(pipe, sim, 50.0 - (restart_at_s or 0.0))
         return recs, paired(recs, truth_rise(sim), measured_only=False)
 
     recs, (tr, est, t) = run(["features", "temperature", "diagnostics"])
     t = t - t[0]
     assert tr[-1] > 1.0                                          # it heats all along
-    before, after = (t > 1.0) & (t < 19.5), t > 30.0          # the move is over in ~10 s (tau 3 s)
+    before, after = (t > 1.0) & (t < 19.5), t > 30.0           # the move is over in ~10 s (tau 3 s)
     assert np.max(np.abs(est[before] - tr[before])) < 0.1
     assert np.max(np.abs(est[after] - tr[after])) < 0.4 and abs(np.mean(est[after] - tr[after])) < 0.25
     held = np.array([r["t0_ns"] for r in recs if r["temp_implausible"]]) / 1e9 - recs[0]["t0_ns"] / 1e9
     assert 3 <= held.size <= 30 and held.min() >= 19.5 and held.max() < 35.0
-    _, (tr0, est0, t0) = run(["features", "temperature"])        # no stroke per charge: read as a cooling
+    _, (_, again, _) = run(["features", "temperature", "diagnostics"], restart_at_s=24.0)
+    assert np.array_equal(again, est)                            # the hold resumes where it stopped
+    _, (tr0, est0, _) = run(["features", "temperature"])         # no stroke per charge: read as a cooling
     assert est0[-1] - tr0[-1] < -4.0
