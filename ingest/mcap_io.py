@@ -528,8 +528,8 @@ class _FileReader:
         self.pos = 0           # index into buf
         self._zstd = None
         self.share = share     # a mcap_share.FileShare: chunks inflated once among workers
-        self._ahead: dict[int, bytes] = {}   # this worker's shared chunks inflated ahead of the walk
-        self._record = bytearray()          # a chunk record read ahead (pread into it, reused)
+        self._ahead: dict[int, bytes] = {}   # shared chunks this worker inflated ahead of the walk
+        self._record = bytearray()          # a chunk record read ahead (preadv into it, reused)
 
     def need(self, n: int) -> bool:
         """Make ``n`` bytes from the current position available; False at EOF."""
