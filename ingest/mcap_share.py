@@ -172,9 +172,9 @@ class ChunkShare:
 
 class FileShare:
     """One worker's walk of one file: the chunks to inflate ahead, the claims and the slots.
-    Counts: ``taken`` (chunks reached found in their slot, ``waited``
-    of them once another worker had inflated them), ``missed`` (reached, not to be had: inflated
-    here) and ``inflated`` (here, ahead or missed)."""
+    Counts: ``taken`` (chunks reached found in their slot, ``waited`` of them once another
+    worker had inflated them), ``missed`` (reached, not to be had: inflated here) and
+    ``inflated`` (here, ahead or missed)."""
 
     def __init__(self, share: ChunkShare, file_index: int, worker: int):
         self._share = share
@@ -201,25 +201,27 @@ class FileShare:
             self._next += 1
             yield k, self._chunks[k][0], self._chunks[k][1]
 
-    def _claims(self, ordinal: int) -> tuple[bytes, int]:
-        """(every worker's claim of chunk ``ordinal``, where this worker's is in the mapping)."""
-        n = self._share.workers
+    def _others(self, ordinal: int) -> tuple[bytes, bytes]:
+        """The other workers' claims of chunk ``ordinal``: (those of lower numbers, higher)."""
+        n, w = self._share.workers, self._worker
         at = self._claim0 + ordinal * n
-        return self._share._claims[at:at + n], at + self._worker
+        row = self._share._claims[at:at + n]
+        return row[:w], row[w + 1:]
+
+    def _mark(self, ordinal: int, state: int) -> None:
+        """This worker's claim of chunk ``ordinal`` (only this worker writes it)."""
+        self._share._claims[self._claim0 + ordinal * self._share.workers + self._worker] = state
 
     def claim(self, ordinal: int) -> bool:
         """Claim chunk ``ordinal`` to inflate it ahead: False (nothing claimed) when another
         worker is inflating it or has done so, or claimed it at the same instant with a lower
         worker number."""
-        w = self._worker
-        row, mine = self._claims(ordinal)
-        if any(c != _FREE for v, c in enumerate(row) if v != w):
+        lower, higher = self._others(ordinal)
+        if any(lower) or any(higher):
             return False
-        claims = self._share._claims
-        claims[mine] = _INFLATING
-        row, _ = self._claims(ordinal)            # one claiming it at the same instant: the lower wins
-        if any(c == _INFLATING for c in row[:w]):
-            claims[mine] = _FREE
+        self._mark(ordinal, _INFLATING)
+        if _INFLATING in self._others(ordinal)[0]:   # one claiming it at the same instant: the lower wins
+            self._mark(ordinal, _FREE)
             return False
         return True
 
@@ -234,16 +236,14 @@ class FileShare:
     def release(self, ordinal: int) -> None:
         """This worker's claim of chunk ``ordinal`` done (inflated, or not to be: the file ends
         in its record): no one waits for it here."""
-        self._share._claims[self._claims(ordinal)[1]] = _DONE
+        self._mark(ordinal, _DONE)
 
     def wait(self, ordinal: int) -> bool:
         """Wait while another worker inflates chunk ``ordinal``, at most ``wait_s``; whether
         it is in its slot now."""
         deadline = time.monotonic() + self._share.wait_s
-        w = self._worker
         while not self.has(ordinal):
-            row, _ = self._claims(ordinal)
-            if not any(c == _INFLATING for v, c in enumerate(row) if v != w) or time.monotonic() > deadline:
+            if _INFLATING not in b"".join(self._others(ordinal)) or time.monotonic() > deadline:
                 return False
             time.sleep(50e-6)
         return True
@@ -304,7 +304,7 @@ class FileShare:
             raw = self.take(ordinal, usize)
         if raw is None:
             self.missed += 1
-            self._share._claims[self._claims(ordinal)[1]] = _INFLATING
+            self._mark(ordinal, _INFLATING)
         else:
             self.taken += 1
         return raw

@@ -235,6 +235,20 @@ def _set_ref(st: TempState, n: int | None, hz: float, shape: float, vpp: float, 
     return n
 
 
+def _reading(st: TempState, ref: dict[str, float], c: float, vpp: float, a: float) -> float:
+    """The rise C [F] at ``vpp`` reads against drive baseline ``ref`` (amplitude removed)."""
+    return (c * st.amp_factor(ref["vpp_v"], vpp) / ref["c_f"] - 1.0) / a
+
+
+def _move_baselines(st: TempState, ref: dict[str, float], c: float, vpp: float, rise: float, a: float) -> float:
+    """Scale every drive's baseline C by what moved ``ref``'s, C [F] at ``vpp`` being
+    ``rise`` above it (ageing, a depolarisation: not a temperature); returns the factor."""
+    move = c * st.amp_factor(ref["vpp_v"], vpp) / (1.0 + a * rise) / ref["c_f"]
+    for other in st.refs:
+        other["c_f"] *= move
+    return move
+
+
 def _carried_rise(st: TempState, th: thermal.ThermalState, p: Params, end_ns: int) -> tuple[float, list[float]]:
     """The rise at ``end_ns`` carried on from before a depolarisation's move of C, and the
     point it is carried from (``hold_from``: rise, t_ns, rate, whether the thermal model was
@@ -245,11 +259,8 @@ def _carried_rise(st: TempState, th: thermal.ThermalState, p: Params, end_ns: in
     the thermal model when it was identified then, else by the slope measured then, slowing
     with the thermal time constant (first order: a move takes seconds); never by the recent
     slope (the move's)."""
-    if st.hold_from:
-        anchor = st.hold_from
-    else:
-        base = st.recent[0] if st.recent else [st.rise_c or 0.0, st.rise_t_ns or end_ns, st.rate_c_per_s]
-        anchor = [*base[:3], 1.0 if th.rth_c_per_w is not None else 0.0]
+    # A baseline exists, so a window has finished: ``recent`` is not empty.
+    anchor = st.hold_from or [*st.recent[0], 1.0 if th.rth_c_per_w is not None else 0.0]
     base, base_ns, rate, identified = anchor
     dt_s = (end_ns - base_ns) / 1e9
     if identified and th.rth_c_per_w is not None:
@@ -323,10 +334,7 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
                 # Cold start: the baseline; warm start at an unknown drive: the model's residual heat.
                 if cold and n is not None:
                     # Ageing moved C since this drive's last baseline: move the other drives' too.
-                    old = st.refs[n]
-                    drift = c * st.amp_factor(old["vpp_v"], vpp) / (1.0 + a * r0) / old["c_f"]
-                    for other in st.refs:
-                        other["c_f"] *= drift
+                    _move_baselines(st, st.refs[n], c, vpp, r0, a)
                 st.active = _set_ref(st, n, hz, shape, vpp, c / (1.0 + a * r0), end_ns)
                 rise = r0
                 if cold:
@@ -340,7 +348,7 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
             else:
                 # A known drive signature: its stored baseline reads the temperature directly.
                 r = st.refs[n]
-                rise = (c * st.amp_factor(r["vpp_v"], vpp) / r["c_f"] - 1.0) / a
+                rise = _reading(st, r, c, vpp, a)
                 if not p.min_rise_c <= rise <= p.max_rise_c:
                     out["temp_implausible"] = 1.0      # a fault, not a temperature: try again later
                     st.restart_pending = True
@@ -364,7 +372,7 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
                 # Held only when C also reads colder than the rise carried on from before the
                 # move: a ratio that merely jitters (at its floor, say) leaves it read as usual.
                 model, anchor = _carried_rise(st, th, p, end_ns)
-                held = (c * st.amp_factor(r["vpp_v"], vpp) / r["c_f"] - 1.0) / a < model - p.spc_cool_c
+                held = _reading(st, r, c, vpp, a) < model - p.spc_cool_c
             if changed or r is None or held:
                 if changed and abs(hz / prev["hz"] - 1) <= 0.005 and abs(shape - prev["shape"]) <= 0.01:
                     dlv = lv - prev["lv"]
@@ -384,15 +392,13 @@ def update(st: TempState, feat: dict[str, Any], t0_ns: int, end_ns: int, p: Para
                     # Not a temperature: every drive's baseline (and Ipp0) follows C's move.
                     rise = model
                     st.rate_c_per_s, st.hold_from = anchor[2], list(anchor)
-                    move = c * st.amp_factor(r["vpp_v"], vpp) / (1.0 + a * rise) / r["c_f"]
-                    for ref in st.refs:
-                        ref["c_f"] *= move
+                    move = _move_baselines(st, r, c, vpp, rise, a)
                     if st.ipp0_a is not None:
                         st.ipp0_a *= move
                     out["temp_implausible"] = 1.0
                 st.active = _set_ref(st, n, hz, shape, vpp, c / (1.0 + a * rise), end_ns)
             else:
-                rise = (c * st.amp_factor(r["vpp_v"], vpp) / r["c_f"] - 1.0) / a
+                rise = _reading(st, r, c, vpp, a)
                 if not p.min_rise_c <= rise <= p.max_rise_c:
                     # Not a temperature (a fault moved C): keep the prediction, touch nothing.
                     st.prev = None

@@ -72,7 +72,7 @@ def test_a_chunk_another_worker_is_inflating_is_waited_for_and_taken(tmp_path, k
     read(path, ahead)                                            # every chunk in its slot ...
     share._mm[k * share.slot_bytes:k * share.slot_bytes + 8] = bytes(8)   # ... but chunk k, being written
     zero = share.reader(0, worker=0)
-    share._claims[zero._claims(k)[1] + 1] = 1                    # worker 1's claim: inflating it
+    ahead._mark(k, 1)                                            # worker 1's claim: inflating it
     asked = threading.Event()
     has = zero.has
     zero.has = lambda q: (q == k and asked.set()) or has(q)      # worker 0 waits for chunk k
@@ -96,10 +96,11 @@ def test_a_claim_never_finished_costs_a_wait_not_data(tmp_path):
     plain = read(path)[0]
     share = ChunkShare([path], workers=2, slots=32, wait_s=0.05)
     n = share.chunks(0)
-    read(path, share.reader(0, worker=1))
+    one = share.reader(0, worker=1)
+    read(path, one)
     share._mm[3 * share.slot_bytes:3 * share.slot_bytes + 8] = bytes(8)   # chunk 3 never published
     zero = share.reader(0, worker=0)
-    share._claims[zero._claims(3)[1] + 1] = 1                    # worker 1 "inflating" it, forever
+    one._mark(3, 1)                                              # worker 1 "inflating" it, forever
     assert read(path, zero)[0] == plain
     assert (zero.taken, zero.waited, zero.missed, zero.inflated) == (n - 1, 0, 1, 1)
     share.close()
