@@ -50,6 +50,7 @@ from piezowatch.ingest import keys
 from piezowatch.ingest import zenoh_io
 from piezowatch.monitor import exit_codes
 from piezowatch.monitor.config import Config, ConfigError, load_config
+from piezowatch.monitor.pipeline import DEFAULT_STAGES, STAGE_REGISTRY, import_stages
 from piezowatch.monitor.report import jsonable, write_atomic
 from piezowatch.rules.alert import AlertEvent
 
@@ -196,6 +197,10 @@ class Monitor:
         z = self.config.zenoh
         self.state_dir.mkdir(parents=True, exist_ok=True)
         recorder = self._recorder()   # before anything opens: an unwritable [record] dir stops the start
+        # The stages' modules now, not at the first window: a first window that waits for them
+        # holds every frame behind it (seconds on a busy host), and the loop's commands with them.
+        import_stages([n for n in (self.stage_names if self.stage_names is not None else DEFAULT_STAGES)
+                       if n in STAGE_REGISTRY])
         self.fleet = self._restore()
         self.session = zenoh_io.open_session(**z.session_kwargs())
         try:
