@@ -26,8 +26,10 @@ from piezowatch.ingest import zenoh_io
 pytestmark = pytest.mark.zenoh
 
 STAGES = [("features", "piezowatch.models.features:FeatureStage"),
-          ("temperature", "piezowatch.models.temperature:TemperatureStage"),
-          ("diagnostics", "piezowatch.models.diagnostics:DiagnosticsStage"),
+          ("state", "piezowatch.models.state:StateStage"),
+          ("insulation", "piezowatch.models.insulation:InsulationStage"),
+          ("stroke", "piezowatch.models.stroke:StrokeStage"),
+          ("faults", "piezowatch.models.faults:FaultsStage"),
           ("compensation", "piezowatch.models.compensation:CompensationStage"),
           ("rules", "piezowatch.rules.engine:RuleEngineStage")]
 

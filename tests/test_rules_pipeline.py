@@ -20,9 +20,10 @@ def feed(fleet, payloads):
     return outs
 
 
-def test_default_stages_hold_diagnostics_and_rules_last():
-    assert "diagnostics" in DEFAULT_STAGES and DEFAULT_STAGES[-1] == "rules"
-    assert DEFAULT_STAGES.index("diagnostics") > DEFAULT_STAGES.index("temperature")
+def test_default_stages_hold_the_fault_signals_and_rules_last():
+    assert DEFAULT_STAGES[-1] == "rules"
+    order = [DEFAULT_STAGES.index(s) for s in ("features", "state", "insulation", "stroke", "faults")]
+    assert order == sorted(order)
 
 
 def test_pending_alert_survives_a_fleet_checkpoint_and_fires_on_schedule():
