@@ -66,6 +66,7 @@ STAGE_REGISTRY: dict[str, str] = {
     "stroke": "piezowatch.models.stroke:StrokeStage",
     "faults": "piezowatch.models.faults:FaultsStage",
     "wear": "piezowatch.models.prognostics:WearStage",
+    "impacts": "piezowatch.models.impacts:ImpactStage",
     "compensation": "piezowatch.models.compensation:CompensationStage",
     "rules": "piezowatch.rules.engine:RuleEngineStage",
 }
