@@ -21,7 +21,8 @@ it and its neighbours'; samples beyond ``k_sigma`` σ closer than ``merge_s`` ar
 A drop-out of the current (an intermittent wire) is none, though its edges look like one:
 the features stage's spans, and runs where the current vanished while the drive should give
 it (an impact adds charge, it cannot stop the current), are masked with ``dropout_guard_s``
-either side and filled with their template, which would otherwise learn the silence; the
+either side (the dielectric's relaxation after the reconnect's step lasts milliseconds) and
+filled with their template, which would otherwise learn the silence; the
 pickup the spoiled capacitor fit removed is refitted. The first three periods after a gap
 have no template; samples near a window's end wait for the next window.
 
@@ -35,7 +36,7 @@ their guard, drive changes, the start after a gap; not a waveform corner's few s
 
 Config (``[models.impacts]``): ``k_sigma`` (6), ``merge_s`` (0.004), ``min_sigma_a`` (0: a
 floor for σ, e.g. the ADC's step), ``mains_hz`` ([50, 60]: the pickup fitted where the
-features stage fitted none, or a drop-out spoiled its fit), ``dropout_guard_s`` (0.002).
+features stage fitted none, or a drop-out spoiled its fit), ``dropout_guard_s`` (0.005).
 
 A 50 N, 1 ms impact on a 1 µF stack driven at 100 Hz, with 0.2 mA of current noise:
 
@@ -66,7 +67,7 @@ from piezowatch.models.robust import dilate, thin
 from piezowatch.monitor.stages import Product
 
 DEFAULTS: dict[str, Any] = {"k_sigma": 6.0, "merge_s": 0.004, "min_sigma_a": 0.0, "mains_hz": [50.0, 60.0],
-                            "dropout_guard_s": 0.002}
+                            "dropout_guard_s": 0.005}
 N_BACK = 3                         # drive cycles in the template
 MIN_PERIOD, CUBIC_BELOW = 8, 128   # samples a period: too fast for a template; interpolated cubically
 REFINE_N = 4096                    # samples aligning the period
@@ -354,7 +355,7 @@ class ImpactDetector:
               "period", "period_given", "idle", "step_i", "step_v")
 
     def __init__(self, k_sigma: float = 6.0, merge_s: float = 0.004, min_sigma_a: float = 0.0,
-                 mains_hz=(50.0, 60.0), dropout_guard_s: float = 0.002, d_eff_c_per_n: float | None = None):
+                 mains_hz=(50.0, 60.0), dropout_guard_s: float = 0.005, d_eff_c_per_n: float | None = None):
         self.k_sigma, self.merge_s, self.min_sigma_a = float(k_sigma), float(merge_s), float(min_sigma_a)
         self.mains_hz, self.dropout_guard_s = tuple(mains_hz), float(dropout_guard_s)
         self.d_eff_c_per_n = d_eff_c_per_n

@@ -15,8 +15,11 @@ significant (``onset_t_sigma``), and the straight part is projected to the end o
 (``end_of_life_frac``, 20 % lost) with an interval from the slope's standard error
 (``wear_remaining_life_s`` and ``_lo_s``, ``_hi_s``: event time at the sessions' pace so
 far, None until an onset is dated). With a displacement channel the stroke per volt at
-the same cold starts drifts too (``wear_stroke_drift_frac``); ``wear_drift_frac`` is the
-larger loss of the two, what the ``wear`` rule reads.
+the same cold starts drifts too (``wear_stroke_drift_frac``, reported beside it). The
+``wear`` rule reads ``wear_drift_frac``, the capacitance's drift: the one reading every
+actuator has, V and I alone, so one threshold means the same loss on every deployment
+(the stroke falls faster than C under some wear, a pace a displacement channel shows but
+the threshold does not assume). The first measured window is the commissioning reading.
 
 >>> w = WearTracker()
 >>> day = 86_400 * 10**9
@@ -38,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from piezowatch.models.state import PhysicalState
+from piezowatch.models.stroke import Stroke
 from piezowatch.monitor.stages import Product
 
 DEFAULTS: dict[str, Any] = {"end_of_life_frac": 0.2, "onset_t_sigma": 4.0, "max_readings": 2000}
@@ -106,8 +110,7 @@ class WearTracker:
     def keys(self) -> dict[str, Any]:
         cap = self.cap[-1] if self.cap else None
         stroke = self._stroke_drift()
-        drifts = [d for d in (cap, stroke) if d is not None]
-        out = {"wear_drift_frac": max(drifts, key=abs) if drifts else None, "wear_cap_drift_frac": cap,
+        out = {"wear_drift_frac": cap if cap is not None else stroke, "wear_cap_drift_frac": cap,
                "wear_stroke_drift_frac": stroke, "wear_readings": float(len(self.cap)), "wear_onset_ns": None,
                "wear_rate_frac_per_s": None, "wear_remaining_life_s": None, "wear_remaining_life_lo_s": None,
                "wear_remaining_life_hi_s": None}
@@ -134,7 +137,7 @@ class WearStage:
     """Pipeline stage ``wear``: a :class:`Wear` product each window (the last cold start's)."""
 
     name = "wear"
-    requires = (PhysicalState,)
+    requires = (PhysicalState, Stroke)
     provides = Wear
 
     def __init__(self, ctx: Any = None):
@@ -144,8 +147,9 @@ class WearStage:
 
     def process(self, window: Any, inputs: Any, ctx: Any) -> Wear:
         st = inputs[PhysicalState]
-        if st.wear_reading:
-            spv = inputs.record.get("stroke_per_volt_m_per_v")
+        commissioning = not self.tracker.cap and st.temp_measured > 0 and st.cap_nonthermal_frac is not None
+        if st.wear_reading or commissioning:
+            spv = inputs[Stroke].stroke_per_volt_m_per_v
             self._last = self.tracker.add(window.end_ns, st.cap_nonthermal_frac, st.cap_nonthermal_sigma_frac, spv)
         if self._last is None:
             self._last = self.tracker.keys()

@@ -42,7 +42,7 @@ PREFIX = "piezowatch_actuator_"
 # Unit suffixes a name may end in: Prometheus' base units, quotients of them, and
 # the dimensionless ones; "" marks a flag (0/1), a bit code or a count of things.
 UNITS = ("celsius", "amperes", "farads", "volts", "hertz", "watts", "seconds", "siemens", "ratio",
-         "decades", "meters_per_coulomb", "meters_per_volt", "celsius_per_watt", "per_volt", "per_celsius")
+         "decades", "coulombs", "ratio_per_second", "meters_per_coulomb", "meters_per_volt", "celsius_per_watt", "per_volt", "per_celsius")
 # The project's own short suffixes, which no exported name may end in.
 LEGACY_SUFFIXES = ("_c", "_a", "_f", "_v", "_hz", "_w", "_s", "_ns", "_frac", "_rel", "_per_c", "_per_v",
                    "_m_per_c", "_m_per_v", "_c_per_w")
@@ -82,25 +82,28 @@ ESTIMATES: dict[str, Metric] = {
     "tan_delta": _m("loss_tangent", "ratio", "Loss tangent G/(omega C) at the drive frequency"),
     "loss_power_w": _m("loss_power", "watts", "Power dissipated in the actuator"),
     "v_mean_v": _m("voltage_mean", "volts", "Mean drive voltage (DC bias)"),
-    "i_mean_a": _m("current_mean", "amperes", "Mean current"),
-    "v_rms_v": _m("voltage_rms", "volts", "RMS drive voltage"),
-    "i_rms_a": _m("current_rms", "amperes", "RMS current"),
     "mains_a": _m("mains_pickup", "amperes", "Amplitude of the mains pickup removed from the current"),
+    "v_amp_v": _m("voltage_amplitude", "volts", "Drive amplitude the fit's C is read at (half the swing)"),
+    "qpp_c": _m("charge_peak_to_peak", "coulombs", "Charge swing per cycle, the integral of the current"),
+    "dropout_s": _m("window_dropout", "seconds", "Time of the window the current dropped out"),
     "fit_residual_rel": _m("fit_residual", "ratio", "RMS residual of the capacitor fit over the RMS current"),
-    # temperature and thermal model (models/temperature.py, models/thermal.py)
+    # the physical state and thermal model (models/state.py, models/thermal.py)
     "temp_c": _m("temperature", "celsius", "Estimated temperature: ambient plus the rise"),
     "temp_rise_c": _m("temperature_rise", "celsius", "Estimated temperature rise above ambient"),
-    "temp_rise_cap_c": _m("temperature_rise_capacitance", "celsius", "Rise read from the capacitance"),
     "temp_rise_thesis_c": _m("temperature_rise_thesis", "celsius", "Rise by the thesis' Ipp formula"),
     "temp_measured": _m("temperature_measured", "", "1 when the window measured the temperature, 0 when it was predicted"),
     "temp_implausible": _m("temperature_implausible", "", "1 when the fitted capacitance meant no plausible temperature"),
-    "cold_start_baseline": _m("cold_start_baseline", "", "1 in the window that captured a cold-start baseline"),
+    "cold_start": _m("cold_start", "", "1 in the first measured window of a drive that started cold"),
     "warm_restart": _m("warm_restart", "", "1 when the drive restarted warm"),
     "baseline_capacitance_f": _m("baseline_capacitance", "farads", "Capacitance of the last cold-start baseline"),
-    "baseline_ipp_a": _m("baseline_current_peak_to_peak", "amperes", "Ipp of the last cold-start baseline"),
     "baseline_t_ns": _m("baseline_timestamp", "seconds", "Event time of the last cold-start baseline", scale=1e-9),
     "cap_amp_coeff_per_v": _m("capacitance_amplitude_coefficient", "per_volt",
                               "Identified amplitude dependence b of C = C0 (1 + b Vpp)"),
+    "cap_nonthermal_frac": _m("capacitance_nonthermal_change", "ratio",
+                              "Change of C since commissioning that temperature and drive do not explain"),
+    "cap_step_frac": _m("capacitance_step_size", "ratio", "Size of the last non-thermal step of C (depolarisation)"),
+    "cap_innovation_z": _m("capacitance_innovation", "", "The window's C against the state's prediction, in sigmas"),
+    "wear_reading": _m("wear_reading", "", "1 in the window that took a cold-start wear reading"),
     "thermal_tau_s": _m("thermal_time_constant", "seconds", "Identified thermal time constant"),
     "thermal_resistance_c_per_w": _m("thermal_resistance", "celsius_per_watt", "Identified thermal resistance"),
     "predicted_steady_temp_c": _m("predicted_steady_temperature", "celsius", "Temperature the thermal model settles at"),
@@ -134,8 +137,12 @@ ESTIMATES: dict[str, Metric] = {
     "reverse_field_ratio": _m("reverse_field", "ratio", "Most negative voltage over the coercive voltage"),
     "wear_cap_drift_frac": _m("wear_capacitance_drift", "ratio", "Cold capacitance drift from commissioning"),
     "wear_stroke_drift_frac": _m("wear_stroke_drift", "ratio", "Cold stroke-per-volt drift from commissioning"),
-    "wear_drift_frac": _m("wear_drift", "ratio", "Wear: the larger drift from commissioning"),
-    "wear_onset_ns": _m("wear_onset_timestamp", "seconds", "Event time the wear drift began (CUSUM)", scale=1e-9),
+    "wear_drift_frac": _m("wear_drift", "ratio", "Wear: the capacitance drift from commissioning, what the wear rule reads"),
+    "wear_onset_ns": _m("wear_onset_timestamp", "seconds", "Event time the wear drift began (hinge fit)", scale=1e-9),
+    "wear_readings": _m("wear_readings", "", "Cold-start wear readings taken"),
+    "wear_rate_frac_per_s": _m("wear_rate", "ratio_per_second", "Slope of the capacitance's wear drift"),
+    "wear_remaining_life_lo_s": _m("wear_remaining_life_low", "seconds", "Remaining life, lower end of its interval"),
+    "wear_remaining_life_hi_s": _m("wear_remaining_life_high", "seconds", "Remaining life, upper end of its interval"),
     "wear_remaining_life_s": _m("wear_remaining_life", "seconds", "Projected time to the end-of-life drift"),
     # impacts (models/impacts.py)
     "impacts": _m("window_impacts", "", "Impacts detected in the window"),

@@ -316,7 +316,7 @@ def test_wear_across_sessions_is_no_cooling(sessions):
     wear = Fault("wear", onset_s=2 * (on_s + off_s), wear_cycles=on_s * hz / 0.004 * 0.05, wear_frac=0.05)
     sim = Simulator(p, Drive.sessions(sessions, on_s, off_s, "triangle", 200.0, hz), faults=[wear], seed=3,
                     sample_rate_hz=5_000.0)
-    pipe = make_pipeline(p, stages=["features", "state", "wear"])
+    pipe = make_pipeline(p, stages=["features", "state", "insulation", "stroke", "wear"])
     restarts, errs = [], []
     for _ in range(sessions):
         for _ in range(int(round((on_s + off_s) * sim.fs / sim.n))):
