@@ -8,7 +8,7 @@ at random: a model that only interpolates between neighbouring samples is not re
 
 >>> import numpy as np
 >>> t = np.arange(1000) / 1000.0
->>> seg = Segment("s/a", 1000.0, t[0], np.sin(t), np.cos(t), None, None)
+>>> seg = Segment("s/a", 1000.0, 0.0, np.sin(t), np.cos(t), None, None)
 >>> fit_part, held_out = seg.split(0.25)
 >>> fit_part.n_samples, held_out.n_samples, held_out.t0_s
 (750, 250, 0.75)
@@ -42,7 +42,7 @@ class Segment:
     def part(self, lo: int, hi: int) -> "Segment":
         """Samples [lo, hi) as a segment of their own."""
         cut = (lambda a: None if a is None else a[lo:hi])
-        return Segment(self.actuator, self.sample_rate_hz, self.t0_s + lo / self.sample_rate_hz,
+        return Segment(self.actuator, self.sample_rate_hz, float(self.t0_s + lo / self.sample_rate_hz),
                        self.v_v[lo:hi], self.i_a[lo:hi], cut(self.disp_m), cut(self.force_n))
 
     def split(self, held_out_frac: float) -> tuple["Segment", "Segment"]:
