@@ -49,6 +49,22 @@ def publish(session: zenoh.Session, actuator: str, frames: int = 6) -> None:
     pub.undeclare()
 
 
+def stream_until(m: Monitor, session: zenoh.Session, actuators: list[str], watched: str, n: int = 6,
+                 timeout_s: float = 20.0) -> int:
+    """Publish a frame of each actuator every 0.1 s, as a driver streams, until the monitor
+    has ``n`` of ``watched``: a new client's first puts may precede its link's ACL subject."""
+    pubs = [zenoh_io.data_publisher(session, f"piezo/tls/{a}/iv") for a in actuators]
+    deadline, seq = time.monotonic() + timeout_s, 0
+    while time.monotonic() < deadline and m.counters()["actuators"].get(watched, {}).get("frames", 0) < n:
+        for pub in pubs:
+            pub.put(frame(seq))
+        seq += 1
+        time.sleep(0.1)
+    for pub in pubs:
+        pub.undeclare()
+    return m.counters()["actuators"].get(watched, {}).get("frames", 0)
+
+
 def wait_frames(m: Monitor, aid: str, n: int, timeout_s: float = 20.0) -> int:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -86,10 +102,14 @@ def test_mtls_driver_monitored_others_refused_and_https_api(tmp_path, pki):
 
 
 ACL = {"enabled": True, "default_permission": "deny",
+       # the driver's puts in, and the monitor's subscription out: a client publishes only
+       # where it was told of a subscriber
        "rules": [{"id": "iv", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
-                  "key_exprs": ["piezo/tls/viafile/**"]}],
+                  "key_exprs": ["piezo/tls/viafile/**"]},
+                 {"id": "sub", "messages": ["declare_subscriber"], "flows": ["egress"], "permission": "allow",
+                  "key_exprs": ["piezo/**"]}],
        "subjects": [{"id": "drivers", "cert_common_names": ["driver"]}],
-       "policies": [{"rules": ["iv"], "subjects": ["drivers"]}]}
+       "policies": [{"rules": ["iv", "sub"], "subjects": ["drivers"]}]}
 
 
 def test_config_file_passes_zenoh_settings_through(tmp_path, pki):
@@ -110,9 +130,8 @@ def test_config_file_passes_zenoh_settings_through(tmp_path, pki):
     assert cfg.zenoh.listen == [endpoint]   # taken from the file: [zenoh] sets no listen
     with Monitor(cfg) as m:
         s = driver(endpoint, pki, "driver")
-        publish(s, "denied")        # not allowed by the ACL: dropped at the monitor's ingress
-        publish(s, "viafile")
-        assert wait_frames(m, "tls/viafile", 6) == 6
+        # "denied" is not allowed by the ACL: dropped at the monitor's ingress
+        assert stream_until(m, s, ["denied", "viafile"], "tls/viafile") >= 6
         time.sleep(0.5)
         assert sorted(m.counters()["actuators"]) == ["tls/viafile"]
         s.close()
