@@ -246,41 +246,76 @@ MainsHz = Annotated[list[PositiveFloat], Field(min_length=1)]
 
 
 class FeaturesConfig(Section):
-    """``[models.features]`` (models/features.py FeatureStage); unset = its defaults."""
+    """``[models.features]``: the keys of models/features.py ``DEFAULTS``."""
 
     mains_hz: MainsHz | None = None
     min_vpp_v: NonNegFloat | None = None
     steady_tol: PositiveFloat | None = None
+    silent_frac: Fraction | None = None
+    dropout_min_s: PositiveFloat | None = None
+    spike_sigma: PositiveFloat | None = None
 
 
-class TemperatureConfig(Section):
-    """``[models.temperature]`` (models/temperature.py, module docstring)."""
+class StateModelConfig(Section):
+    """``[models.state]``: the keys of models/state.py ``DEFAULTS``, and the capacitance's
+    temperature coefficient (default the descriptor's ``ipp_temp_coeff_per_c``)."""
 
     mode: Literal["capacitance", "thesis"] | None = None
     cap_temp_coeff_per_c: PositiveFloat | None = None
+    gate_sigma: PositiveFloat | None = None
+    tail_sigma: PositiveFloat | None = None
+    reject_ratio: Annotated[float, Field(gt=1)] | None = None
+    model_error: NonNegFloat | None = None
+    wear_sigma_per_sqrt_h: NonNegFloat | None = None
+    restart_sigma: NonNegFloat | None = None
+    meas_floor: PositiveFloat | None = None
     cold_rise_c: PositiveFloat | None = None
+    known_sigma_c: PositiveFloat | None = None
+    step_window_s: PositiveFloat | None = None
     overheat_horizon_s: PositiveFloat | None = None
-    thermal_block_s: PositiveFloat | None = None
+    identified_sigma: PositiveFloat | None = None
 
 
-class DiagnosticsConfig(Section):
-    """``[models.diagnostics]``: the keys of models/diagnostics.py ``DEFAULTS``."""
+class WearConfig(Section):
+    """``[models.wear]``: the keys of models/prognostics.py ``DEFAULTS``."""
 
-    drive_min_vpp_v: NonNegFloat | None = None
-    snr_min: PositiveFloat | None = None
-    silent_frac: Fraction | None = None
-    dropout_min_s: PositiveFloat | None = None
-    dropout_window_s: PositiveFloat | None = None
+    end_of_life_frac: Fraction | None = None
+    onset_t_sigma: PositiveFloat | None = None
+    max_readings: Count | None = None
+
+
+class InsulationConfig(Section):
+    """``[models.insulation]``: the keys of models/insulation.py ``DEFAULTS``."""
+
     learn_windows: Count | None = None
-    idle_gap_s: PositiveFloat | None = None
-    cold_windows: Count | None = None
-    mains_hz: MainsHz | None = None
+    median_windows: Count | None = None
+    dc_bias_frac: Fraction | None = None
+    significance_sigma: PositiveFloat | None = None
+    leak_halving_c: NonNegFloat | None = None          # 0: no temperature correction
+    offset_max_v: PositiveFloat | None = None
+    step_frac: PositiveFloat | None = None
+    step_trend_ratio: Annotated[float, Field(ge=1)] | None = None
+
+
+class StrokeConfig(Section):
+    """``[models.stroke]``: the keys of models/stroke.py ``DEFAULTS``."""
+
+    learn_windows: Count | None = None
+    percentile: Annotated[float, Field(ge=0, lt=50)] | None = None
+
+
+class FaultsConfig(Section):
+    """``[models.faults]``: the keys of models/faults.py ``DEFAULTS``."""
+
+    snr_min: PositiveFloat | None = None
+    dropout_window_s: PositiveFloat | None = None
     driver_current_limit_a: PositiveFloat | None = None
     coercive_voltage_v: PositiveFloat | None = None
-    wear_cusum_k: NonNegFloat | None = None
-    wear_cusum_h: PositiveFloat | None = None
-    wear_end_of_life_frac: Fraction | None = None
-    insulation_median_windows: Count | None = None
+    saturation_frac: Fraction | None = None
+    rail_frac: Fraction | None = None
+    cap_step_threshold_frac: Annotated[float, Field(gt=-1, lt=0)] | None = None
+    normal_ratio_min: Fraction | None = None
+    normal_ratio_max: Annotated[float, Field(gt=1)] | None = None
 
 
 class ImpactsConfig(Section):
@@ -298,8 +333,11 @@ class ModelsConfig(Section):
     misspelt key would otherwise be read as no setting at all)."""
 
     features: FeaturesConfig = Field(default_factory=FeaturesConfig)
-    temperature: TemperatureConfig = Field(default_factory=TemperatureConfig)
-    diagnostics: DiagnosticsConfig = Field(default_factory=DiagnosticsConfig)
+    state: StateModelConfig = Field(default_factory=StateModelConfig)
+    wear: WearConfig = Field(default_factory=WearConfig)
+    insulation: InsulationConfig = Field(default_factory=InsulationConfig)
+    stroke: StrokeConfig = Field(default_factory=StrokeConfig)
+    faults: FaultsConfig = Field(default_factory=FaultsConfig)
     impacts: ImpactsConfig = Field(default_factory=ImpactsConfig)
 
 
