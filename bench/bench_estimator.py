@@ -1,8 +1,8 @@
-"""Throughput of the features + temperature estimator, against the decode floor of the same run.
+"""Throughput of the features + state estimator, against the decode floor of the same run.
 
 floor     = decode every frame (``ingest.frame.decode``) of a simulated recording held in memory;
 stream    = decode + per-actuator stream checks + 0.5 s windowing (the pipeline with no stage);
-estimator = the same plus the ``features`` and ``temperature`` stages.
+estimator = the same plus the ``features`` and ``state`` stages (the physical state).
 
 Prints samples per second of each and the ratios estimator/floor and
 estimator/stream. The whole forensics run against its floor is ``bench/run.py``.
@@ -36,8 +36,6 @@ def run(frames: list[bytes], meta: dict, stages: list[str]) -> float:
     from piezowatch.models.descriptor import Descriptor
     from piezowatch.monitor import pipeline as pl
 
-    pl.STAGE_REGISTRY.setdefault("features", "piezowatch.models.features:FeatureStage")
-    pl.STAGE_REGISTRY.setdefault("temperature", "piezowatch.models.temperature:TemperatureStage")
     t = time.perf_counter()
     if stages == ["decode"]:
         for b in frames:
@@ -57,7 +55,7 @@ def main() -> None:
     a = ap.parse_args()
     frames, meta, samples = recording(a.seconds)
     best = {}
-    for name, stages in (("floor", ["decode"]), ("stream", []), ("estimator", ["features", "temperature"])):
+    for name, stages in (("floor", ["decode"]), ("stream", []), ("estimator", ["features", "state"])):
         best[name] = min(run(frames, meta, stages) for _ in range(a.repeat))
         print(f"{name:10s} {samples / best[name] / 1e6:8.2f} Msamples/s  ({best[name]:.3f} s for {samples} samples)")
     print(f"estimator / floor  = {best['estimator'] / best['floor']:.1f}x")

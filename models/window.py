@@ -46,10 +46,6 @@ class Window(SampleBlock):
     window_s: float
     complete: bool                  # False when cut short by a discontinuity or end of data
     after_discontinuity: bool       # the data before this window is not continuous with it
-    # Arrays a stage derived from this window's samples, for the later stages of the same
-    # window (e.g. the features stage's ``dvdt_v_per_s``, see models/features.py), so the
-    # same derivative or fit is not computed twice. Never state: it dies with the window.
-    derived: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def duration_s(self) -> float:
