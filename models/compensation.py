@@ -33,11 +33,10 @@ immediate rather than delayed by the command latency):
   and ``k_d`` the stroke's rise per °C at constant drive, as a lab measures them, so
   ``(1 + k_d·ΔT)/(1 + α·ΔT)`` is the stroke per charge's. Both are the descriptor's, at
   the drive a lab measured them with: a ceramic whose dielectric relaxes near the drive
-  frequency has other ones at other frequencies (the simulator's relaxation variant ends
-  its loop 1.5-2 % off), which a displacement channel identifies. ``k_d`` comes from the
+  frequency has other ones at other frequencies, which a displacement channel identifies. ``k_d`` comes from the
   descriptor (``disp_temp_coeff_per_c``) or,
   when the driver sends a displacement channel, is identified online: the
-  stroke per charge ``r = d_pp/(C·Vpp)`` obeys ``r·(1 + α·ΔT) = a0·(1 + k_d·ΔT)``,
+  stroke per charge ``r = d_pp/Q`` obeys ``r·(1 + α·ΔT) = a0·(1 + k_d·ΔT)``,
   a straight line in ΔT (exponentially weighted least squares), and it does
   not depend on the amplitude, so the loop cannot fool it. The setpoint is
   referred to ambient and nominal scale, so a warm start still targets the
@@ -409,13 +408,14 @@ class CompensationStage:
         if not c or c <= 0 or rise is None or not vpp or vpp <= 0:
             return None, None, "bad_data"
         alpha = self._alpha(ctx)
+        q = _num(record.get("qpp_c")) or c * vpp
         disp = window.channels.get("displacement") if window is not None and hasattr(window, "channels") else None
         if disp is not None:
             dpp = disp_pp_m(disp)
             if dpp is not None and dpp > 0:
-                self.coeff_fit = self.coeff_fit.update(rise, dpp / (c * vpp) * (1.0 + alpha * rise))
+                # per the same charge y holds: C·Vpp is not it where the dielectric relaxes
+                self.coeff_fit = self.coeff_fit.update(rise, dpp / q * (1.0 + alpha * rise))
         kd, _ = self.disp_coeff(ctx)
-        q = _num(record.get("qpp_c")) or c * vpp
         return "model", q * (1.0 + kd * rise) / (1.0 + alpha * rise), None
 
     # -- commands and alerts ------------------------------------------------------

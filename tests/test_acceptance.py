@@ -23,11 +23,12 @@ from piezowatch.models.sim import scenarios
 
 # (scenario, variant) -> (figure, bound on |value|, why)
 KNOWN_LIMITS = {
-    ("loop_p1_180", "bbbb"): ("amplitude_err_end_frac", 0.025, "relaxation: k_d is the lab drive's"),
-    ("loop_p1_180", "abab"): ("amplitude_err_end_frac", 0.025, "relaxation: k_d is the lab drive's"),
-    ("loop_p3_700", "bbbb"): ("amplitude_err_end_frac", 0.025, "relaxation: k_d is the lab drive's"),
-    ("loop_p3_700", "abab"): ("amplitude_err_end_frac", 0.025, "relaxation: k_d is the lab drive's"),
-    ("loop_p3_700", "baba"): ("amplitude_err_end_frac", 0.012, "two poles at a 20 s time constant: the first window is warm"),
+    # the online fit of the stroke per charge's temperature coefficient settles about 0.0030/K
+    # where the ceramic's is 0.0032-0.0036/K: the loop over-corrects by 1.3-1.8 %
+    ("loop_p1_180", "bbbb"): ("amplitude_err_end_frac", 0.02, "relaxation: k_d identified low"),
+    ("loop_p1_180", "abab"): ("amplitude_err_end_frac", 0.02, "relaxation: k_d identified low"),
+    ("loop_p3_700", "bbbb"): ("amplitude_err_end_frac", 0.02, "relaxation: k_d identified low"),
+    ("loop_p3_700", "abab"): ("amplitude_err_end_frac", 0.02, "relaxation: k_d identified low"),
 }
 
 
