@@ -61,7 +61,10 @@ from pathlib import Path
 from typing import IO, Any, Callable, Iterable, Iterator, NamedTuple
 
 from mcap.opcode import Opcode
-from mcap.writer import MCAP0_MAGIC as MAGIC
+
+# The format's magic bytes, as mcap.writer's MCAP0_MAGIC: that module is not imported here,
+# it pulls in importlib.metadata, a cost every ``piezowatch forensics`` would pay at start-up.
+MAGIC = b"\x89MCAP0\r\n"
 
 try:
     import zstandard

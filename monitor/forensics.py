@@ -26,24 +26,24 @@ from __future__ import annotations
 
 import functools
 import logging
-import multiprocessing
 import os
 import sys
 import traceback
-from multiprocessing.connection import wait as wait_for
 from pathlib import Path
-from typing import Any, Iterable
+from typing import TYPE_CHECKING, Any, Iterable
 
 import click
 import orjson
 
 from piezowatch.ingest import mcap_io
 from piezowatch.ingest.keys import valid_name
-from piezowatch.ingest.mcap_share import ChunkShare
 from piezowatch.monitor import html_report
 from piezowatch.monitor.pipeline import Fleet, Output, import_stages, parse_meta
 from piezowatch.monitor import exit_codes
 from piezowatch.monitor.report import ActuatorReport, ensure_writable_dir, write_atomic_many
+
+if TYPE_CHECKING:   # imported where workers are started: a run of one process never needs them
+    from piezowatch.ingest.mcap_share import ChunkShare
 
 EXIT_OK, EXIT_NOTHING_READ, EXIT_PARTIAL = exit_codes.OK, exit_codes.NOTHING_READ, exit_codes.PARTIAL
 
@@ -172,7 +172,7 @@ def run_forensics(paths: list[str], out_dir: str | os.PathLike, progress: bool =
     # exit (its copy of this process's memory map is torn down), time the writing can overlap.
     forked: list[Any] = []
     try:
-        if jobs > 1 and files and "fork" in multiprocessing.get_all_start_methods():
+        if jobs > 1 and files and _can_fork():
             read, report = _run_workers(files, fleet, jobs, bar, forked)
         else:
             read, report = _analyse(files, fleet, 0, 1, bar.advance)
@@ -189,6 +189,11 @@ def run_forensics(paths: list[str], out_dir: str | os.PathLike, progress: bool =
             if p.is_alive():
                 p.kill()
     return exit_status(inputs), report
+
+
+def _can_fork() -> bool:
+    import multiprocessing
+    return "fork" in multiprocessing.get_all_start_methods()
 
 
 def _analyse(files: list[Path], fleet: Fleet | None, worker: int, workers: int,
@@ -224,6 +229,11 @@ def _run_workers(files: list[Path], fleet: Fleet | None, jobs: int, bar: "_progr
                  procs: list[Any]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     """Worker 0 is this process (it drives the progress bar); workers 1.. are forked, appended
     to ``procs`` for the caller to reap."""
+    import multiprocessing
+    from multiprocessing.connection import wait as wait_for
+
+    from piezowatch.ingest.mcap_share import ChunkShare
+
     ctx = multiprocessing.get_context("fork")   # the fleet (config, defaults) is inherited, not pickled
     import_stages()   # the stage modules imported once, shared by the forks
     # Each chunk inflated by one worker, taken by the others (every worker walks every chunk).
