@@ -533,19 +533,7 @@ class CompensationStage:
             measured = y
             sp = self.setpoints.get(key)
             if sp is None:
-                # Setpoint capture at the start: mean over a few windows (noise), loop held.
-                if self.capture["key"] != key:
-                    self.capture = {"key": key, "values": []}
-                self.capture["values"].append(y)
-                if len(self.capture["values"]) >= self.capture_windows:
-                    sp = float(np.mean(self.capture["values"]))
-                    if self.mode == "model":
-                        # Refer the target to ambient and nominal scale (a warm start still aims cold).
-                        kd, _ = self.disp_coeff(ctx)
-                        rise = _num(record.get("temp_rise_c")) or 0.0
-                        sp = sp / ((1.0 + kd * rise) * self.pi.scale * self._amp_gain(record))
-                    self.setpoints[key] = sp
-                    self.capture = {"key": None, "values": []}
+                self._capture_setpoint(key, y, record, ctx)
                 self.pi, scale = pi_step(self.pi, self.params, t, 0.0, False)
                 status = "capturing"
             elif self._probing(record, t):
@@ -564,6 +552,21 @@ class CompensationStage:
         kd, kd_src = self.disp_coeff(ctx) if self.mode == "model" else (None, None)
         return Compensation(scale, self.setpoints.get(key) if key else None, measured, err, self.mode, status,
                             1.0 if status.startswith("fallback") else 0.0, reason, kd, kd_src, float(self.seq))
+
+    def _capture_setpoint(self, key: str, y: float, record: dict[str, Any], ctx: Any) -> None:
+        """Setpoint capture at the start: the mean over a few windows (noise), the loop held."""
+        if self.capture["key"] != key:
+            self.capture = {"key": key, "values": []}
+        self.capture["values"].append(y)
+        if len(self.capture["values"]) >= self.capture_windows:
+            sp = float(np.mean(self.capture["values"]))
+            if self.mode == "model":
+                # Refer the target to ambient and nominal scale (a warm start still aims cold).
+                kd, _ = self.disp_coeff(ctx)
+                rise = _num(record.get("temp_rise_c")) or 0.0
+                sp = sp / ((1.0 + kd * rise) * self.pi.scale * self._amp_gain(record))
+            self.setpoints[key] = sp
+            self.capture = {"key": None, "values": []}
 
     def on_silence(self, now_ns: int, silent_since_ns: int) -> tuple[list[dict[str, Any]], list[AlertEvent]]:
         """Wall-clock watchdog for the live service: no frames since ``silent_since_ns``.

@@ -47,7 +47,6 @@ Everything is vectorised within a frame; the state between frames is a JSON-seri
 
 from __future__ import annotations
 
-import bisect
 import copy
 import dataclasses
 import math
@@ -58,453 +57,14 @@ import numpy as np
 
 from piezowatch.ingest.frame import Frame
 from piezowatch.models.sim import laws
+# re-exported: the simulator's callers import the whole model from here
+from piezowatch.models.sim.drive import (FAULT_KINDS, WAVEFORMS, Drive, Fault, Impact, Restart,  # noqa: F401
+                                         Segment, force_at)
+from piezowatch.models.sim.params import (OPTIONAL_META_FIELDS, T_REF_C, ActuatorParams,  # noqa: F401
+                                          lab_figures)
 
-WAVEFORMS = {"off": 0, "triangle": 1, "sine": 2, "trapezoid": 3, "dc": 4}
-# descriptor fields a driver may not know (every other one it announces)
-OPTIONAL_META_FIELDS = ("capacitance_f", "rated_voltage_v", "curie_c", "max_temp_c", "ipp_temp_coeff_per_c",
-                        "disp_temp_coeff_per_c", "thermal_tau_s", "d_eff_m_per_v", "d_eff_c_per_n")
-# mean square of the unit-pp shape (AC part), for the fast thermal path
-_SHAPE_MS = {0: 0.0, 1: 1.0 / 12.0, 2: 1.0 / 8.0, 4: 0.0}
-FAULT_KINDS = ("broken_wire", "intermittent_wire", "insulation_decay", "breakdown",
-               "depolarisation", "wear")
-T_REF_C = 25.0
+from piezowatch.models.sim.fast_path import FastPath
 
-
-# --------------------------------------------------------------------------- params
-
-@dataclass
-class ActuatorParams:
-    """Physical parameters of one actuator plus its driver's ADC.
-
-    Capacitances are the large-signal effective value ``C_small (1 + beta Vpp/V_rated)``
-    at 25 degC; :attr:`capacitance_f` is the value at rated amplitude (what the meta
-    message announces). Presets (thesis ch. 2 and 6, Table 1):
-
-    - ``piezo1``: stack, Ipp 205 mA at 200 V / 100 Hz triangle, 25 degC (C ~2.48 uF
-      effective), heats +16/+19/+29 degC at 100/120/180 Hz, stroke 19 um at 200 V;
-    - ``piezo3``: stack, C 0.5 uF, +27/+43 degC at 500/700 Hz;
-    - ``bender``: C 120 nF (thesis ch. 4), slow drive, uA currents, 2 kHz sampling.
-
-    >>> p = ActuatorParams.preset("piezo1")
-    >>> round(p.capacitance_f * 1e6, 3), p.kind, round(p.ipp_temp_coeff_per_c, 4)
-    (2.485, 'stack', 0.0049)
-    """
-
-    kind: str = "stack"
-    capacitance_small_f: float = 1.988e-6   # small-signal C at 25 degC
-    beta_amp: float = 0.25                  # relative C rise at rated Vpp (domain-wall motion)
-    rated_voltage_v: float = 200.0
-    alpha_c_per_c: float = 0.0049           # relative C rise per degC (-> Ipp 0.49 %/degC)
-    tan_delta: float = 0.02
-    r_leak_25_ohm: float = 1e9
-    leak_halving_c: float = 10.0
-    r_th_k_per_w: float = 139.3
-    thermal_tau_s: float = 900.0
-    ambient_c: float = 25.0
-    curie_c: float = 320.0
-    max_temp_c: float = 80.0
-    stroke_per_charge_m_per_c: float = 0.03823   # a at 25 degC: 19.0 um / (2.485 uF * 200 V)
-    disp_temp_coeff_per_c: float = 0.0032        # stroke amplitude +8 % for +25 degC
-    length_m: float = 0.018
-    thermal_expansion_per_c: float = 1.2e-5      # 0.03 % of length for +25 degC
-    stiffness_n_per_m: float = 7.9e7             # 1500 N blocking / 19 um
-    d_eff_c_per_n: float = 9.5e-8                # direct effect, = stroke per volt (reciprocity)
-    breakdown_r_ohm: float = 195.0               # ~10x the nominal peak current at rated V
-    noise_v: float = 0.05
-    noise_a: float = 2e-4
-    noise_m: float = 2e-9
-    adc_bits: int = 16
-    v_full_scale_v: float = 250.0
-    i_full_scale_a: float = 2.0
-    mains_a: float = 5e-4
-    mains_hz: float = 50.0
-    default_sample_rate_hz: float = 20_000.0
-    default_drive_hz: float = 100.0
-    ageing_per_decade: float = 0.015             # permittivity -1..-2 % per decade of time (docs/physics.md)
-    age0_s: float = 3.15e7                       # age since poling at the start of the run (1 year)
-    # structural forms of the laws (models/sim/laws.py); the first form of each is the original
-    cv_law: str = "amplitude"                    # "amplitude" | "v_abs_v"
-    loss_law: str = "conductance"                # "conductance" | "relaxation"
-    thermal_law: str = "one_pole"                # "one_pole" | "two_pole"
-    wear_law: str = "capacitance"                # "capacitance" | "dielectric"
-    relax_peak_hz: float = 134.0                 # relaxation: loss peak at 25 degC (Table 1's 100-180 Hz centre)
-    relax_tau_temp_coeff_per_c: float = -0.01    # d ln(tau_r)/dT: thermally activated, faster when hot
-    core_r_frac: float = 0.3                     # two-pole: core-case share of R_th
-    core_c_frac: float = 0.25                    # two-pole: the core's share of the heat capacity
-    wear_tan_delta_gain: float = 3.0             # dielectric wear: tan delta +3 x the C loss
-    wear_spc_gain: float = 1.0                   # dielectric wear: stroke per charge -1 x the C loss
-
-    def __post_init__(self):
-        laws.check_laws(self)
-
-    def ageing_factor(self, t_s: float) -> float:
-        """C (and stroke) factor after ``t_s`` more seconds of logarithmic ageing."""
-        return 1.0 - self.ageing_per_decade * math.log10((self.age0_s + max(t_s, 0.0)) / self.age0_s)
-
-    @property
-    def original_laws(self) -> bool:
-        """Every law in its original form (the simulator's first model of the world)."""
-        return laws.default_laws(self)
-
-    @property
-    def capacitance_f(self) -> float:
-        """Large-signal C at rated unipolar amplitude, default drive frequency, 25 degC."""
-        if laws.original_electrics(self):
-            return self.capacitance_small_f * (1.0 + self.beta_amp)
-        return lab_figures(self)["capacitance_f"]
-
-    @property
-    def ipp_temp_coeff_per_c(self) -> float:
-        """Relative Ipp rise per degC at constant drive (an oven calibration of this unit)."""
-        if laws.original_electrics(self):
-            return self.alpha_c_per_c
-        return lab_figures(self)["ipp_temp_coeff_per_c"]
-
-    @property
-    def d_eff_m_per_v(self) -> float:
-        if laws.original_electrics(self):
-            return self.stroke_per_charge_m_per_c * self.capacitance_f
-        return lab_figures(self)["d_eff_m_per_v"]
-
-    @property
-    def disp_temp_coeff_measured_per_c(self) -> float:
-        """Relative stroke rise per degC at constant drive, as measured on this unit."""
-        if laws.original_electrics(self):
-            return self.disp_temp_coeff_per_c
-        return lab_figures(self)["disp_temp_coeff_per_c"]
-
-    @classmethod
-    def preset(cls, name: str, noiseless: bool = False, **overrides: Any) -> "ActuatorParams":
-        """A named preset (``piezo1``, ``piezo3``, ``bender``); ``noiseless`` zeroes the ADC
-        noise, mains and quantisation (for exact physics checks)."""
-        if name == "piezo1":
-            p = cls()
-        elif name == "piezo3":
-            p = cls(capacitance_small_f=0.4e-6, alpha_c_per_c=0.0047, r_th_k_per_w=240.6,
-                    thermal_tau_s=600.0, stroke_per_charge_m_per_c=0.15, stiffness_n_per_m=3e7,
-                    d_eff_c_per_n=7.5e-8, breakdown_r_ohm=70.0, default_drive_hz=500.0, relax_peak_hz=592.0)
-        elif name == "bender":
-            p = cls(kind="bender", capacitance_small_f=109e-9, beta_amp=0.1, rated_voltage_v=100.0,
-                    r_leak_25_ohm=21e9, r_th_k_per_w=200.0, thermal_tau_s=60.0,
-                    stroke_per_charge_m_per_c=16.0, disp_temp_coeff_per_c=0.0032, length_m=0.023,
-                    thermal_expansion_per_c=0.0, stiffness_n_per_m=2600.0, d_eff_c_per_n=1.9e-6,
-                    breakdown_r_ohm=2e5, noise_v=0.02, noise_a=5e-8, noise_m=5e-8,
-                    v_full_scale_v=125.0, i_full_scale_a=1e-3, mains_a=2e-8,
-                    default_sample_rate_hz=2_000.0, default_drive_hz=1.0, relax_peak_hz=1.0)
-        else:
-            raise ValueError(f"unknown preset {name!r}; presets: piezo1, piezo3, bender")
-        if noiseless:
-            p = dataclasses.replace(p, noise_v=0.0, noise_a=0.0, noise_m=0.0, mains_a=0.0, adc_bits=0)
-        return dataclasses.replace(p, **overrides)
-
-    @classmethod
-    def randomised(cls, rng: np.random.Generator, preset: str = "piezo1", **overrides: Any) -> "ActuatorParams":
-        """Per-actuator scatter around a preset: C +-5 %, alpha_c std 0.03 %/degC (thesis
-        6.1), tan delta +-10 %, R_th and tau +-8 %, stroke +-5 %."""
-        p = cls.preset(preset, **overrides)
-        g = lambda rel: float(1.0 + rel * rng.standard_normal())  # noqa: E731
-        return dataclasses.replace(
-            p, capacitance_small_f=p.capacitance_small_f * g(0.05),
-            alpha_c_per_c=p.alpha_c_per_c + 0.0003 * float(rng.standard_normal()),
-            tan_delta=p.tan_delta * g(0.10), r_th_k_per_w=p.r_th_k_per_w * g(0.08),
-            thermal_tau_s=p.thermal_tau_s * g(0.08),
-            stroke_per_charge_m_per_c=p.stroke_per_charge_m_per_c * g(0.05),
-            r_leak_25_ohm=p.r_leak_25_ohm * float(np.exp(0.5 * rng.standard_normal())))
-
-    def meta(self, site: str, actuator: str, omit: tuple[str, ...] | list[str] = ()) -> dict[str, Any]:
-        """The descriptor this actuator's driver publishes: what a lab
-        measures on the unit (:func:`.datasheet.lab_figures` for the law variants), not the
-        simulator's internal parameters. ``omit``: optional fields left out, as drivers that
-        do not know them do (:data:`OPTIONAL_META_FIELDS`)."""
-        bad = set(omit) - set(OPTIONAL_META_FIELDS)
-        if bad:
-            raise ValueError(f"cannot omit {sorted(bad)}: optional fields are {OPTIONAL_META_FIELDS}")
-        d = {"site": site, "actuator": actuator, "kind": self.kind,
-             "capacitance_f": self.capacitance_f, "rated_voltage_v": self.rated_voltage_v,
-             "curie_c": self.curie_c, "max_temp_c": self.max_temp_c, "ambient_c": self.ambient_c,
-             "ipp_temp_coeff_per_c": self.ipp_temp_coeff_per_c,
-             "disp_temp_coeff_per_c": self.disp_temp_coeff_measured_per_c,
-             "thermal_tau_s": self.thermal_tau_s, "d_eff_m_per_v": self.d_eff_m_per_v,
-             "d_eff_c_per_n": self.d_eff_c_per_n}
-        for k in omit:
-            d.pop(k)
-        return d
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "ActuatorParams":
-        return cls(**d)
-
-    def capacitance_at(self, temp_c, vpp_v, factor=1.0):
-        """Large-signal capacitance [F] at temperature and drive amplitude (arrays welcome)."""
-        return (self.capacitance_small_f * (1.0 + self.beta_amp * np.asarray(vpp_v) / self.rated_voltage_v)
-                * (1.0 + self.alpha_c_per_c * (np.asarray(temp_c) - T_REF_C)) * factor)
-
-    def stroke_per_charge_at(self, temp_c):
-        """a(T) [m/C] such that stroke at constant Vpp rises by disp_temp_coeff_per_c."""
-        dt = np.asarray(temp_c) - T_REF_C
-        return self.stroke_per_charge_m_per_c * (1.0 + self.disp_temp_coeff_per_c * dt) / (1.0 + self.alpha_c_per_c * dt)
-
-    def g_leak_at(self, temp_c):
-        return (1.0 / self.r_leak_25_ohm) * np.exp2((np.asarray(temp_c) - T_REF_C) / self.leak_halving_c)
-
-
-# --------------------------------------------------------------------------- drive
-
-@dataclass
-class Segment:
-    """One drive segment. ``waveform`` is off | triangle | sine | trapezoid | dc.
-
-    ``vpp_v``/``drive_hz``/``offset_v`` may ramp linearly to the ``*_end`` values over
-    ``duration_s``. ``offset_v=None`` means a unipolar drive 0..Vpp (offset Vpp/2, scaled
-    with the amplitude). Waveforms start at their minimum (phase 0 at segment start), so
-    a unipolar segment starts at 0 V. ``off`` is a pause: V = 0, the actuator cools.
-    """
-
-    waveform: str = "triangle"
-    vpp_v: float = 200.0
-    drive_hz: float = 100.0
-    duration_s: float = math.inf
-    offset_v: float | None = None
-    vpp_end_v: float | None = None
-    drive_hz_end: float | None = None
-    offset_end_v: float | None = None
-    rise_frac: float = 0.1   # trapezoid: edge time as a fraction of the period
-
-    def __post_init__(self):
-        if self.waveform not in WAVEFORMS:
-            raise ValueError(f"waveform {self.waveform!r} is not one of {sorted(WAVEFORMS)}")
-        if not self.duration_s > 0:
-            raise ValueError("segment duration_s must be > 0")
-
-
-@dataclass
-class Drive:
-    """A schedule of segments; after the last finite segment the drive is off unless
-    ``repeat`` (then the schedule loops).
-
-    >>> d = Drive([Segment("sine", 100, 10, 1.0), Segment("off", duration_s=1.0)], repeat=True)
-    >>> v, *_ = d.evaluate(np.array([0.0, 0.025, 0.05, 1.5, 2.05]))
-    >>> np.round(v, 6).tolist()
-    [0.0, 50.0, 100.0, 0.0, 100.0]
-    """
-
-    segments: list[Segment] = field(default_factory=list)
-    repeat: bool = False
-
-    @classmethod
-    def sessions(cls, n: int, on_s: float, off_s: float, waveform: str = "triangle", vpp_v: float = 200.0,
-                 drive_hz: float = 100.0) -> "Drive":
-        """``n`` drive sessions of ``on_s`` separated by pauses of ``off_s``."""
-        segs: list[Segment] = []
-        for _ in range(n):
-            segs += [Segment(waveform, vpp_v, drive_hz, on_s), Segment("off", duration_s=off_s)]
-        return cls(segs)
-
-    @classmethod
-    def parse(cls, spec: str) -> "Drive":
-        """``"triangle:200:100:10,off:5,sine:150:120:10"`` (waveform:vpp:hz:duration_s,
-        ``off:duration_s``; a last segment without duration runs forever; a trailing
-        ``,repeat`` loops the schedule).
-
-        >>> d = Drive.parse("triangle:200:100:10,off:5,sine:150:120")
-        >>> [(s.waveform, s.vpp_v, s.drive_hz, s.duration_s) for s in d.segments]
-        [('triangle', 200.0, 100.0, 10.0), ('off', 0.0, 0.0, 5.0), ('sine', 150.0, 120.0, inf)]
-        """
-        parts = [p.strip() for p in spec.split(",") if p.strip()]
-        repeat = bool(parts) and parts[-1] == "repeat"
-        if repeat:
-            parts = parts[:-1]
-        segs = []
-        try:
-            for p in parts:
-                f = p.split(":")
-                if f[0] == "off":
-                    segs.append(Segment("off", 0.0, 0.0, float(f[1]) if len(f) > 1 else math.inf))
-                else:
-                    segs.append(Segment(f[0], float(f[1]), float(f[2]), float(f[3]) if len(f) > 3 else math.inf))
-        except (IndexError, ValueError) as err:
-            raise ValueError(f"bad drive schedule {spec!r}: {err}") from None
-        return cls(segs, repeat)
-
-    @classmethod
-    def constant(cls, waveform: str = "triangle", vpp_v: float = 200.0, drive_hz: float = 100.0,
-                 offset_v: float | None = None) -> "Drive":
-        return cls([Segment(waveform, vpp_v, drive_hz, math.inf, offset_v)])
-
-    def __post_init__(self):
-        if not self.segments:
-            self.segments = [Segment("off")]
-        durs = np.array([s.duration_s for s in self.segments], float)
-        if self.repeat and not np.isfinite(durs).all():
-            raise ValueError("a repeating drive needs finite segment durations")
-        self._ends = np.cumsum(durs)
-        self._starts = np.concatenate([[0.0], self._ends[:-1]])
-        self._period = float(self._ends[-1]) if self.repeat else math.inf
-        seg = self.segments
-        self._code = np.array([WAVEFORMS[s.waveform] for s in seg] + [0])
-        self._vpp0 = np.array([s.vpp_v for s in seg] + [0.0])
-        self._vpp1 = np.array([s.vpp_v if s.vpp_end_v is None else s.vpp_end_v for s in seg] + [0.0])
-        self._f0 = np.array([s.drive_hz for s in seg] + [0.0])
-        self._f1 = np.array([s.drive_hz if s.drive_hz_end is None else s.drive_hz_end for s in seg] + [0.0])
-        self._tied = np.array([s.offset_v is None for s in seg] + [False])
-        self._off0 = np.array([0.0 if s.offset_v is None else s.offset_v for s in seg] + [0.0])
-        self._off1 = np.array([(0.0 if s.offset_v is None else s.offset_v) if s.offset_end_v is None
-                               else s.offset_end_v for s in seg] + [0.0])
-        self._rise = np.array([s.rise_frac for s in seg] + [0.1])
-        self._dur = np.append(durs, math.inf)
-        self._ends_list = [float(e) for e in self._ends]
-        self._starts_ext = np.append(self._starts, self._ends[-1])
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"segments": [dataclasses.asdict(s) for s in self.segments], "repeat": self.repeat}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "Drive":
-        return cls([Segment(**s) for s in d["segments"]], d.get("repeat", False))
-
-    def params_at(self, t_s: float, scale: float = 1.0) -> tuple[int, float, float, float]:
-        """Scalar ``(code, vpp_v, v_dc, drive_hz)`` at one time (the fast thermal path)."""
-        t = t_s % self._period if self.repeat else t_s
-        i = bisect.bisect_right(self._ends_list, t)
-        code = int(self._code[i])
-        if code == 0:
-            return 0, 0.0, 0.0, 0.0
-        dur = float(self._dur[i])
-        frac = (t - float(self._starts_ext[i])) / dur if math.isfinite(dur) else 0.0
-        vpp = (float(self._vpp0[i]) + (float(self._vpp1[i]) - float(self._vpp0[i])) * frac) * scale
-        off = 0.5 * vpp if self._tied[i] else float(self._off0[i]) + (float(self._off1[i]) - float(self._off0[i])) * frac
-        if code == 4:
-            return 4, 0.0, off, 0.0
-        return code, vpp, off, float(self._f0[i]) + (float(self._f1[i]) - float(self._f0[i])) * frac
-
-    def locate(self, t_s: np.ndarray):
-        """Segment index (len(segments) = past the end: off) and local time of each t."""
-        t = np.asarray(t_s, float)
-        if self.repeat:
-            t = np.mod(t, self._period)
-        idx = np.searchsorted(self._ends, t, side="right")
-        local = t - self._starts_ext[idx]
-        return idx, local
-
-    def evaluate(self, t_s: np.ndarray, scale=1.0):
-        """Drive voltage at times ``t_s`` (s since start) with amplitude ``scale``.
-
-        Returns ``(v, v_dc, vpp, drive_hz, phase_cycles_local, code)``; v_dc is the
-        offset (the part that does not cause dielectric loss).
-        """
-        idx, tau = self.locate(t_s)
-        if idx.size and idx[0] == idx[-1] and (idx == idx[0]).all():
-            idx = int(idx[0])   # one segment (the usual case): scalar parameters, cheaper
-        code = self._code[idx]
-        dur = self._dur[idx]
-        fin = np.isfinite(dur)
-        frac = np.where(fin, tau / np.where(fin, dur, 1.0), 0.0)
-        vpp = (self._vpp0[idx] + (self._vpp1[idx] - self._vpp0[idx]) * frac) * scale
-        f0, f1 = self._f0[idx], self._f1[idx]
-        f = f0 + (f1 - f0) * frac
-        # phase = integral of a linearly ramping frequency, restarted at each segment
-        phase = f0 * tau + 0.5 * (f1 - f0) * frac * tau
-        p = phase - np.floor(phase)
-        if np.ndim(code) == 0:
-            if code == 1:
-                shape = 0.5 - np.abs(2.0 * p - 1.0)
-            elif code == 2:
-                shape = -0.5 * np.cos(2.0 * np.pi * p)
-            elif code == 3:
-                shape = np.clip((0.5 - np.abs(2.0 * p - 1.0)) / (2.0 * self._rise[idx]), -0.5, 0.5)
-            else:
-                shape = np.zeros_like(p)
-        else:
-            tri = 0.5 - np.abs(2.0 * p - 1.0)
-            shape = np.where(code == 1, tri,
-                    np.where(code == 2, -0.5 * np.cos(2.0 * np.pi * p),
-                    np.where(code == 3, np.clip(tri / (2.0 * self._rise[idx]), -0.5, 0.5), 0.0)))
-        off = np.where(self._tied[idx], 0.5 * vpp, self._off0[idx] + (self._off1[idx] - self._off0[idx]) * frac)
-        ac = (code >= 1) & (code <= 3)
-        vpp = np.where(ac, vpp, 0.0) * np.ones_like(p)
-        f = np.where(ac, f, 0.0) * np.ones_like(p)
-        v_dc = np.where(code == 0, 0.0, off) * np.ones_like(p)
-        v = v_dc + vpp * shape
-        code = np.broadcast_to(code, p.shape)
-        return v, v_dc, vpp, f, phase, code
-
-
-# --------------------------------------------------------------------------- faults, impacts
-
-@dataclass
-class Fault:
-    """A fault with an onset [s since simulation start].
-
-    kinds and options: ``broken_wire`` (no current from onset, voltage unchanged);
-    ``intermittent_wire`` (dropouts of ``min_ms..max_ms`` at ``rate_hz``); ``insulation_decay``
-    (extra leakage conductance ``g_start_s * 10**((t-onset)/decade_s)``, capped at ``g_max_s``);
-    ``breakdown`` (resistive path ``r_ohm``, default the preset's); ``depolarisation`` (stroke
-    per charge falls to ``floor`` with time constant ``tau_s``, C falls by ``c_drop``);
-    ``wear`` (C and stroke per volt fall ``wear_frac`` per ``wear_cycles`` drive cycles).
-    ``duration_s`` ends a fault (e.g. an intermittent episode); None = permanent.
-    """
-
-    kind: str
-    onset_s: float
-    duration_s: float | None = None
-    rate_hz: float = 2.0
-    min_ms: float = 10.0
-    max_ms: float = 50.0
-    g_start_s: float = 1e-8
-    decade_s: float = 10.0
-    g_max_s: float = 1e-4
-    r_ohm: float | None = None
-    tau_s: float = 3.0
-    floor: float = 0.05
-    c_drop: float = 0.03
-    wear_cycles: float = 20_000.0
-    wear_frac: float = 0.05
-
-    def __post_init__(self):
-        if self.kind not in FAULT_KINDS:
-            raise ValueError(f"fault kind {self.kind!r} is not one of {FAULT_KINDS}")
-
-    def active(self, t_s):
-        t = np.asarray(t_s, float)
-        end = math.inf if self.duration_s is None else self.onset_s + self.duration_s
-        return (t >= self.onset_s) & (t < end)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-
-@dataclass
-class Impact:
-    """A half-sine force pulse at ``t_s`` [s since start], peak ``force_n``, ``duration_s``."""
-
-    t_s: float
-    force_n: float
-    duration_s: float = 1e-3
-
-
-@dataclass
-class Restart:
-    """Driver restart at ``at_s``: output off for ``down_s``, then seq restarts at 0."""
-
-    at_s: float
-    down_s: float = 1.0
-
-
-def force_at(impacts: list[tuple[float, float, float]], t_s: np.ndarray) -> np.ndarray:
-    """Sum of half-sine pulses (t_start_s, force_n, duration_s) at times t_s."""
-    out = np.zeros_like(t_s)
-    for t0, f, d in impacts:
-        x = (t_s - t0) / d
-        m = (x > 0) & (x < 1)
-        if m.any():
-            out[m] += f * np.sin(np.pi * x[m])
-    return out
-
-
-# --------------------------------------------------------------------------- one frame's signals
 
 @dataclass
 class _FrameSignals:
@@ -524,6 +84,12 @@ class _FrameSignals:
     c_fac_s: np.ndarray
     g_heat_s: np.ndarray
     g_bd_s: np.ndarray
+    t_h: np.ndarray | None = None         # the edges' and the samples' times [s]
+    t_s: np.ndarray | None = None
+    v_s: np.ndarray | None = None         # the driver's output at the samples (what the ADC reads)
+    a_fac_s: np.ndarray | None = None     # depolarisation's factor on the stroke and the impact charge
+    scale_h: Any = None                   # the driver's amplitude scale (a scalar when steady)
+    scale_s: Any = None
 
 
 @dataclass
@@ -573,12 +139,6 @@ class SimState:
         return cls(**copy.deepcopy(d))
 
 
-def lab_figures(p: ActuatorParams) -> dict[str, float]:
-    """What a lab measures on the unit (:func:`piezowatch.models.sim.datasheet.lab_figures`)."""
-    from piezowatch.models.sim.datasheet import lab_figures as measure
-
-    return measure(p)
-
 
 def _json_rng_state(state: dict) -> dict:
     return {k: (_json_rng_state(v) if isinstance(v, dict) else int(v) if isinstance(v, (int, np.integer)) else v)
@@ -587,7 +147,7 @@ def _json_rng_state(state: dict) -> dict:
 
 # --------------------------------------------------------------------------- simulator
 
-class Simulator:
+class Simulator(FastPath):
     """Streaming simulation of one actuator; :meth:`next_frame` returns one
     :class:`~piezowatch.ingest.frame.Frame` (voltage, current, optionally displacement).
 
@@ -773,6 +333,35 @@ class Simulator:
             if not (math.isfinite(amplitude_scale) and amplitude_scale >= 0):
                 raise ValueError(f"amplitude_scale must be a finite number >= 0, got {amplitude_scale!r}")
             st.scale_target = float(amplitude_scale)
+        self._restart_if_due()
+        ts = self.t_s
+        te = ts + self.n * self.dt
+        self._report_faults(te)
+        self._dropouts_for(ts, te)
+        self._impacts_for(ts, te)
+        sig = self._frame_signals(ts, te)
+        el = self._electrics_original(sig) if self._original else self._electrics_variant(sig)
+        i_imp, f_s_n = self._impact_current(sig, ts, te)
+        chans, stroke = self._channels(sig, el, i_imp, f_s_n, ts)
+        cyc = float(np.sum(sig.f_s * sig.conn_s)) * sig.dt
+        st.cycles += cyc
+        if self._wear_active(ts):
+            st.wear_cycles += cyc
+        self._accumulate(sig.t_s, el.temp_s, el.c_s, sig.v_s, stroke, el.i_drive, sig.f_s, sig.scale_s,
+                         means={"loss_power_w": el.p_w, "wear_loss_frac": 1.0 - self._wear_factor()})
+        frame = Frame(seq=st.seq, t0_ns=self.frame_t0_ns(st.frame), sample_rate_hz=self.fs, channels=chans)
+        st.temp_c = float(el.temp_end)
+        if el.case_end is not None:
+            st.case_c = float(el.case_end)
+        st.scale = float(sig.scale_h if np.ndim(sig.scale_h) == 0 else sig.scale_h[-1])
+        st.v_act_end_v = float(sig.v_act_h[-1])
+        st.frame += 1
+        st.seq += 1
+        return frame
+
+    def _restart_if_due(self) -> None:
+        """The driver restarts due by now: down for a while (fast-forwarded), then a soft start."""
+        st = self._state
         while st.restarts_done < len(self.restarts) and self.t_s >= self.restarts[st.restarts_done].at_s:
             r = self.restarts[st.restarts_done]
             st.restarts_done += 1
@@ -780,13 +369,11 @@ class Simulator:
             self.fast_forward(r.down_s, drive_off=True)
             st.seq = 0
             st.scale = 0.0   # soft start: the driver ramps its amplitude up from 0 V
-        p, n, dt = self.params, self.n, self.dt
-        ts = self.t_s
-        te = ts + n * dt
-        self._report_faults(te)
-        self._dropouts_for(ts, te)
-        self._impacts_for(ts, te)
 
+    def _frame_signals(self, ts: float, te: float) -> "_FrameSignals":
+        """The driver's output, the faults' factors and the actuator's voltage over the frame
+        starting at ``ts`` (edges and samples)."""
+        st, p, n, dt = self._state, self.params, self.n, self.dt
         k = np.arange(n + 1, dtype=float)
         t_h = ts + (k - 0.5) * dt           # half-sample edges: cell k is [t_h[k], t_h[k+1])
         t_s = ts + k[:-1] * dt
@@ -811,75 +398,58 @@ class Simulator:
         conn_s = conn_h[1:]
         # at the sample instant: the driver's voltage when connected, the held one otherwise
         v_act_s = np.where(conn_s, v_s, 0.5 * (v_act_h[:-1] + v_act_h[1:]))
-        g_heat_s, g_bd_s = g_heat[1:], g_bd[1:]
         c_fac_s = 0.5 * (c_fac[:-1] + c_fac[1:]) * (self._wear_factor() * p.ageing_factor(ts))
-        a_fac_s = 0.5 * (a_fac[:-1] + a_fac[1:])
         v_ac_s = np.where(conn_s, v_act_s - vdc_s, 0.0)
+        return _FrameSignals(n, dt, k, v_act_h, v_act_s, v_ac_s, vpp_all[:n + 1], vpp_s, vdc_s, f_s, conn_s,
+                             c_fac_s, g_heat[1:], g_bd[1:], t_h=t_h, t_s=t_s, v_s=v_s,
+                             a_fac_s=0.5 * (a_fac[:-1] + a_fac[1:]), scale_h=scale_h, scale_s=scale_s)
 
-        sig = _FrameSignals(n, dt, k, v_act_h, v_act_s, v_ac_s, vpp_all[:n + 1], vpp_s, vdc_s, f_s, conn_s, c_fac_s,
-                            g_heat_s, g_bd_s)
-        el = self._electrics_original(sig) if self._original else self._electrics_variant(sig)
-        temp_s, c_s, i_drive = el.temp_s, el.c_s, el.i_drive
-        # impacts: direct-effect charge d_eff * F, as current through the voltage driver
-        if st.impacts:
-            f_h = force_at(st.impacts, t_h)
-            i_imp = np.where(conn_s, p.d_eff_c_per_n * a_fac_s * np.diff(f_h) / dt, 0.0)
-            f_s_n = 0.5 * (f_h[:-1] + f_h[1:])
-            for t0, fn, d in st.impacts:
-                if ts <= t0 < te:
-                    self.truth["impacts"].append({
-                        "t_ns": self._ns(t0), "force_n": fn, "duration_s": d,
-                        "charge_c": p.d_eff_c_per_n * fn * float(np.interp(t0, t_s, a_fac_s)),
-                        "peak_a": p.d_eff_c_per_n * fn * math.pi / d * float(np.interp(t0, t_s, a_fac_s))})
-            st.impacts = [i for i in st.impacts if i[0] + i[2] > te]
-        else:
-            i_imp = 0.0
-            f_s_n = None
-        i_true = i_drive + i_imp
+    def _impact_current(self, sig: "_FrameSignals", ts: float, te: float):
+        """(current, force at the samples or None) of the impacts: the direct-effect charge
+        d_eff * F flows as a current through the voltage driver. Records those starting now."""
+        st, p = self._state, self.params
+        if not st.impacts:
+            return 0.0, None
+        f_h = force_at(st.impacts, sig.t_h)
+        i_imp = np.where(sig.conn_s, p.d_eff_c_per_n * sig.a_fac_s * np.diff(f_h) / sig.dt, 0.0)
+        for t0, fn, d in st.impacts:
+            if ts <= t0 < te:
+                a_fac = float(np.interp(t0, sig.t_s, sig.a_fac_s))
+                self.truth["impacts"].append({
+                    "t_ns": self._ns(t0), "force_n": fn, "duration_s": d,
+                    "charge_c": p.d_eff_c_per_n * fn * a_fac,
+                    "peak_a": p.d_eff_c_per_n * fn * math.pi / d * a_fac})
+        st.impacts = [i for i in st.impacts if i[0] + i[2] > te]
+        return i_imp, 0.5 * (f_h[:-1] + f_h[1:])
 
+    def _channels(self, sig: "_FrameSignals", el: "_Electrics", i_imp, f_s_n, ts: float):
+        """(the frame's channels as the ADC gives them, the true stroke at the samples)."""
+        p, n = self.params, self.n
         chans = {}
         # ADC: voltage is the driver's output (measured even with a broken wire)
-        chans["voltage"] = self._adc(v_s, p.noise_v, p.v_full_scale_v)
+        chans["voltage"] = self._adc(sig.v_s, p.noise_v, p.v_full_scale_v)
         mains = 0.0
         if p.mains_a:
-            frame_ns = self.frame_t0_ns(st.frame)
+            frame_ns = self.frame_t0_ns(self._state.frame)
             per_ns = int(round(1e9 / p.mains_hz))
             ph0 = (frame_ns % per_ns) / per_ns          # integer maths: no float loss at 1e18 ns
-            mains = p.mains_a * np.sin(2 * np.pi * (ph0 + (t_s - ts) * p.mains_hz))
-        chans["current"] = self._adc(i_true + mains, p.noise_a, p.i_full_scale_a)
-        if el.charge_s is None:
-            stroke = p.stroke_per_charge_at(temp_s) * a_fac_s * c_s * v_act_s
-        else:
-            stroke = p.stroke_per_charge_at(temp_s) * a_fac_s * el.spc_factor * el.charge_s
-        disp = stroke + p.length_m * p.thermal_expansion_per_c * (temp_s - p.ambient_c)
+            mains = p.mains_a * np.sin(2 * np.pi * (ph0 + (sig.t_s - ts) * p.mains_hz))
+        chans["current"] = self._adc(el.i_drive + i_imp + mains, p.noise_a, p.i_full_scale_a)
+        spc = p.stroke_per_charge_at(el.temp_s) * sig.a_fac_s
+        stroke = spc * el.c_s * sig.v_act_s if el.charge_s is None else spc * el.spc_factor * el.charge_s
+        disp = stroke + p.length_m * p.thermal_expansion_per_c * (el.temp_s - p.ambient_c)
         if f_s_n is not None:
             disp = disp - f_s_n / p.stiffness_n_per_m
         if self.temperature_channel:
             noise = self._rng["noise"].standard_normal(n) * self.noise_temp_c if self.noise_temp_c else 0.0
-            surface = temp_s if el.case_s is None else el.case_s      # a sensor on the case (two-pole)
+            surface = el.temp_s if el.case_s is None else el.case_s      # a sensor on the case (two-pole)
             chans["temperature"] = (surface + noise).astype(np.float32)
         if self.force_channel:
             chans["force"] = (np.zeros(n) if f_s_n is None else f_s_n).astype(np.float32)
         if self.displacement:
             noise = self._rng["noise"].standard_normal(n) * p.noise_m if p.noise_m else 0.0
             chans["displacement"] = (disp + noise).astype(np.float32)
-
-        # bookkeeping
-        cyc = float(np.sum(f_s * conn_s)) * dt
-        st.cycles += cyc
-        if self._wear_active(ts):
-            st.wear_cycles += cyc
-        self._accumulate(t_s, temp_s, c_s, v_s, stroke, i_drive, f_s, scale_s,
-                         means={"loss_power_w": el.p_w, "wear_loss_frac": 1.0 - self._wear_factor()})
-        frame = Frame(seq=st.seq, t0_ns=self.frame_t0_ns(st.frame), sample_rate_hz=self.fs, channels=chans)
-        st.temp_c = float(el.temp_end)
-        if el.case_end is not None:
-            st.case_c = float(el.case_end)
-        st.scale = float(scale_h if np.ndim(scale_h) == 0 else scale_h[-1])
-        st.v_act_end_v = float(v_act_h[-1])
-        st.frame += 1
-        st.seq += 1
-        return frame
+        return chans, stroke
 
     def _electrics_original(self, sig: "_FrameSignals") -> "_Electrics":
         """The original laws: effective C(T, Vpp), in-phase loss conductance, one pole."""
@@ -1037,151 +607,6 @@ class Simulator:
         d["drive"] = self.drive.to_dict()
         d["cycles"] = self._state.cycles
         return d
-
-    # -- fast path -----------------------------------------------------------
-    def _fault_scalar(self, t: float):
-        """Scalar twin of :meth:`_fault_factors` for the fast path."""
-        conn, g_heat, c_fac, a_fac = True, 0.0, 1.0, 1.0
-        for f in self.faults:
-            end = math.inf if f.duration_s is None else f.onset_s + f.duration_s
-            if not (f.onset_s <= t < end):
-                continue
-            if f.kind == "broken_wire":
-                conn = False
-            elif f.kind == "insulation_decay":
-                g_heat += min(f.g_start_s * 10.0 ** ((t - f.onset_s) / f.decade_s), f.g_max_s)
-            elif f.kind == "depolarisation":
-                x = 1.0 - math.exp(-(t - f.onset_s) / f.tau_s)
-                a_fac *= 1.0 - (1.0 - f.floor) * x
-                c_fac *= 1.0 - f.c_drop * x
-        return conn, g_heat, c_fac, a_fac
-
-    def fast_forward(self, duration_s: float, drive_off: bool = False, step_s: float | None = None) -> None:
-        """Advance whole frames without generating samples: thermal model, wear cycles,
-        faults and truth windows only (no noise, no impacts, no dropouts). Used to reach
-        thermal steady state (tens of minutes) quickly; seq advances by the frames skipped.
-        With the original laws the loss power uses the waveform's analytic mean square
-        (triangle Vpp^2/12, sine Vpp^2/8, trapezoid Vpp^2 (1/4 - rise_frac/3)), so it
-        matches the sample-level path to well under 1 %; with any other law one drive
-        period's periodic steady state (:func:`.laws.periodic_cycle`). Scalar maths per
-        step of ``step_s`` (default max(truth window, min(2 s, tau/100))).
-        """
-        st, p = self._state, self.params
-        frames = int(round(duration_s / self.frame_s))
-        if frames <= 0:
-            return
-        step = step_s or max(self.window_ns / 1e9, min(2.0, p.thermal_tau_s / 100.0))
-        per = max(1, int(round(step / self.frame_s)))
-        done = 0
-        conn = True
-        while done < frames:
-            k = min(per, frames - done)
-            ts = self.t_s
-            h = k * self.frame_s
-            tm = ts + 0.5 * h
-            self._report_faults(ts + h)
-            scale = st.scale_target
-            if drive_off:
-                code, vpp, vdc, f = 0, 0.0, 0.0, 0.0
-            else:
-                code, vpp, vdc, f = self.drive.params_at(tm, scale)
-            conn, g_heat, c_fac, a_fac = self._fault_scalar(tm)
-            conn = conn and not drive_off
-            c_fac *= self._wear_factor() * p.ageing_factor(ts)
-            # trapezoid with edge fraction r of the period: mean square (1/4 - r/3) Vpp^2 and
-            # edges r/f long (was a flat 1/10 and the triangle's Ipp: under half the heating
-            # and a fifth of the Ipp of the sample path for r = 0.1); a triangle is r = 1/2
-            rise = float(self.drive._rise[int(self.drive.locate(np.array([tm]))[0][0])]) if code == 3 else 0.5
-            ms_ac = (0.25 - rise / 3.0) * vpp ** 2 if code == 3 else _SHAPE_MS[code] * vpp ** 2
-            if self._original:
-                temp0 = st.temp_c
-                c = float(p.capacitance_at(temp0, vpp, c_fac))
-                g_loss = p.tan_delta * 2 * math.pi * f * c
-                p_w = (g_loss * ms_ac + (float(p.g_leak_at(temp0)) + g_heat) * (ms_ac + vdc ** 2)) if conn else 0.0
-                t_ss = p.ambient_c + p_w * p.r_th_k_per_w
-                temp1 = t_ss + (temp0 - t_ss) * math.exp(-h / p.thermal_tau_s)
-                tmid = t_ss + (temp0 - t_ss) * math.exp(-0.5 * h / p.thermal_tau_s)
-                c_mid = float(p.capacitance_at(tmid, vpp, c_fac))
-                stroke_pp = float(p.stroke_per_charge_at(tmid)) * a_fac * c_mid * vpp * conn
-                w = 2 * math.pi * f * c_mid * vpp
-                ipp = (math.hypot(w, p.tan_delta * w) if code == 2 else
-                       2 * c_mid * vpp * f * (1 / rise + math.pi * p.tan_delta)) * conn
-            else:
-                p_w, temp1, tmid, c_mid, stroke_pp, ipp = self._fast_step_variant(
-                    code, rise, vpp, vdc, f, conn, c_fac, a_fac, g_heat, h)
-            win = (int(round(tm * 1e9))) // self.window_ns
-            n_w = float(k * self.n)
-            self._acc_add(win, n_w, n_w * tmid, n_w * c_mid, n_w * f, n_w * scale, vdc - 0.5 * vpp,
-                          vdc + 0.5 * vpp, 0.0, stroke_pp, -0.5 * ipp, 0.5 * ipp,
-                          {"loss_power_w": p_w, "wear_loss_frac": 1.0 - self._wear_factor()})
-            cyc = f * conn * h
-            st.cycles += cyc
-            if self._wear_active(ts):
-                st.wear_cycles += cyc
-            st.temp_c = float(temp1)
-            st.scale = st.scale_target
-            st.frame += k
-            st.seq += k
-            done += k
-        if drive_off:
-            st.v_act_end_v = 0.0  # the driver's output stage discharges the actuator when off
-        elif conn:
-            v_end, *_ = self.drive.evaluate(np.array([self.t_s - 0.5 * self.dt]), st.scale)
-            st.v_act_end_v = float(v_end[0])
-        # disconnected: the actuator holds its charge (leakage neglected)
-        if p.loss_law == "relaxation":
-            self._settle_relaxation(drive_off or not conn)
-
-    def _fast_step_variant(self, code, rise, vpp, vdc, f, conn, c_fac, a_fac, g_heat, h):
-        """One fast-path step under any law combination: (loss power, core temperature at
-        the end and the middle, C, stroke and Ipp at the middle); advances the case."""
-        p, st = self.params, self._state
-        tan_f, spc_f = laws.wear_effects(p, 1.0 - self._wear_factor())
-        g_res = float(p.g_leak_at(st.temp_c)) + g_heat
-
-        def cycle(temp):
-            c_factor = (1.0 + p.alpha_c_per_c * (temp - T_REF_C)) * c_fac
-            if 1 <= code <= 3 and vpp > 0.0 and f > 0.0:
-                return laws.periodic_cycle(p, code, rise, vpp, vdc, f, temp, c_factor, tan_f, g_res)
-            c_dc = c_factor * float(laws.chord_capacitance(p, 0.0, vdc))
-            if p.loss_law == "relaxation":
-                c_dc *= float(laws.storage_factor(p.tan_delta * tan_f, 0.0))
-            return laws.Cycle(g_res * vdc ** 2, 0.0, 0.0, c_dc)
-
-        start = cycle(st.temp_c)
-        p_w = start.loss_power_w if conn else 0.0
-        if self._two_pole is None:
-            t_ss = p.ambient_c + p_w * p.r_th_k_per_w
-            temp1 = t_ss + (st.temp_c - t_ss) * math.exp(-h / p.thermal_tau_s)
-            tmid = t_ss + (st.temp_c - t_ss) * math.exp(-0.5 * h / p.thermal_tau_s)
-        else:
-            rise0 = (st.temp_c - p.ambient_c, st.case_c - p.ambient_c)
-            core, case = self._two_pole.step(rise0, p_w, h)
-            tmid = p.ambient_c + self._two_pole.step(rise0, p_w, 0.5 * h)[0]
-            temp1 = p.ambient_c + core
-            st.case_c = p.ambient_c + case
-        # the middle of the step: the start's cycle scaled by the permittivity (all but the
-        # leakage and the relaxation time are linear in it; a step is far shorter than tau)
-        k = (1.0 + p.alpha_c_per_c * (tmid - T_REF_C)) / (1.0 + p.alpha_c_per_c * (st.temp_c - T_REF_C))
-        stroke_pp = float(p.stroke_per_charge_at(tmid)) * a_fac * spc_f * start.charge_pp_c * k * conn
-        return p_w, temp1, tmid, start.capacitance_f * k, stroke_pp, start.ipp_a * k * conn
-
-    def _settle_relaxation(self, at_rest: bool) -> None:
-        """After a fast-forward: the relaxation state the drive's last periods leave (a few
-        relaxation times of it, sampled), or the relaxed state at a held or zero voltage."""
-        p, st = self.params, self._state
-        tau = laws.relax_tau_s(p, st.temp_c)
-        te = self.t_s - 0.5 * self.dt                                 # the last edge
-        _, _, vpp_end, f_end, _, _ = self.drive.evaluate(np.array([te]), st.scale)
-        if at_rest or f_end[0] <= 0.0:
-            st.relax_z = st.relax_q0 = float(laws.charge(p, st.v_act_end_v, vpp_end[0]))
-            return
-        m = int(min(math.ceil(max(10.0 * tau, 2.0 / f_end[0]) / self.dt), 400_000))
-        t = te - np.arange(m, -1, -1) * self.dt
-        v, _, vpp, *_ = self.drive.evaluate(t, st.scale)
-        q0 = laws.charge(p, v, vpp)
-        z = laws.relax_filter(q0[1:], float(q0[0]), float(q0[0]), tau, self.dt)
-        st.relax_z, st.relax_q0 = float(z[-1]), float(q0[-1])
 
 
 _MEAN_KEYS = ("loss_power_w", "wear_loss_frac")   # the true heat and the true C loss by wear
