@@ -2,8 +2,9 @@
 
 floor    = read the MCAP and decode every frame, nothing else (one process);
 pipeline = `piezowatch forensics` on the same recording (every stage), in one
-           process (``--jobs 1``) and as the CLI runs it by default, one worker
-           process per core sharing the actuators (``--jobs N``).
+           process (``--jobs 1``) and as the CLI runs it by default
+           (``forensics.default_jobs`` of the file: worker processes sharing the actuators).
+bench/matrix.py runs the same on recordings of many shapes; this one also compares memory.
 
 Each measurement runs in its own process so peak RSS is its own; the floor
 and the pipelines run in rounds, interleaved, and the fastest run of each
@@ -49,11 +50,11 @@ def make_recording(path: Path, actuators: int, seconds: float, fs: float = 20_00
 def measure(kind: str, path: str) -> dict:
     from piezowatch.ingest import mcap_io
     from piezowatch.ingest.frame import FrameError, decode
-    from piezowatch.models.jit import compile_all
     from piezowatch.monitor.forensics import default_jobs, run_forensics
+    from piezowatch.monitor.pipeline import import_stages
     start = time.perf_counter()
     if kind != "floor":
-        compile_all()
+        import_stages()
     import_s = time.perf_counter() - start
     start = time.perf_counter()
     samples = rejected = 0
@@ -65,7 +66,7 @@ def measure(kind: str, path: str) -> dict:
                 except FrameError:
                     rejected += 1  # the simulator writes none; counted so a codec change shows
     else:
-        jobs = 1 if kind == "pipeline" else default_jobs()
+        jobs = 1 if kind == "pipeline" else default_jobs([Path(path)])
         with tempfile.TemporaryDirectory() as out:
             _, report = run_forensics([path], out, jobs=jobs)
         samples = sum(a["samples"] for a in report["actuators"].values())

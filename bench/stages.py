@@ -2,9 +2,12 @@
 
 Runs the forensics pipeline in this process on the bench fleet's recording
 (``models.sim.bench_fleet``), times every stage of every window, and prints
-milliseconds per 0.5 s window and each as a multiple of the floor (reading
-the MCAP and decoding the same frames, measured in the same run). The budget
-of the whole pipeline is 3x the floor; this says which stage spends it.
+milliseconds per 0.5 s window, each as a multiple of the floor (reading the
+MCAP and decoding the same frames, measured in the same run) and as its share
+of the whole pipeline (features, state, insulation, stroke, faults, wear,
+impacts, compensation, rules; the rest is ingest, windowing and the report).
+The budget of the whole pipeline is 3x the floor; this says which stage spends
+it, and a stage over a tenth of it is the only place a compiled kernel may go.
 
 Times are this process's CPU time (everything here runs in it), so a busy
 neighbour on a shared machine moves them less than wall time; the floor and
@@ -21,9 +24,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from rich.console import Console
+from rich.table import Table
 from run import make_recording
 
 clock = time.process_time
+KERNEL_SHARE = 0.10   # DEVELOPERS.md: a compiled kernel only for a stage over a tenth of the pipeline
 
 
 def main() -> None:
@@ -48,10 +54,11 @@ def main() -> None:
             if not getattr(st, "_timed", False):
                 inner = st.process
 
-                def process(window, record, ctx, inner=inner, name=st.name):
+                def process(window, inputs, ctx, inner=inner, name=st.name):
                     t = clock()
-                    inner(window, record, ctx)
+                    product = inner(window, inputs, ctx)
                     cost[name] += clock() - t
+                    return product
                 st.process, st._timed = process, True
         return run_stages(self, w)
 
@@ -78,14 +85,19 @@ def main() -> None:
     floor = best.pop("floor") / windows
     total = best.pop("total") / windows
     rest = best.pop("ingest+windows+report+floor") / windows
-    print(f"{args.actuators} actuators x {args.seconds:g} s, {windows} windows, one process, "
-          f"CPU time, fastest of {max(1, args.repeat)}")
-    print(f"{'floor (read + decode)':28s} {floor * 1e3:6.3f} ms/window   1.00 x")
+    table = Table(title=f"{args.actuators} actuators x {args.seconds:g} s, {windows} windows of 0.5 s, one "
+                        f"process, CPU time, fastest of {max(1, args.repeat)}; a stage over "
+                        f"{KERNEL_SHARE:.0%} of the pipeline is where a compiled kernel may pay")
+    for col in ("stage", "ms/window", "x floor", "share of pipeline"):
+        table.add_column(col, justify="left" if col == "stage" else "right")
+    table.add_row("floor (read + decode)", f"{floor * 1e3:.3f}", "1.00", "")
     for name, s in sorted(best.items(), key=lambda kv: -kv[1]):
-        print(f"{name:28s} {s / windows * 1e3:6.3f} ms/window {s / windows / floor:6.2f} x")
-    print(f"{'ingest+windows+report+floor':28s} {rest * 1e3:6.3f} ms/window {rest / floor:6.2f} x")
-    print(f"{'whole pipeline':28s} {total * 1e3:6.3f} ms/window {total / floor:6.2f} x   (budget 3x)")
-
+        share = s / windows / total
+        table.add_row(name, f"{s / windows * 1e3:.3f}", f"{s / windows / floor:.2f}",
+                      f"{share:.1%}" + (" >" if share > KERNEL_SHARE else ""))
+    table.add_row("ingest+windows+report+floor", f"{rest * 1e3:.3f}", f"{rest / floor:.2f}", f"{rest / total:.1%}")
+    table.add_row("whole pipeline", f"{total * 1e3:.3f}", f"{total / floor:.2f} (budget 3)", "100%")
+    Console(width=160).print(table)
 
 if __name__ == "__main__":
     main()

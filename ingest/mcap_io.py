@@ -439,8 +439,8 @@ class _Channels(dict):
                 pass  # no usable summary: the message stays unknown and counted
         return self.get(cid)
 
-    def _from_summary(self, fd: int) -> None:
-        footer_at = self._size - 8 - _FOOTER_BYTES
+    def _from_summary(self, fd: int, size: int | None = None) -> None:
+        footer_at = (self._size if size is None else size) - 8 - _FOOTER_BYTES
         tail = os.pread(fd, _FOOTER_BYTES + 8, footer_at)
         if len(tail) != _FOOTER_BYTES + 8 or tail[-8:] != MAGIC or tail[0] != Opcode.FOOTER:
             return
@@ -455,6 +455,47 @@ class _Channels(dict):
                 body = os.pread(fd, length, pos + 9)
                 self.define(body, 0, length, replace=False)
             pos += 9 + length
+
+
+def recorded_keys(path: str | os.PathLike, max_records: int = 1 << 20) -> set[str] | None:
+    """The key expressions of a recording's channels, without reading its messages: from
+    the summary, or else from the Channel records between the chunks (this writer's, which
+    puts them there); None when neither has any (unreadable, damaged, or channels only
+    inside chunks with no summary).
+
+    >>> import os, tempfile
+    >>> path = os.path.join(tempfile.mkdtemp(), "rec.mcap")
+    >>> with RecordingWriter(path) as w:
+    ...     w.write_iv("piezo/s1/a1/iv", b"PZIV...", 10, 11)
+    ...     w.write_json("piezo/s1/a1/meta", {}, 12, 13)
+    >>> sorted(recorded_keys(path))
+    ['piezo/s1/a1/iv', 'piezo/s1/a1/meta']
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+    channels = _Channels()
+    try:
+        size = os.fstat(fd).st_size
+        channels._from_summary(fd, size)
+        pos = 8 if not channels and os.pread(fd, 8, 0) == MAGIC else size
+        for _ in range(max_records):   # no summary: a skim of the top-level record headers
+            head = os.pread(fd, 9, pos)
+            if len(head) < 9:
+                break
+            op, length = _REC.unpack_from(head, 0)
+            if (op not in _KNOWN_OPCODES and op < 0x80) or pos + 9 + length > size or op in (
+                    Opcode.MESSAGE, Opcode.DATA_END, Opcode.FOOTER):
+                break
+            if op == Opcode.CHANNEL and length < 1 << 20:
+                channels.define(os.pread(fd, length, pos + 9), 0, length)
+            pos += 9 + length
+    except (OSError, struct.error, ValueError, UnicodeDecodeError):
+        pass
+    finally:
+        os.close(fd)
+    return {key for _topic, key, _encoding in channels.values()} or None
 
 
 def _records(buf: bytes, pos: int, end: int, channels: _Channels, report: ReadReport) -> Iterator[Message]:

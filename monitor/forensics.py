@@ -15,7 +15,8 @@ dealt to it (the k-th actuator whose channel appears goes to worker k mod
 jobs: every worker deals the same way without talking to the others; the
 others' messages are counted, not copied out of their chunks). Each actuator
 sees exactly the messages, in exactly the order, of a single-process run,
-so the report is the same; the CLI uses one worker per available core.
+so the report is the same; the CLI uses one worker per available core, no more than
+the recordings have actuators, and one for a short recording (:func:`default_jobs`).
 Worker 0 is the calling process itself, so only ``jobs - 1`` are forked.
 Every worker walks every chunk (a chunk holds all actuators' messages), but
 each chunk is inflated by one of them and copied by the others from memory
@@ -157,14 +158,16 @@ class Forensics:
 
 
 def run_forensics(paths: list[str], out_dir: str | os.PathLike, progress: bool = False,
-                  fleet: Fleet | None = None, jobs: int = 1) -> tuple[int, dict[str, Any]]:
+                  fleet: Fleet | None = None, jobs: int | None = 1) -> tuple[int, dict[str, Any]]:
     """Analyse the recordings; write the reports; return (exit status, report).
 
     ``jobs`` > 1 shares the actuators among that many worker processes (module
-    docstring); the report is the same as with one.
+    docstring); the report is the same as with one. None: :func:`default_jobs` of the inputs.
     """
     out = ensure_writable_dir(out_dir)   # before any input is read: a bad --out fails at once
     files, missing = mcap_io.expand_inputs(paths)
+    if jobs is None:
+        jobs = default_jobs(files)
     inputs: list[dict[str, Any]] = [{"path": str(p), "messages": 0, "corrupt_records": 0,
                                      "cut_short": False, "error": err} for p, err in missing]
     bar = _progress(progress, sum(f.stat().st_size for f in files))
@@ -278,13 +281,40 @@ def _run_workers(files: list[Path], fleet: Fleet | None, jobs: int, bar: "_progr
     return read, report
 
 
-def default_jobs() -> int:
-    """One worker per core this process may run on, at most 8."""
+# Each worker past the first forks, walks every chunk of the inputs and sends its share back:
+# it pays for itself on this much recording (the bench's matrix, bench/matrix.py, finds
+# where --jobs 2 stops losing to --jobs 1).
+MIN_BYTES_PER_JOB = 16 << 20
+
+
+def default_jobs(files: list[Path] | None = None) -> int:
+    """Worker processes for ``files``: one per core this process may run on, at most 8, no
+    more than the recordings have actuators (a worker with none walks the inputs for
+    nothing), and one per :data:`MIN_BYTES_PER_JOB` of recording (a short file is read
+    before a worker would pay for itself). Without ``files``, the cores alone."""
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         cores = os.cpu_count() or 1
-    return max(1, min(cores, 8))
+    jobs = max(1, min(cores, 8))
+    if files is None:
+        return jobs
+    size = sum(f.stat().st_size for f in files if f.is_file())
+    jobs = min(jobs, max(1, size // MIN_BYTES_PER_JOB))
+    actuators = _recorded_actuators(files)
+    return jobs if actuators is None else max(1, min(jobs, actuators))
+
+
+def _recorded_actuators(files: list[Path]) -> int | None:
+    """How many actuators the recordings' IV channels name; None when a file's channels
+    cannot be known without reading it."""
+    found = set()
+    for f in files:
+        keys = mcap_io.recorded_keys(f)
+        if keys is None:
+            return None
+        found |= {where[:2] for where in map(split_topic, keys) if where is not None and where[2] == "iv"}
+    return len(found)
 
 
 def exit_status(inputs: list[dict[str, Any]]) -> int:
@@ -327,7 +357,8 @@ class _progress:
               help="Monitor configuration (actuator defaults, models and rules sections).")
 @click.option("--progress/--no-progress", default=None, help="Progress bar (default: when stderr is a terminal).")
 @click.option("--jobs", "-j", type=click.IntRange(min=1), default=None,
-              help="Worker processes sharing the actuators (default: one per available core, at most 8).")
+              help="Worker processes sharing the actuators (default: one per available core, at most 8, "
+                   "no more than the recordings have actuators, and one for a short recording).")
 def forensics_cmd(paths: tuple[str, ...], out_dir: str, config_path: str | None, progress: bool | None,
                   jobs: int | None) -> None:
     """Analyse MCAP recordings (files, globs, folders) offline."""
@@ -346,7 +377,7 @@ def forensics_cmd(paths: tuple[str, ...], out_dir: str, config_path: str | None,
         click.echo(f"piezowatch forensics: --out {err}", err=True)
         sys.exit(exit_codes.CANT_CREATE)
     status, report = run_forensics(list(paths), out_dir, sys.stderr.isatty() if progress is None else progress, fleet,
-                                   default_jobs() if jobs is None else jobs)
+                                   jobs)
     n_act = len(report["actuators"])
     frames = sum(a["frames"] for a in report["actuators"].values())
     bad = sum(a["bad_frames"] for a in report["actuators"].values())
