@@ -18,7 +18,8 @@ dealt to it (the k-th actuator whose channel appears goes to worker k mod
 jobs: every worker deals the same way without talking to the others; the
 others' messages are counted, not copied out of their chunks). Each actuator
 sees exactly the messages, in exactly the order, of a single-process run,
-so the report is the same; the CLI uses one worker per available core.
+so the report is the same; the CLI uses one worker per available core, no more than
+the recordings have actuators, and one for a short recording (:func:`default_jobs`).
 Worker 0 is the calling process itself, so only ``jobs - 1`` are forked.
 Every worker walks every chunk (a chunk holds all actuators' messages), but
 each chunk is inflated by one of them and copied by the others from memory
@@ -29,24 +30,24 @@ from __future__ import annotations
 
 import functools
 import logging
-import multiprocessing
 import os
 import traceback
 from dataclasses import dataclass, field
-from multiprocessing.connection import wait as wait_for
 from pathlib import Path
-from typing import Any, Iterable
+from typing import TYPE_CHECKING, Any, Iterable
 
 import orjson
 
 from piezowatch.ingest import mcap_io
 from piezowatch.ingest.keys import valid_name
-from piezowatch.ingest.mcap_share import ChunkShare
 from piezowatch.monitor import html_report
 from piezowatch.monitor.pipeline import Fleet, Output, import_stages, parse_meta
 from piezowatch.monitor import exit_codes
 from piezowatch.monitor.report import ActuatorReport, ensure_writable_dir, unify_series, write_atomic_many
 from piezowatch.monitor.selection import Selection
+
+if TYPE_CHECKING:   # imported where workers are started: a run of one process never needs them
+    from piezowatch.ingest.mcap_share import ChunkShare
 
 EXIT_OK, EXIT_NOTHING_READ, EXIT_PARTIAL = exit_codes.OK, exit_codes.NOTHING_READ, exit_codes.PARTIAL
 
@@ -203,12 +204,12 @@ Part = tuple[list[dict[str, Any]], dict[str, Any], dict[str, list[dict[str, Any]
 
 
 def run_forensics(paths: list[str], out_dir: str | os.PathLike, progress: bool = False,
-                  fleet: Fleet | None = None, jobs: int = 1, *, selection: Selection | None = None,
+                  fleet: Fleet | None = None, jobs: int | None = 1, *, selection: Selection | None = None,
                   export: str | None = None, mcap_out: str | os.PathLike | None = None,
                   scheduler: str | None = None) -> tuple[int, dict[str, Any]]:
     """Analyse the recordings; write the reports; return (exit status, report).
 
-    ``jobs`` > 1 shares the actuators among that many worker processes (module
+    ``jobs`` > 1 shares the actuators (None: :func:`default_jobs` for the files found) among that many worker processes (module
     docstring), ``scheduler`` (a Dask scheduler's address) among a Dask cluster's workers
     (:mod:`piezowatch.monitor.cluster`); the report is the same as with one process.
     ``selection``: the actuators and time span analysed. ``export`` (``"parquet"`` or
@@ -218,6 +219,8 @@ def run_forensics(paths: list[str], out_dir: str | os.PathLike, progress: bool =
     out = ensure_writable_dir(out_dir)   # before any input is read: a bad --out fails at once
     job = Job(fleet, selection or Selection(), keep_transitions=mcap_out is not None)
     files, missing = mcap_io.expand_inputs(paths)
+    if jobs is None:
+        jobs = default_jobs(files)
     inputs: list[dict[str, Any]] = [{"path": str(p), "messages": 0, "corrupt_records": 0,
                                      "cut_short": False, "error": err} for p, err in missing]
     bar = Progress(progress, sum(f.stat().st_size for f in files))
@@ -228,7 +231,7 @@ def run_forensics(paths: list[str], out_dir: str | os.PathLike, progress: bool =
         if scheduler is not None and files:
             from piezowatch.monitor import cluster
             read, report, transitions = cluster.run(files, job, scheduler, bar)
-        elif jobs > 1 and files and "fork" in multiprocessing.get_all_start_methods():
+        elif jobs > 1 and files and _can_fork():
             read, report, transitions = _run_workers(files, job, jobs, bar, forked)
         else:
             read, report, transitions = _analyse(files, job, 0, 1, bar.advance)
@@ -249,6 +252,11 @@ def run_forensics(paths: list[str], out_dir: str | os.PathLike, progress: bool =
             if p.is_alive():
                 p.kill()
     return exit_status(inputs), report
+
+
+def _can_fork() -> bool:
+    import multiprocessing
+    return "fork" in multiprocessing.get_all_start_methods()
 
 
 def _write_outputs(out: Path, report: dict[str, Any], bar: "Progress", export: str | None) -> None:
@@ -312,6 +320,11 @@ def merge_parts(first: Part, others: Iterable[Part]) -> Part:
 def _run_workers(files: list[Path], job: Job, jobs: int, bar: "Progress", procs: list[Any]) -> Part:
     """Worker 0 is this process (it drives the progress bar); workers 1.. are forked, appended
     to ``procs`` for the caller to reap."""
+    import multiprocessing
+    from multiprocessing.connection import wait as wait_for
+
+    from piezowatch.ingest.mcap_share import ChunkShare
+
     ctx = multiprocessing.get_context("fork")   # the fleet (config, defaults) is inherited, not pickled
     import_stages()   # the stage modules imported once, shared by the forks
     # Each chunk inflated by one worker, taken by the others (every worker walks every chunk).
@@ -350,13 +363,40 @@ def _run_workers(files: list[Path], job: Job, jobs: int, bar: "Progress", procs:
     return merge_parts(mine, (results[k][1] for k in range(len(conns))))
 
 
-def default_jobs() -> int:
-    """One worker per core this process may run on, at most 8."""
+# Each worker past the first forks, walks every chunk of the inputs and sends its share back:
+# it pays for itself on this much recording (the bench's matrix, bench/matrix.py, finds
+# where --jobs 2 stops losing to --jobs 1).
+MIN_BYTES_PER_JOB = 16 << 20
+
+
+def default_jobs(files: list[Path] | None = None) -> int:
+    """Worker processes for ``files``: one per core this process may run on, at most 8, no
+    more than the recordings have actuators (a worker with none walks the inputs for
+    nothing), and one per :data:`MIN_BYTES_PER_JOB` of recording (a short file is read
+    before a worker would pay for itself). Without ``files``, the cores alone."""
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         cores = os.cpu_count() or 1
-    return max(1, min(cores, 8))
+    jobs = max(1, min(cores, 8))
+    if files is None:
+        return jobs
+    size = sum(f.stat().st_size for f in files if f.is_file())
+    jobs = min(jobs, max(1, size // MIN_BYTES_PER_JOB))
+    actuators = _recorded_actuators(files)
+    return jobs if actuators is None else max(1, min(jobs, actuators))
+
+
+def _recorded_actuators(files: list[Path]) -> int | None:
+    """How many actuators the recordings' IV channels name; None when a file's channels
+    cannot be known without reading it."""
+    found = set()
+    for f in files:
+        keys = mcap_io.recorded_keys(f)
+        if keys is None:
+            return None
+        found |= {where[:2] for where in map(split_topic, keys) if where is not None and where[2] == "iv"}
+    return len(found)
 
 
 def exit_status(inputs: list[dict[str, Any]]) -> int:

@@ -17,7 +17,7 @@ from typing import Any
 import click
 
 from piezowatch.monitor import exit_codes, summary
-from piezowatch.monitor.forensics import default_jobs, run_forensics
+from piezowatch.monitor.forensics import run_forensics
 from piezowatch.monitor.report import ensure_writable_dir
 from piezowatch.monitor.selection import Selection, parse_time
 
@@ -123,7 +123,8 @@ def _columns() -> int:
               help="Also write an annotated MCAP: the inputs plus states, events and alerts as JSON channels.")
 @click.option("--progress/--no-progress", default=None, help="Progress bar (default: when stderr is a terminal).")
 @click.option("--jobs", "-j", type=click.IntRange(min=1), default=None,
-              help="Worker processes sharing the actuators (default: one per available core, at most 8).")
+              help="Worker processes sharing the actuators (default: one per available core, at most 8, "
+                   "no more than the recordings have actuators, and one for a short recording).")
 @click.option("--scheduler", default=None, metavar="ADDRESS",
               help="Run on an existing Dask cluster (e.g. tcp://10.0.0.5:8786) instead of local workers.")
 def forensics_cmd(paths: tuple[str, ...], out_dir: str, config_path: str | None, actuators: tuple[str, ...],
@@ -150,7 +151,7 @@ def forensics_cmd(paths: tuple[str, ...], out_dir: str, config_path: str | None,
         except cluster.ClusterError as err:
             _fail(exit_codes.FAILED, f"--scheduler {scheduler}: {err}")
     status, report = run_forensics(list(paths), out_dir, sys.stderr.isatty() if progress is None else progress, fleet,
-                                   default_jobs() if jobs is None else jobs, selection=selection, export=export,
+                                   jobs, selection=selection, export=export,
                                    mcap_out=mcap_out, scheduler=scheduler)
     print_summary(report, out_dir)
     sys.exit(status)
