@@ -83,6 +83,12 @@ def check_actuator_id(value: str) -> str:
     return value
 
 
+def check_name(value: str) -> str:
+    if not valid_name(value):
+        raise ValueError(f"{value!r} is not a name of [A-Za-z0-9_.-]{{1,64}}")
+    return value
+
+
 def check_url(value: str) -> str:
     if not re.match(r"https?://[^/\s]+", value):
         raise ValueError(f"{value!r} is not an http:// or https:// URL")
@@ -117,7 +123,19 @@ class ZenohConfig(Section):
 
 class StateConfig(Section):
     dir: str = "./piezowatch-state"
-    checkpoint_s: PositiveFloat = 30.0   # wall-clock period of fleet checkpoints (also written on stop)
+    checkpoint_s: PositiveFloat = 30.0   # wall-clock period of each actuator's checkpoint (also on stop)
+    drain_s: PositiveFloat = 10.0        # SIGTERM: at most this long to hand over and flush the outbox
+
+
+class ClusterConfig(Section):
+    """``[cluster]``: monitor processes that share one fleet through zenoh (``run --workers N``)."""
+
+    enabled: bool = False                # join the fleet's shards (implied by workers > 1)
+    name: Annotated[str, AfterValidator(check_name)] = "piezowatch"  # processes with one name share a fleet
+    node: Annotated[str, AfterValidator(check_name)] | None = None   # this host in member ids; default its host name
+    workers: Annotated[int, Field(ge=1, le=64)] = 1   # monitor processes on this host (--workers)
+    lease_s: Annotated[float, Field(ge=1, le=60)] = 3.0   # a silent zenoh link is dead after this: failover time
+    handoff_s: PositiveFloat = 5.0       # a shard taking an actuator over waits this long for its holder
 
 
 class HttpConfig(Section):
@@ -291,6 +309,7 @@ class ActuatorConfig(Section):
 class Config(Section):
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     state: StateConfig = Field(default_factory=StateConfig)
+    cluster: ClusterConfig = Field(default_factory=ClusterConfig)
     http: HttpConfig = Field(default_factory=HttpConfig)
     webhook: list[WebhookConfig] = Field(default_factory=list)
     alertmanager: list[AlertmanagerConfig] = Field(default_factory=list)
