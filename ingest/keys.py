@@ -6,6 +6,8 @@
 True
 >>> iv_key("piezo", "s", "a"), state_key("s", "a"), alerts_key("s")
 ('piezo/s/a/iv', 'piezowatch/s/a/state', 'piezowatch/s/alerts')
+>>> alive_key("piezo", "s", "a"), parse_alive("piezo", "piezo/s/a/alive"), parse_alive("piezo", "piezo/s/a/iv")
+('piezo/s/a/alive', ('s', 'a'), None)
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import re
 
 NAME_RE = re.compile(r"[A-Za-z0-9_.-]{1,64}\Z")
 KINDS = ("iv", "meta", "cmd")
+ALIVE = "alive"  # the driver's liveliness token, not a data key
 
 
 def valid_name(name: str) -> bool:
@@ -46,6 +49,22 @@ def meta_key(prefix: str, site: str, actuator: str) -> str:
 
 def cmd_key(prefix: str, site: str, actuator: str) -> str:
     return f"{prefix}/{site}/{actuator}/cmd"
+
+
+def alive_key(prefix: str, site: str, actuator: str) -> str:
+    """A driver's liveliness token (optional for a driver): gone when the driver is."""
+    return f"{prefix}/{site}/{actuator}/{ALIVE}"
+
+
+def parse_alive(prefix: str, key: str) -> tuple[str, str] | None:
+    """``(site, actuator)`` of a driver's liveliness token key, else None."""
+    head = prefix.rstrip("/") + "/"
+    if not (key.startswith(head) and key.endswith("/" + ALIVE)):
+        return None
+    parts = key[len(head):].split("/")
+    if len(parts) != 3 or not (valid_name(parts[0]) and valid_name(parts[1])):
+        return None
+    return parts[0], parts[1]
 
 
 def state_key(site: str, actuator: str) -> str:

@@ -21,12 +21,17 @@ MODES = ("router", "peer", "client")
 
 
 def session_config(mode: str = "router", listen: Sequence[str] = DEFAULT_LISTEN,
-                   connect: Sequence[str] = ()) -> zenoh.Config:
+                   connect: Sequence[str] = (), lease_s: float | None = None) -> zenoh.Config:
     """A zenoh config with explicit endpoints and scouting off.
 
-    >>> c = session_config("peer", listen=[], connect=["tcp/127.0.0.1:7447"])
+    ``lease_s``: how long a silent link lives before the peer is declared gone (zenoh's
+    default is 10 s; shards use a shorter one so a host that died is noticed quickly).
+
+    >>> c = session_config("peer", listen=[], connect=["tcp/127.0.0.1:7447"], lease_s=3)
     >>> json.loads(c.get_json("scouting/multicast/enabled")), json.loads(c.get_json("mode"))
     (False, 'peer')
+    >>> json.loads(c.get_json("transport/link/tx/lease"))
+    3000
     """
     if mode not in MODES:
         raise ValueError(f"zenoh mode {mode!r} is not one of {MODES}")
@@ -36,6 +41,8 @@ def session_config(mode: str = "router", listen: Sequence[str] = DEFAULT_LISTEN,
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
+    if lease_s is not None:
+        conf.insert_json5("transport/link/tx/lease", json.dumps(int(lease_s * 1000)))
     return conf
 
 
@@ -48,11 +55,11 @@ class EndpointInUse(ValueError):
 
 
 def open_session(mode: str = "router", listen: Sequence[str] = DEFAULT_LISTEN,
-                 connect: Sequence[str] = ()) -> zenoh.Session:
+                 connect: Sequence[str] = (), lease_s: float | None = None) -> zenoh.Session:
     """Open a session; a bad endpoint raises ``ValueError`` naming it (:class:`EndpointInUse`
     when another process listens there already)."""
     try:
-        return zenoh.open(session_config(mode, listen, connect))
+        return zenoh.open(session_config(mode, listen, connect, lease_s))
     except zenoh.ZError as err:
         text = str(err)
         if "Address already in use" in text:
@@ -68,21 +75,114 @@ def data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
                                      reliability=zenoh.Reliability.RELIABLE)
 
 
-class Subscriber:
-    """Subscribe to ``<prefix>/**``; the zenoh callback only enqueues.
+def urgent_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """Publisher for alert transitions: never dropped, sent at once (``express``: not
+    batched with what else is queued) and ahead of data on a congested link."""
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                     reliability=zenoh.Reliability.RELIABLE,
+                                     priority=zenoh.Priority.DATA_HIGH, express=True)
 
-    Each sample becomes ``(key_expr: str, payload: bytes, recv_wall_ns: int)``
-    in a bounded :class:`queue.Queue`. The put blocks when the queue is full,
-    which stalls zenoh's receive path and, through BLOCK congestion control at
-    the publisher, pushes back on the sender instead of losing frames.
-    ``recv_wall_ns`` is only for MCAP ``publish_time`` and latency metrics;
+
+class Feed:
+    """One bounded queue fed by any number of zenoh subscriptions; the callbacks only enqueue.
+
+    Each sample becomes ``(key_expr: str, payload: bytes | None, recv_wall_ns: int)`` in a
+    bounded :class:`queue.Queue`. For a liveliness subscription the payload is ``b""`` when
+    a token appears and ``None`` when it goes (undeclared, or its session lost). The put
+    blocks when the queue is full, which stalls zenoh's receive path and, through BLOCK
+    congestion control at the publisher, pushes back on the sender instead of losing
+    frames. ``recv_wall_ns`` is only for MCAP ``publish_time``, latency and liveness;
     estimates use the event time inside the frame (docs/contract.md: Event time).
 
-    A processing thread drains the queue with :meth:`get` (or :meth:`drain`).
-    A thread that drains the queue and also publishes under the prefix on the
-    same session (the monitor's commands) must use ``remote_only=True``.
-    :meth:`close` undeclares the subscriber first, so no callback is left
-    blocked on a queue nobody reads.
+    A processing thread drains the queue with :meth:`get` (or :meth:`drain`); what
+    several subscriptions deliver reaches it in one order. A thread that drains the
+    queue and also publishes on a key it subscribes to, on the same session, must
+    subscribe with ``remote_only=True``. :meth:`close` undeclares every subscription
+    first, so no callback is left blocked on a queue nobody reads.
+
+    >>> s = open_session("peer", listen=[], connect=[])
+    >>> feed = Feed(s, maxsize=8)
+    >>> sub = feed.subscribe("piezo/**")
+    >>> tok = s.liveliness().declare_token("piezo/s/a/alive")
+    >>> live = feed.subscribe_liveliness("piezo/*/*/alive")
+    >>> feed.get(timeout=5.0)[:2]
+    ('piezo/s/a/alive', b'')
+    >>> s.put("piezo/s/a/meta", b'{"actuator": "a"}')
+    >>> feed.get(timeout=5.0)[:2]
+    ('piezo/s/a/meta', b'{"actuator": "a"}')
+    >>> tok.undeclare(); feed.get(timeout=5.0)[:2]
+    ('piezo/s/a/alive', None)
+    >>> feed.unsubscribe(sub); feed.close(); s.close()
+    """
+
+    def __init__(self, session: zenoh.Session, maxsize: int = 4096):
+        self.session = session
+        self.queue: queue.Queue[tuple[str, bytes | None, int]] = queue.Queue(maxsize=maxsize)
+        self._closed = threading.Event()
+        self._subs: set = set()
+
+    def subscribe(self, key_expr: str, remote_only: bool = False):
+        """Samples on ``key_expr``; returns the handle :meth:`unsubscribe` takes."""
+        # remote_only: a put from this very session is delivered synchronously in the putting
+        # thread; if that thread is the one draining the queue, a full queue would deadlock it.
+        origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
+        sub = self.session.declare_subscriber(key_expr, self._on_sample, allowed_origin=origin)
+        self._subs.add(sub)
+        return sub
+
+    def subscribe_liveliness(self, key_expr: str, history: bool = True):
+        """Liveliness tokens on ``key_expr`` appearing (``b""``) and going (``None``);
+        ``history``: the tokens alive now are reported first."""
+        sub = self.session.liveliness().declare_subscriber(key_expr, self._on_token, history=history)
+        self._subs.add(sub)
+        return sub
+
+    def unsubscribe(self, sub) -> None:
+        self._subs.discard(sub)
+        try:
+            sub.undeclare()
+        except zenoh.ZError:
+            pass  # session already closed
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Only copy out and enqueue; decoding and the pipeline run elsewhere.
+        self.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        gone = sample.kind == zenoh.SampleKind.DELETE
+        self.put((str(sample.key_expr), None if gone else b"", time.time_ns()))
+
+    def put(self, item: tuple[str, bytes | None, int]) -> None:
+        """Enqueue; blocks while the queue is full (backpressure), gives up once closed."""
+        while not self._closed.is_set():
+            try:
+                self.queue.put(item, timeout=0.2)  # block = backpressure; wake up to notice close()
+                return
+            except queue.Full:
+                continue
+
+    def get(self, timeout: float | None = None) -> tuple[str, bytes | None, int]:
+        """Next item; raises :class:`queue.Empty` after ``timeout`` seconds."""
+        return self.queue.get(timeout=timeout)
+
+    def drain(self, max_items: int = 1 << 30) -> list[tuple[str, bytes | None, int]]:
+        """Everything queued now (without waiting), at most ``max_items``."""
+        out = []
+        while len(out) < max_items:
+            try:
+                out.append(self.queue.get_nowait())
+            except queue.Empty:
+                break
+        return out
+
+    def close(self) -> None:
+        self._closed.set()
+        for sub in list(self._subs):
+            self.unsubscribe(sub)
+
+
+class Subscriber(Feed):
+    """A :class:`Feed` of one subscription, ``<prefix>/**``.
 
     >>> s = open_session("peer", listen=[], connect=[])
     >>> sub = Subscriber(s, "piezo", maxsize=8)
@@ -95,41 +195,6 @@ class Subscriber:
 
     def __init__(self, session: zenoh.Session, prefix: str = "piezo", maxsize: int = 4096,
                  remote_only: bool = False):
+        super().__init__(session, maxsize)
         self.key_expr = prefix.rstrip("/") + "/**"
-        self.queue: queue.Queue[tuple[str, bytes, int]] = queue.Queue(maxsize=maxsize)
-        self._closed = threading.Event()
-        # remote_only: a put from this very session is delivered synchronously in the putting
-        # thread; if that thread is the one draining the queue, a full queue would deadlock it.
-        origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
-        self._sub = session.declare_subscriber(self.key_expr, self._on_sample, allowed_origin=origin)
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        # Only copy out and enqueue; decoding and the pipeline run elsewhere.
-        item = (str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
-        while not self._closed.is_set():
-            try:
-                self.queue.put(item, timeout=0.2)  # block = backpressure; wake up to notice close()
-                return
-            except queue.Full:
-                continue
-
-    def get(self, timeout: float | None = None) -> tuple[str, bytes, int]:
-        """Next sample; raises :class:`queue.Empty` after ``timeout`` seconds."""
-        return self.queue.get(timeout=timeout)
-
-    def drain(self, max_items: int = 1 << 30) -> list[tuple[str, bytes, int]]:
-        """Everything queued now (without waiting), at most ``max_items``."""
-        out = []
-        while len(out) < max_items:
-            try:
-                out.append(self.queue.get_nowait())
-            except queue.Empty:
-                break
-        return out
-
-    def close(self) -> None:
-        self._closed.set()
-        try:
-            self._sub.undeclare()
-        except zenoh.ZError:
-            pass  # session already closed
+        self._sub = self.subscribe(self.key_expr, remote_only)
