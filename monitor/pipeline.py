@@ -106,6 +106,10 @@ class ActuatorPipeline:
         self.latest: dict[str, Any] | None = None
 
     @property
+    def actuator_id(self) -> str:
+        return actuator_id(self.site, self.actuator)
+
+    @property
     def descriptor(self) -> Descriptor:
         return self.ctx.descriptor
 
@@ -248,6 +252,37 @@ class Fleet:
 
     def finish(self) -> list[Output]:
         return [o for p in self.actuators.values() for o in p.finish()]
+
+    def set_meta(self, aid: str, meta: Any) -> bool:
+        """Keep ``meta`` as ``aid``'s descriptor source without building its pipeline (a shard
+        hears every actuator's meta, and monitors only its own); False when unusable."""
+        try:
+            if not isinstance(meta, dict):
+                raise ValueError("meta is not a JSON object")
+            Descriptor.merge(meta)
+        except ValueError:
+            self.bad_meta += 1
+            return False
+        self.meta[aid] = meta
+        p = self.actuators.get(aid)
+        if p is not None:
+            p.descriptor = self._descriptor(p.site, p.actuator)
+        return True
+
+    def adopt(self, state: dict[str, Any], meta: Any = None) -> ActuatorPipeline:
+        """Resume one actuator from its :meth:`ActuatorPipeline.to_dict` (a checkpoint, or
+        what another process handed over), with the configuration given now."""
+        p = ActuatorPipeline.from_dict(state, config=self.config,
+                                       stage_names=DEFAULT_STAGES if self.stage_names is None else self.stage_names)
+        if meta is not None and p.actuator_id not in self.meta:
+            self.set_meta(p.actuator_id, meta)
+        p.descriptor = self._descriptor(p.site, p.actuator)
+        self.actuators[p.actuator_id] = p
+        return p
+
+    def release(self, aid: str) -> ActuatorPipeline | None:
+        """Stop monitoring ``aid`` here (its state goes with the returned pipeline)."""
+        return self.actuators.pop(aid, None)
 
     def checkpoint(self) -> dict[str, Any]:
         return {"version": 1, "window_s": self.window_s, "meta": self.meta, "bad_meta": self.bad_meta,

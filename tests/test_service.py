@@ -18,6 +18,7 @@ import pytest
 from piezowatch.ingest import zenoh_io
 from piezowatch.ingest.frame import encode, make_frame
 from piezowatch.monitor.config import load_config
+from piezowatch.monitor.checkpoints import CheckpointStore
 from piezowatch.monitor.service import CHECKPOINT_FILE, MemoryAlertSink, Monitor
 from piezowatch.rules.alert import AlertEvent
 
@@ -231,9 +232,10 @@ def test_checkpoint_on_stop_and_resume(tmp_path, port):
     for seq in range(7):
         monitor.handle("piezo/s1/a1/iv", frame_bytes(seq), time.time_ns())
     monitor.stop()
-    saved = json.loads((tmp_path / "state" / CHECKPOINT_FILE).read_text())
-    assert saved["actuators"]["s1/a1"]["frames"] == 7
-    assert not list((tmp_path / "state").glob("*.tmp"))
+    saved = CheckpointStore(tmp_path / "state").load("s1/a1")
+    assert saved["pipeline"]["frames"] == 7
+    assert json.loads((tmp_path / "state" / CHECKPOINT_FILE).read_text())["window_s"] == 0.5
+    assert not list((tmp_path / "state").rglob("*.tmp"))
 
     again = make_monitor(tmp_path, free_port(), stage_names=[])
     again.start()
@@ -302,8 +304,8 @@ def test_run_defaults_router_on_listen_stops_on_sigterm(tmp_path):
         sess.close()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=60) == 0
-        saved = json.loads((tmp_path / "piezowatch-state" / CHECKPOINT_FILE).read_text())
-        assert saved["actuators"]["s9/a9"]["frames"] == 6
+        saved = CheckpointStore(tmp_path / "piezowatch-state").load("s9/a9")
+        assert saved["pipeline"]["frames"] == 6
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -334,7 +336,7 @@ def test_busy_port_or_state_dir_refuses_to_start(tmp_path, port):
     finally:
         first.stop()
     # the refused monitor wrote nothing over the running one's checkpoint
-    assert json.loads((tmp_path / "one" / "state" / CHECKPOINT_FILE).read_text())["actuators"]["s1/a1"]["frames"] == 1
+    assert CheckpointStore(tmp_path / "one" / "state").load("s1/a1")["pipeline"]["frames"] == 1
 
 
 def test_live_equals_offline_on_a_simulated_faulty_fleet(tmp_path, port):

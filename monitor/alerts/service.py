@@ -101,6 +101,7 @@ class AlertService:
                 if self.store.endpoint(ep) is None:
                     self.store.set_endpoint(ep, url, False, None)
         self._silences = self._load_silences()
+        self._silence_mark: tuple = ()
         self._stop = threading.Event()
         self._workers: list[DeliveryWorker] = []
         self._lockfile = None
@@ -126,8 +127,18 @@ class AlertService:
                 c.execute("RELEASE ev")
         self._wake()
 
+    def _silences_changed(self) -> bool:
+        """Whether another process sharing the database added or expired a silence."""
+        mark = tuple(self.store.conn.execute(
+            "SELECT COUNT(*), MAX(created_wall_ns), MAX(expired_wall_ns) FROM silences").fetchone())
+        changed = mark != self._silence_mark
+        self._silence_mark = mark
+        return changed
+
     def _apply(self, ev: AlertEvent) -> None:
         st = self.store
+        if self._silences_changed():
+            self._silences = self._load_silences()
         cur = st.get_alert(ev.fingerprint)
         new, tr, why = step(cur, ev)
         if tr is None:
@@ -295,17 +306,22 @@ class AlertService:
         return s
 
     # -- workers --------------------------------------------------------
-    def start(self) -> None:
-        """Start one delivery thread per endpoint. One process per state dir:
-        a lock file refuses a second one (released by the OS on kill -9)."""
-        if self._workers:
-            return
+    def start(self, exclusive: bool = True) -> bool:
+        """Start one delivery thread per endpoint. One process per state dir delivers:
+        a lock file refuses a second one (released by the OS on kill -9). With
+        ``exclusive`` that is an error; without, ``start`` returns False and this
+        service only records transitions (shards sharing a state folder all submit;
+        one delivers, and another takes over when it dies: call ``start`` again)."""
+        if self._workers or self._lockfile is not None:
+            return True
         self._lockfile = open(os.path.join(self.state_dir, "alerts.lock"), "w")
         try:
             fcntl.flock(self._lockfile, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             self._lockfile.close()
             self._lockfile = None
+            if not exclusive:
+                return False
             raise RuntimeError(f"another process delivers alerts from {self.state_dir}") from None
         self._stop.clear()
         if self.delivery_retention_s is not None:
@@ -322,6 +338,16 @@ class AlertService:
                                                 idle_poll_s=min(self.idle_poll_s, am.resend_interval_s)))
         for t in self._workers:
             t.start()
+        return True
+
+    @property
+    def delivering(self) -> bool:
+        """True in the process that holds the state folder's delivery lock."""
+        return self._lockfile is not None
+
+    def wake(self) -> None:
+        """Look at the outbox now (another process sharing the database queued something)."""
+        self._wake()
 
     def _wake(self) -> None:
         for t in self._workers:
