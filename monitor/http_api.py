@@ -137,13 +137,15 @@ def create_app(monitor: Any, token: str | None = None) -> FastAPI:
     @app.get("/healthz")
     def healthz() -> dict[str, Any]:
         c = monitor.counters()
-        return {"status": "ok", "actuators": len(c["actuators"]), "queued": c.get("queued", 0)}
+        out = {"status": "ok", "actuators": len(c["actuators"]), "queued": c.get("queued", 0)}
+        if "members" in c:   # shards: the fleet's, answered by each live member
+            out["members"] = c["members"]
+        return out
 
     @app.get("/api/v1/actuators")
     def actuators() -> list[dict[str, Any]]:
-        """Every actuator seen, with its counters and latest window record."""
-        with monitor.lock:
-            return monitor_json([monitor.actuator_view(aid) for aid in sorted(monitor.fleet.actuators)])
+        """Every actuator seen, with its counters and latest window record (shards: the whole fleet's)."""
+        return monitor_json(monitor.actuator_views())
 
     @app.get("/api/v1/actuators/{site}/{actuator}")
     def actuator(site: str = Path(pattern=NAME), actuator: str = Path(pattern=NAME)) -> dict[str, Any]:
