@@ -742,16 +742,28 @@ def _start_error(err: Exception, config: Config, listen_from_cli: bool) -> str:
               help="TOML configuration (docs/contract.md, Configuration); defaults: own router on tcp/127.0.0.1:7447.")
 @click.option("--listen", multiple=True, metavar="EP", help="zenoh endpoint to listen on (replaces zenoh.listen).")
 @click.option("--connect", multiple=True, metavar="EP", help="zenoh endpoint to connect to (replaces zenoh.connect).")
+@click.option("--workers", type=click.IntRange(1, 64), default=None, metavar="N",
+              help="monitor processes on this host sharing the fleet as shards (replaces cluster.workers; "
+                   "default 1: one process, no shards).")
 @click.option("--log-level", default="INFO", show_default=True,
               type=click.Choice(["DEBUG", "INFO", "WARNING", "ERROR"], case_sensitive=False))
-def run_cmd(config_path: str | None, listen: tuple[str, ...], connect: tuple[str, ...], log_level: str) -> None:
+def run_cmd(config_path: str | None, listen: tuple[str, ...], connect: tuple[str, ...], workers: int | None,
+            log_level: str) -> None:
     """Run the live monitor until SIGTERM or SIGINT (which drain it: exit 0)."""
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
-        config = load_config(config_path, listen=listen or None, connect=connect or None)
+        over = {"cluster": {"workers": workers}} if workers is not None else None
+        config = load_config(config_path, listen=listen or None, connect=connect or None, overrides=over)
     except ConfigError as err:
         click.echo(f"piezowatch run: {err}", err=True)
         raise SystemExit(exit_codes.CONFIG)
+    if config.cluster.workers > 1 or config.cluster.enabled:
+        from piezowatch.monitor.launcher import run_launcher
+        try:
+            raise SystemExit(run_launcher(config, config_path, config.cluster.workers, log_level))
+        except (ValueError, OSError, RuntimeError) as err:
+            click.echo(f"piezowatch run: cannot start: {_start_error(err, config, bool(listen))}", err=True)
+            raise SystemExit(exit_codes.FAILED)
     stop = threading.Event()
 
     def on_signal(signum, _frame):
