@@ -1,0 +1,197 @@
+"""Shards sharing a fleet: ``piezowatch run --workers 2`` as real processes over real zenoh.
+
+Each actuator is monitored by exactly one worker (their owner tokens say which); a
+worker killed with SIGKILL has its actuators taken over by the other within 5 s,
+from its last checkpoint, with no alert lost and none delivered under a second
+webhook-id; the launcher starts it again and it takes its own share back
+without a frame lost; SIGTERM drains the lot and exits 0.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from piezowatch.ingest import zenoh_io
+
+from live_support import Drivers, free_port, wait_for
+from test_alerts_support import SECRET, Receiver
+
+pytestmark = pytest.mark.zenoh
+OWNERS = "piezowatch/cluster/piezowatch/owner/**"
+
+
+class Launcher:
+    """``piezowatch run --workers N`` in a process of its own, on free ports."""
+
+    def __init__(self, tmp_path: Path, workers: int = 2, hook_url: str | None = None, checkpoint_s: float = 2.0):
+        self.port, self.http_port = free_port(), free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.state = tmp_path / "state"
+        text = (f'[zenoh]\nlisten = ["{self.endpoint}"]\n[state]\ndir = "{self.state}"\ncheckpoint_s = {checkpoint_s}\n'
+                f'[http]\nlisten = "127.0.0.1:{self.http_port}"\n[cluster]\nnode = "t"\n')
+        if hook_url:
+            text += f'[[webhook]]\nurl = "{hook_url}"\nsecret = "{SECRET}"\ninitial_backoff_s = 0.2\nmax_backoff_s = 1.0\n'
+        (tmp_path / "c.toml").write_text(text)
+        self.log = open(tmp_path / "launcher.log", "w")
+        self.proc = subprocess.Popen([sys.executable, "-m", "piezowatch.monitor.cli", "run", "--config",
+                                      str(tmp_path / "c.toml"), "--workers", str(workers)],
+                                     cwd=tmp_path, stdout=self.log, stderr=subprocess.STDOUT)
+        self.session = zenoh_io.open_session("client", [], [self.endpoint]) if self._up() else None
+        wait_for(lambda: self.api("/healthz").get("members") == workers, timeout_s=120, what=f"{workers} workers",
+                 every_s=0.5)
+
+    def _up(self) -> bool:
+        wait_for(lambda: self._get("/healthz") is not None, timeout_s=60, what="the launcher's API", every_s=0.2)
+        return True
+
+    def _get(self, path):
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{self.http_port}{path}", timeout=10) as r:
+                return json.loads(r.read())
+        except OSError:
+            return None
+
+    def api(self, path):
+        out = self._get(path)
+        return {} if out is None else out
+
+    def owners(self) -> dict[str, list[str]]:
+        """actuator id -> members holding it, from their liveliness tokens."""
+        out: dict[str, list[str]] = collections.defaultdict(list)
+        for reply in self.session.liveliness().get(OWNERS, timeout=3.0):
+            if reply.ok is not None:
+                *_, site, actuator, member = str(reply.ok.key_expr).split("/")
+                out[f"{site}/{actuator}"].append(member)
+        return dict(out)
+
+    def worker_pids(self) -> dict[str, int]:
+        out = {}
+        for t in Path(f"/proc/{self.proc.pid}/task").glob("*/children"):
+            for pid in t.read_text().split():
+                try:
+                    cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+                    out[json.loads(cmd[-2])["member"]] = int(pid)
+                except (OSError, ValueError, IndexError, KeyError):
+                    continue
+        return out
+
+    def frames(self) -> dict[str, dict]:
+        return {f"{v['site']}/{v['actuator']}": v["counters"] for v in self.api("/api/v1/actuators") or []}
+
+    def stop(self) -> int:
+        if self.session is not None:
+            self.session.close()
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(timeout=90)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+            self.log.close()
+
+
+def settled(launcher: Launcher, n: int, members: int):
+    owners = launcher.owners()
+    if len(owners) == n and all(len(m) == 1 for m in owners.values()) and \
+            len({m[0] for m in owners.values()}) == members:
+        return owners
+    return None
+
+
+def test_two_shards_split_a_fleet_each_actuator_owned_once(tmp_path):
+    launcher = Launcher(tmp_path)
+    drivers = Drivers(launcher.endpoint, 12).announce()
+    try:
+        owners = wait_for(lambda: settled(launcher, 12, 2), timeout_s=30, what="12 actuators dealt to 2 workers")
+        per = collections.Counter(m[0] for m in owners.values())
+        assert set(per) == {"t.0", "t.1"} and min(per.values()) >= 2     # rendezvous: both get a share
+        drivers.start()
+        time.sleep(4.0)
+        drivers.stop()
+        sent = sum(drivers.sent.values())
+        c = wait_for(lambda: (lambda f: f if sum(x["frames"] for x in f.values()) >= sent else None)(launcher.frames()),
+                     timeout_s=30, what="every frame processed")
+        # the API of the launcher answers for both workers' actuators: all 12, each frame once
+        assert sorted(c) == sorted(f"plant/{a}" for a in drivers.names)
+        assert {a: x["frames"] for a, x in c.items()} == {f"plant/{a}": n for a, n in drivers.sent.items()}
+        assert all(x["stream"]["duplicates"] == 0 and x["stream"]["missing_frames"] == 0 for x in c.values())
+        assert launcher.owners() == owners                               # nothing moved meanwhile
+        view = launcher.api("/api/v1/actuators/plant/act-03")
+        assert view["actuator"] == "act-03" and view["record"]["n_samples"] == 10_000
+    finally:
+        drivers.stop()
+        assert launcher.stop() == 0
+
+
+def delivered(requests: list[dict], actuator: str) -> dict[str, set[str]]:
+    """status -> webhook-ids of the broken_wire notifications of ``actuator`` answered 2xx."""
+    out: dict[str, set[str]] = collections.defaultdict(set)
+    for r in requests:
+        if not (r["verified"] and 200 <= r.get("code", 0) < 300):
+            continue
+        for a in r["payload"]["alerts"]:
+            if a["labels"]["alertname"] == "broken_wire" and a["labels"]["actuator"] == actuator:
+                if a["fingerprint"] and r["payload"]["alerts"][0] is a:    # the transitioning alert
+                    out["resolved" if a["status"] == "resolved" else "firing"].add(r["id"])
+    return out
+
+
+def test_kill_9_of_a_shard_is_taken_over_within_5_s_and_loses_no_alert(tmp_path):
+    receiver = Receiver()
+    launcher = Launcher(tmp_path, hook_url=receiver.url)
+    drivers = Drivers(launcher.endpoint, 8).announce()
+    try:
+        owners = wait_for(lambda: settled(launcher, 8, 2), timeout_s=30, what="8 actuators dealt")
+        drivers.start()
+        # 6 s: the diagnostics learn each actuator's current for its first 4 s
+        wait_for(lambda: all(x["frames"] >= 60 for x in launcher.frames().values()) and len(launcher.frames()) == 8,
+                 timeout_s=60, what="6 s of frames everywhere", every_s=0.5)
+        victim = owners["plant/act-05"][0]
+        drivers.broken.add("act-05")
+        assert receiver.wait(lambda rs: delivered(rs, "act-05").get("firing"), timeout_s=30)
+        time.sleep(2.5)                        # its checkpoint (checkpoint_s 2) holds the firing alert, or not
+        pid = launcher.worker_pids()[victim]
+        os.kill(pid, signal.SIGKILL)
+        killed = time.monotonic()
+        mine = {a for a, m in owners.items() if m == [victim]}
+        taken = wait_for(lambda: (lambda o: o if all(len(o.get(a, [])) == 1 and o[a] != [victim] for a in mine) else None)(
+            launcher.owners()), timeout_s=10, what="the other worker holding the killed one's actuators", every_s=0.1)
+        assert time.monotonic() - killed < 5.0
+        assert set(taken) == set(owners)
+        drivers.broken.discard("act-05")       # the wire repaired: the taker must resolve the alert
+        assert receiver.wait(lambda rs: delivered(rs, "act-05").get("resolved"), timeout_s=30)
+        time.sleep(1.0)
+        missing_after_takeover = sum(x["stream"]["missing_frames"] for x in launcher.frames().values())
+        # the launcher starts the victim again (same member id): it takes its share back ...
+        wait_for(lambda: launcher.owners() == owners, timeout_s=120, what="the victim's share back", every_s=0.5)
+        time.sleep(2.0)
+        drivers.stop()
+        time.sleep(1.0)
+        c = launcher.frames()
+        # ... without a gap: every frame missing was lost at the kill, none at the hand-back
+        assert sum(x["stream"]["missing_frames"] for x in c.values()) == missing_after_takeover
+        assert sum(drivers.sent.values()) == sum(x["frames"] + x["stream"]["missing_frames"] for x in c.values())
+        assert all(x["stream"]["duplicates"] == 0 for x in c.values())
+        ids = delivered(receiver.accepted(), "act-05")
+        assert set(ids) == {"firing", "resolved"}
+        assert all(len(v) == 1 for v in ids.values()), ids           # each transition under one webhook-id
+        alerts = {(a["rule"], a["labels"]["actuator"]): a["status"] for a in launcher.api("/api/v1/alerts?state=all")}
+        assert alerts[("broken_wire", "act-05")] == "resolved"
+        assert {actuator for _, actuator in alerts} == {"act-05"}       # no offline, no false alert elsewhere
+    finally:
+        drivers.stop()
+        code = launcher.stop()
+        receiver.close()
+    assert code == 0
