@@ -84,7 +84,7 @@ class OfflineWatch:
         """A frame arrived; an alert firing for ``aid`` resolves at once."""
         if aid not in self.env:
             return []
-        self.since_ns[aid] = now_ns
+        self.since_ns[aid] = max(self.since_ns.get(aid, now_ns), now_ns)
         if any(s.get("state") != "inactive" for s in self.states.get(aid, {}).values()):
             return self._evaluate(aid, now_ns, None)
         return []

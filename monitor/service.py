@@ -218,6 +218,7 @@ class Monitor:
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
         self._last_watchdog = 0.0
+        self._position_ns = 0
 
     @property
     def subscriber(self) -> zenoh_io.Feed | None:
@@ -383,6 +384,8 @@ class Monitor:
     def handle(self, key: str, payload: bytes | None, recv_wall_ns: int) -> None:
         """Route one received sample; never raises for bad input."""
         with self.lock:
+            if recv_wall_ns > self._position_ns:
+                self._position_ns = recv_wall_ns
             try:
                 self._handle(key, payload, recv_wall_ns)
             except Exception:  # noqa: BLE001 - a stage bug must not stop the fleet
@@ -508,11 +511,17 @@ class Monitor:
         for aid, record in self.coalescer.ready(now, caught_up):
             self._publish_state(aid, record)
         if now - self._last_watchdog >= WATCHDOG_S:
-            self.watchdog(time.time_ns())
+            self.watchdog(self._now_ns(caught_up))
         if self.shard is not None:
             self.shard.tick(now)
         if caught_up:
             self._checkpoint_some(now)
+
+    def _now_ns(self, caught_up: bool) -> int:
+        """The wall clock as far as this monitor has read its input: now when nothing is queued,
+        else the receive time of the last message handled. A backlog is no driver's silence."""
+        now = time.time_ns()
+        return now if caught_up or not self._position_ns else min(now, self._position_ns)
 
     def connected(self) -> bool:
         """Whether this session reaches the zenoh network (a client needs its router)."""

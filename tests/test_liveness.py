@@ -53,6 +53,32 @@ def test_offline_watch_semantics():
     assert [e.status for e in w.tick(20 * S, connected_since_ns=14 * S)] == ["firing"]
 
 
+def test_a_backlog_is_no_silence(tmp_path):
+    """A monitor 30 s behind its input judges silence as of the frames it has read, not the wall
+    clock: nothing is offline while it catches up; once caught up, a silence is one."""
+    monitor = make_monitor(tmp_path, "router", f"tcp/127.0.0.1:{free_port()}", offline_s=10)
+    monitor.start()
+    try:
+        from live_support import template
+        import struct
+        behind = time.time_ns() - 30 * S
+        monitor.started_wall_ns = monitor.connected_since_ns = behind - S   # as if up for 31 s
+        for j in range(20):                       # frames received 30 s ago, handled only now
+            buf = bytearray(template(0)[0][j])
+            struct.pack_into("<Qq", buf, 8, j, behind + j * 100_000_000)
+            monitor.handle("piezo/plant/act-00/iv", bytes(buf), behind + (j + 1) * 100_000_000)
+        with monitor.lock:
+            monitor._last_watchdog = 0.0
+            monitor._housekeeping(caught_up=False)     # still behind: its clock is the last frame's
+        assert offline_events(monitor) == []
+        with monitor.lock:
+            monitor._last_watchdog = 0.0
+            monitor._housekeeping(caught_up=True)      # caught up: 28 s without a frame
+        assert offline_events(monitor) == [("act-00", "firing")]
+    finally:
+        monitor.stop()
+
+
 def test_actuator_offline_raised_and_resolved(tmp_path):
     """A driver whose token goes raises actuator_offline at once (its frames still fresh); one that
     just stops sending raises it after offline_s; both resolve when the driver is back."""
