@@ -8,6 +8,7 @@ control: the default DROP loses frames silently under load.
 
 from __future__ import annotations
 
+import collections
 import json
 import queue
 import threading
@@ -120,13 +121,29 @@ class Feed:
         self.queue: queue.Queue[tuple[str, bytes | None, int]] = queue.Queue(maxsize=maxsize)
         self._closed = threading.Event()
         self._subs: set = set()
+        self._own: collections.deque = collections.deque()   # what the consumer's own declarations caused
+        self.consumer: threading.Thread | None = None         # the thread that drains (set by it)
 
-    def subscribe(self, key_expr: str, remote_only: bool = False):
-        """Samples on ``key_expr``; returns the handle :meth:`unsubscribe` takes."""
+    def subscribe(self, key_expr: str, remote_only: bool = False, keep=None):
+        """Samples on ``key_expr``; returns the handle :meth:`unsubscribe` takes. ``keep(key)``,
+        if given, decides before the payload is copied (a shard drops other shards' frames).
+
+        One subscription, one buffer in zenoh-python between zenoh's receive path and this
+        callback: when the queue is full that buffer fills and zenoh pushes back on the
+        publisher. (A subscription per actuator buffered each: a peer with 100 of them and a
+        consumer at 500 frames/s let the publisher send 28,893 frames in 8 s and grew to
+        453 MB, against 5,313 frames and 66 MB with one.)"""
         # remote_only: a put from this very session is delivered synchronously in the putting
         # thread; if that thread is the one draining the queue, a full queue would deadlock it.
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
-        sub = self.session.declare_subscriber(key_expr, self._on_sample, allowed_origin=origin)
+        if keep is None:
+            cb = self._on_sample
+        else:
+            def cb(sample: zenoh.Sample) -> None:
+                key = str(sample.key_expr)
+                if keep(key):
+                    self.put((key, sample.payload.to_bytes(), time.time_ns()))
+        sub = self.session.declare_subscriber(key_expr, cb, allowed_origin=origin)
         self._subs.add(sub)
         return sub
 
@@ -153,7 +170,15 @@ class Feed:
         self.put((str(sample.key_expr), None if gone else b"", time.time_ns()))
 
     def put(self, item: tuple[str, bytes | None, int]) -> None:
-        """Enqueue; blocks while the queue is full (backpressure), gives up once closed."""
+        """Enqueue; blocks while the queue is full (backpressure), gives up once closed. The
+        consumer's own declarations (a token, a subscription's history) are delivered in its
+        own thread: those never block it (it is the one that would empty the queue)."""
+        if self.consumer is not None and threading.current_thread() is self.consumer:
+            try:
+                self.queue.put_nowait(item)
+            except queue.Full:
+                self._own.append(item)
+            return
         while not self._closed.is_set():
             try:
                 self.queue.put(item, timeout=0.2)  # block = backpressure; wake up to notice close()
@@ -163,14 +188,25 @@ class Feed:
 
     def get(self, timeout: float | None = None) -> tuple[str, bytes | None, int]:
         """Next item; raises :class:`queue.Empty` after ``timeout`` seconds."""
+        if self._own:
+            return self._own.popleft()
         return self.queue.get(timeout=timeout)
+
+    def get_nowait(self) -> tuple[str, bytes | None, int]:
+        return self.get(timeout=None) if self._own else self.queue.get_nowait()
+
+    def empty(self) -> bool:
+        return not self._own and self.queue.empty()
+
+    def qsize(self) -> int:
+        return self.queue.qsize() + len(self._own)
 
     def drain(self, max_items: int = 1 << 30) -> list[tuple[str, bytes | None, int]]:
         """Everything queued now (without waiting), at most ``max_items``."""
         out = []
         while len(out) < max_items:
             try:
-                out.append(self.queue.get_nowait())
+                out.append(self.get_nowait())
             except queue.Empty:
                 break
         return out

@@ -13,10 +13,9 @@ through zenoh itself, no server of their own:
   once the previous holder's token is gone: released (its checkpoint written
   first) or dead (its last checkpoint stands).
 - ``piezowatch/cluster/<name>/claim/<site>/<actuator>``: a member that should
-  hold an actuator (and already subscribes to its frames) asks the holder to
-  hand it over; ``.../seen/<site>/<actuator>``: the discoverer announces an
-  actuator none of them knew; ``.../api/<id>``: each member's queryable (the
-  fleet-wide HTTP API); ``.../known/<id>``: each member's known actuators.
+  hold an actuator (and keeps its frames already) asks the holder to hand it
+  over; ``.../api/<id>``: each member's queryable (the fleet-wide HTTP API);
+  ``.../known/<id>``: each member's known actuators.
 
 Assignment: rendezvous (highest random weight) hashing of the actuator id over
 the live members: every member computes the same owner from the same member
@@ -81,17 +80,11 @@ class Keys:
     def claim(self, aid: str = "*/*") -> str:
         return f"{self.base}/claim/{aid}"
 
-    def seen(self, aid: str = "*/*") -> str:
-        return f"{self.base}/seen/{aid}"
-
     def api(self, mid: str = "*") -> str:
         return f"{self.base}/api/{mid}"
 
     def known(self, mid: str = "*") -> str:
         return f"{self.base}/known/{mid}"
-
-    def discoverer(self, mid: str = "*") -> str:
-        return f"{self.base}/discoverer/{mid}"
 
     def parse(self, key: str) -> tuple[str, list[str]] | None:
         """``(kind, rest)`` of one of this cluster's keys, e.g. ``("owner", [site, act, id])``."""

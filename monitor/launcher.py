@@ -2,10 +2,8 @@
 
 The launcher process is this host's zenoh router as configured (drivers connect
 to it as to a single monitor), and runs what the host needs once: the HTTP API
-for the whole fleet (:class:`~piezowatch.monitor.fleet_view.ClusterView`), the
-delivery of the alerts every shard records in the state folder's database, and
-the discovery of actuators no shard knows yet
-(:mod:`~piezowatch.monitor.discovery`). Each worker is a
+for the whole fleet (:class:`~piezowatch.monitor.fleet_view.ClusterView`) and the
+delivery of the alerts every shard records in the state folder's database. Each worker is a
 :class:`~piezowatch.monitor.service.Monitor` with a
 :class:`~piezowatch.monitor.shards.Shard`, a zenoh client of the launcher
 (``[zenoh] mode = "client"`` on the plant's router: of that one), member id
@@ -41,8 +39,8 @@ STABLE_S = 60.0                            # a worker up this long starts again 
 
 
 def worker_endpoints(config: Config) -> tuple[str, list[str]]:
-    """Where the workers connect: the launcher's own listen endpoint (a router or peer), or
-    the plant's router (client mode).
+    """How the workers connect: as clients (peers connected to one router do not see each
+    other's tokens), to the launcher's own listen endpoint, or to the plant's router.
 
     >>> from piezowatch.monitor.config import load_config
     >>> worker_endpoints(load_config(None, listen=["tcp/0.0.0.0:7447"]))
@@ -101,13 +99,10 @@ class Launcher:
         self.session = None
         self.alerts = None
         self.http = None
-        self.discoverer = None
         self._subs: list[Any] = []
         self.stop_event = threading.Event()
 
     def start(self) -> None:
-        from piezowatch.monitor.checkpoints import CheckpointStore
-        from piezowatch.monitor.discovery import Discoverer
         from piezowatch.monitor.service import default_alert_sink
 
         z = self.config.zenoh
@@ -116,8 +111,6 @@ class Launcher:
         self.alerts = default_alert_sink(self.config)
         self.alerts.start(exclusive=False)
         self._subs.append(self.session.declare_subscriber("piezowatch/*/alerts", lambda _s: self.alerts.wake()))
-        self.discoverer = Discoverer(self.session, self.keys, z.prefix, f"{self.node}.launcher",
-                                     set(CheckpointStore(self.config.state.dir).known()))
         if self.config.http.listen:
             from piezowatch.monitor.fleet_view import ClusterView
             from piezowatch.monitor.http_api import HttpServer
@@ -163,7 +156,6 @@ class Launcher:
         self.alerts.close()
         for s in self._subs:
             s.undeclare()
-        self.discoverer.close()
         self.session.close()
         log.info("piezowatch launcher stopped")
         return status

@@ -354,6 +354,7 @@ class Monitor:
     def _run(self) -> None:
         assert self.feed is not None
         feed = self.feed
+        feed.consumer = threading.current_thread()
         while True:
             try:
                 item = feed.get(timeout=0.05)
@@ -364,7 +365,7 @@ class Monitor:
             with self.lock:
                 if item is not None:
                     self._round(item)
-                self._housekeeping(caught_up=feed.queue.empty())
+                self._housekeeping(caught_up=feed.empty())
 
     def _round(self, first: tuple) -> None:
         """Handle queued items for at most ROUND_S, then alerts out, then states out."""
@@ -375,7 +376,7 @@ class Monitor:
             if time.monotonic() >= end:
                 break
             try:
-                item = self.feed.queue.get_nowait()
+                item = self.feed.get_nowait()
             except queue.Empty:
                 break
         self.stats["rounds"] += 1
@@ -524,10 +525,13 @@ class Monitor:
         return now if caught_up or not self._position_ns else min(now, self._position_ns)
 
     def connected(self) -> bool:
-        """Whether this session reaches the zenoh network (a client needs its router)."""
-        if self.config.zenoh.mode != "client" or self.session is None:
+        """Whether this session reaches the zenoh network: a client needs its router, a peer that
+        connects somewhere a router or peer; a router (drivers connect to it) always does."""
+        z = self.config.zenoh
+        if self.session is None or z.mode == "router" or (z.mode == "peer" and not z.connect):
             return True
-        return bool(list(self.session.info.routers_zid()))
+        info = self.session.info
+        return bool(list(info.routers_zid())) or (z.mode == "peer" and bool(list(info.peers_zid())))
 
     def _check_connection(self, now_wall_ns: int) -> None:
         up = self.connected()
@@ -666,7 +670,7 @@ class Monitor:
         due += [a for a in self.fleet.actuators if a not in self._urgent and now - self._saved_at.get(a, now) >= period]
         end = now + CHECKPOINT_IDLE_S
         for aid in due:
-            if not self.feed.queue.empty() or time.monotonic() > end:
+            if not self.feed.empty() or time.monotonic() > end:
                 return
             try:
                 self.save_actuator(aid)
@@ -692,7 +696,7 @@ class Monitor:
         with self.lock:
             out: dict[str, Any] = dict(self.stats)
             out.setdefault("bad_meta", 0)
-            out["queued"] = self.feed.queue.qsize() if self.feed else 0
+            out["queued"] = self.feed.qsize() if self.feed else 0
             out["states_coalesced"] = self.coalescer.coalesced
             acts = {}
             for aid, p in self.fleet.actuators.items():

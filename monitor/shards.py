@@ -1,21 +1,22 @@
 """A monitor process as one shard of a fleet shared through zenoh (``[cluster]``, ``run --workers N``).
 
 The keys and the assignment are in :mod:`~piezowatch.monitor.cluster`. Every
-event a shard reacts to (a member's token, an owner token, a claim, a frame)
-comes through the monitor's one :class:`~piezowatch.ingest.zenoh_io.Feed`, so
-the worker thread sees them in the order zenoh delivered them. That order is
-what makes a hand-over lose nothing:
+shard subscribes once to every actuator's frames (``<prefix>/*/*/iv``: one
+subscription, so zenoh's flow control reaches the publishers when a shard falls
+behind) and keeps those of the actuators it holds or is taking on; the others'
+are dropped in the callback, before their payload is copied. A key it has never
+seen tells it of an actuator it did not know.
 
-1. The member that should hold actuator X (rendezvous over the live members)
-   subscribes to X's frames and buffers them, then sends a claim on
-   ``.../claim/<X>``. zenoh delivers the claim to the holder behind every frame
-   the claimer does not get (the claimer's subscription reached the router
-   before its claim did).
-2. The holder handles the claim after those frames: it writes X's checkpoint,
-   unsubscribes and drops its owner token.
-3. The claimer sees the token go, loads the checkpoint and replays the frames
-   it buffered that start after the checkpoint's last frame. From then on it
-   holds X, with an owner token of its own.
+Handing actuator X over loses nothing and processes nothing twice:
+
+1. The member that should hold X (rendezvous over the live members) keeps X's
+   frames from now on, buffered, and claims X on ``.../claim/<X>`` naming the
+   first frame it kept (its ``t0_ns``; none if X sent nothing for a second).
+2. The holder processes X's frames up to that one, then writes X's checkpoint,
+   and drops its owner token: the frames from that one on are the claimer's.
+3. The claimer sees the token go, loads the checkpoint and replays the frames it
+   buffered that start after the checkpoint's last frame. From then on it holds
+   X, with an owner token of its own.
 
 A holder that died (``kill -9``: its tokens go with its session) never answers;
 its token going is the same signal, and its last checkpoint stands (the frames
@@ -26,8 +27,8 @@ condition that cleared meanwhile resolves them (nothing is left firing for
 ever), and one that still holds is no new alert (the lifecycle drops it as a
 duplicate: same fingerprint, same ``webhook-id``).
 
-While the process is cut off from zenoh (a client without its router) nothing
-is taken over or handed over: every other member looks gone then.
+While the process is cut off from zenoh (its router gone) nothing is taken over
+or handed over: every other member looks gone then.
 """
 
 from __future__ import annotations
@@ -47,16 +48,21 @@ log = logging.getLogger("piezowatch.monitor")
 
 DEBOUNCE_S = 0.2       # membership changes settle this long before the fleet is re-dealt
 CLAIM_RESEND_S = 1.0
+QUIET_CLAIM_S = 1.0    # an actuator that sent nothing this long is claimed without a first frame
 BUFFER_FRAMES = 200    # frames kept per actuator while its holder hands it over (20 s at 10 frames/s)
 RESYNC_S = 5.0
 
 
 @dataclass
 class Claim:
-    sub: Any
     since: float
     sent: float = 0.0
     buffer: list = field(default_factory=list)
+
+    @property
+    def from_t0_ns(self) -> int | None:
+        """``t0_ns`` of the first frame kept: the holder's last one comes before it."""
+        return frame_t0_ns(self.buffer[0][1]) if self.buffer else None
 
 
 def frame_t0_ns(payload: bytes) -> int | None:
@@ -83,9 +89,11 @@ class Shard:
         self.known: set[str] = set()
         self.held: set[str] = set()
         self.claims: dict[str, Claim] = {}
-        self.asked: dict[str, str] = {}          # claims of actuators we hold, not yet agreed
-        self.subs: dict[str, Any] = {}
+        self.asked: dict[str, tuple[str, int | None]] = {}   # claims of ours not yet agreed
+        self.release_at: dict[str, int] = {}     # agreed claims: release at the first frame from this t0
         self.tokens: dict[str, Any] = {}
+        self._wanted: frozenset[str] = frozenset()   # iv keys of held and claimed actuators
+        self._seen_keys: set[str] = set()            # iv keys the callback has passed on once
         self.draining = False
         self._rebalance_at: float | None = None
         self._last_full = 0.0
@@ -111,8 +119,8 @@ class Shard:
         for expr in (k.member(), k.alive(), k.owner()):
             feed.subscribe_liveliness(expr)
         feed.subscribe(k.claim(), remote_only=True)
-        feed.subscribe(k.seen())
         feed.subscribe(keys.meta_key(monitor.prefix, "*", "*"), remote_only=True)
+        feed.subscribe(keys.iv_key(monitor.prefix, "*", "*"), remote_only=True, keep=self._keep)
         self._own.append(s.declare_queryable(k.known(self.member_id), self._answer_known))
         from piezowatch.monitor.fleet_view import serve
         self._own.append(serve(monitor, k.api(self.member_id)))
@@ -168,9 +176,28 @@ class Shard:
     def holds(self, aid: str) -> bool:
         return aid in self.held
 
+    def _keep(self, key: str) -> bool:
+        """In zenoh's receive thread: the frames of actuators held or being taken on, and the
+        first frame of an actuator never seen (so the worker learns of it); no others."""
+        if key in self._wanted:
+            return True
+        if key in self._seen_keys:
+            return False
+        self._seen_keys.add(key)
+        return True
+
+    def _want(self) -> None:
+        prefix = self.monitor.prefix
+        self._wanted = frozenset(keys.iv_key(prefix, *aid.split("/", 1)) for aid in self.held | set(self.claims))
+
     def learn(self, aid: str) -> None:
-        if aid not in self.known:
-            self.known.add(aid)
+        if aid in self.known:
+            return
+        self.known.add(aid)
+        if self.monitor is not None and not self.draining and cluster.owner(aid, self.members) == self.member_id \
+                and aid not in self.claims and self.monitor.connected():
+            self._claim(aid)        # a new actuator of ours: keep its frames from now on
+        else:
             self._soon()
 
     def _soon(self) -> None:
@@ -192,9 +219,7 @@ class Shard:
         elif kind == "owner" and len(rest) == 3:
             self._on_owner(f"{rest[0]}/{rest[1]}", rest[2], present)
         elif kind == "claim" and len(rest) == 2 and present:
-            self._on_claim(f"{rest[0]}/{rest[1]}", payload.decode(errors="replace"))
-        elif kind == "seen" and len(rest) == 2:
-            self.learn(f"{rest[0]}/{rest[1]}")
+            self._on_claim(f"{rest[0]}/{rest[1]}", payload)
         return True
 
     def _on_owner(self, aid: str, mid: str, present: bool) -> None:
@@ -207,26 +232,51 @@ class Shard:
             log.warning("%s is held by %s too; handing it over", aid, mid)
             self._release(aid, save=False)   # after a partition: the rightful owner's state stands
 
-    def _on_claim(self, aid: str, claimer: str) -> None:
+    def _on_claim(self, aid: str, payload: bytes) -> None:
+        try:
+            claim = json.loads(payload)
+            claimer, from_t0 = str(claim["by"]), claim.get("from_t0_ns")
+            from_t0 = None if from_t0 is None else int(from_t0)
+        except (ValueError, KeyError, TypeError):
+            self.monitor.stats["bad_claims"] += 1
+            return
         if aid not in self.held or claimer == self.member_id:
             return
         if self.draining or cluster.owner(aid, self.members) == claimer:
-            self._release(aid)
+            self._agree(aid, from_t0)
         else:
-            self.asked[aid] = claimer   # our view of the members is behind; re-checked when it moves
+            self.asked[aid] = (claimer, from_t0)   # our view of the members is behind; re-checked when it moves
+
+    def _agree(self, aid: str, from_t0: int | None) -> None:
+        p = self.monitor.fleet.actuators.get(aid)
+        done_t0 = p.stream.last_t0_ns if p is not None else None
+        if from_t0 is None or (done_t0 is not None and done_t0 >= from_t0 - 1):
+            self._release(aid)                 # nothing of ours left before the claimer's first frame
+        else:
+            self.release_at[aid] = from_t0     # process up to it, then release (accept_iv)
 
     def accept_iv(self, aid: str, key: str, payload: bytes, recv_wall_ns: int) -> bool:
-        """True: process this frame now; False: buffered for a hand-over, or not ours."""
+        """True: process this frame now; False: buffered for a hand-over, handed over, or not ours."""
         if aid in self.held:
+            until = self.release_at.get(aid)
+            if until is not None:
+                t0 = frame_t0_ns(payload)
+                if t0 is not None and t0 >= until - 1:
+                    self._release(aid)         # this frame and the later ones are the claimer's
+                    self.monitor.stats["frames_handed_over"] += 1
+                    return False
             return True
         claim = self.claims.get(aid)
         if claim is None:
             self.monitor.stats["frames_not_ours"] += 1
+            self.learn(aid)
             return False
         claim.buffer.append((key, payload, recv_wall_ns))
         if len(claim.buffer) > BUFFER_FRAMES:
             del claim.buffer[0]
             self.monitor.stats["handoff_frames_dropped"] += 1
+        if claim.sent == 0.0 and self.holders.get(aid, set()) - {self.member_id}:
+            self._send_claim(aid, claim, time.monotonic())   # the first frame kept: claim from it
         return False
 
     # -- dealing the fleet (worker thread) ---------------------------------------------------------
@@ -241,6 +291,9 @@ class Shard:
         for aid, claim in list(self.claims.items()):
             if not (self.holders.get(aid, set()) - {self.member_id}):
                 self._take(aid)
+            elif claim.sent == 0.0:
+                if now - claim.since >= QUIET_CLAIM_S:
+                    self._send_claim(aid, claim, now)   # no frame to name: a quiet actuator
             elif now - claim.sent >= CLAIM_RESEND_S:
                 self._send_claim(aid, claim, now)
                 if now - claim.since > self.handoff_s:
@@ -255,26 +308,26 @@ class Shard:
                 self._claim(aid)
             elif not mine and aid in self.claims:
                 self._abort(aid)
-            elif not mine and aid in self.held and self.asked.get(aid) in members \
-                    and cluster.owner(aid, members) == self.asked[aid]:
-                self._release(aid)
+            elif not mine and aid in self.held and aid in self.asked:
+                claimer, from_t0 = self.asked[aid]
+                if claimer in members and cluster.owner(aid, members) == claimer:
+                    del self.asked[aid]
+                    self._agree(aid, from_t0)
 
     def _claim(self, aid: str) -> None:
-        site, actuator = aid.split("/", 1)
-        sub = self.monitor.feed.subscribe(keys.iv_key(self.monitor.prefix, site, actuator), remote_only=True)
-        claim = self.claims[aid] = Claim(sub, since=time.monotonic())
-        if self.holders.get(aid, set()) - {self.member_id}:
-            self._send_claim(aid, claim, time.monotonic())
-        else:
+        self.claims[aid] = Claim(since=time.monotonic())
+        self._want()
+        if not (self.holders.get(aid, set()) - {self.member_id}):
             self._take(aid)
 
     def _send_claim(self, aid: str, claim: Claim, now: float) -> None:
         claim.sent = now
-        self.monitor.session.put(self.keys.claim(aid), self.member_id.encode())
+        body = {"by": self.member_id, "from_t0_ns": claim.from_t0_ns}
+        self.monitor.session.put(self.keys.claim(aid), json.dumps(body).encode())
 
     def _abort(self, aid: str) -> None:
-        claim = self.claims.pop(aid)
-        self.monitor.feed.unsubscribe(claim.sub)
+        self.claims.pop(aid)
+        self._want()
 
     def _take(self, aid: str) -> None:
         """Hold ``aid``: its checkpoint, the alerts it left, then the frames buffered meanwhile."""
@@ -284,9 +337,9 @@ class Shard:
         p = m.fleet.actuators.get(aid)
         if p is not None:
             reconcile(p, m.offline, self._open_alerts(aid))
-        self.subs[aid] = claim.sub
         self.tokens[aid] = m.session.liveliness().declare_token(self.keys.owner(aid, self.member_id))
         self.held.add(aid)
+        self._want()
         m.stats["takeovers" if restored else "taken_fresh"] += 1
         last_t0 = p.stream.last_t0_ns if p is not None else None
         for key, payload, recv in claim.buffer:
@@ -309,11 +362,12 @@ class Shard:
             m._publish_state(aid, pending)
         if save and aid in m.fleet.actuators:
             m.save_actuator(aid)
-        m.feed.unsubscribe(self.subs.pop(aid))
         m.fleet.release(aid)
         m.offline.untrack(aid)
         self.held.discard(aid)
         self.asked.pop(aid, None)
+        self.release_at.pop(aid, None)
+        self._want()
         token = self.tokens.pop(aid, None)
         if token is not None:
             token.undeclare()
