@@ -55,11 +55,24 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+SPAWNED: list[subprocess.Popen] = []
+
+
 def spawn_role(role: str, **args) -> subprocess.Popen:
     p = subprocess.Popen([sys.executable, str(HERE / "live_roles.py"), role, json.dumps(args)],
                          stdout=subprocess.PIPE, text=True)
+    SPAWNED.append(p)
     assert p.stdout.readline().strip() == "ready", f"{role} did not start"
     return p
+
+
+def reap() -> None:
+    """Kill what a run left behind (an error, a Ctrl-C): no publisher outlives the bench."""
+    while SPAWNED:
+        p = SPAWNED.pop()
+        if p.poll() is None:
+            p.kill()
+            p.wait()
 
 
 def result(p: subprocess.Popen, timeout: float = 120) -> dict:
@@ -128,6 +141,7 @@ def measure_floor(n: int, args) -> dict:
     sent = sum(result(p)["sent"] for p in pubs)
     fl.send_signal(signal.SIGTERM)
     got = result(fl)
+    reap()
     return {"cores": (c1 - c0) / (w1 - w0), "sent": sent, "frames": got["frames"]}
 
 
@@ -168,7 +182,7 @@ def run_monitor(n: int, workers: int, args, seconds: float) -> dict:
         tmp = Path(tmpdir)
         port, http_port = free_port(), free_port()
         cfg = monitor_config(tmp, port, http_port)
-        cmd = [sys.executable, "-m", "piezowatch.monitor.cli", "run", "--config", str(cfg), "--log-level", "WARNING"]
+        cmd = [sys.executable, "-m", "piezowatch.monitor.cli", "run", "--config", str(cfg), "--log-level", args.log_level]
         if workers > 1:
             cmd += ["--workers", str(workers)]
         mon = subprocess.Popen(cmd, cwd=tmp)
@@ -179,7 +193,8 @@ def run_monitor(n: int, workers: int, args, seconds: float) -> dict:
             rss0 = rss_mb(pids)
             ep = f"tcp/127.0.0.1:{port}"
             t0 = start_ns()
-            probe = spawn_role("probe", endpoint=ep, start_ns=t0, warmup_s=args.warmup, seconds=seconds + 30)
+            probe = spawn_role("probe", endpoint=ep, start_ns=t0, warmup_s=args.warmup, seconds=seconds + 60,
+                               until_ns=t0 + int(seconds * 1e9))
             pubs = publishers(ep, n, args.publishers, t0, seconds)
             out = watch(mon.pid, t0, seconds, args, [p.pid for p in pubs])
             pub = [result(p, timeout=seconds + 120) for p in pubs]
@@ -191,7 +206,10 @@ def run_monitor(n: int, workers: int, args, seconds: float) -> dict:
                        lag_s=max(p["max_lag_s"] for p in pub), **delays)
         finally:
             mon.send_signal(signal.SIGTERM)
-            out_code = mon.wait(timeout=120)
+            try:
+                out_code = mon.wait(timeout=120)
+            finally:
+                reap()
         out["exit"] = out_code
         return out
 
@@ -265,6 +283,7 @@ def main() -> None:
     ap.add_argument("--soak-s", type=float, default=0.0, help="one long run of the first N and W")
     ap.add_argument("--soak-every", type=float, default=60.0)
     ap.add_argument("--json", help="also write every result to this file")
+    ap.add_argument("--log-level", default="WARNING", help="the monitor's")
     args = ap.parse_args()
     ns = [int(x) for x in args.actuators.split(",")]
     ws = [int(x) for x in args.workers.split(",")]
@@ -325,4 +344,8 @@ def soak(n: int, w: int, args) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))   # the finally blocks reap the children
+    try:
+        main()
+    finally:
+        reap()

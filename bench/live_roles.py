@@ -105,8 +105,9 @@ def publisher(endpoint: str, first: int, count: int, start_ns: int, seconds: flo
     return {"sent": sent, "frames_each": j + 1 if frames else 0, "max_lag_s": round(max_lag_s, 3)}
 
 
-def probe(endpoint: str, start_ns: int, warmup_s: float, seconds: float) -> dict:
-    """Delays of state records and alert transitions after the warm-up."""
+def probe(endpoint: str, start_ns: int, warmup_s: float, seconds: float, until_ns: int | None = None) -> dict:
+    """Delays of state records and alert transitions after the warm-up, of windows that end
+    before ``until_ns`` (the publishers' last frame: what comes after is their silence)."""
     from piezowatch.ingest import zenoh_io
 
     session = zenoh_io.open_session("peer", [], [endpoint])
@@ -116,20 +117,20 @@ def probe(endpoint: str, start_ns: int, warmup_s: float, seconds: float) -> dict
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     state_ms, alert_ms, by_rule = [], [], {}
     from_ns = start_ns + int(warmup_s * 1e9)
+    until_ns = until_ns or 2**63 - 1
     end = time.monotonic() + seconds
     while not stop.is_set() and time.monotonic() < end:
         for key, payload, recv_ns in feed.drain(4096) or _wait(feed):
             msg = json.loads(payload)
             if key.endswith("/state") and msg.get("record"):
                 last_ns = msg["record"]["end_ns"]
-                if last_ns >= from_ns:
+                if from_ns <= last_ns <= until_ns:
                     state_ms.append((recv_ns - last_ns) / 1e6)
             elif key.endswith("/alerts"):
                 last_ns = msg["t_ns"] + WINDOW_NS // 2
-                if last_ns >= from_ns:
+                if from_ns <= last_ns <= until_ns:
                     alert_ms.append((recv_ns - last_ns) / 1e6)
                     by_rule[f"{msg['rule']}:{msg['status']}"] = by_rule.get(f"{msg['rule']}:{msg['status']}", 0) + 1
-    feed.close()
     session.close()
     return {"state_ms": summary(state_ms), "alert_ms": summary(alert_ms), "alerts": by_rule}
 
@@ -169,7 +170,6 @@ def floor(listen: str, seconds: float) -> dict:
                     frames += 1
                 except FrameError:
                     bad += 1
-    feed.close()
     session.close()
     return {"frames": frames, "bad": bad}
 
