@@ -130,6 +130,10 @@ def test_two_shards_split_a_fleet_each_actuator_owned_once(tmp_path):
         assert launcher.owners() == owners                               # nothing moved meanwhile
         view = launcher.api("/api/v1/actuators/plant/act-03")
         assert view["actuator"] == "act-03" and view["record"]["n_samples"] == 10_000
+        with urllib.request.urlopen(f"http://127.0.0.1:{launcher.http_port}/metrics", timeout=10) as r:
+            metrics = r.read().decode()
+        for a, n in drivers.sent.items():                                # both workers' actuators
+            assert f'piezowatch_frames_total{{actuator="{a}",site="plant"}} {float(n)}' in metrics
     finally:
         drivers.stop()
         assert launcher.stop() == 0
