@@ -23,7 +23,6 @@ Each writes one JSON line of results to stdout when it ends (SIGTERM or its time
 from __future__ import annotations
 
 import json
-import math
 import signal
 import struct
 import sys

@@ -16,7 +16,7 @@ import click
 from piezowatch.monitor import exit_codes
 
 COMMANDS = {
-    "run": ("piezowatch.monitor.service", "run_cmd", "Run the live monitor (zenoh in, state, alerts and webhooks out)."),
+    "run": ("piezowatch.monitor.run_cli", "run_cmd", "Run the live monitor (zenoh in, state, alerts and webhooks out)."),
     "forensics": ("piezowatch.monitor.forensics", "forensics_cmd", "Analyse MCAP recordings offline into report.json and report.html."),
     "check-config": ("piezowatch.monitor.check_config", "check_config_cmd", "Validate a configuration file and print the effective settings."),
     "simulate": ("piezowatch.models.sim.cli", "simulate_cmd", "Simulate actuators (docs/physics.md) to MCAP or live over zenoh."),

@@ -41,22 +41,20 @@ from __future__ import annotations
 import json
 import logging
 import queue
-import signal
 import threading
 import time
 import zlib
 from collections import Counter
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
-import click
 import orjson
 
 from piezowatch.ingest import keys
 from piezowatch.ingest import zenoh_io
-from piezowatch.monitor import exit_codes
+from piezowatch.monitor.alert_sink import AlertSink, MemoryAlertSink, default_alert_sink  # noqa: F401 (their old home)
 from piezowatch.monitor.checkpoints import INDEX_FILE, CheckpointStore
-from piezowatch.monitor.config import Config, ConfigError, load_config
+from piezowatch.monitor.config import Config
 from piezowatch.monitor.liveness import OfflineWatch
 from piezowatch.monitor.state_topic import StateCoalescer
 from piezowatch.rules.alert import AlertEvent
@@ -67,60 +65,6 @@ CHECKPOINT_FILE = INDEX_FILE
 STATE_VERSION = 1
 ROUND_S = 0.010           # a processing round, then its alerts and records go out
 CHECKPOINT_IDLE_S = 0.005  # checkpoint writing per quiet moment
-
-
-class AlertSink(Protocol):
-    """What the monitor needs of the alert service (``piezowatch.monitor.alerts``)."""
-
-    def start(self) -> None: ...
-    def stop(self) -> None: ...
-    def submit(self, event: AlertEvent) -> None: ...
-
-
-class MemoryAlertSink:
-    """Keeps transitions in memory: the seam used until an alert service is wired.
-
-    ``active`` maps fingerprint to the newest non-resolved transition,
-    ``history`` holds every transition submitted, oldest first.
-
-    >>> s = MemoryAlertSink()
-    >>> e = AlertEvent(rule="overheating", severity="warning", status="firing", t_ns=2, starts_at_ns=2,
-    ...                labels={"alertname": "overheating", "site": "s", "actuator": "a"})
-    >>> s.submit(e); len(s.active), len(s.history)
-    (1, 1)
-    >>> from dataclasses import replace
-    >>> s.submit(replace(e, status="resolved", t_ns=9, ends_at_ns=9)); len(s.active), len(s.history)
-    (0, 2)
-    """
-
-    def __init__(self, max_history: int = 10_000):
-        self.active: dict[str, AlertEvent] = {}
-        self.history: list[AlertEvent] = []
-        self.max_history = max_history
-        self._lock = threading.Lock()
-
-    def start(self) -> None:
-        pass
-
-    def stop(self) -> None:
-        pass
-
-    def submit(self, event: AlertEvent) -> None:
-        with self._lock:
-            if event.status == "resolved":
-                self.active.pop(event.fingerprint, None)
-            else:
-                self.active[event.fingerprint] = event
-            self.history.append(event)
-            del self.history[:-self.max_history]
-
-
-def default_alert_sink(config: Config) -> AlertSink:
-    """The alert service (``piezowatch.monitor.alerts``): SQLite in ``state.dir``, outbox, deliveries."""
-    from piezowatch.monitor.alerts import AlertService
-    from piezowatch.monitor.config import delivery_kwargs
-
-    return AlertService(config.state.dir, **delivery_kwargs(config))
 
 
 def _json_default(obj: Any) -> Any:
@@ -731,68 +675,3 @@ class Monitor:
         return {**{k: v for k, v in c.items() if isinstance(v, int)},
                 "actuators": len(acts), "frames": sum(a["frames"] for a in acts.values()),
                 "bad_frames": sum(a["bad_frames"] for a in acts.values())}
-
-
-# -- command line -----------------------------------------------------------------------------------
-
-def _start_error(err: Exception, config: Config, listen_from_cli: bool) -> str:
-    """One line saying what could not start, and which setting to change."""
-    from piezowatch.monitor.http_api import AddressInUse  # only now: the API may be off
-
-    where = "--listen" if listen_from_cli else (
-        f"[zenoh] listen in {config.source}" if config.source != "<defaults>" else "[zenoh] listen in a --config file, or --listen")
-    if isinstance(err, zenoh_io.EndpointInUse):
-        return f"zenoh.listen: {err}; choose another endpoint with {where}"
-    if isinstance(err, AddressInUse):
-        hint = f"in {config.source}" if config.source != "<defaults>" else "in a --config file"
-        return (f"http.listen: {err.address} is already in use (another piezowatch on this host?); "
-                f"choose another address with [http] listen {hint}, or \"\" to turn the API off")
-    return f"{config.source}: {err}"
-
-
-@click.command("run")
-@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
-              help="TOML configuration (docs/contract.md, Configuration); defaults: own router on tcp/127.0.0.1:7447.")
-@click.option("--listen", multiple=True, metavar="EP", help="zenoh endpoint to listen on (replaces zenoh.listen).")
-@click.option("--connect", multiple=True, metavar="EP", help="zenoh endpoint to connect to (replaces zenoh.connect).")
-@click.option("--workers", type=click.IntRange(1, 64), default=None, metavar="N",
-              help="monitor processes on this host sharing the fleet as shards (replaces cluster.workers; "
-                   "default 1: one process, no shards).")
-@click.option("--log-level", default="INFO", show_default=True,
-              type=click.Choice(["DEBUG", "INFO", "WARNING", "ERROR"], case_sensitive=False))
-def run_cmd(config_path: str | None, listen: tuple[str, ...], connect: tuple[str, ...], workers: int | None,
-            log_level: str) -> None:
-    """Run the live monitor until SIGTERM or SIGINT (which drain it: exit 0)."""
-    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        over = {"cluster": {"workers": workers}} if workers is not None else None
-        config = load_config(config_path, listen=listen or None, connect=connect or None, overrides=over)
-    except ConfigError as err:
-        click.echo(f"piezowatch run: {err}", err=True)
-        raise SystemExit(exit_codes.CONFIG)
-    if config.cluster.workers > 1 or config.cluster.enabled:
-        from piezowatch.monitor.launcher import run_launcher
-        try:
-            raise SystemExit(run_launcher(config, config_path, config.cluster.workers, log_level))
-        except (ValueError, OSError, RuntimeError) as err:
-            click.echo(f"piezowatch run: cannot start: {_start_error(err, config, bool(listen))}", err=True)
-            raise SystemExit(exit_codes.FAILED)
-    stop = threading.Event()
-
-    def on_signal(signum, _frame):
-        log.info("signal %s: stopping", signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    try:
-        monitor = Monitor(config)
-        monitor.start()
-    except (ValueError, OSError, RuntimeError) as err:
-        click.echo(f"piezowatch run: cannot start: {_start_error(err, config, bool(listen))}", err=True)
-        raise SystemExit(exit_codes.FAILED)
-    try:
-        while not stop.wait(0.5):
-            pass
-    finally:
-        monitor.stop()

@@ -62,19 +62,18 @@ def test_a_backlog_is_no_silence(tmp_path):
         from live_support import template
         import struct
         behind = time.time_ns() - 30 * S
-        monitor.started_wall_ns = monitor.connected_since_ns = behind - S   # as if up for 31 s
-        for j in range(20):                       # frames received 30 s ago, handled only now
-            buf = bytearray(template(0)[0][j])
-            struct.pack_into("<Qq", buf, 8, j, behind + j * 100_000_000)
-            monitor.handle("piezo/plant/act-00/iv", bytes(buf), behind + (j + 1) * 100_000_000)
-        with monitor.lock:
+        with monitor.lock:                        # the worker's own watchdog waits meanwhile
+            monitor.started_wall_ns = monitor.connected_since_ns = behind - S   # as if up for 31 s
+            for j in range(20):                   # frames received 30 s ago, handled only now
+                buf = bytearray(template(0)[0][j])
+                struct.pack_into("<Qq", buf, 8, j, behind + j * 100_000_000)
+                monitor.handle("piezo/plant/act-00/iv", bytes(buf), behind + (j + 1) * 100_000_000)
             monitor._last_watchdog = 0.0
             monitor._housekeeping(caught_up=False)     # still behind: its clock is the last frame's
-        assert offline_events(monitor) == []
-        with monitor.lock:
+            assert offline_events(monitor) == []
             monitor._last_watchdog = 0.0
             monitor._housekeeping(caught_up=True)      # caught up: 28 s without a frame
-        assert offline_events(monitor) == [("act-00", "firing")]
+            assert offline_events(monitor) == [("act-00", "firing")]
     finally:
         monitor.stop()
 
