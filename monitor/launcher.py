@@ -36,6 +36,7 @@ log = logging.getLogger("piezowatch.monitor")
 
 BACKOFF_S = (1.0, 2.0, 5.0, 10.0, 30.0)   # restart delays of a worker that died, by how often it did
 STABLE_S = 60.0                            # a worker up this long starts again from the first delay
+STOP_MARGIN_S = 20.0                       # past drain_s, for the queue and the checkpoints
 
 
 def worker_endpoints(config: Config) -> tuple[str, list[str]]:
@@ -134,7 +135,9 @@ class Launcher:
         return self.shutdown()
 
     def shutdown(self) -> int:
-        deadline = time.monotonic() + self.config.state.drain_s + 5.0
+        # the drain, then the frames still queued and every checkpoint: a worker far behind
+        # has up to its queue (zenoh.queue_frames) to process first
+        deadline = time.monotonic() + self.config.state.drain_s + STOP_MARGIN_S
         for w in self.workers:
             if w.proc is not None:
                 w.proc.send_signal(signal.SIGTERM)

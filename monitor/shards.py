@@ -304,7 +304,10 @@ class Shard:
         members = self.members - ({self.member_id} if self.draining else set())
         for aid in sorted(self.known):
             mine = cluster.owner(aid, members) == self.member_id
-            if mine and aid not in self.held and aid not in self.claims:
+            if mine and aid in self.held:
+                self.release_at.pop(aid, None)   # a claimer that is gone again: keep it
+                self.asked.pop(aid, None)
+            elif mine and aid not in self.claims:
                 self._claim(aid)
             elif not mine and aid in self.claims:
                 self._abort(aid)
