@@ -7,15 +7,17 @@ wrote it and when. ``state.dir/fleet.json`` holds what is fleet-wide (the
 window length). One file per actuator, written atomically, so
 
 - a live monitor writes each actuator's checkpoint on its own, at a quiet
-  moment, instead of the whole fleet at once (a fleet of 200 took 1.4 s);
+  moment, instead of the whole fleet at once (a fleet of 200 took 0.8 s);
 - shards sharing a state folder hand an actuator over through its file: the
-  one that takes it over reads what the one that had it wrote last.
+  one that takes it over reads what the one that had it wrote last; on
+  several hosts each shard sends the checkpoints it writes to the others,
+  which keep them in their own folders (monitor/shards.py).
 
 A checkpoint of version 1 (the whole fleet in ``fleet.json``) is still read.
 
 >>> import tempfile
 >>> st = CheckpointStore(tempfile.mkdtemp())
->>> st.save("plant-1/pump.3", {"pipeline": {"frames": 7}})
+>>> data = st.save("plant-1/pump.3", {"pipeline": {"frames": 7}})
 >>> st.load("plant-1/pump.3")["pipeline"], st.known()
 ({'frames': 7}, ['plant-1/pump.3'])
 >>> st.path("../x").name       # one path component, whatever the names
@@ -86,9 +88,12 @@ class CheckpointStore:
         site, _, actuator = aid.partition("/")
         return self.dir / f"{site}@{actuator}.json"  # '@' is in no name: one component, no '..' walk
 
-    def save(self, aid: str, body: dict[str, Any]) -> None:
-        """Write one actuator's checkpoint atomically (the old one or the new one survives a crash)."""
-        self.save_bytes(aid, encode({"version": VERSION, "actuator": aid, "saved_wall_ns": time.time_ns(), **body}))
+    def save(self, aid: str, body: dict[str, Any]) -> bytes:
+        """Write one actuator's checkpoint atomically (the old one or the new one survives a
+        crash); returns what was written."""
+        data = encode({"version": VERSION, "actuator": aid, "saved_wall_ns": time.time_ns(), **body})
+        self.save_bytes(aid, data)
+        return data
 
     def save_bytes(self, aid: str, data: bytes) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)

@@ -14,7 +14,9 @@ through zenoh itself, no server of their own:
   first) or dead (its last checkpoint stands).
 - ``piezowatch/cluster/<name>/claim/<site>/<actuator>``: a member that should
   hold an actuator (and keeps its frames already) asks the holder to hand it
-  over; ``.../api/<id>``: each member's queryable (the fleet-wide HTTP API);
+  over; ``.../checkpoint/<site>/<actuator>``: each checkpoint a member writes,
+  kept by the members of the other hosts (their state folders are their own);
+  ``.../api/<id>``: each member's queryable (the fleet-wide HTTP API);
   ``.../known/<id>``: each member's known actuators.
 
 Assignment: rendezvous (highest random weight) hashing of the actuator id over
@@ -56,6 +58,15 @@ def owner(aid: str, members: Iterable[str]) -> str | None:
     return best
 
 
+def node_of(member: str) -> str:
+    """The host part of a member id ``<node>.<k>``.
+
+    >>> node_of("mon-a.1"), node_of("x")
+    ('mon-a', 'x')
+    """
+    return member.rsplit(".", 1)[0]
+
+
 def default_node() -> str:
     """This host's name as a member-id part (characters a key chunk may hold)."""
     name = socket.gethostname().split(".")[0] or "host"
@@ -79,6 +90,9 @@ class Keys:
 
     def claim(self, aid: str = "*/*") -> str:
         return f"{self.base}/claim/{aid}"
+
+    def checkpoint(self, aid: str = "*/*") -> str:
+        return f"{self.base}/checkpoint/{aid}"
 
     def api(self, mid: str = "*") -> str:
         return f"{self.base}/api/{mid}"

@@ -600,9 +600,15 @@ class Monitor:
                 "pipeline": p.to_dict(), "meta": self.fleet.meta.get(aid),
                 "monitor": {"offline": self.offline.state(aid), "bad_meta": self.bad_meta_by_actuator.get(aid, 0)}}
 
-    def save_actuator(self, aid: str) -> None:
-        """Write ``aid``'s checkpoint now."""
-        self.store.save(aid, self.checkpoint_body(aid))
+    def save_actuator(self, aid: str, handover: bool = False) -> None:
+        """Write ``aid``'s checkpoint now (a shard also sends it to the other hosts' shards;
+        ``handover``: the last one before another shard takes ``aid`` on)."""
+        body = self.checkpoint_body(aid)
+        if handover:
+            body["handed_over"] = True
+        data = self.store.save(aid, body)
+        if self.shard is not None:
+            self.shard.replicate(aid, data)
         self._saved_at[aid] = time.monotonic()
         self._urgent.discard(aid)
         self.stats["checkpoints"] += 1

@@ -40,6 +40,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import zenoh
+
 from piezowatch.ingest import keys
 from piezowatch.monitor import cluster
 from piezowatch.monitor.liveness import OFFLINE_RULE
@@ -51,6 +53,7 @@ CLAIM_RESEND_S = 1.0
 QUIET_CLAIM_S = 1.0    # an actuator that sent nothing this long is claimed without a first frame
 BUFFER_FRAMES = 200    # frames kept per actuator while its holder hands it over (20 s at 10 frames/s)
 RESYNC_S = 5.0
+CHECKPOINT_WAIT_S = 1.0   # a holder on another host that handed over: its checkpoint is on its way
 
 
 @dataclass
@@ -58,6 +61,9 @@ class Claim:
     since: float
     sent: float = 0.0
     buffer: list = field(default_factory=list)
+    holder: str | None = None        # who held it when the claim began
+    gone_at: float | None = None     # when its owner token went
+    checkpoint: bool = False         # the holder's hand-over checkpoint arrived from its host
 
     @property
     def from_t0_ns(self) -> int | None:
@@ -80,6 +86,7 @@ class Shard:
     def __init__(self, name: str, member_id: str, handoff_s: float = 5.0, lease_s: float = 3.0):
         self.keys = cluster.Keys(name)
         self.member_id = member_id
+        self.node = cluster.node_of(member_id)
         self.handoff_s = handoff_s
         self.lease_s = lease_s
         self.monitor = None
@@ -119,6 +126,7 @@ class Shard:
         for expr in (k.member(), k.alive(), k.owner()):
             feed.subscribe_liveliness(expr)
         feed.subscribe(k.claim(), remote_only=True)
+        feed.subscribe(k.checkpoint(), remote_only=True)
         feed.subscribe(keys.meta_key(monitor.prefix, "*", "*"), remote_only=True)
         feed.subscribe(keys.iv_key(monitor.prefix, "*", "*"), remote_only=True, keep=self._keep)
         self._own.append(s.declare_queryable(k.known(self.member_id), self._answer_known))
@@ -220,6 +228,8 @@ class Shard:
             self._on_owner(f"{rest[0]}/{rest[1]}", rest[2], present)
         elif kind == "claim" and len(rest) == 2 and present:
             self._on_claim(f"{rest[0]}/{rest[1]}", payload)
+        elif kind == "checkpoint" and len(rest) == 2 and present:
+            self._on_checkpoint(f"{rest[0]}/{rest[1]}", payload)
         return True
 
     def _on_owner(self, aid: str, mid: str, present: bool) -> None:
@@ -227,6 +237,9 @@ class Shard:
             return
         holders = self.holders.setdefault(aid, set())
         holders.add(mid) if present else holders.discard(mid)
+        claim = self.claims.get(aid)
+        if claim is not None and not present and not holders:
+            claim.gone_at = time.monotonic()
         self.learn(aid)
         if present and aid in self.held and cluster.owner(aid, self.members) != self.member_id:
             log.warning("%s is held by %s too; handing it over", aid, mid)
@@ -290,7 +303,8 @@ class Shard:
             self.rebalance()
         for aid, claim in list(self.claims.items()):
             if not (self.holders.get(aid, set()) - {self.member_id}):
-                self._take(aid)
+                if self._ready_to_take(claim, now):
+                    self._take(aid)
             elif claim.sent == 0.0:
                 if now - claim.since >= QUIET_CLAIM_S:
                     self._send_claim(aid, claim, now)   # no frame to name: a quiet actuator
@@ -318,15 +332,17 @@ class Shard:
                     self._agree(aid, from_t0)
 
     def _claim(self, aid: str) -> None:
-        self.claims[aid] = Claim(since=time.monotonic())
+        others = sorted(self.holders.get(aid, set()) - {self.member_id})
+        self.claims[aid] = Claim(since=time.monotonic(), holder=others[0] if others else None)
         self._want()
-        if not (self.holders.get(aid, set()) - {self.member_id}):
+        if not others:
             self._take(aid)
 
     def _send_claim(self, aid: str, claim: Claim, now: float) -> None:
         claim.sent = now
         body = {"by": self.member_id, "from_t0_ns": claim.from_t0_ns}
-        self.monitor.session.put(self.keys.claim(aid), json.dumps(body).encode())
+        self.monitor.session.put(self.keys.claim(aid), json.dumps(body).encode(),
+                                 congestion_control=zenoh.CongestionControl.BLOCK)
 
     def _abort(self, aid: str) -> None:
         self.claims.pop(aid)
@@ -364,7 +380,7 @@ class Shard:
         if pending is not None:
             m._publish_state(aid, pending)
         if save and aid in m.fleet.actuators:
-            m.save_actuator(aid)
+            m.save_actuator(aid, handover=True)
         m.fleet.release(aid)
         m.offline.untrack(aid)
         self.held.discard(aid)
@@ -383,9 +399,73 @@ class Shard:
             return []
         return [a for a in get() if a["labels"].get("site") == site and a["labels"].get("actuator") == actuator]
 
+    # -- checkpoints across hosts -----------------------------------------------------------------
+
+    def replicate(self, aid: str, data: bytes) -> None:
+        """Send a checkpoint just written to the other hosts' shards (this host's share the file;
+        with no other host alive nothing is sent)."""
+        if all(cluster.node_of(m) == self.node for m in self.alive):
+            return
+        try:
+            self.monitor.session.put(self.keys.checkpoint(aid), data,
+                                     congestion_control=zenoh.CongestionControl.BLOCK)
+        except Exception:  # noqa: BLE001 - the local file stands; the next one goes out again
+            self.monitor.stats["checkpoint_send_errors"] += 1
+
+    def _on_checkpoint(self, aid: str, data: bytes) -> None:
+        """A checkpoint written on another host, kept in this host's folder so a takeover from here
+        resumes where that host was: by this host's keeper of ``aid`` (rendezvous over its live
+        members: one file write per host) and by a member claiming ``aid``; never over a file that
+        has gone further in the actuator's own time (a late message after a takeover)."""
+        try:
+            body = json.loads(data)
+            writer = str(body["owner"])
+            if body.get("actuator") != aid:
+                raise ValueError("not this actuator's checkpoint")
+        except (ValueError, KeyError, TypeError):
+            self.monitor.stats["bad_checkpoints"] += 1
+            return
+        if cluster.node_of(writer) == self.node or aid in self.held:
+            return   # this host's own (the shared folder has it), or ours: what we hold is newer
+        claim = self.claims.get(aid)
+        local = {m for m in self.alive if cluster.node_of(m) == self.node} | {self.member_id}
+        if (claim is not None or cluster.owner(aid, local) == self.member_id) and self._not_behind(aid, body):
+            self.monitor.store.save_bytes(aid, data)
+            self.monitor.stats["checkpoints_replicated"] += 1
+        if claim is not None and body.get("handed_over") and writer == claim.holder:
+            claim.checkpoint = True
+
+    def _not_behind(self, aid: str, body: dict[str, Any]) -> bool:
+        here = self.monitor.store.load(aid)
+        t_here, t_new = last_t0_ns(here), last_t0_ns(body)
+        return t_here is None or (t_new is not None and t_new >= t_here)
+
+    def _ready_to_take(self, claim: Claim, now: float) -> bool:
+        """The holder's token is gone; a holder on another host that handed over (still alive)
+        sent its checkpoint just before: wait for it (a moment at most)."""
+        h = claim.holder
+        if h is None or claim.checkpoint or cluster.node_of(h) == self.node:
+            return True
+        if h not in self.alive:
+            return True   # died: its last checkpoint, replicated here, stands
+        return claim.gone_at is not None and now - claim.gone_at >= CHECKPOINT_WAIT_S
+
     def view(self) -> dict[str, Any]:
         return {"member": self.member_id, "members": sorted(self.members), "held": len(self.held),
                 "claims": len(self.claims), "known": len(self.known)}
+
+
+def last_t0_ns(body: dict[str, Any] | None) -> int | None:
+    """``t0_ns`` of the last frame a checkpoint had processed (None: none, or no checkpoint).
+
+    >>> last_t0_ns({"pipeline": {"stream": {"last_t0_ns": 5}}}), last_t0_ns(None)
+    (5, None)
+    """
+    try:
+        t = body["pipeline"]["stream"]["last_t0_ns"]
+        return None if t is None else int(t)
+    except (KeyError, TypeError, ValueError):
+        return None
 
 
 def reconcile(pipeline, offline, open_alerts: list[dict[str, Any]]) -> int:

@@ -24,6 +24,8 @@ import zenoh
 
 from piezowatch.ingest import zenoh_io
 
+from piezowatch.monitor.checkpoints import CheckpointStore
+
 from live_support import Drivers, free_port, wait_for
 from test_alerts_support import SECRET, Receiver
 
@@ -34,12 +36,16 @@ OWNERS = "piezowatch/cluster/piezowatch/owner/**"
 class Launcher:
     """``piezowatch run --workers N`` in a process of its own, on free ports."""
 
-    def __init__(self, tmp_path: Path, workers: int = 2, hook_url: str | None = None, checkpoint_s: float = 2.0):
+    def __init__(self, tmp_path: Path, workers: int = 2, hook_url: str | None = None, checkpoint_s: float = 2.0,
+                 node: str = "t", connect: str | None = None):
+        tmp_path.mkdir(parents=True, exist_ok=True)
         self.port, self.http_port = free_port(), free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.state = tmp_path / "state"
-        text = (f'[zenoh]\nlisten = ["{self.endpoint}"]\n[state]\ndir = "{self.state}"\ncheckpoint_s = {checkpoint_s}\n'
-                f'[http]\nlisten = "127.0.0.1:{self.http_port}"\n[cluster]\nnode = "t"\n')
+        links = f'connect = ["{connect}"]\n' if connect else ""
+        text = (f'[zenoh]\nlisten = ["{self.endpoint}"]\n{links}[state]\ndir = "{self.state}"\n'
+                f'checkpoint_s = {checkpoint_s}\n[http]\nlisten = "127.0.0.1:{self.http_port}"\n'
+                f'[cluster]\nenabled = true\nnode = "{node}"\n')
         if hook_url:
             text += f'[[webhook]]\nurl = "{hook_url}"\nsecret = "{SECRET}"\ninitial_backoff_s = 0.2\nmax_backoff_s = 1.0\n'
         (tmp_path / "c.toml").write_text(text)
@@ -48,7 +54,7 @@ class Launcher:
                                       str(tmp_path / "c.toml"), "--workers", str(workers)],
                                      cwd=tmp_path, stdout=self.log, stderr=subprocess.STDOUT)
         self.session = zenoh_io.open_session("client", [], [self.endpoint]) if self._up() else None
-        wait_for(lambda: self.api("/healthz").get("members") == workers, timeout_s=120, what=f"{workers} workers",
+        wait_for(lambda: self.api("/healthz").get("members", 0) >= workers, timeout_s=120, what=f"{workers} workers",
                  every_s=0.5)
 
     def _up(self) -> bool:
@@ -198,4 +204,57 @@ def test_kill_9_of_a_shard_is_taken_over_within_5_s_and_loses_no_alert(tmp_path)
         drivers.stop()
         code = launcher.stop()
         receiver.close()
+    assert code == 0
+
+
+def test_two_hosts_share_a_fleet_and_one_dying_is_taken_over_from_its_checkpoints(tmp_path):
+    """Two launchers with state folders of their own (two hosts), the second's router linked to the
+    first's: their workers deal one fleet between them, each host's API answers for all of it, each
+    keeps the other's checkpoints; when the second host dies (kill -9 of its launcher) the first takes
+    its actuators over within 5 s from those checkpoints, not from nothing; when it comes back it
+    takes its share back from the first's hand-over checkpoints, without a gap."""
+    a = Launcher(tmp_path / "a", workers=1, node="a")
+    b = Launcher(tmp_path / "b", workers=1, node="b", connect=a.endpoint)
+    drivers = Drivers(a.endpoint, 8).announce()
+    try:
+        owners = wait_for(lambda: settled(a, 8, 2), timeout_s=30, what="8 actuators dealt to a.0 and b.0")
+        on_b = sorted(x for x, m in owners.items() if m == ["b.0"])
+        assert on_b and len(on_b) < 8
+        drivers.start()
+        wait_for(lambda: len(b.frames()) == 8 and all(x["frames"] >= 40 for x in b.frames().values()),
+                 timeout_s=60, what="4 s of frames, seen through the second host's API", every_s=0.5)
+        replica = CheckpointStore(a.state)
+        wait_for(lambda: all((replica.load(x) or {}).get("pipeline", {}).get("frames", 0) >= 40 for x in on_b),
+                 timeout_s=30, what="b's checkpoints kept by a", every_s=0.5)
+        assert all(replica.load(x)["owner"] == "b.0" for x in on_b)
+        before = {x: a.frames()[x]["frames"] for x in on_b}
+        os.kill(b.proc.pid, signal.SIGKILL)       # the whole second host: its worker loses its router
+        killed = time.monotonic()
+        wait_for(lambda: all(a.owners().get(x) == ["a.0"] for x in owners), timeout_s=10,
+                 what="a.0 holding every actuator", every_s=0.1)
+        assert time.monotonic() - killed < 5.0
+        time.sleep(2.0)
+        after = a.frames()
+        for x in on_b:   # resumed from b's last checkpoint: its count goes on, the gap is counted
+            assert after[x]["frames"] >= before[x] - 25 and after[x]["frames"] > 40
+            assert after[x]["stream"]["missing_frames"] > 0
+        b.proc.wait(timeout=60)
+        b.stop()
+        gaps = {x: c["stream"]["missing_frames"] for x, c in after.items()}
+        # the second host back (same node, same folder): a.0 hands b.0's share over through zenoh
+        b = Launcher(tmp_path / "b", workers=1, node="b", connect=a.endpoint)
+        wait_for(lambda: a.owners() == owners, timeout_s=60, what="b.0's share back", every_s=0.2)
+        time.sleep(2.0)
+        drivers.stop()
+        time.sleep(1.0)
+        c = b.frames()
+        # no new gap: b.0 resumed from a.0's hand-over checkpoints, not from its own stale files
+        assert {x: v["stream"]["missing_frames"] for x, v in c.items()} == gaps
+        assert sum(drivers.sent.values()) == sum(v["frames"] + v["stream"]["missing_frames"] for v in c.values())
+        assert all(v["stream"]["duplicates"] == 0 for v in c.values())
+    finally:
+        drivers.stop()
+        b.proc.kill()
+        b.stop()
+        code = a.stop()
     assert code == 0
