@@ -21,8 +21,8 @@ the alerts topic (one actuator in 25 loses its current for 4 s every 15 s).
 - cores: the monitor's processes; launc: the launcher alone (router, discovery,
   API, delivery); pubs: the publisher processes, which share the host.
 
-A run passes with 0 frames lost, publishers less than 1 s behind, and state p99
-<= 250 ms; ``--find`` then bisects between the largest N that passed and the
+A run passes with 0 frames lost, publishers less than 1 s behind, and p99
+<= 250 ms on the state topic and on the alerts topic; ``--find`` then bisects between the largest N that passed and the
 smallest that failed. ``--soak-s S`` runs one (N, W) for S seconds and prints
 the memory every ``--soak-every`` seconds and its slope (flat = no leak).
 
@@ -268,7 +268,10 @@ def keeps_up(r: dict) -> bool:
 
 
 def passed(r: dict) -> bool:
-    return keeps_up(r) and r["state_ms"].get("p99", 1e9) <= P99_MAX_MS
+    """Keeps up, and p99 within 250 ms on the state topic and (if any came) the alerts topic."""
+    a = r["alert_ms"]
+    return keeps_up(r) and r["state_ms"].get("p99", 1e9) <= P99_MAX_MS and \
+        (not a.get("n") or a["p99"] <= P99_MAX_MS)
 
 
 def main() -> None:
@@ -309,7 +312,7 @@ def main() -> None:
             find(w, results, args)
     best = {w: max([n for (n, w2), r in results.items() if w2 == w and passed(r)], default=0) for w in ws}
     up = {w: max([n for (n, w2), r in results.items() if w2 == w and keeps_up(r)], default=0) for w in ws}
-    print("largest N passing (0 lost, lag < 1 s, state p99 <= 250 ms): "
+    print("largest N passing (0 lost, lag < 1 s, state and alert p99 <= 250 ms): "
           + ", ".join(f"W={w}: {best[w] or 'none'}" for w in ws), flush=True)
     print("largest N keeping up (0 lost, lag < 1 s, any delay): "
           + ", ".join(f"W={w}: {up[w] or 'none'}" for w in ws), flush=True)
