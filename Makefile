@@ -15,7 +15,6 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e .
-	$(BIN)/python -m piezowatch.models.jit   # numba compiles the kernels once (~45 s on 2 cores), cached
 	touch $(STAMP)
 
 # Plus the test tools and the Debian packages the integration tests use (deploy/setup-system.sh).
@@ -30,7 +29,7 @@ demo: setup
 	$(BIN)/piezowatch demo --duration $(DURATION)
 
 test: setup-test
-	$(BIN)/python -m pytest -n 2 -m "not soak" $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -m "not soak" $(PYTEST_ARGS)
 
 doctest: setup-test
 	$(BIN)/python -m pytest -q tests/test_doctests.py $(PYTEST_ARGS)
@@ -42,6 +41,9 @@ bench: setup-test
 	$(BIN)/python bench/run.py
 	$(BIN)/python bench/bench_estimator.py
 	$(BIN)/python bench/bench_alerts.py
+	$(BIN)/python bench/bench_report.py
+	$(BIN)/python bench/bench_cluster.py
+	$(BIN)/python bench/bench_recorder.py
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache .hypothesis

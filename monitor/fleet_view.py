@@ -12,6 +12,9 @@ which the shards of a host share.
 
 Selector parameters: ``q=views`` (every actuator's view), ``q=view;id=<site>/<actuator>``,
 ``q=counters``, ``q=records``.
+
+The dashboard's charts and stream (``listeners``, as a monitor's) are fed from the state
+and alerts topics, which carry every shard's windows and transitions: :meth:`ClusterView.watch`.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import orjson
 import zenoh
 
 from piezowatch.ingest import keys
+from piezowatch.rules.alert import AlertEvent
 
 log = logging.getLogger("piezowatch.monitor")
 
@@ -78,6 +82,15 @@ def merge_counters(parts: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+class TopicOutput:
+    """A pipeline output as a monitor's listeners get it, rebuilt from the state and alerts topics."""
+
+    def __init__(self, actuator_id: str, record: dict | None = None, events: list | None = None,
+                 alerts: list[AlertEvent] | None = None):
+        self.actuator_id, self.record = actuator_id, record
+        self.events, self.alerts = list(events or []), list(alerts or [])
+
+
 class ClusterView:
     """The fleet as the shards of cluster ``keys`` see it (see the module docstring).
 
@@ -90,6 +103,43 @@ class ClusterView:
         self.config = config
         self.timeout_s = timeout_s
         self.lock = threading.RLock()   # the API takes it around a read; nothing here needs it
+        self.listeners: list = []
+        self._subs: list[Any] = []
+
+    def watch(self) -> "ClusterView":
+        """Hand ``listeners`` each record and alert transition the shards publish (in zenoh's
+        receive thread: a decode and the dashboard feed's ring, nothing slower)."""
+        self._subs.append(self.session.declare_subscriber("piezowatch/*/*/state", self._on_state))
+        self._subs.append(self.session.declare_subscriber("piezowatch/*/alerts", self._on_alert))
+        return self
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._subs.clear()
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = orjson.loads(sample.payload.to_bytes())
+            out = TopicOutput(f"{msg['site']}/{msg['actuator']}", msg.get("record"), msg.get("events") or [])
+        except (orjson.JSONDecodeError, KeyError, TypeError):
+            return
+        self._hand(out)
+
+    def _on_alert(self, sample: zenoh.Sample) -> None:
+        try:
+            event = AlertEvent.from_dict(orjson.loads(sample.payload.to_bytes()))
+            out = TopicOutput(f"{event.labels['site']}/{event.labels['actuator']}", alerts=[event])
+        except (orjson.JSONDecodeError, KeyError, TypeError):
+            return
+        self._hand(out)
+
+    def _hand(self, out: "TopicOutput") -> None:
+        for listener in self.listeners:
+            try:
+                listener(out)
+            except Exception:  # noqa: BLE001 - a dashboard bug must not stop the receive thread
+                log.exception("output listener %r failed", listener)
 
     def _ask(self, params: str) -> list[Any]:
         out = []

@@ -5,8 +5,12 @@ FastAPI + uvicorn: both well kept, and FastAPI derives the OpenAPI schema
 so the schema cannot drift from the code. The server runs in a thread of the
 monitor on ``[http] listen`` (default ``127.0.0.1:8321``: loopback only).
 
-Routes (all JSON but ``/metrics``):
+Routes (all JSON but ``/metrics``, the dashboard's pages and its event stream; every
+GET has a typed response model, :mod:`piezowatch.monitor.api_models`):
 
+* ``GET /``, ``/actuator/{site}/{actuator}``, ``/alerts``: the dashboard
+  (:mod:`piezowatch.monitor.dashboard`), ``GET /api/v1/history``,
+  ``GET /api/v1/actuators/{site}/{actuator}/history``, ``GET /api/v1/stream`` (SSE)
 * ``GET /healthz``
 * ``GET /api/v1/actuators``, ``GET /api/v1/actuators/{site}/{actuator}``: latest state
 * ``GET /api/v1/alerts?state=active|pending|firing|resolved|all``, ``GET /api/v1/alerts/history``
@@ -33,25 +37,29 @@ from __future__ import annotations
 
 import errno
 import hmac
-import pathlib
+import os
 import socket
+import ssl
 import threading
 import time
 from typing import Any, Literal
 
 import uvicorn
 from fastapi import Depends, FastAPI, HTTPException, Path, Query, Request
-from fastapi.responses import HTMLResponse, JSONResponse, Response
+from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
 from fastapi_offline import FastAPIOffline
 
 from piezowatch.ingest.keys import actuator_id
-from piezowatch.monitor import metrics
+from piezowatch.monitor import dashboard, metrics
+from piezowatch.monitor.api_models import (ActuatorView, Alert, Attempt, Delivery, EndpointOut, Health, HistoryRow,
+                                           SilenceOut)
+from piezowatch.monitor.live import LiveFeed
 from piezowatch.monitor.report import jsonable
 
 NAME = r"^[A-Za-z0-9_.-]{1,64}$"
-DASHBOARD = pathlib.Path(__file__).with_name("static") / "dashboard.html"
 MAX_NS = 2**63 - 1  # SQLite INTEGER
 ALERT_STATES = ("active", "pending", "firing", "resolved", "all")
 OUTBOX_STATUSES = ("pending", "delivered", "rejected", "failed")
@@ -69,6 +77,15 @@ def check_listen(listen: str) -> tuple[str, int]:
     """``host:port`` (IPv6 in brackets) to a bind address."""
     host, _, port = listen.rpartition(":")
     return host.strip("[]"), int(port)
+
+
+def check_tls_files(cert: str, key: str) -> None:
+    """Load the certificate and key now: a wrong pair is one line at start-up, not a
+    server thread dying on its first connection."""
+    try:
+        ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER).load_cert_chain(cert, key)
+    except (ssl.SSLError, OSError) as err:
+        raise ValueError(f"http.tls_cert/tls_key: {cert!r} and {key!r} are no certificate and key pair: {err}") from None
 
 
 class Strict(BaseModel):
@@ -105,12 +122,33 @@ class Done(BaseModel):
     ok: bool
 
 
-def create_app(monitor: Any, token: str | None = None) -> FastAPI:
-    """The API over a running :class:`~piezowatch.monitor.service.Monitor`."""
+def shard_of(monitor: Any, aid: str) -> str:
+    """The process that runs ``aid``'s pipeline: the monitor's own answer when it shards
+    its fleet (``shard_of``), else this process (host and pid)."""
+    if hasattr(monitor, "shard_of"):
+        return str(monitor.shard_of(aid))
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def create_app(monitor: Any, token: str | None = None, feed: LiveFeed | None = None) -> FastAPI:
+    """The API over a running :class:`~piezowatch.monitor.service.Monitor`; ``feed`` (the
+    dashboard's history and stream) is made and registered with the monitor when not given."""
+    if feed is None:
+        feed = LiveFeed(window_s=getattr(monitor, "window_s", 0.5))
+        getattr(monitor, "listeners", []).append(feed)
     app = FastAPIOffline(title="piezowatch", version="1", swagger_ui_parameters={"validatorUrl": None},
                          description="Condition monitoring of piezoelectric actuators: live state, alerts, deliveries.")
+    app.state.feed = feed
     bearer = HTTPBearer(auto_error=False)
     reg = metrics.registry(monitor)
+    app.mount("/static", StaticFiles(directory=dashboard.STATIC), name="static")
+    app.include_router(dashboard.router(monitor, feed))
+
+    def view(aid: str) -> dict[str, Any] | None:
+        v = monitor.actuator_view(aid)
+        if v is not None:
+            v.setdefault("shard", shard_of(monitor, aid))   # a shard's view names its member already
+        return v
 
     def require_token(cred: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
         if token is None:
@@ -129,12 +167,7 @@ def create_app(monitor: Any, token: str | None = None) -> FastAPI:
     async def _unicode(_request: Request, err: UnicodeError):  # lone surrogates SQLite cannot store
         return JSONResponse({"detail": f"text cannot be encoded: {err}"}, status_code=400)
 
-    @app.get("/", include_in_schema=False)
-    def dashboard() -> HTMLResponse:
-        """The dashboard: a page that reads this API (actuators, active alerts) every 2 s."""
-        return HTMLResponse(DASHBOARD.read_text(encoding="utf-8"))
-
-    @app.get("/healthz")
+    @app.get("/healthz", response_model=Health)
     def healthz() -> dict[str, Any]:
         c = monitor.counters()
         out = {"status": "ok", "actuators": len(c["actuators"]), "queued": c.get("queued", 0)}
@@ -142,22 +175,26 @@ def create_app(monitor: Any, token: str | None = None) -> FastAPI:
             out["members"] = c["members"]
         return out
 
-    @app.get("/api/v1/actuators")
+    @app.get("/api/v1/actuators", response_model=list[ActuatorView])
     def actuators() -> list[dict[str, Any]]:
-        """Every actuator seen, with its counters and latest window record (shards: the whole fleet's)."""
-        return monitor_json(monitor.actuator_views())
+        """Every actuator seen, with its counters, latest window record and shard (shards: the
+        whole fleet's)."""
+        views = monitor.actuator_views()
+        for v in views:
+            v.setdefault("shard", shard_of(monitor, actuator_id(v["site"], v["actuator"])))
+        return monitor_json(views)
 
-    @app.get("/api/v1/actuators/{site}/{actuator}")
+    @app.get("/api/v1/actuators/{site}/{actuator}", response_model=ActuatorView, responses={404: {}})
     def actuator(site: str = Path(pattern=NAME), actuator: str = Path(pattern=NAME)) -> dict[str, Any]:
-        view = monitor.actuator_view(actuator_id(site, actuator))
-        if view is None:
+        view_ = view(actuator_id(site, actuator))
+        if view_ is None:
             raise HTTPException(404, f"no actuator {site}/{actuator}")
         if hasattr(monitor.alerts, "active_alerts"):
-            view["alerts"] = [a for a in monitor.alerts.active_alerts()
-                              if a["labels"].get("site") == site and a["labels"].get("actuator") == actuator]
-        return monitor_json(view)
+            view_["alerts"] = [a for a in monitor.alerts.active_alerts()
+                               if a["labels"].get("site") == site and a["labels"].get("actuator") == actuator]
+        return monitor_json(view_)
 
-    @app.get("/api/v1/alerts")
+    @app.get("/api/v1/alerts", response_model=list[Alert])
     def alerts(state: Literal[ALERT_STATES] = "active") -> list[dict[str, Any]]:  # type: ignore[valid-type]
         """Alerts by state; ``active`` = pending or firing (with ``suppressed``)."""
         svc = service("active_alerts")
@@ -167,7 +204,7 @@ def create_app(monitor: Any, token: str | None = None) -> FastAPI:
             return monitor_json([a for a in svc.active_alerts() if a["status"] == state])
         return monitor_json(svc.alerts(None if state == "all" else (state,)))
 
-    @app.get("/api/v1/alerts/history")
+    @app.get("/api/v1/alerts/history", response_model=list[HistoryRow])
     def history(fingerprint: str | None = Query(None, max_length=64),
                 limit: int = Query(100, ge=1, le=10_000)) -> list[dict[str, Any]]:
         """Transitions, notifications, acks and silences, newest first."""
@@ -180,7 +217,7 @@ def create_app(monitor: Any, token: str | None = None) -> FastAPI:
             raise HTTPException(404, f"no alert {fingerprint}")
         return Done(ok=True)
 
-    @app.get("/api/v1/silences")
+    @app.get("/api/v1/silences", response_model=list[SilenceOut])
     def silences() -> list[dict[str, Any]]:
         return service("silences").silences()
 
@@ -209,7 +246,7 @@ def create_app(monitor: Any, token: str | None = None) -> FastAPI:
             raise HTTPException(404, f"no active silence {silence_id}")
         return Done(ok=True)
 
-    @app.get("/api/v1/deliveries")
+    @app.get("/api/v1/deliveries", response_model=list[Delivery])
     def deliveries(endpoint: str | None = Query(None, max_length=2000),
                    status: Literal[OUTBOX_STATUSES] | None = None,  # type: ignore[valid-type]
                    fingerprint: str | None = Query(None, max_length=64),
@@ -217,12 +254,12 @@ def create_app(monitor: Any, token: str | None = None) -> FastAPI:
         """The delivery log: one row per notification per endpoint, newest first."""
         return service("deliveries").deliveries(endpoint, status, limit, fingerprint=fingerprint)
 
-    @app.get("/api/v1/deliveries/{outbox_id}/attempts")
+    @app.get("/api/v1/deliveries/{outbox_id}/attempts", response_model=list[Attempt])
     def attempts(outbox_id: int = Path(ge=1, le=MAX_NS)) -> list[dict[str, Any]]:
         """Every attempt of one notification: time, HTTP code, outcome, error, duration."""
         return monitor_json(service("attempts").attempts(outbox_id))
 
-    @app.get("/api/v1/endpoints")
+    @app.get("/api/v1/endpoints", response_model=list[EndpointOut])
     def endpoints() -> list[dict[str, Any]]:
         """Delivery endpoints; one that answered 410 Gone is disabled until re-enabled."""
         return service("endpoints").endpoints()
@@ -255,7 +292,11 @@ class HttpServer:
     def __init__(self, monitor: Any, listen: str, token: str | None = None):
         self.monitor = monitor
         self.host, self.port = check_listen(listen)
-        self.app = create_app(monitor, token if token is not None else monitor.config.http.token)
+        http = monitor.config.http
+        self.app = create_app(monitor, token if token is not None else http.token)
+        self.tls = {"ssl_certfile": http.tls_cert, "ssl_keyfile": http.tls_key} if http.tls_cert else {}
+        if self.tls:
+            check_tls_files(http.tls_cert, http.tls_key)
         self.server: uvicorn.Server | None = None
         self.thread: threading.Thread | None = None
         self.sock: socket.socket | None = None
@@ -263,7 +304,7 @@ class HttpServer:
     @property
     def url(self) -> str:
         host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"http://{host}:{self.port}"
+        return f"{'https' if self.tls else 'http'}://{host}:{self.port}"
 
     def start(self, timeout_s: float = 30.0) -> None:
         family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
@@ -278,7 +319,8 @@ class HttpServer:
             raise OSError(err.errno, f"http listen {self.host}:{self.port}: {err.strerror}") from None
         self.sock = sock
         self.port = sock.getsockname()[1]
-        config = uvicorn.Config(self.app, log_level="warning", access_log=False, lifespan="off")
+        config = uvicorn.Config(self.app, log_level="warning", access_log=False, lifespan="off",
+                                timeout_graceful_shutdown=5, **self.tls)
         self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [sock]},
                                        name="piezowatch-http", daemon=True)
@@ -291,6 +333,11 @@ class HttpServer:
             time.sleep(0.01)
 
     def stop(self) -> None:
+        feed = self.app.state.feed
+        feed.close()  # event streams end, so the server's shutdown does not wait on them
+        listeners = getattr(self.monitor, "listeners", [])
+        if feed in listeners:
+            listeners.remove(feed)
         if self.server is not None:
             self.server.should_exit = True
         if self.thread is not None:

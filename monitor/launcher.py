@@ -29,7 +29,7 @@ import time
 from typing import Any
 
 from piezowatch.ingest import zenoh_io
-from piezowatch.monitor import cluster
+from piezowatch.monitor import membership
 from piezowatch.monitor.config import Config, load_config
 
 log = logging.getLogger("piezowatch.monitor")
@@ -89,8 +89,8 @@ class Launcher:
 
     def __init__(self, config: Config, config_path: str | None, workers: int, log_level: str = "INFO"):
         self.config = config
-        self.node = config.cluster.node or cluster.default_node()
-        self.keys = cluster.Keys(config.cluster.name)
+        self.node = config.cluster.node or membership.default_node()
+        self.keys = membership.Keys(config.cluster.name)
         mode, connect = worker_endpoints(config)
         over = {"zenoh": {"mode": mode, "listen": [], "connect": connect}, "http": {"listen": ""},
                 "cluster": {"enabled": True, "workers": 1}}
@@ -100,6 +100,7 @@ class Launcher:
         self.session = None
         self.alerts = None
         self.http = None
+        self.view = None
         self._subs: list[Any] = []
         self.stop_event = threading.Event()
 
@@ -108,15 +109,16 @@ class Launcher:
 
         z = self.config.zenoh
         os.makedirs(self.config.state.dir, exist_ok=True)
-        self.session = zenoh_io.open_session(z.mode, z.listen, z.connect, self.config.cluster.lease_s)
+        self.session = zenoh_io.open_session(**z.session_kwargs(), lease_s=self.config.cluster.lease_s)
         self.alerts = default_alert_sink(self.config)
         self.alerts.start(exclusive=False)
         self._subs.append(self.session.declare_subscriber("piezowatch/*/alerts", lambda _s: self.alerts.wake()))
         if self.config.http.listen:
             from piezowatch.monitor.fleet_view import ClusterView
             from piezowatch.monitor.http_api import HttpServer
-            self.http = HttpServer(ClusterView(self.session, self.keys, self.alerts, self.config),
-                                   self.config.http.listen)
+            self.view = ClusterView(self.session, self.keys, self.alerts, self.config)
+            self.http = HttpServer(self.view, self.config.http.listen)   # its dashboard feed joins view.listeners
+            self.view.watch()
             self.http.start()
         for w in self.workers:
             w.start()
@@ -154,6 +156,7 @@ class Launcher:
             status = status or (0 if code == 0 else 1)
         if self.http is not None:
             self.http.stop()
+            self.view.close()
         if self.alerts.delivering and not self.alerts.drain(timeout_s=max(0.0, deadline - time.monotonic())):
             log.warning("outbox not empty at shutdown; the rest is delivered at the next start")
         self.alerts.close()

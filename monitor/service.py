@@ -57,6 +57,7 @@ from piezowatch.monitor.checkpoints import INDEX_FILE, CheckpointStore
 from piezowatch.monitor.config import Config
 from piezowatch.monitor.liveness import OfflineWatch
 from piezowatch.monitor.state_topic import StateCoalescer
+from piezowatch.monitor.pipeline import DEFAULT_STAGES, STAGE_REGISTRY, import_stages
 from piezowatch.rules.alert import AlertEvent
 
 log = logging.getLogger("piezowatch.monitor")
@@ -120,6 +121,11 @@ class Monitor:
     is queued, then commits the round's alert transitions and publishes them, then
     the round's records (:class:`~piezowatch.monitor.state_topic.StateCoalescer`).
     Checkpoints are written one actuator at a time when nothing is queued.
+
+    ``listeners``: callables given each pipeline output (window record, events, alert
+    transitions) in the worker thread after it was handled, e.g. the dashboard's
+    :class:`~piezowatch.monitor.live.LiveFeed`; one that raises is counted
+    (``listener_errors``), never stops the worker.
     """
 
     def __init__(self, config: Config, alert_sink: AlertSink | None = None,
@@ -144,6 +150,7 @@ class Monitor:
         self.fleet = None
         self.session = None
         self.feed: zenoh_io.Feed | None = None
+        self.recorder = None            # [record]: its own subscriber and queue (ingest/recorder.py)
         self.http = None
         self.lock = threading.RLock()   # the worker holds it per round; readers (HTTP, metrics) too
         self.stats: Counter[str] = Counter()
@@ -163,6 +170,7 @@ class Monitor:
         self._worker: threading.Thread | None = None
         self._last_watchdog = 0.0
         self._position_ns = 0
+        self.listeners: list = []
 
     @property
     def subscriber(self) -> zenoh_io.Feed | None:
@@ -173,10 +181,15 @@ class Monitor:
     def start(self) -> None:
         z = self.config.zenoh
         self.state_dir.mkdir(parents=True, exist_ok=True)
+        recorder = self._recorder()   # before anything opens: an unwritable [record] dir stops the start
+        # The stages' modules now, not at the first window: a first window that waits for them
+        # holds every frame behind it (seconds on a busy host), and the loop's commands with them.
+        import_stages([n for n in (self.stage_names if self.stage_names is not None else DEFAULT_STAGES)
+                       if n in STAGE_REGISTRY])
         self._warm_up()
         self.fleet = self._restore()
         lease = self.shard.lease_s if self.shard is not None else None
-        self.session = zenoh_io.open_session(z.mode, z.listen, z.connect, lease)
+        self.session = zenoh_io.open_session(**z.session_kwargs(), lease_s=lease)
         try:
             self._start_alerts()
         except BaseException:
@@ -195,6 +208,9 @@ class Monitor:
             # remote_only: the worker publishes commands under the prefix itself (see Feed)
             self.feed.subscribe(self.prefix.rstrip("/") + "/**", remote_only=True)
         self.feed.subscribe_liveliness(keys.alive_key(self.prefix, "*", "*"))
+        if recorder is not None:
+            self.recorder = recorder
+            recorder.start(self.session)   # its callback only appends to its own queue: never slows the monitor
         self._stop.clear()
         self._worker = threading.Thread(target=self._run, name="piezowatch-worker", daemon=True)
         self._worker.start()
@@ -254,6 +270,9 @@ class Monitor:
         if self.shard is not None:
             self.shard.drain(deadline)  # hands every actuator over while the worker still runs
         self.feed.close()  # no new samples; what is queued is still processed
+        if self.recorder is not None:
+            self.recorder.stop()     # writes what it queued, closes its file with the summary
+            self.recorder = None
         self._stop.set()
         self._worker.join()
         self._worker = None
@@ -292,6 +311,17 @@ class Monitor:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+    def _recorder(self):
+        """The ``[record]`` recorder, not started; None when ``record.dir`` is unset."""
+        r = self.config.record
+        if r.dir is None:
+            return None
+        from piezowatch.ingest.recorder import Recorder
+        from piezowatch.monitor.report import ensure_writable_dir
+
+        ensure_writable_dir(r.dir)   # OSError, one line naming the folder
+        return Recorder(r.dir, self.prefix, r.rotate_s, int(r.queue_mb * (1 << 20)), r.flush_s)
 
     # -- processing ---------------------------------------------------------------------------------
 
@@ -422,6 +452,12 @@ class Monitor:
         if out.alerts:
             self._alerts_out.extend(out.alerts)
             self._urgent.add(aid)  # its rule states are checkpointed at the next quiet moment
+        for listener in self.listeners:
+            try:
+                listener(out)
+            except Exception:  # noqa: BLE001 - a dashboard bug must not stop the fleet
+                self.stats["listener_errors"] += 1
+                log.exception("output listener %r failed", listener)
 
     def _emit(self) -> None:
         """The round's alert transitions (committed, then published), then its records."""
@@ -648,6 +684,8 @@ class Monitor:
             out.setdefault("bad_meta", 0)
             out["queued"] = self.feed.qsize() if self.feed else 0
             out["states_coalesced"] = self.coalescer.coalesced
+            if self.recorder is not None:
+                out["record"] = self.recorder.counters()
             acts = {}
             for aid, p in self.fleet.actuators.items():
                 c = p.counters()
@@ -668,6 +706,8 @@ class Monitor:
                 return None
             view = self.state_message(aid, take_events=False)
             view["last_rx_wall_ns"] = self.last_rx_wall_ns.get(aid)
+            if self.shard is not None:
+                view["shard"] = self.shard.member_id
             return view
 
     def actuator_views(self) -> list[dict[str, Any]]:

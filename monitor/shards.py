@@ -1,6 +1,6 @@
 """A monitor process as one shard of a fleet shared through zenoh (``[cluster]``, ``run --workers N``).
 
-The keys and the assignment are in :mod:`~piezowatch.monitor.cluster`. Every
+The keys and the assignment are in :mod:`~piezowatch.monitor.membership`. Every
 shard subscribes once to every actuator's frames (``<prefix>/*/*/iv``: one
 subscription, so zenoh's flow control reaches the publishers when a shard falls
 behind) and keeps those of the actuators it holds or is taking on; the others'
@@ -43,7 +43,7 @@ from typing import Any
 import zenoh
 
 from piezowatch.ingest import keys
-from piezowatch.monitor import cluster
+from piezowatch.monitor import membership
 from piezowatch.monitor.liveness import OFFLINE_RULE
 
 log = logging.getLogger("piezowatch.monitor")
@@ -84,9 +84,9 @@ class Shard:
     """
 
     def __init__(self, name: str, member_id: str, handoff_s: float = 5.0, lease_s: float = 3.0):
-        self.keys = cluster.Keys(name)
+        self.keys = membership.Keys(name)
         self.member_id = member_id
-        self.node = cluster.node_of(member_id)
+        self.node = membership.node_of(member_id)
         self.handoff_s = handoff_s
         self.lease_s = lease_s
         self.monitor = None
@@ -202,7 +202,7 @@ class Shard:
         if aid in self.known:
             return
         self.known.add(aid)
-        if self.monitor is not None and not self.draining and cluster.owner(aid, self.members) == self.member_id \
+        if self.monitor is not None and not self.draining and membership.owner(aid, self.members) == self.member_id \
                 and aid not in self.claims and self.monitor.connected():
             self._claim(aid)        # a new actuator of ours: keep its frames from now on
         else:
@@ -241,7 +241,7 @@ class Shard:
         if claim is not None and not present and not holders:
             claim.gone_at = time.monotonic()
         self.learn(aid)
-        if present and aid in self.held and cluster.owner(aid, self.members) != self.member_id:
+        if present and aid in self.held and membership.owner(aid, self.members) != self.member_id:
             log.warning("%s is held by %s too; handing it over", aid, mid)
             self._release(aid, save=False)   # after a partition: the rightful owner's state stands
 
@@ -255,7 +255,7 @@ class Shard:
             return
         if aid not in self.held or claimer == self.member_id:
             return
-        if self.draining or cluster.owner(aid, self.members) == claimer:
+        if self.draining or membership.owner(aid, self.members) == claimer:
             self._agree(aid, from_t0)
         else:
             self.asked[aid] = (claimer, from_t0)   # our view of the members is behind; re-checked when it moves
@@ -317,7 +317,7 @@ class Shard:
     def rebalance(self) -> None:
         members = self.members - ({self.member_id} if self.draining else set())
         for aid in sorted(self.known):
-            mine = cluster.owner(aid, members) == self.member_id
+            mine = membership.owner(aid, members) == self.member_id
             if mine and aid in self.held:
                 self.release_at.pop(aid, None)   # a claimer that is gone again: keep it
                 self.asked.pop(aid, None)
@@ -327,7 +327,7 @@ class Shard:
                 self._abort(aid)
             elif not mine and aid in self.held and aid in self.asked:
                 claimer, from_t0 = self.asked[aid]
-                if claimer in members and cluster.owner(aid, members) == claimer:
+                if claimer in members and membership.owner(aid, members) == claimer:
                     del self.asked[aid]
                     self._agree(aid, from_t0)
 
@@ -404,7 +404,7 @@ class Shard:
     def replicate(self, aid: str, data: bytes) -> None:
         """Send a checkpoint just written to the other hosts' shards (this host's share the file;
         with no other host alive nothing is sent)."""
-        if all(cluster.node_of(m) == self.node for m in self.alive):
+        if all(membership.node_of(m) == self.node for m in self.alive):
             return
         try:
             self.monitor.session.put(self.keys.checkpoint(aid), data,
@@ -425,11 +425,11 @@ class Shard:
         except (ValueError, KeyError, TypeError):
             self.monitor.stats["bad_checkpoints"] += 1
             return
-        if cluster.node_of(writer) == self.node or aid in self.held:
+        if membership.node_of(writer) == self.node or aid in self.held:
             return   # this host's own (the shared folder has it), or ours: what we hold is newer
         claim = self.claims.get(aid)
-        local = {m for m in self.alive if cluster.node_of(m) == self.node} | {self.member_id}
-        if (claim is not None or cluster.owner(aid, local) == self.member_id) and self._not_behind(aid, body):
+        local = {m for m in self.alive if membership.node_of(m) == self.node} | {self.member_id}
+        if (claim is not None or membership.owner(aid, local) == self.member_id) and self._not_behind(aid, body):
             self.monitor.store.save_bytes(aid, data)
             self.monitor.stats["checkpoints_replicated"] += 1
         if claim is not None and body.get("handed_over") and writer == claim.holder:
@@ -444,7 +444,7 @@ class Shard:
         """The holder's token is gone; a holder on another host that handed over (still alive)
         sent its checkpoint just before: wait for it (a moment at most)."""
         h = claim.holder
-        if h is None or claim.checkpoint or cluster.node_of(h) == self.node:
+        if h is None or claim.checkpoint or membership.node_of(h) == self.node:
             return True
         if h not in self.alive:
             return True   # died: its last checkpoint, replicated here, stands

@@ -136,6 +136,10 @@ def test_two_shards_split_a_fleet_each_actuator_owned_once(tmp_path):
         assert launcher.owners() == owners                               # nothing moved meanwhile
         view = launcher.api("/api/v1/actuators/plant/act-03")
         assert view["actuator"] == "act-03" and view["record"]["n_samples"] == 10_000
+        assert view["shard"] == owners["plant/act-03"][0]                 # the worker that monitors it
+        # the launcher's dashboard charts come from the state topic: act-03's windows of the 4 s
+        hist = launcher.api("/api/v1/actuators/plant/act-03/history")
+        assert len(hist["t_ns"]) >= 6 and all(v is not None for v in hist["series"]["ipp_a"])
         with urllib.request.urlopen(f"http://127.0.0.1:{launcher.http_port}/metrics", timeout=10) as r:
             metrics = r.read().decode()
         for a, n in drivers.sent.items():                                # both workers' actuators
@@ -188,8 +192,10 @@ def test_kill_9_of_a_shard_is_taken_over_within_5_s_and_loses_no_alert(tmp_path)
         wait_for(lambda: launcher.owners() == owners, timeout_s=120, what="the victim's share back", every_s=0.5)
         time.sleep(2.0)
         drivers.stop()
-        time.sleep(1.0)
-        c = launcher.frames()
+        sent = sum(drivers.sent.values())
+        c = wait_for(lambda: (lambda f: f if sum(x["frames"] + x["stream"]["missing_frames"] for x in f.values())
+                              >= sent else None)(launcher.frames()), timeout_s=60, what="every frame processed",
+                     every_s=0.5)
         # ... without a gap: every frame missing was lost at the kill, none at the hand-back
         assert sum(x["stream"]["missing_frames"] for x in c.values()) == missing_after_takeover
         assert sum(drivers.sent.values()) == sum(x["frames"] + x["stream"]["missing_frames"] for x in c.values())
@@ -246,8 +252,9 @@ def test_two_hosts_share_a_fleet_and_one_dying_is_taken_over_from_its_checkpoint
         wait_for(lambda: a.owners() == owners, timeout_s=60, what="b.0's share back", every_s=0.2)
         time.sleep(2.0)
         drivers.stop()
-        time.sleep(1.0)
-        c = b.frames()
+        sent = sum(drivers.sent.values())
+        c = wait_for(lambda: (lambda f: f if sum(v["frames"] + v["stream"]["missing_frames"] for v in f.values())
+                              >= sent else None)(b.frames()), timeout_s=60, what="every frame processed", every_s=0.5)
         # no new gap: b.0 resumed from a.0's hand-over checkpoints, not from its own stale files
         assert {x: v["stream"]["missing_frames"] for x, v in c.items()} == gaps
         assert sum(drivers.sent.values()) == sum(v["frames"] + v["stream"]["missing_frames"] for v in c.values())
