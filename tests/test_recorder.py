@@ -211,8 +211,10 @@ def test_the_monitor_records_what_it_receives(tmp_path):
         for _, data, _ in items:
             pub.put(data)
         deadline = time.monotonic() + 30
-        while monitor.counters().get("record", {}).get("recorded", 0) < len(items) and time.monotonic() < deadline:
-            time.sleep(0.05)
+        while (monitor.counters().get("record", {}).get("recorded", 0) < len(items)
+               or monitor.counters()["actuators"].get("sim/act-000", {}).get("frames", 0) < len(items)) \
+                and time.monotonic() < deadline:
+            time.sleep(0.05)    # the recorder and the pipeline each at their own pace
         c = monitor.counters()
         assert c["record"]["recorded"] == len(items) and c["record"]["dropped"] == 0
         assert c["actuators"]["sim/act-000"]["frames"] == len(items)     # the monitor saw them all too
