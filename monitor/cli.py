@@ -16,7 +16,7 @@ import click
 from piezowatch.monitor import exit_codes
 
 COMMANDS = {
-    "run": ("piezowatch.monitor.service", "run_cmd", "Run the live monitor (zenoh in, state, alerts and webhooks out)."),
+    "run": ("piezowatch.monitor.run_cli", "run_cmd", "Run the live monitor (zenoh in, state, alerts and webhooks out)."),
     "forensics": ("piezowatch.monitor.forensics_cli", "forensics_cmd", "Analyse MCAP recordings offline into report.json and report.html."),
     "record": ("piezowatch.monitor.record_cli", "record_cmd", "Record zenoh traffic into rotating MCAP files."),
     "check-config": ("piezowatch.monitor.check_config", "check_config_cmd", "Validate a configuration file and print the effective settings."),

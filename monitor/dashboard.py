@@ -108,7 +108,7 @@ def router(monitor: Any, feed: LiveFeed) -> APIRouter:
                          span_s: float = Query(600.0, gt=0, le=86_400)) -> dict[str, Any]:
         """One actuator's recent windows of every chart key, and its impacts."""
         aid = actuator_id(site, actuator)
-        if aid not in monitor.fleet.actuators:
+        if monitor.actuator_view(aid) is None:   # a monitor's own, or (shards) the fleet's
             raise HTTPException(404, f"no actuator {aid}")
         return feed.history(aid, CHART_KEYS, span_s)
 

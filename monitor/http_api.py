@@ -147,7 +147,7 @@ def create_app(monitor: Any, token: str | None = None, feed: LiveFeed | None = N
     def view(aid: str) -> dict[str, Any] | None:
         v = monitor.actuator_view(aid)
         if v is not None:
-            v["shard"] = shard_of(monitor, aid)
+            v.setdefault("shard", shard_of(monitor, aid))   # a shard's view names its member already
         return v
 
     def require_token(cred: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
@@ -170,13 +170,19 @@ def create_app(monitor: Any, token: str | None = None, feed: LiveFeed | None = N
     @app.get("/healthz", response_model=Health)
     def healthz() -> dict[str, Any]:
         c = monitor.counters()
-        return {"status": "ok", "actuators": len(c["actuators"]), "queued": c.get("queued", 0)}
+        out = {"status": "ok", "actuators": len(c["actuators"]), "queued": c.get("queued", 0)}
+        if "members" in c:   # shards: the fleet's, answered by each live member
+            out["members"] = c["members"]
+        return out
 
     @app.get("/api/v1/actuators", response_model=list[ActuatorView])
     def actuators() -> list[dict[str, Any]]:
-        """Every actuator seen, with its counters, latest window record and shard."""
-        with monitor.lock:
-            return monitor_json([view(aid) for aid in sorted(monitor.fleet.actuators)])
+        """Every actuator seen, with its counters, latest window record and shard (shards: the
+        whole fleet's)."""
+        views = monitor.actuator_views()
+        for v in views:
+            v.setdefault("shard", shard_of(monitor, actuator_id(v["site"], v["actuator"])))
+        return monitor_json(views)
 
     @app.get("/api/v1/actuators/{site}/{actuator}", response_model=ActuatorView, responses={404: {}})
     def actuator(site: str = Path(pattern=NAME), actuator: str = Path(pattern=NAME)) -> dict[str, Any]:

@@ -283,8 +283,12 @@ def test_history_and_stream(api, monitor):
         assert next(lines) == "retry: 2000"
         for seq in range(6, 12):   # frames 0.6..1.2 s: the window 0.5-1.0 s completes
             monitor.handle("piezo/s1/a1/iv", frame(seq), time.time_ns())
-        got = [next(lines) for _ in range(3)]
-    assert got[1] == "event: window" and f'"t_ns":{T0_NS + 750_000_000}' in got[2]
+        got = [next(lines)]
+        while "event: window" not in got and len(got) < 30:   # actuator_offline may resolve first
+            got.append(next(lines))
+        got.append(next(lines))
+    assert got[-2] == "event: window" and f'"t_ns":{T0_NS + 750_000_000}' in got[-1]
+    assert all(kind in ("event: alert", "event: window") for kind in got if kind.startswith("event:"))
 
 
 @pytest.mark.skipif(not __import__("os").path.exists(CHROMIUM), reason="Debian chromium not installed (make test installs it)")
