@@ -57,7 +57,7 @@ from typing import Any
 import numpy as np
 
 from piezowatch.ingest.frame import Frame
-from piezowatch.models.sim import laws
+from piezowatch.models.sim import laws, paths
 
 WAVEFORMS = {"off": 0, "triangle": 1, "sine": 2, "trapezoid": 3, "dc": 4}
 # descriptor fields a driver may not know (every other one it announces)
@@ -133,6 +133,13 @@ class ActuatorParams:
     core_c_frac: float = 0.25                    # two-pole: the core's share of the heat capacity
     wear_tan_delta_gain: float = 3.0             # dielectric wear: tan delta +3 x the C loss
     wear_spc_gain: float = 1.0                   # dielectric wear: stroke per charge -1 x the C loss
+    # what charge self-sensing must compensate, and a mechanical resonance (models/sim/paths.py); off at 0
+    i_bias_a: float = 0.0                        # current monitor's bias/offset current [A]
+    absorption_frac: float = 0.0                 # dielectric absorption: charge frac * C_small * V, lagging
+    absorption_tau_s: float = 57.0               # its first-order time constant (Ivan et al. 2009: 57 s)
+    resonance_hz: float = 0.0                    # mechanical resonance f0 (0: quasi-static)
+    resonance_zeta: float = 0.3                  # its damping ratio (> 1: over-damped)
+    coupling_k2: float = 0.35                    # motional share of C (BVD branch) at the resonance
 
     def __post_init__(self):
         laws.check_laws(self)
@@ -301,6 +308,25 @@ class Drive:
         segs: list[Segment] = []
         for _ in range(n):
             segs += [Segment(waveform, vpp_v, drive_hz, on_s), Segment("off", duration_s=off_s)]
+        return cls(segs)
+
+    @classmethod
+    def steps(cls, levels_v: list[float], hold_s: float, ramp_v_per_s: float = 20.0) -> "Drive":
+        """Quasi-static steps from 0 V: a ramp at ``ramp_v_per_s`` to each level, held for
+        ``hold_s`` (the self-sensing identification's drive, Ivan et al. 2009 sec. III).
+
+        >>> d = Drive.steps([20.0, -10.0], 5.0)
+        >>> v, *_ = d.evaluate(np.array([0.5, 3.0, 7.0, 8.0]))
+        >>> np.round(v, 6).tolist()
+        [10.0, 20.0, 0.0, -10.0]
+        """
+        segs: list[Segment] = []
+        v = 0.0
+        for level in levels_v:
+            ramp = max(abs(level - v) / ramp_v_per_s, 1e-3)
+            segs += [Segment("dc", 0.0, 0.0, ramp, offset_v=v, offset_end_v=float(level)),
+                     Segment("dc", 0.0, 0.0, hold_s, offset_v=float(level))]
+            v = float(level)
         return cls(segs)
 
     @classmethod
@@ -556,6 +582,8 @@ class SimState:
     case_c: float | None = None    # two-pole thermal law: case temperature
     relax_z: float = 0.0           # relaxation law: the lagging charge at the last edge [C]
     relax_q0: float = 0.0          # relaxation law: the instantaneous charge at the last edge [C]
+    absorbed_c: float = 0.0        # dielectric absorption: the absorbed charge at the last edge [C]
+    resonance: list = field(default_factory=list)   # resonance filters' state (paths.resonance)
     cycles: float = 0.0            # drive cycles seen by the actuator
     wear_cycles: float = 0.0       # cycles while a wear fault is active
     impacts: list = field(default_factory=list)     # active/pending [t_s, force_n, duration_s]
@@ -820,50 +848,11 @@ class Simulator:
                             g_heat_s, g_bd_s)
         el = self._electrics_original(sig) if self._original else self._electrics_variant(sig)
         temp_s, c_s, i_drive = el.temp_s, el.c_s, el.i_drive
-        # impacts: direct-effect charge d_eff * F, as current through the voltage driver
-        if st.impacts:
-            f_h = force_at(st.impacts, t_h)
-            i_imp = np.where(conn_s, p.d_eff_c_per_n * a_fac_s * np.diff(f_h) / dt, 0.0)
-            f_s_n = 0.5 * (f_h[:-1] + f_h[1:])
-            for t0, fn, d in st.impacts:
-                if ts <= t0 < te:
-                    self.truth["impacts"].append({
-                        "t_ns": self._ns(t0), "force_n": fn, "duration_s": d,
-                        "charge_c": p.d_eff_c_per_n * fn * float(np.interp(t0, t_s, a_fac_s)),
-                        "peak_a": p.d_eff_c_per_n * fn * math.pi / d * float(np.interp(t0, t_s, a_fac_s))})
-            st.impacts = [i for i in st.impacts if i[0] + i[2] > te]
-        else:
-            i_imp = 0.0
-            f_s_n = None
-        i_true = i_drive + i_imp
+        i_imp, f_s_n = self._impact_current(t_h, t_s, ts, te, conn_s, a_fac_s)
+        i_da, st.absorbed_c = paths.absorption_current(p, v_act_h, st.absorbed_c, dt)
+        i_true = i_drive + i_imp + np.where(conn_s, i_da, 0.0)
 
-        chans = {}
-        # ADC: voltage is the driver's output (measured even with a broken wire)
-        chans["voltage"] = self._adc(v_s, p.noise_v, p.v_full_scale_v)
-        mains = 0.0
-        if p.mains_a:
-            frame_ns = self.frame_t0_ns(st.frame)
-            per_ns = int(round(1e9 / p.mains_hz))
-            ph0 = (frame_ns % per_ns) / per_ns          # integer maths: no float loss at 1e18 ns
-            mains = p.mains_a * np.sin(2 * np.pi * (ph0 + (t_s - ts) * p.mains_hz))
-        chans["current"] = self._adc(i_true + mains, p.noise_a, p.i_full_scale_a)
-        if el.charge_s is None:
-            stroke = p.stroke_per_charge_at(temp_s) * a_fac_s * c_s * v_act_s
-        else:
-            stroke = p.stroke_per_charge_at(temp_s) * a_fac_s * el.spc_factor * el.charge_s
-        disp = stroke + p.length_m * p.thermal_expansion_per_c * (temp_s - p.ambient_c)
-        if f_s_n is not None:
-            disp = disp - f_s_n / p.stiffness_n_per_m
-        if self.temperature_channel:
-            noise = self._rng["noise"].standard_normal(n) * self.noise_temp_c if self.noise_temp_c else 0.0
-            surface = temp_s if el.case_s is None else el.case_s      # a sensor on the case (two-pole)
-            chans["temperature"] = (surface + noise).astype(np.float32)
-        if self.force_channel:
-            chans["force"] = (np.zeros(n) if f_s_n is None else f_s_n).astype(np.float32)
-        if self.displacement:
-            noise = self._rng["noise"].standard_normal(n) * p.noise_m if p.noise_m else 0.0
-            chans["displacement"] = (disp + noise).astype(np.float32)
-
+        chans, stroke = self._channels(sig, el, t_s, ts, v_s, i_true, a_fac_s, f_s_n)
         # bookkeeping
         cyc = float(np.sum(f_s * conn_s)) * dt
         st.cycles += cyc
@@ -880,6 +869,60 @@ class Simulator:
         st.frame += 1
         st.seq += 1
         return frame
+
+    def _impact_current(self, t_h, t_s, ts, te, conn_s, a_fac_s):
+        """Impacts: the direct-effect charge d_eff * F as current through the voltage driver,
+        and the force at the samples (None without an impact)."""
+        st, p, dt = self._state, self.params, self.dt
+        if not st.impacts:
+            return 0.0, None
+        f_h = force_at(st.impacts, t_h)
+        i_imp = np.where(conn_s, p.d_eff_c_per_n * a_fac_s * np.diff(f_h) / dt, 0.0)
+        f_s_n = 0.5 * (f_h[:-1] + f_h[1:])
+        for t0, fn, d in st.impacts:
+            if ts <= t0 < te:
+                self.truth["impacts"].append({
+                    "t_ns": self._ns(t0), "force_n": fn, "duration_s": d,
+                    "charge_c": p.d_eff_c_per_n * fn * float(np.interp(t0, t_s, a_fac_s)),
+                    "peak_a": p.d_eff_c_per_n * fn * math.pi / d * float(np.interp(t0, t_s, a_fac_s))})
+        st.impacts = [i for i in st.impacts if i[0] + i[2] > te]
+        return i_imp, f_s_n
+
+    def _channels(self, sig, el, t_s, ts, v_s, i_true, a_fac_s, f_s_n):
+        """The ADC's channels of one frame and the (resonance-filtered) stroke."""
+        st, p, n = self._state, self.params, sig.n
+        temp_s, c_s, v_act_s = el.temp_s, el.c_s, sig.v_act_s
+        chans = {}
+        # ADC: voltage is the driver's output (measured even with a broken wire)
+        chans["voltage"] = self._adc(v_s, p.noise_v, p.v_full_scale_v)
+        mains = 0.0
+        if p.mains_a:
+            frame_ns = self.frame_t0_ns(st.frame)
+            per_ns = int(round(1e9 / p.mains_hz))
+            ph0 = (frame_ns % per_ns) / per_ns          # integer maths: no float loss at 1e18 ns
+            mains = p.mains_a * np.sin(2 * np.pi * (ph0 + (t_s - ts) * p.mains_hz))
+        if el.charge_s is None:
+            q_s = c_s * v_act_s
+            stroke = p.stroke_per_charge_at(temp_s) * a_fac_s * c_s * v_act_s
+        else:
+            q_s = el.charge_s
+            stroke = p.stroke_per_charge_at(temp_s) * a_fac_s * el.spc_factor * el.charge_s
+        stroke, i_motional, st.resonance = paths.resonance(p, stroke, q_s, st.resonance, self.fs)
+        i_meas = i_true + np.where(sig.conn_s, i_motional, 0.0) + mains + p.i_bias_a
+        chans["current"] = self._adc(i_meas, p.noise_a, p.i_full_scale_a)
+        disp = stroke + p.length_m * p.thermal_expansion_per_c * (temp_s - p.ambient_c)
+        if f_s_n is not None:
+            disp = disp - f_s_n / p.stiffness_n_per_m
+        if self.temperature_channel:
+            noise = self._rng["noise"].standard_normal(n) * self.noise_temp_c if self.noise_temp_c else 0.0
+            surface = temp_s if el.case_s is None else el.case_s      # a sensor on the case (two-pole)
+            chans["temperature"] = (surface + noise).astype(np.float32)
+        if self.force_channel:
+            chans["force"] = (np.zeros(n) if f_s_n is None else f_s_n).astype(np.float32)
+        if self.displacement:
+            noise = self._rng["noise"].standard_normal(n) * p.noise_m if p.noise_m else 0.0
+            chans["displacement"] = (disp + noise).astype(np.float32)
+        return chans, stroke
 
     def _electrics_original(self, sig: "_FrameSignals") -> "_Electrics":
         """The original laws: effective C(T, Vpp), in-phase loss conductance, one pole."""
@@ -1131,6 +1174,8 @@ class Simulator:
         # disconnected: the actuator holds its charge (leakage neglected)
         if p.loss_law == "relaxation":
             self._settle_relaxation(drive_off or not conn)
+        # absorption and resonance settle far faster than a fast-forward: relaxed at the end voltage
+        st.absorbed_c, st.resonance = paths.absorption_relaxed(p, st.v_act_end_v), []
 
     def _fast_step_variant(self, code, rise, vpp, vdc, f, conn, c_fac, a_fac, g_heat, h):
         """One fast-path step under any law combination: (loss power, core temperature at
