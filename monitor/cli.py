@@ -1,4 +1,4 @@
-"""The ``piezowatch`` command: run, forensics, check-config, simulate, demo
+"""The ``piezowatch`` command: run, forensics, calibrate, check-config, simulate, demo
 (docs/contract.md, "Command line").
 
 Subcommands are imported when used, so ``piezowatch forensics`` does not pay
@@ -18,6 +18,7 @@ from piezowatch.monitor import exit_codes
 COMMANDS = {
     "run": ("piezowatch.monitor.service", "run_cmd", "Run the live monitor (zenoh in, state, alerts and webhooks out)."),
     "forensics": ("piezowatch.monitor.forensics", "forensics_cmd", "Analyse MCAP recordings offline into report.json and report.html."),
+    "calibrate": ("piezowatch.monitor.calibrate", "calibrate_cmd", "Fit each actuator's models from recordings with a displacement channel (--params)."),
     "check-config": ("piezowatch.monitor.check_config", "check_config_cmd", "Validate a configuration file and print the effective settings."),
     "simulate": ("piezowatch.models.sim.cli", "simulate_cmd", "Simulate actuators (docs/physics.md) to MCAP or live over zenoh."),
     "demo": ("piezowatch.monitor.demo", "demo_cmd", "Monitor plus a simulated fleet on loopback, with a live table."),

@@ -295,6 +295,14 @@ class StrokeConfig(Section):
     percentile: Annotated[float, Field(ge=0, lt=50)] | None = None
 
 
+class DisplacementConfig(Section):
+    """``[models.displacement]``: the keys of models/displacement.py ``DEFAULTS``."""
+
+    prefer: list[Annotated[str, Field(pattern=r"^[a-z0-9_]{1,64}$")]] | None = None
+    drift_tau_s: PositiveFloat | None = None
+    valid_margin_frac: Annotated[float, Field(ge=0, le=1)] | None = None
+
+
 class FaultsConfig(Section):
     """``[models.faults]``: the keys of models/faults.py ``DEFAULTS``."""
 
@@ -328,6 +336,7 @@ class ModelsConfig(Section):
     wear: WearConfig = Field(default_factory=WearConfig)
     insulation: InsulationConfig = Field(default_factory=InsulationConfig)
     stroke: StrokeConfig = Field(default_factory=StrokeConfig)
+    displacement: DisplacementConfig = Field(default_factory=DisplacementConfig)
     faults: FaultsConfig = Field(default_factory=FaultsConfig)
     impacts: ImpactsConfig = Field(default_factory=ImpactsConfig)
 

@@ -318,18 +318,12 @@ class _progress:
 @click.option("--progress/--no-progress", default=None, help="Progress bar (default: when stderr is a terminal).")
 @click.option("--jobs", "-j", type=click.IntRange(min=1), default=None,
               help="Worker processes sharing the actuators (default: one per available core, at most 8).")
+@click.option("--params", "params_path", type=click.Path(dir_okay=False), default=None,
+              help="Calibrated model parameters written by `piezowatch calibrate`.")
 def forensics_cmd(paths: tuple[str, ...], out_dir: str, config_path: str | None, progress: bool | None,
-                  jobs: int | None) -> None:
+                  jobs: int | None, params_path: str | None) -> None:
     """Analyse MCAP recordings (files, globs, folders) offline."""
-    fleet = None
-    if config_path is not None:
-        from piezowatch.monitor.config import ConfigError, load_config
-        try:
-            cfg = load_config(config_path)
-        except ConfigError as err:
-            click.echo(f"piezowatch forensics: {err}", err=True)
-            sys.exit(exit_codes.CONFIG)
-        fleet = Fleet(cfg.actuator_defaults(), cfg.models_config(), cfg.rules)
+    fleet = _fleet(config_path, params_path)
     try:
         ensure_writable_dir(out_dir)
     except OSError as err:
@@ -348,4 +342,27 @@ def forensics_cmd(paths: tuple[str, ...], out_dir: str, config_path: str | None,
             click.echo(f"  {i['path']}: " + "; ".join(filter(None, [
                 i["error"], "cut short" if i["cut_short"] else "",
                 f"{i['corrupt_records']} corrupt records" if i["corrupt_records"] else ""])), err=True)
+    if fleet is not None and fleet.params is not None and report["actuators"]:
+        calibrated = sorted(fleet.params.params)
+        if not set(calibrated) & set(report["actuators"]):
+            click.echo(f"piezowatch forensics: {params_path}: calibrates {', '.join(calibrated)}; the recordings "
+                       f"hold none of them (their estimates are null)", err=True)
+            sys.exit(exit_codes.CONFIG)
     sys.exit(status)
+
+
+def _fleet(config_path: str | None, params_path: str | None) -> Fleet | None:
+    """The fleet of ``--config`` and ``--params`` (None: defaults); exits 78 on a bad file."""
+    if config_path is None and params_path is None:
+        return None
+    from piezowatch.monitor.config import ConfigError, load_config
+    from piezowatch.monitor.params_file import ParamsError, load_params
+    try:
+        cfg = load_config(config_path) if config_path is not None else None
+        params = load_params(params_path) if params_path is not None else None
+    except (ConfigError, ParamsError) as err:
+        click.echo(f"piezowatch forensics: {err}", err=True)
+        sys.exit(exit_codes.CONFIG)
+    if cfg is None:
+        return Fleet(params=params)
+    return Fleet(cfg.actuator_defaults(), cfg.models_config(), cfg.rules, params=params)

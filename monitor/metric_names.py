@@ -42,7 +42,7 @@ PREFIX = "piezowatch_actuator_"
 # Unit suffixes a name may end in: Prometheus' base units, quotients of them, and
 # the dimensionless ones; "" marks a flag (0/1), a bit code or a count of things.
 UNITS = ("celsius", "amperes", "farads", "volts", "hertz", "watts", "seconds", "siemens", "ratio",
-         "decades", "coulombs", "ratio_per_second", "meters_per_coulomb", "meters_per_volt", "celsius_per_watt", "per_volt", "per_celsius")
+         "decades", "coulombs", "meters", "ratio_per_second", "meters_per_coulomb", "meters_per_volt", "celsius_per_watt", "per_volt", "per_celsius")
 # The project's own short suffixes, which no exported name may end in.
 LEGACY_SUFFIXES = ("_c", "_a", "_f", "_v", "_hz", "_w", "_s", "_ns", "_frac", "_rel", "_per_c", "_per_v",
                    "_m_per_c", "_m_per_v", "_c_per_w")
@@ -134,6 +134,12 @@ ESTIMATES: dict[str, Metric] = {
     "stroke_per_charge_m_per_c": _m("stroke_per_charge", "meters_per_coulomb", "Stroke per charge"),
     "stroke_per_charge_ratio": _m("stroke_per_charge", "ratio", "Stroke per charge over its baseline (depolarisation)"),
     "stroke_per_volt_m_per_v": _m("stroke_per_volt", "meters_per_volt", "Stroke per volt"),
+    # calibrated models (--params; models/displacement.py, models/dynamics.py)
+    "disp_pp_est_m": _m("displacement_estimate_peak_to_peak", "meters",
+                        "Displacement peak to peak over the window, estimated from V and I (calibrated)"),
+    "disp_est_m": _m("displacement_estimate_mean", "meters", "Mean estimated displacement over the window"),
+    "disp_est_valid": _m("displacement_estimate_valid", "",
+                         "1 when the inputs are within the calibration's range, 0 outside it"),
     "reverse_field_ratio": _m("reverse_field", "ratio", "Most negative voltage over the coercive voltage"),
     "wear_cap_drift_frac": _m("wear_capacitance_drift", "ratio", "Cold capacitance drift from commissioning"),
     "wear_stroke_drift_frac": _m("wear_stroke_drift", "ratio", "Cold stroke-per-volt drift from commissioning"),

@@ -64,6 +64,7 @@ STAGE_REGISTRY: dict[str, str] = {
     "state": "piezowatch.models.state:StateStage",
     "insulation": "piezowatch.models.insulation:InsulationStage",
     "stroke": "piezowatch.models.stroke:StrokeStage",
+    "displacement": "piezowatch.models.displacement:DisplacementStage",
     "faults": "piezowatch.models.faults:FaultsStage",
     "wear": "piezowatch.models.prognostics:WearStage",
     "impacts": "piezowatch.models.impacts:ImpactStage",
@@ -119,9 +120,11 @@ class ActuatorPipeline:
     """One actuator: stream checks, windows, stages; state is JSON-serialisable."""
 
     def __init__(self, site: str, actuator: str, descriptor: Descriptor, window_s: float = 0.5,
-                 stage_names: list[str] | None = None, config: dict[str, Any] | None = None):
+                 stage_names: list[str] | None = None, config: dict[str, Any] | None = None,
+                 calibration: dict[str, dict[str, Any]] | None = None):
         self.site, self.actuator = site, actuator
-        self.ctx = ActuatorContext(site=site, actuator=actuator, descriptor=descriptor, config=config or {})
+        self.ctx = ActuatorContext(site=site, actuator=actuator, descriptor=descriptor, config=config or {},
+                                   calibration=calibration or {})
         self.stage_names = list(DEFAULT_STAGES if stage_names is None else stage_names)
         self.stages = build_stages(self.stage_names, self.ctx)
         self.stream = stream.StreamState()
@@ -192,12 +195,14 @@ class ActuatorPipeline:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], config: dict[str, Any] | None = None,
-                  stage_names: list[str] | None = None) -> "ActuatorPipeline":
+                  stage_names: list[str] | None = None,
+                  calibration: dict[str, dict[str, Any]] | None = None) -> "ActuatorPipeline":
         """Resume; ``config`` and ``stage_names`` given now win over the saved ones (a stage
-        added since starts fresh, a stage removed is dropped)."""
+        added since starts fresh, a stage removed is dropped). ``calibration`` (the
+        ``--params`` of this actuator) is never saved: it is given at each start."""
         p = cls(d["site"], d["actuator"], Descriptor.merge(d["descriptor"]), d["windower"]["window_s"],
                 d["stage_names"] if stage_names is None else stage_names,
-                d["config"] if config is None else config)
+                d["config"] if config is None else config, calibration)
         p.stream = stream.StreamState.from_dict(d["stream"])
         p.windower = windowing.WindowerState.from_dict(d["windower"])
         p.frames, p.samples, p.latest = d["frames"], d["samples"], d["latest"]
@@ -232,8 +237,9 @@ class Fleet:
 
     def __init__(self, actuator_defaults: dict[str, dict] | None = None, models_config: dict | None = None,
                  rules_config: dict | None = None, window_s: float = 0.5, stage_names: list[str] | None = None,
-                 compensation_config: dict | None = None):
+                 compensation_config: dict | None = None, params: Any = None):
         self.actuator_defaults = actuator_defaults or {}
+        self.params = params   # a monitor.params_file.CalibrationSet (--params), or None
         # One dict shared by every actuator's context: stages read their own section.
         self.config = {"models": models_config or {}, "rules": rules_config or {},
                        "compensation": compensation_config or {}}
@@ -248,9 +254,13 @@ class Fleet:
         p = self.actuators.get(aid)
         if p is None:
             p = ActuatorPipeline(site, actuator, self._descriptor(site, actuator), self.window_s,
-                                 self.stage_names, self.config)
+                                 self.stage_names, self.config, self.calibration(aid))
             self.actuators[aid] = p
         return p
+
+    def calibration(self, aid: str) -> dict[str, dict[str, Any]]:
+        """The actuator's calibrated models' parameters ({} without --params or calibration)."""
+        return {} if self.params is None else self.params.for_actuator(aid)
 
     def _descriptor(self, site: str, actuator: str) -> Descriptor:
         aid = actuator_id(site, actuator)
@@ -284,9 +294,11 @@ class Fleet:
     @classmethod
     def restore(cls, d: dict[str, Any], actuator_defaults: dict[str, dict] | None = None,
                 models_config: dict | None = None, rules_config: dict | None = None,
-                stage_names: list[str] | None = None, compensation_config: dict | None = None) -> "Fleet":
+                stage_names: list[str] | None = None, compensation_config: dict | None = None,
+                params: Any = None) -> "Fleet":
         """Resume from :meth:`checkpoint`; the configuration given now wins over the saved one."""
-        fleet = cls(actuator_defaults, models_config, rules_config, d["window_s"], stage_names, compensation_config)
+        fleet = cls(actuator_defaults, models_config, rules_config, d["window_s"], stage_names, compensation_config,
+                    params)
         fleet.meta, fleet.bad_meta = {}, d["bad_meta"]
         for aid, meta in d["meta"].items():
             try:
@@ -297,7 +309,8 @@ class Fleet:
             fleet.meta[aid] = meta
         for aid, pd in d["actuators"].items():
             p = ActuatorPipeline.from_dict(pd, config=fleet.config,
-                                           stage_names=DEFAULT_STAGES if stage_names is None else stage_names)
+                                           stage_names=DEFAULT_STAGES if stage_names is None else stage_names,
+                                           calibration=fleet.calibration(aid))
             p.descriptor = fleet._descriptor(p.site, p.actuator)
             fleet.actuators[aid] = p
         return fleet

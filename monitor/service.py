@@ -157,7 +157,7 @@ class Monitor:
     """
 
     def __init__(self, config: Config, alert_sink: AlertSink | None = None,
-                 stage_names: list[str] | None = None, window_s: float = 0.5):
+                 stage_names: list[str] | None = None, window_s: float = 0.5, params: Any = None):
         from piezowatch.monitor.pipeline import Fleet, parse_meta  # imported here: the pipeline pulls in every model
 
         self._fleet_cls = Fleet
@@ -166,6 +166,7 @@ class Monitor:
         self.prefix = config.zenoh.prefix
         self.stage_names = stage_names
         self.window_s = window_s
+        self.params = params   # monitor.params_file.CalibrationSet from --params, or None
         self._own_alerts = alert_sink is None
         self.alerts: AlertSink = alert_sink if alert_sink is not None else default_alert_sink(config)
         self.state_dir = Path(config.state.dir)
@@ -406,7 +407,8 @@ class Monitor:
 
     def _restore(self):
         cfg = self.config
-        args = dict(actuator_defaults=cfg.actuator_defaults(), models_config=cfg.models_config(), rules_config=cfg.rules)
+        args = dict(actuator_defaults=cfg.actuator_defaults(), models_config=cfg.models_config(), rules_config=cfg.rules,
+                    params=self.params)
         path = self.state_dir / CHECKPOINT_FILE
         if path.exists():
             try:
@@ -491,12 +493,17 @@ def _start_error(err: Exception, config: Config, listen_from_cli: bool) -> str:
 @click.option("--connect", multiple=True, metavar="EP", help="zenoh endpoint to connect to (replaces zenoh.connect).")
 @click.option("--log-level", default="INFO", show_default=True,
               type=click.Choice(["DEBUG", "INFO", "WARNING", "ERROR"], case_sensitive=False))
-def run_cmd(config_path: str | None, listen: tuple[str, ...], connect: tuple[str, ...], log_level: str) -> None:
+@click.option("--params", "params_path", type=click.Path(dir_okay=False), default=None,
+              help="Calibrated model parameters written by `piezowatch calibrate`.")
+def run_cmd(config_path: str | None, listen: tuple[str, ...], connect: tuple[str, ...], log_level: str,
+            params_path: str | None) -> None:
     """Run the live monitor until SIGTERM or SIGINT."""
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from piezowatch.monitor.params_file import ParamsError, load_params
     try:
         config = load_config(config_path, listen=listen or None, connect=connect or None)
-    except ConfigError as err:
+        params = None if params_path is None else load_params(params_path)
+    except (ConfigError, ParamsError) as err:
         click.echo(f"piezowatch run: {err}", err=True)
         raise SystemExit(exit_codes.CONFIG)
     stop = threading.Event()
@@ -508,7 +515,7 @@ def run_cmd(config_path: str | None, listen: tuple[str, ...], connect: tuple[str
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
-        monitor = Monitor(config)
+        monitor = Monitor(config, params=params)
         monitor.start()
     except (ValueError, OSError, RuntimeError) as err:
         click.echo(f"piezowatch run: cannot start: {_start_error(err, config, bool(listen))}", err=True)

@@ -98,6 +98,7 @@ class ActuatorContext:
     alerts: list[AlertEvent] = field(default_factory=list)       # transitions, drained by the pipeline
     commands: list[dict[str, Any]] = field(default_factory=list)  # cmd messages for the driver (docs/contract.md)
     config: dict[str, Any] = field(default_factory=dict)         # the [models]/[rules]/[compensation] sections
+    calibration: dict[str, dict[str, Any]] = field(default_factory=dict)  # model -> params (--params), this actuator's
     _rule_env: tuple[Any, dict[str, Any]] | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
@@ -107,6 +108,11 @@ class ActuatorContext:
     def section(self, name: str) -> dict[str, Any]:
         """The ``[models.<name>]`` configuration section ({} when absent)."""
         return dict((self.config or {}).get("models", {}).get(name) or {})
+
+    def params(self, model: str) -> dict[str, Any] | None:
+        """This actuator's calibrated parameters of ``model`` (``--params``), None when not
+        calibrated (the stage then writes None in its keys)."""
+        return self.calibration.get(model)
 
     def rule_env(self) -> dict[str, Any]:
         """What rule expressions read besides the record: the descriptor's fields, ``site`` and
