@@ -36,7 +36,7 @@ Adding a model is one entry here (and its module): e.g. part of the thesis' ch. 
                                  "piezowatch.models.force:fit", schema={...}, stage="impacts"),
 
 >>> sorted(MODELS)
-['self_sensing']
+['dynamics', 'dynamics_disp', 'self_sensing']
 >>> check_params("demo", {"gain": "import os"}, {"gain": ()})
 Traceback (most recent call last):
 ...
@@ -104,6 +104,10 @@ MODELS: dict[str, CalibratedModel] = {
     "self_sensing": CalibratedModel("self_sensing", "displacement", ("disp_m",),
                                     "piezowatch.models.self_sensing:fit", _SELF_SENSING_SCHEMA,
                                     estimator="piezowatch.models.self_sensing:SelfSensingEstimator"),
+    "dynamics": CalibratedModel("dynamics", "dynamics", (), "piezowatch.models.dynamics:fit_vi",
+                                _TF_SCHEMA, stage="dynamics"),
+    "dynamics_disp": CalibratedModel("dynamics_disp", "dynamics", ("disp_m",),
+                                     "piezowatch.models.dynamics:fit_vd", _TF_SCHEMA, stage="dynamics"),
 }
 
 

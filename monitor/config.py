@@ -303,6 +303,17 @@ class DisplacementConfig(Section):
     valid_margin_frac: Annotated[float, Field(ge=0, le=1)] | None = None
 
 
+class DynamicsConfig(Section):
+    """``[models.dynamics]``: the keys of models/dynamics.py ``DEFAULTS``."""
+
+    block_s: PositiveFloat | None = None
+    learn: Count | None = None
+    floor_f0_frac: Annotated[float, Field(ge=0, le=1)] | None = None
+    floor_zeta_frac: Annotated[float, Field(ge=0, le=1)] | None = None
+    max_harmonics: Count | None = None
+    min_harmonics: Count | None = None
+
+
 class FaultsConfig(Section):
     """``[models.faults]``: the keys of models/faults.py ``DEFAULTS``."""
 
@@ -337,6 +348,7 @@ class ModelsConfig(Section):
     insulation: InsulationConfig = Field(default_factory=InsulationConfig)
     stroke: StrokeConfig = Field(default_factory=StrokeConfig)
     displacement: DisplacementConfig = Field(default_factory=DisplacementConfig)
+    dynamics: DynamicsConfig = Field(default_factory=DynamicsConfig)
     faults: FaultsConfig = Field(default_factory=FaultsConfig)
     impacts: ImpactsConfig = Field(default_factory=ImpactsConfig)
 

@@ -29,7 +29,7 @@ the file and the key.
 ...     load_params(d / "p.toml")
 ... except ParamsError as err:
 ...     print(str(err).replace(str(d), "DIR"))
-DIR/p.toml: actuators."s/a".nope: unknown model 'nope' (models: self_sensing)
+DIR/p.toml: actuators."s/a".nope: unknown model 'nope' (models: dynamics, dynamics_disp, self_sensing)
 """
 
 from __future__ import annotations

@@ -65,6 +65,7 @@ STAGE_REGISTRY: dict[str, str] = {
     "insulation": "piezowatch.models.insulation:InsulationStage",
     "stroke": "piezowatch.models.stroke:StrokeStage",
     "displacement": "piezowatch.models.displacement:DisplacementStage",
+    "dynamics": "piezowatch.models.resonance:DynamicsStage",
     "faults": "piezowatch.models.faults:FaultsStage",
     "wear": "piezowatch.models.prognostics:WearStage",
     "impacts": "piezowatch.models.impacts:ImpactStage",

@@ -34,7 +34,7 @@ import math
 from typing import Any
 
 import numpy as np
-from scipy.signal import bilinear, lfilter, lfilter_zi
+from scipy.signal import cont2discrete, lfilter, lfilter_zi
 
 
 def absorption_current(p: Any, v_edges: np.ndarray, q_prev: float, dt: float) -> tuple[np.ndarray, float]:
@@ -55,27 +55,31 @@ def absorption_relaxed(p: Any, v: float) -> float:
 
 
 def _resonance_filter(p: Any, fs: float) -> tuple[np.ndarray, np.ndarray]:
-    """H(s) = w0^2/(s^2 + 2 zeta w0 s + w0^2) by the bilinear transform, prewarped at f0."""
+    """H(s) = w0^2/(s^2 + 2 zeta w0 s + w0^2) discretised with a first-order hold: exact for
+    an input linear between samples (a bilinear transform would warp the frequencies far
+    from f0: x2.4 at 0.4 fs)."""
     w0 = 2.0 * math.pi * p.resonance_hz
-    wp = 2.0 * fs * math.tan(w0 / (2.0 * fs))          # prewarped: the peak at f0 exactly
-    return bilinear([wp * wp], [1.0, 2.0 * p.resonance_zeta * wp, wp * wp], fs)
+    b, a, _ = cont2discrete(([w0 * w0], [1.0, 2.0 * p.resonance_zeta * w0, w0 * w0]), 1.0 / fs, method="foh")
+    return np.ravel(b), np.ravel(a)
 
 
-def resonance(p: Any, stroke: np.ndarray, charge: np.ndarray, state: list[float], fs: float
+def resonance(p: Any, stroke: np.ndarray, charge_edges: np.ndarray, state: list[float], fs: float
               ) -> tuple[np.ndarray, np.ndarray, list[float]]:
     """(displacement through H, the motional branch's extra current, the new state) of one
-    frame's quasi-static ``stroke`` and ``charge`` at the samples. ``state``: [] at the start
-    (the filters begin in their steady state at the first sample), else what it returned."""
+    frame's quasi-static ``stroke`` at the samples and charge at the cells' right edges (the
+    current of a cell is the charge its edges differ by, as everywhere in :mod:`.physics`).
+    ``state``: [] at the start (the filters begin in their steady state), else what it returned."""
     if not p.resonance_hz:
         return stroke, np.zeros(stroke.size), state
     b, a = _resonance_filter(p, fs)
     if not state:
         zi = lfilter_zi(b, a)
-        state = [*(zi * stroke[0]), *(zi * charge[0]), float(charge[0]), float(charge[0])]
+        q0 = float(charge_edges[0])
+        state = [*(zi * stroke[0]), *(zi * q0), q0, q0]
     zs, zq, (q_prev, y_prev) = np.array(state[0:2]), np.array(state[2:4]), state[4:6]
     disp, zs = lfilter(b, a, stroke, zi=zs)
-    y, zq = lfilter(b, a, charge, zi=zq)
+    y, zq = lfilter(b, a, charge_edges, zi=zq)
     # the motional share of the charge follows H: its current beyond the quasi-static one
-    dq = np.diff(np.concatenate([[y_prev], y])) - np.diff(np.concatenate([[q_prev], charge]))
+    dq = np.diff(np.concatenate([[y_prev], y])) - np.diff(np.concatenate([[q_prev], charge_edges]))
     extra = p.coupling_k2 * dq * fs
-    return disp, extra, [*zs, *zq, float(charge[-1]), float(y[-1])]
+    return disp, extra, [*zs, *zq, float(charge_edges[-1]), float(y[-1])]

@@ -902,12 +902,11 @@ class Simulator:
             ph0 = (frame_ns % per_ns) / per_ns          # integer maths: no float loss at 1e18 ns
             mains = p.mains_a * np.sin(2 * np.pi * (ph0 + (t_s - ts) * p.mains_hz))
         if el.charge_s is None:
-            q_s = c_s * v_act_s
             stroke = p.stroke_per_charge_at(temp_s) * a_fac_s * c_s * v_act_s
         else:
-            q_s = el.charge_s
             stroke = p.stroke_per_charge_at(temp_s) * a_fac_s * el.spc_factor * el.charge_s
-        stroke, i_motional, st.resonance = paths.resonance(p, stroke, q_s, st.resonance, self.fs)
+        q_edges = c_s * sig.v_act_h[1:]       # the motional branch: the charge at the cells' edges
+        stroke, i_motional, st.resonance = paths.resonance(p, stroke, q_edges, st.resonance, self.fs)
         i_meas = i_true + np.where(sig.conn_s, i_motional, 0.0) + mains + p.i_bias_a
         chans["current"] = self._adc(i_meas, p.noise_a, p.i_full_scale_a)
         disp = stroke + p.length_m * p.thermal_expansion_per_c * (temp_s - p.ambient_c)
