@@ -1,7 +1,7 @@
 """The actuator's dynamics: a second-order transfer function identified from the drive, tracked.
 
-Source: the transfer-function thesis (seed 002, "Modelling and vibration control of
-piezoelectric actuator", ch. 1-3): the actuator is a "voltage spring system", a mass,
+Source: the transfer-function thesis ("Modelling and vibration control of piezoelectric
+actuator", docs/physics.md [TF], ch. 1-3): the actuator is a "voltage spring system", a mass,
 spring and damper driven by the voltage, whose displacement is identified from
 measurements as one second-order transfer function, over-damped for their stack:
 

@@ -1,8 +1,8 @@
 """Charge self-sensing: the displacement from the integrated current, compensated (Ivan et al. 2009).
 
-Source: I. A. Ivan, M. Rakotondrabe, P. Lutz, N. Chaillet, "Current integration force and
-displacement self-sensing method for cantilevered piezoelectric actuators", Rev. Sci.
-Instrum. 80, 126103 (2009). A free actuator's charge is proportional to its displacement
+Source: I. A. Ivan, M. Rakotondrabe, P. Lutz, N. Chaillet, "Quasistatic displacement
+self-sensing method for cantilevered piezoelectric actuators", Rev. Sci. Instrum. 80,
+065102 (2009), doi:10.1063/1.3142486 (docs/physics.md, [I09]). A free actuator's charge is proportional to its displacement
 (their eq. 3, ``Q = α·δ``; thesis 1.3 says the same of stacks), so integrating the
 current gives the displacement, hysteresis and creep included, once what the charge holds
 besides ``α·δ`` is taken off (their eqs. 7-9)::

@@ -2,7 +2,7 @@
 
 Three effects of a real actuator and its current monitor that a charge integrated from
 the current sees and the displacement does not (Ivan et al. 2009, Rev. Sci. Instrum. 80,
-065102, eq. 7), and one that the quasi-static laws of :mod:`.physics` leave out:
+065102, eq. 7; docs/physics.md [I09]), and one that the quasi-static laws of :mod:`.physics` leave out:
 
 - the current monitor's **bias current** ``i_bias_a``: a constant offset of the measured
   current (an op-amp's input bias, a shunt amplifier's offset); integrated, a ramp;
