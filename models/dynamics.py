@@ -258,7 +258,8 @@ def _fit(segments: list[Segment], held_out_frac: float, kind: str) -> Fit:
     pts = _pooled(blocks).points(kind)
     fit = fit_admittance(*pts, kind=kind) if blocks else None
     if fit is None:
-        raise FitError("needs a steady drive rich in harmonics (a triangle, a trapezoid): a sine gives one point")
+        raise FitError("needs a steady drive rich in harmonics (a triangle, a trapezoid; 5 cycles a window): "
+                       "a sine gives one point")
     if not within_reach(fit, pts[0]):
         raise FitError(f"no resonance within the drive's harmonics ({pts[0].min() / 6.283:.0f}.."
                        f"{pts[0].max() / 6.283:.0f} Hz)")

@@ -48,7 +48,9 @@ def test_segments_are_cut_at_gaps_and_keep_their_channels(tmp_path):
     assert second.t0_s == pytest.approx(fr[22].t0_ns / 1e9)
     assert second.disp_m is not None and second.force_n is None
     assert inputs[0]["messages"] == 1 + 34 and inputs[0]["error"] is None
-    assert [m.name for m in applicable(segs["s/a"])] == ["self_sensing"]
+    assert sorted(m.name for m in applicable(segs["s/a"])) == ["dynamics", "dynamics_disp", "self_sensing"]
+    no_disp = [Segment(s.actuator, s.sample_rate_hz, s.t0_s, s.v_v, s.i_a) for s in segs["s/a"]]
+    assert [m.name for m in applicable(no_disp)] == ["dynamics"]
 
 
 def test_params_file_round_trip_inline_and_sidecar(tmp_path):
