@@ -38,16 +38,31 @@ def _fail(status: int, message: str) -> None:
     sys.exit(status)
 
 
-def _fleet(config_path: str | None):
-    if config_path is None:
+def _fleet(config_path: str | None, params_path: str | None = None):
+    """The fleet of ``--config`` and ``--params`` (None: defaults); exits 78 on a bad file."""
+    if config_path is None and params_path is None:
         return None
     from piezowatch.monitor.config import ConfigError, load_config
+    from piezowatch.monitor.params_file import ParamsError, load_params
     from piezowatch.monitor.pipeline import Fleet
     try:
-        cfg = load_config(config_path)
-    except ConfigError as err:
+        cfg = load_config(config_path) if config_path is not None else None
+        params = load_params(params_path) if params_path is not None else None
+    except (ConfigError, ParamsError) as err:
         _fail(exit_codes.CONFIG, str(err))
-    return Fleet(cfg.actuator_defaults(), cfg.models_config(), cfg.rules)
+    if cfg is None:
+        return Fleet(params=params)
+    return Fleet(cfg.actuator_defaults(), cfg.models_config(), cfg.rules, params=params)
+
+
+def _check_params_cover(fleet, report: dict, params_path: str | None) -> None:
+    """A parameter file that calibrates none of the recorded actuators is a configuration error."""
+    if params_path is None or fleet is None or fleet.params is None or not report["actuators"]:
+        return
+    calibrated = sorted(fleet.params.params)
+    if not set(calibrated) & set(report["actuators"]):
+        _fail(exit_codes.CONFIG, f"{params_path}: calibrates {', '.join(calibrated)}; the recordings hold none "
+                                 f"of them (their estimates are null)")
 
 
 def _check_mcap_out(mcap_out: str, paths: tuple[str, ...]) -> None:
@@ -127,9 +142,11 @@ def _columns() -> int:
                    "no more than the recordings have actuators, and one for a short recording).")
 @click.option("--scheduler", default=None, metavar="ADDRESS",
               help="Run on an existing Dask cluster (e.g. tcp://10.0.0.5:8786) instead of local workers.")
+@click.option("--params", "params_path", type=click.Path(dir_okay=False), default=None,
+              help="Calibrated model parameters written by `piezowatch calibrate`.")
 def forensics_cmd(paths: tuple[str, ...], out_dir: str, config_path: str | None, actuators: tuple[str, ...],
                   since: int | None, until: int | None, export: str | None, mcap_out: str | None,
-                  progress: bool | None, jobs: int | None, scheduler: str | None) -> None:
+                  progress: bool | None, jobs: int | None, scheduler: str | None, params_path: str | None) -> None:
     """Analyse MCAP recordings (files, globs, folders) offline."""
     if scheduler is not None and jobs is not None:
         _fail(exit_codes.USAGE, "give --jobs (local workers) or --scheduler (a Dask cluster), not both")
@@ -137,7 +154,7 @@ def forensics_cmd(paths: tuple[str, ...], out_dir: str, config_path: str | None,
         selection = Selection(tuple(actuators) or None, since, until)
     except ValueError as err:
         _fail(exit_codes.USAGE, str(err))
-    fleet = _fleet(config_path)
+    fleet = _fleet(config_path, params_path)
     try:
         ensure_writable_dir(out_dir)
     except OSError as err:
@@ -154,4 +171,5 @@ def forensics_cmd(paths: tuple[str, ...], out_dir: str, config_path: str | None,
                                    jobs, selection=selection, export=export,
                                    mcap_out=mcap_out, scheduler=scheduler)
     print_summary(report, out_dir)
+    _check_params_cover(fleet, report, params_path)
     sys.exit(status)

@@ -46,16 +46,29 @@ def _start_error(err: Exception, config: Config, listen_from_cli: bool) -> str:
                    "default 1: one process, no shards).")
 @click.option("--log-level", default="INFO", show_default=True,
               type=click.Choice(["DEBUG", "INFO", "WARNING", "ERROR"], case_sensitive=False))
+@click.option("--params", "params_path", type=click.Path(dir_okay=False), default=None,
+              help="Calibrated model parameters written by `piezowatch calibrate` (one process only).")
 def run_cmd(config_path: str | None, listen: tuple[str, ...], connect: tuple[str, ...], workers: int | None,
-            log_level: str) -> None:
+            log_level: str, params_path: str | None) -> None:
     """Run the live monitor until SIGTERM or SIGINT (which drain it: exit 0)."""
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         over = {"cluster": {"workers": workers}} if workers is not None else None
         config = load_config(config_path, listen=listen or None, connect=connect or None, overrides=over)
+        params = None
+        if params_path is not None:
+            from piezowatch.monitor.params_file import load_params
+            params = load_params(params_path)
     except ConfigError as err:
         click.echo(f"piezowatch run: {err}", err=True)
         raise SystemExit(exit_codes.CONFIG)
+    except ValueError as err:   # params_file.ParamsError
+        click.echo(f"piezowatch run: {err}", err=True)
+        raise SystemExit(exit_codes.CONFIG)
+    if params is not None and (config.cluster.workers > 1 or config.cluster.enabled):
+        click.echo("piezowatch run: --params runs in one process; shards ([cluster], --workers) do not take it yet",
+                   err=True)
+        raise SystemExit(exit_codes.USAGE)
     if config.cluster.workers > 1 or config.cluster.enabled:
         from piezowatch.monitor.launcher import run_launcher
         try:
@@ -73,7 +86,7 @@ def run_cmd(config_path: str | None, listen: tuple[str, ...], connect: tuple[str
     signal.signal(signal.SIGINT, on_signal)
     try:
         from piezowatch.monitor.service import Monitor
-        monitor = Monitor(config)
+        monitor = Monitor(config, params=params)
         monitor.start()
     except (ValueError, OSError, RuntimeError) as err:
         click.echo(f"piezowatch run: cannot start: {_start_error(err, config, bool(listen))}", err=True)

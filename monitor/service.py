@@ -130,7 +130,7 @@ class Monitor:
 
     def __init__(self, config: Config, alert_sink: AlertSink | None = None,
                  stage_names: list[str] | None = None, window_s: float = 0.5,
-                 shard: Any = None, deliver: bool = True):
+                 shard: Any = None, deliver: bool = True, params: Any = None):
         from piezowatch.monitor.pipeline import Fleet, parse_meta  # imported here: the pipeline pulls in every model
 
         self._fleet_cls = Fleet
@@ -141,6 +141,7 @@ class Monitor:
         self.window_s = window_s
         self.shard = shard
         self.deliver = deliver
+        self.params = params   # monitor.params_file.CalibrationSet from --params, or None
         self._own_alerts = alert_sink is None
         self.alerts: AlertSink = alert_sink if alert_sink is not None else default_alert_sink(config)
         self.state_dir = Path(config.state.dir)
@@ -592,7 +593,8 @@ class Monitor:
 
     def _restore(self):
         cfg = self.config
-        args = dict(actuator_defaults=cfg.actuator_defaults(), models_config=cfg.models_config(), rules_config=cfg.rules)
+        args = dict(actuator_defaults=cfg.actuator_defaults(), models_config=cfg.models_config(), rules_config=cfg.rules,
+                    params=self.params)
         index = self.store.load_index()
         if index is not None and index.get("version") == 1:   # the whole fleet in one file: migrate
             try:

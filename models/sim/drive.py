@@ -79,6 +79,25 @@ class Drive:
         return cls(segs)
 
     @classmethod
+    def steps(cls, levels_v: list[float], hold_s: float, ramp_v_per_s: float = 20.0) -> "Drive":
+        """Quasi-static steps from 0 V: a ramp at ``ramp_v_per_s`` to each level, held for
+        ``hold_s`` (the self-sensing identification's drive, Ivan et al. 2009 sec. III).
+
+        >>> d = Drive.steps([20.0, -10.0], 5.0)
+        >>> v, *_ = d.evaluate(np.array([0.5, 3.0, 7.0, 8.0]))
+        >>> np.round(v, 6).tolist()
+        [10.0, 20.0, 0.0, -10.0]
+        """
+        segs: list[Segment] = []
+        v = 0.0
+        for level in levels_v:
+            ramp = max(abs(level - v) / ramp_v_per_s, 1e-3)
+            segs += [Segment("dc", 0.0, 0.0, ramp, offset_v=v, offset_end_v=float(level)),
+                     Segment("dc", 0.0, 0.0, hold_s, offset_v=float(level))]
+            v = float(level)
+        return cls(segs)
+
+    @classmethod
     def parse(cls, spec: str) -> "Drive":
         """``"triangle:200:100:10,off:5,sine:150:120:10"`` (waveform:vpp:hz:duration_s,
         ``off:duration_s``; a last segment without duration runs forever; a trailing

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from piezowatch.models.sim import laws
+from piezowatch.models.sim import laws, paths
 from piezowatch.models.sim.params import T_REF_C
 
 # mean square of the unit-pp shape (AC part), for the fast thermal path
@@ -106,6 +106,8 @@ class FastPath:
         # disconnected: the actuator holds its charge (leakage neglected)
         if p.loss_law == "relaxation":
             self._settle_relaxation(drive_off or not conn)
+        # absorption and resonance settle far faster than a fast-forward: relaxed at the end voltage
+        st.absorbed_c, st.resonance = paths.absorption_relaxed(p, st.v_act_end_v), []
 
     def _fast_step_original(self, code, rise, vpp, vdc, f, conn, c_fac, a_fac, g_heat, h):
         """One fast-path step under the original laws, as :meth:`_fast_step_variant`: the

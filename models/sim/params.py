@@ -91,6 +91,13 @@ class ActuatorParams:
     core_c_frac: float = 0.25                    # two-pole: the core's share of the heat capacity
     wear_tan_delta_gain: float = 3.0             # dielectric wear: tan delta +3 x the C loss
     wear_spc_gain: float = 1.0                   # dielectric wear: stroke per charge -1 x the C loss
+    # what charge self-sensing must compensate, and a mechanical resonance (models/sim/paths.py); off at 0
+    i_bias_a: float = 0.0                        # current monitor's bias/offset current [A]
+    absorption_frac: float = 0.0                 # dielectric absorption: charge frac * C_small * V, lagging
+    absorption_tau_s: float = 57.0               # its first-order time constant (Ivan et al. 2009: 57 s)
+    resonance_hz: float = 0.0                    # mechanical resonance f0 (0: quasi-static)
+    resonance_zeta: float = 0.3                  # its damping ratio (> 1: over-damped)
+    coupling_k2: float = 0.35                    # motional share of C (BVD branch) at the resonance
 
     def __post_init__(self):
         laws.check_laws(self)

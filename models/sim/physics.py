@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 
 from piezowatch.ingest.frame import Frame
-from piezowatch.models.sim import laws
+from piezowatch.models.sim import laws, paths
 # re-exported: the simulator's callers import the whole model from here
 from piezowatch.models.sim.drive import (FAULT_KINDS, WAVEFORMS, Drive, Fault, Impact, Restart,  # noqa: F401
                                          Segment, force_at)
@@ -122,6 +122,8 @@ class SimState:
     case_c: float | None = None    # two-pole thermal law: case temperature
     relax_z: float = 0.0           # relaxation law: the lagging charge at the last edge [C]
     relax_q0: float = 0.0          # relaxation law: the instantaneous charge at the last edge [C]
+    absorbed_c: float = 0.0        # dielectric absorption: the absorbed charge at the last edge [C]
+    resonance: list = field(default_factory=list)   # resonance filters' state (paths.resonance)
     cycles: float = 0.0            # drive cycles seen by the actuator
     wear_cycles: float = 0.0       # cycles while a wear fault is active
     impacts: list = field(default_factory=list)     # active/pending [t_s, force_n, duration_s]
@@ -342,7 +344,8 @@ class Simulator(FastPath):
         sig = self._frame_signals(ts, te)
         el = self._electrics_original(sig) if self._original else self._electrics_variant(sig)
         i_imp, f_s_n = self._impact_current(sig, ts, te)
-        chans, stroke = self._channels(sig, el, i_imp, f_s_n, ts)
+        i_da, st.absorbed_c = paths.absorption_current(self.params, sig.v_act_h, st.absorbed_c, sig.dt)
+        chans, stroke = self._channels(sig, el, i_imp + np.where(sig.conn_s, i_da, 0.0), f_s_n, ts)
         cyc = float(np.sum(sig.f_s * sig.conn_s)) * sig.dt
         st.cycles += cyc
         if self._wear_active(ts):
@@ -434,9 +437,13 @@ class Simulator(FastPath):
             per_ns = int(round(1e9 / p.mains_hz))
             ph0 = (frame_ns % per_ns) / per_ns          # integer maths: no float loss at 1e18 ns
             mains = p.mains_a * np.sin(2 * np.pi * (ph0 + (sig.t_s - ts) * p.mains_hz))
-        chans["current"] = self._adc(el.i_drive + i_imp + mains, p.noise_a, p.i_full_scale_a)
         spc = p.stroke_per_charge_at(el.temp_s) * sig.a_fac_s
         stroke = spc * el.c_s * sig.v_act_s if el.charge_s is None else spc * el.spc_factor * el.charge_s
+        q_edges = el.c_s * sig.v_act_h[1:]       # the motional branch: the charge at the cells' edges
+        st = self._state
+        stroke, i_motional, st.resonance = paths.resonance(p, stroke, q_edges, st.resonance, self.fs)
+        i_meas = el.i_drive + i_imp + np.where(sig.conn_s, i_motional, 0.0) + mains + p.i_bias_a
+        chans["current"] = self._adc(i_meas, p.noise_a, p.i_full_scale_a)
         disp = stroke + p.length_m * p.thermal_expansion_per_c * (el.temp_s - p.ambient_c)
         if f_s_n is not None:
             disp = disp - f_s_n / p.stiffness_n_per_m
