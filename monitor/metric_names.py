@@ -42,7 +42,7 @@ PREFIX = "piezowatch_actuator_"
 # Unit suffixes a name may end in: Prometheus' base units, quotients of them, and
 # the dimensionless ones; "" marks a flag (0/1), a bit code or a count of things.
 UNITS = ("celsius", "amperes", "farads", "volts", "hertz", "watts", "seconds", "siemens", "ratio",
-         "decades", "coulombs", "ratio_per_second", "meters_per_coulomb", "meters_per_volt", "celsius_per_watt", "per_volt", "per_celsius")
+         "decades", "coulombs", "meters", "ratio_per_second", "meters_per_coulomb", "meters_per_volt", "celsius_per_watt", "per_volt", "per_celsius")
 # The project's own short suffixes, which no exported name may end in.
 LEGACY_SUFFIXES = ("_c", "_a", "_f", "_v", "_hz", "_w", "_s", "_ns", "_frac", "_rel", "_per_c", "_per_v",
                    "_m_per_c", "_m_per_v", "_c_per_w")
@@ -149,6 +149,13 @@ ESTIMATES: dict[str, Metric] = {
     "impacts_total": _m("impacts", "", "Impacts detected since the actuator was first seen", kind="counter"),
     "impact_noise_a": _m("impact_noise", "amperes", "Noise of the impact detector's residual"),
     "impact_masked_s": _m("impact_masked", "seconds", "Time of the window not searched (drop-outs)"),
+    # displacement from the current (models/current_displacement.py; with --params)
+    "disp_pp_acm_m": _m("displacement_peak_to_peak_acm", "meters",
+                        "Displacement peak to peak over the window, Actuator Current Model (thesis ch. 4)"),
+    "disp_pp_plm_m": _m("displacement_peak_to_peak_plm", "meters",
+                        "Displacement peak to peak over the window, Power Loss Model (thesis ch. 4)"),
+    "disp_acm_valid": _m("displacement_acm_valid", "",
+                         "1 while V and I are within the Actuator Current Model's calibration ranges"),
     # compensation (models/compensation.py)
     "amplitude_scale": _m("amplitude_scale", "ratio", "Commanded drive amplitude over nominal"),
     "comp_setpoint": _m("compensation_setpoint", "", "Compensation setpoint, in the units of its mode's variable"),

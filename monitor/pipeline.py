@@ -67,6 +67,7 @@ STAGE_REGISTRY: dict[str, str] = {
     "faults": "piezowatch.models.faults:FaultsStage",
     "wear": "piezowatch.models.prognostics:WearStage",
     "impacts": "piezowatch.models.impacts:ImpactStage",
+    "current_model": "piezowatch.models.current_displacement:CurrentDisplacementStage",
     "compensation": "piezowatch.models.compensation:CompensationStage",
     "rules": "piezowatch.rules.engine:RuleEngineStage",
 }
