@@ -28,8 +28,10 @@ have no template; samples near a window's end wait for the next window.
 
 Events (``ctx.events``): ``t_ns`` (the first sample over the threshold: the onset),
 ``peak_t_ns``, ``peak_a`` (signed), ``charge_c`` (the integrated residual's largest excursion
-from its level before the onset, peaking between samples by a parabola), ``force_n`` (charge
-/ the descriptor's ``d_eff_c_per_n``; None without it), ``duration_s``, ``snr`` (peak / σ).
+from its level before the onset, peaking between samples by a parabola), ``force_n`` (with
+``--params``, the calibrated force network's or the charge / the calibrated ``d_eff``
+(:mod:`.force_model`); else charge / the descriptor's ``d_eff_c_per_n``; None without it),
+``duration_s``, ``snr`` (peak / σ).
 Record keys: ``impacts``, ``impacts_total``, ``impact_noise_a`` (σ, at least half the ADC's
 step; None when nothing was searched), ``impact_masked_s`` (time not searched: drop-outs and
 their guard, drive changes, the start after a gap; not a waveform corner's few samples).
@@ -63,6 +65,7 @@ import numpy as np
 
 from piezowatch.models.current_fit import _mains_table
 from piezowatch.models.features import WindowFeatures
+from piezowatch.models.force_model import EventForce, calibrated_force
 from piezowatch.models.robust import dilate, thin
 from piezowatch.monitor.stages import Product
 
@@ -667,11 +670,13 @@ class ImpactStage:
     def __init__(self, ctx: Any = None):
         self.config = ctx.section("impacts") if ctx is not None else {}
         self.detector = ImpactDetector(**{**DEFAULTS, **self.config})
+        self.event_force = EventForce()
+        self.d_eff_c_per_n, self.force_model = calibrated_force(ctx)   # --params: d_eff, force_mlp
 
     def process(self, window: Any, inputs: Any, ctx: Any) -> Impacts:
         feat: WindowFeatures = inputs[WindowFeatures]
         det = self.detector
-        det.d_eff_c_per_n = ctx.descriptor.d_eff_c_per_n
+        det.d_eff_c_per_n = self.d_eff_c_per_n or ctx.descriptor.d_eff_c_per_n
         if window.after_discontinuity:
             det.reset()
             det.last_end_ns = None
@@ -690,11 +695,15 @@ class ImpactStage:
             drops = (fit.dropout_starts, fit.dropout_ends)
             events, noise, masked = det.detect(v, i, fs, window.t0_ns, period, mains, drops, fit.v_noise_v,
                                                how == "idle", not window.complete)
+        if self.force_model is not None:
+            self.event_force.apply(events, window, self.force_model)
         ctx.events.extend(events)
         return Impacts(float(len(events)), float(det.count), noise, masked)
 
     def to_dict(self) -> dict[str, Any]:
-        return self.detector.to_dict()
+        return {**self.detector.to_dict(), "event_force": self.event_force.to_dict()}
 
     def load(self, state: dict[str, Any]) -> None:
+        state = dict(state)
+        self.event_force.load(state.pop("event_force", None))
         self.detector.load(state)
