@@ -58,6 +58,8 @@ def _number(params: Mapping[str, Any], name: str, positive: bool = False) -> flo
     if name not in params:
         raise ValueError(f"{name}: parameter is missing")
     x = params[name]
+    if isinstance(x, np.ndarray) and x.ndim == 0 and x.dtype.kind in "iuf":
+        x = x.item()                # a number read back from an .npz
     if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)) or not np.isfinite(x):
         raise ValueError(f"{name}: must be a finite number, got {x!r}")
     if positive and x <= 0:

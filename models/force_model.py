@@ -74,6 +74,8 @@ class ForceModel:
     @classmethod
     def from_params(cls, params: Mapping[str, Any]) -> "ForceModel":
         fs = params.get("full_scale_n")
+        if isinstance(fs, np.ndarray) and fs.ndim == 0 and fs.dtype.kind in "iuf":
+            fs = fs.item()
         if isinstance(fs, bool) or not isinstance(fs, (int, float, np.integer, np.floating)) or not fs > 0:
             raise ValueError(f"full_scale_n: must be a positive number, got {fs!r}")
         net = mlp.from_params(params, "net_")
@@ -230,7 +232,9 @@ def calibrated_force(ctx: Any) -> tuple[float | None, ForceModel | None]:
     if not callable(get):
         return None, None
     d_eff, net = get("d_eff"), get("force_mlp")
-    d = None if d_eff is None else float(d_eff["d_eff_c_per_n"])
-    if d is not None and not (np.isfinite(d) and d > 0):
-        raise ValueError(f"d_eff_c_per_n: must be a positive number, got {d!r}")
+    d = None if d_eff is None else d_eff.get("d_eff_c_per_n")
+    if d is not None:
+        if np.ndim(d) != 0 or np.asarray(d).dtype.kind not in "iuf" or not (np.isfinite(d) and d > 0):
+            raise ValueError(f"d_eff_c_per_n: must be a positive number, got {d!r}")
+        d = float(d)
     return d, None if net is None else ForceModel.from_params(net)

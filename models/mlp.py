@@ -61,8 +61,9 @@ class TanhNet:
                                  f" got {np.shape(a)}")
             if not np.all(np.isfinite(a)):
                 raise ValueError(f"{name}: holds a value that is not finite")
-        if np.any(np.asarray(self.x_scale) <= 0) or np.any(np.asarray(self.y_scale) <= 0):
-            raise ValueError("x_scale, y_scale: a scale must be positive")
+        for name in ("x_scale", "y_scale"):
+            if np.any(np.asarray(getattr(self, name)) <= 0):
+                raise ValueError(f"{name}: a scale must be positive")
 
     @property
     def n_inputs(self) -> int:
@@ -120,4 +121,7 @@ def from_params(params: Mapping[str, Any], prefix: str) -> TanhNet:
         if a.dtype.kind not in "iuf":
             raise ValueError(f"{prefix + name}: must be an array of numbers, got dtype {a.dtype}")
         arrays[name] = a.astype(np.float64)
-    return TanhNet(**arrays)
+    try:
+        return TanhNet(**arrays)
+    except ValueError as err:        # named as the parameter file names it
+        raise ValueError(prefix + str(err)) from None
