@@ -43,6 +43,14 @@ import numpy as np
 from piezowatch.models import mlp
 
 K_SHAPE = 1000.0          # the thesis' k of the mode selector (sec. 4.3.2)
+# The parameters' shapes, for a parameter file's check: () a number, named dimensions of an
+# array (agreeing between parameters); the network's arrays are there also when it is not
+# used (``has_net`` 0: a network of one unit with zero weights).
+NET_SCHEMA = {"net_w0": ("k", "h"), "net_b0": ("h",), "net_w1": ("h", "o"), "net_b1": ("o",),
+              "net_x_mean": ("k",), "net_x_scale": ("k",), "net_y_mean": ("o",), "net_y_scale": ("o",)}
+ACM_SCHEMA = {**{k: () for k in ("a_m_per_c", "g_s", "i0_a", "v_ref_m_per_s", "k_shape", "residual", "has_net",
+                                 "v_min_v", "v_max_v", "i_min_a", "i_max_a")}, **NET_SCHEMA}
+PLM_SCHEMA = {"a_m_per_c": (), "r_ohm": (), "c1_per_a": (), "i0_a": ()}
 
 
 def _check_iv(v: np.ndarray, i: np.ndarray, fs: float) -> tuple[np.ndarray, np.ndarray]:
@@ -185,8 +193,7 @@ class ActuatorCurrentModel:
                              "residual": int(self.residual), "has_net": int(self.net is not None),
                              "v_min_v": self.v_range_v[0], "v_max_v": self.v_range_v[1],
                              "i_min_a": self.i_range_a[0], "i_max_a": self.i_range_a[1]}
-        if self.net is not None:
-            p.update(mlp.to_params(self.net, "net_"))
+        p.update(mlp.to_params(self.net if self.net is not None else mlp.zero_net(2), "net_"))
         return p
 
     @classmethod

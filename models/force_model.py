@@ -38,8 +38,11 @@ import numpy as np
 from piezowatch.models import mlp
 from piezowatch.models.calibration_data import Fit, Segment
 from piezowatch.models.current_calibration import CalibrationError, _split
+from piezowatch.models.current_model import NET_SCHEMA
 
 UNITS = 10                     # the thesis' hidden layer
+FORCE_SCHEMA = {"full_scale_n": (), **NET_SCHEMA}         # parameter shapes (models/current_model.py)
+D_EFF_SCHEMA = {"d_eff_c_per_n": ()}
 MAX_TRAIN = 8_000
 PRE_S, GUARD_S, PAD_S = 0.003, 0.0005, 0.002    # an event's baseline, before the onset; its reach after
 TAIL_S = 0.02                  # samples kept from the last window for events straddling its end

@@ -105,6 +105,12 @@ def predict(net: TanhNet, x: np.ndarray) -> np.ndarray:
     return net.y_mean[0] + net.y_scale[0] * (z @ net.w1[:, 0] + net.b1[0])
 
 
+def zero_net(n_inputs: int) -> TanhNet:
+    """A network of one unit whose output is 0 whatever its input (a placeholder)."""
+    z = lambda *shape: np.zeros(shape)  # noqa: E731
+    return TanhNet(z(n_inputs, 1), z(1), z(1, 1), z(1), z(n_inputs), np.ones(n_inputs), z(1), np.ones(1))
+
+
 def to_params(net: TanhNet, prefix: str) -> dict[str, np.ndarray]:
     """The network as named float arrays (``<prefix>w0`` ...) for a parameter file."""
     return {prefix + name: np.asarray(getattr(net, name), np.float64) for name in _FIELDS}

@@ -10,8 +10,8 @@ import pytest
 from piezowatch.models import mlp
 from piezowatch.models.calibration_data import Segment as CalSegment
 from piezowatch.models.current_calibration import _base_model, acm_candidates, fit_plm
-from piezowatch.models.current_model import ActuatorCurrentModel, PowerLossModel
-from piezowatch.models.force_model import ForceModel, calibrated_force
+from piezowatch.models.current_model import ACM_SCHEMA, PLM_SCHEMA, ActuatorCurrentModel, PowerLossModel
+from piezowatch.models.force_model import FORCE_SCHEMA, ForceModel, calibrated_force
 from piezowatch.models.sim.physics import ActuatorParams, Drive, Segment, Simulator
 
 
@@ -39,15 +39,30 @@ def test_every_model_round_trips_through_an_npz(bender, tmp_path):
     base, _ = _base_model([seg])
     models = [m for m in acm_candidates([seg], base).values() if m.net is not None]      # residual and thesis form
     models.append(PowerLossModel.from_params(fit_plm([seg]).params))
+    models.append(base)                                                                   # no network
     for model in models:
+        schema = ACM_SCHEMA if isinstance(model, ActuatorCurrentModel) else PLM_SCHEMA
+        assert_fits_schema(model.params(), schema)
         back = type(model).from_params(through_npz(model.params(), tmp_path))
         d0, d1 = (m.displacement(seg.v_v, seg.i_a, seg.sample_rate_hz) for m in (model, back))
         assert np.ptp(d0) > 1e-4 and np.array_equal(d0, d1)
     x = np.column_stack([seg.i_a, seg.v_v, seg.disp_m])[::10]
     force = ForceModel(mlp.fit_mlp(x, 2600.0 * (16 * 1.2e-7 * x[:, 1] - x[:, 2]), hidden=10), 0.5)
+    assert_fits_schema(force.params(), FORCE_SCHEMA)
     back = ForceModel.from_params(through_npz(force.params(), tmp_path))
     assert np.array_equal(force.force(seg.v_v, seg.i_a, seg.disp_m), back.force(seg.v_v, seg.i_a, seg.disp_m))
     assert back.net.n_units == 10 and back.net.w0.shape == (3, 10)
+
+
+def assert_fits_schema(params: dict, schema: dict) -> None:
+    """Every parameter declared, each of its declared rank, named dimensions agreeing."""
+    assert set(params) == set(schema)
+    dims = {}
+    for name, shape in schema.items():
+        a = np.asarray(params[name])
+        assert a.ndim == len(shape) and a.dtype.kind in "iuf" and np.all(np.isfinite(a)), name
+        for d, n in zip(shape, a.shape):
+            assert dims.setdefault(d, n) == n, (name, d)
 
 
 class Params:
