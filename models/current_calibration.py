@@ -3,7 +3,7 @@ with a displacement channel, and the figures the thesis judges them by.
 
 The identification follows the thesis' order (seed 000, sec. 4.1.2 and 4.3.2):
 
-1. the **static part** from the holds (the voltage still for ``HOLD_MIN_S`` or longer, its
+1. the **static part** from the holds (the voltage still, its mean and its swing, for ``HOLD_MIN_S`` or longer, its
    first ``HOLD_GUARD_S`` left out while the dielectric relaxes): there the actuator does
    not move, so the current is the DC conductance and the meter's offset, ``i = G V + I0``
    (eq. 4.8), a linear fit; without a hold, ``G = 0`` and ``I0`` the mean current (a
@@ -15,7 +15,8 @@ The identification follows the thesis' order (seed 000, sec. 4.1.2 and 4.3.2):
    departs from the static part's, both smoothed by the same ``SMOOTH_S`` boxcar (the
    displacement differentiated is noisy; one linear filter on both keeps their relation).
    Its size and L2 penalty are chosen on the held-out tail of the recording: a network that
-   does not lower the held-out error is left out, and the model is the charge model.
+   does not lower the held-out error by a tenth (``NET_GAIN``) is left out, and the model
+   is the charge model.
 
 The Power Loss Model takes ``R`` and ``I0`` from the same holds and fits ``c1`` and ``a``
 (eq. 4.6) by a bounded scalar search with ``a`` by least squares inside.
@@ -37,7 +38,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.ndimage import uniform_filter1d
+from scipy.ndimage import maximum_filter1d, minimum_filter1d, uniform_filter1d
 from scipy.optimize import minimize_scalar
 
 from piezowatch.models import mlp
@@ -45,11 +46,14 @@ from piezowatch.models.calibration_data import Fit, Segment
 from piezowatch.models.current_model import K_SHAPE, ActuatorCurrentModel, PowerLossModel, plm_charging_current
 
 HOLD_MIN_S, HOLD_GUARD_S = 5.0, 2.0      # a hold: the voltage still this long; its start left out
-HOLD_SLEW = 1e-3                          # still: slower than this fraction of the voltage's range a second
+HOLD_SLEW = 1e-3                          # still: slower than this fraction of the voltage's range a second,
+HOLD_SWING = 0.01                         # and within this fraction of it over 0.1 s
+HOLD_LEVELS = 0.05                        # G needs holds at levels this fraction of the range apart (std)
 CHUNK_S = 2.0                             # the stroke-per-charge fit's chunks
 SMOOTH_S = 0.02                           # the motion fit's boxcar
 MAX_TRAIN = 10_000                        # samples the network is fitted on (evenly spread)
 CANDIDATES = ((3, 1e-2), (3, 1.0))        # (units, L2 penalty) of the motion network
+NET_GAIN = 0.9                            # a network is kept if it cuts the held-out error by a tenth
 WINDOW_S = 0.5                            # the monitor's window, for the peak-to-peak figure
 
 
@@ -74,11 +78,15 @@ def _usable(segments: list[Segment]) -> list[Segment]:
 def hold_mask(v: np.ndarray, fs: float) -> np.ndarray:
     """Samples of holds: runs of ``HOLD_MIN_S`` or more where the voltage is still, less each
     run's first ``HOLD_GUARD_S``."""
+    v = np.asarray(v, float)
     h = max(int(round(0.25 * fs)), 1)
-    m = uniform_filter1d(np.asarray(v, float), 2 * h)
+    m = uniform_filter1d(v, 2 * h)
     k = np.arange(m.size)
     slew = np.abs(m[np.minimum(k + h, m.size - 1)] - m[np.maximum(k - h, 0)]) * fs / (2 * h)
-    still = np.concatenate([[False], slew < HOLD_SLEW * max(float(np.ptp(v)), 1e-9), [False]])
+    span = max(float(np.ptp(v)), 1e-9)
+    w = max(int(round(0.1 * fs)), 1)         # a fast drive's mean is still too: its swing is not
+    swing = maximum_filter1d(v, w) - minimum_filter1d(v, w)
+    still = np.concatenate([[False], (slew < HOLD_SLEW * span) & (swing < HOLD_SWING * span), [False]])
     edges = np.flatnonzero(np.diff(still.astype(np.int8)))
     out = np.zeros(len(v), bool)
     for start, end in zip(edges[::2], edges[1::2]):
@@ -97,8 +105,9 @@ def static_part(segs: list[Segment]) -> tuple[float, float, int]:
     v, i = np.concatenate(vs), np.concatenate(cs)
     if v.size < 100:
         return 0.0, float(np.mean(np.concatenate([s.i_a for s in segs]))), 0
-    if np.ptp(v) < 1e-3 * max(float(np.max(np.abs(np.concatenate([s.v_v for s in segs])))), 1e-9):
-        return 0.0, float(np.mean(i)), int(v.size)      # one hold level: the offset, not the conductance
+    span = float(np.ptp(np.concatenate([s.v_v for s in segs])))
+    if np.std(v) < HOLD_LEVELS * span:          # one hold level: the offset, not the conductance
+        return 0.0, float(np.mean(i)), int(v.size)
     g, i0 = np.linalg.lstsq(np.column_stack([v, np.ones_like(v)]), i, rcond=None)[0]
     return float(g), float(i0), int(v.size)
 
@@ -248,6 +257,8 @@ def fit_acm(segments: list[Segment], held_out_frac: float = 0.25) -> Fit:
     cands = acm_candidates(fit_segs, base)
     errs = {name: displacement_error(held, m) for name, m in cands.items()}
     best = min(errs, key=errs.get)
+    if errs[best] > NET_GAIN * errs["static"]:     # a network must earn its place
+        best = "static"
     model = cands[best]
     report = {**_figures(held, model), "hold_samples": float(n_hold),
               "net_units": float(model.net.n_units if model.net is not None else 0),

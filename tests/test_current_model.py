@@ -148,3 +148,27 @@ def test_bad_input_is_refused_with_a_clear_error():
         PowerLossModel.from_params({"a_m_per_c": 16.0, "r_ohm": "21e9", "c1_per_a": 0.0, "i0_a": 0.0})
     with pytest.raises(ValueError, match="one length"):
         PowerLossModel(16.0, 21e9, 3.4e7).displacement(np.zeros(3), np.zeros(4), 1000.0)
+
+
+@pytest.mark.parametrize("code", VARIANTS)
+def test_a_stack_calibrated_at_100_hz_is_read_at_60_hz(code):
+    """piezo1 (2.5 uF, 0.2 A): calibrated on a 100 Hz 200 V triangle, one 8 s hold (too
+    short to read its 1 GOhm under 0.2 mA of noise: G = 0, only the offset) and a 120 Hz
+    sine; read under a 60 Hz 150 V triangle, per 0.5 s window."""
+    cal_drive = [Segment("triangle", 200, 100, 3.0), Segment("dc", 0, 0, 2.0, offset_v=0.0, offset_end_v=100.0),
+                 Segment("dc", 0, 0, 8.0, offset_v=100.0), Segment("sine", 150, 120, 3.0, offset_v=170.0)]
+
+    def run(segs, seed):
+        sim = Simulator(ActuatorParams.preset("piezo1", **laws.forms_of(code)), Drive(segs), seed=seed)
+        fr = [sim.next_frame() for _ in range(int(round(sum(s.duration_s for s in segs) / sim.frame_s)))]
+        cat = lambda k: np.concatenate([f.channels[k] for f in fr]).astype(float)  # noqa: E731
+        return CalSegment("s/a", sim.fs, 0.0, cat("voltage"), cat("current"), cat("displacement"))
+
+    fit = fit_acm([run(cal_drive, 1)])
+    assert fit.params["g_s"] == 0.0 and abs(fit.params["i0_a"]) < 2e-6
+    assert fit.params["a_m_per_c"] == pytest.approx(0.03823, rel=0.01)
+    test = run([Segment("triangle", 150, 60, 3.0)], 2)
+    est = ActuatorCurrentModel.from_params(fit.params).displacement(test.v_v, test.i_a, test.sample_rate_hz)
+    pp, hyst = pp_error_frac(test.disp_m, est, test.sample_rate_hz), hysteresis_frac(test.disp_m[:4000], est[:4000])
+    print(code, "stack 60 Hz: pp %.4f hysteresis %.4f" % (pp, hyst), fit.report)
+    assert pp < 0.02 and hyst < 0.02
