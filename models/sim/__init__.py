@@ -1,6 +1,7 @@
 """models.sim: the physical actuator simulator that is the project's test bench (docs/physics.md).
 
-:mod:`.physics` (one actuator: :class:`Simulator`), :mod:`.fleet` (fleets, MCAP, live
+:mod:`.physics` (one actuator: :class:`Simulator`), :mod:`.load` (the actuator against
+static weights and a spring, with a force channel), :mod:`.fleet` (fleets, MCAP, live
 zenoh), :mod:`.cli` (``piezowatch simulate``). ``bench_fleet`` writes the benchmark's
 recording (bench/run.py).
 """
