@@ -44,11 +44,52 @@ class CurrentDisplacement(Product):
     disp_acm_m: Any = internal(None)
 
 
+class AcmEstimator:
+    """The Actuator Current Model as a displacement estimator: ``Estimator(params, config)``,
+    ``estimate(window, inputs) -> (displacement at the samples [m], sigma of its peak-to-peak
+    or None, valid)``, its state the displacement where the last window ended."""
+
+    model_class: Any = ActuatorCurrentModel
+
+    def __init__(self, params: Any, config: dict[str, Any] | None = None):
+        self.model = params if isinstance(params, self.model_class) else self.model_class.from_params(params)
+        self.margin = float((config or {}).get("valid_margin_frac", 0.1))
+        self.d_end_m = 0.0
+
+    def estimate(self, window: Any, inputs: Any = None) -> tuple[np.ndarray, float | None, bool]:
+        if window.after_discontinuity:
+            self.d_end_m = 0.0
+        v, i = window.channels["voltage"], window.channels["current"]
+        d = self.model.displacement(v, i, window.sample_rate_hz, self.d_end_m)
+        if d.size:
+            self.d_end_m = float(d[-1])
+        return d, None, self.valid(v, i)
+
+    def valid(self, v: np.ndarray, i: np.ndarray) -> bool:
+        return self.model.in_range(v, i, self.margin)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"d_end_m": self.d_end_m}
+
+    def load(self, state: dict[str, Any]) -> None:
+        self.d_end_m = float(state.get("d_end_m", 0.0))
+
+
+class PlmEstimator(AcmEstimator):
+    """The Power Loss Model as a displacement estimator (as :class:`AcmEstimator`; the model
+    keeps no calibration ranges: always valid)."""
+
+    model_class = PowerLossModel
+
+    def valid(self, v: np.ndarray, i: np.ndarray) -> bool:
+        return True
+
+
 def _calibrated(ctx: Any, name: str, cls):
-    """The model ``name`` from the context's loaded parameters (``ctx.params(name)``), or None."""
+    """An estimator of the model ``name`` from the context's parameters (``ctx.params(name)``), or None."""
     get = getattr(ctx, "params", None)
     params = get(name) if callable(get) else None
-    return None if params is None else cls.from_params(params)
+    return None if params is None else cls(params)
 
 
 class CurrentDisplacementStage:
@@ -60,36 +101,30 @@ class CurrentDisplacementStage:
 
     def __init__(self, ctx: Any = None, acm: ActuatorCurrentModel | None = None,
                  plm: PowerLossModel | None = None):
-        self.acm, self.plm = acm, plm
+        self.acm = None if acm is None else AcmEstimator(acm)
+        self.plm = None if plm is None else PlmEstimator(plm)
         self._looked = acm is not None or plm is not None
-        self.d_end_acm_m = 0.0
-        self.d_end_plm_m = 0.0
 
     def process(self, window: Any, inputs: Any, ctx: Any) -> CurrentDisplacement:
         if not self._looked:
-            self.acm = self.acm or _calibrated(ctx, "acm", ActuatorCurrentModel)
-            self.plm = self.plm or _calibrated(ctx, "plm", PowerLossModel)
+            self.acm = self.acm or _calibrated(ctx, "acm", AcmEstimator)
+            self.plm = self.plm or _calibrated(ctx, "plm", PlmEstimator)
             self._looked = True
-        if window.after_discontinuity:
-            self.d_end_acm_m = self.d_end_plm_m = 0.0
         v, i = window.channels.get("voltage"), window.channels.get("current")
         if v is None or i is None or v.size == 0 or (self.acm is None and self.plm is None):
             return CurrentDisplacement(None, None, None)
-        fs = window.sample_rate_hz
         pp_acm = pp_plm = valid = d_acm = None
         if self.acm is not None:
-            d_acm = self.acm.displacement(v, i, fs, self.d_end_acm_m)
-            self.d_end_acm_m = float(d_acm[-1])
-            pp_acm, valid = float(np.ptp(d_acm)), float(self.acm.in_range(v, i))
+            d_acm, _, ok = self.acm.estimate(window)
+            pp_acm, valid = float(np.ptp(d_acm)), float(ok)
         if self.plm is not None:
-            d_plm = self.plm.displacement(v, i, fs, self.d_end_plm_m)
-            self.d_end_plm_m = float(d_plm[-1])
-            pp_plm = float(np.ptp(d_plm))
+            pp_plm = float(np.ptp(self.plm.estimate(window)[0]))
         return CurrentDisplacement(pp_acm, pp_plm, valid, disp_acm_m=d_acm)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"d_end_acm_m": self.d_end_acm_m, "d_end_plm_m": self.d_end_plm_m}
+        return {name: est.to_dict() for name, est in (("acm", self.acm), ("plm", self.plm)) if est is not None}
 
     def load(self, state: dict[str, Any]) -> None:
-        self.d_end_acm_m = float(state.get("d_end_acm_m", 0.0))
-        self.d_end_plm_m = float(state.get("d_end_plm_m", 0.0))
+        for name, est in (("acm", self.acm), ("plm", self.plm)):
+            if est is not None and name in state:
+                est.load(state[name])

@@ -11,6 +11,9 @@ thermal, dielectric wear), which differ in whether the in-phase loss current mov
 
 from __future__ import annotations
 
+import json
+import types
+
 import numpy as np
 import pytest
 
@@ -19,7 +22,7 @@ from piezowatch.models.calibration_data import Segment as CalSegment
 from piezowatch.models.current_calibration import (CalibrationError, acm_candidates, drift_frac, fit_acm,
                                                     fit_plm, hysteresis_frac, pp_error_frac)
 from piezowatch.models.current_calibration import _base_model
-from piezowatch.models.current_displacement import CurrentDisplacementStage
+from piezowatch.models.current_displacement import AcmEstimator, CurrentDisplacementStage, PlmEstimator
 from piezowatch.models.current_model import ActuatorCurrentModel, PowerLossModel
 from piezowatch.models.descriptor import Descriptor
 from piezowatch.models.sim import laws
@@ -104,16 +107,17 @@ def test_the_chosen_motion_part_against_the_thesis_2x1_network(calibrated):
 def test_the_stage_in_the_pipeline_gives_each_windows_peak_to_peak(calibrated):
     code, _, acm_fit, plm_fit, (frames, truth), _ = calibrated
     pipe = ActuatorPipeline("s", "a", Descriptor.merge({}), stage_names=["current_model"])
-    stage = pipe.stages[0]
-    stage.acm = ActuatorCurrentModel.from_params(acm_fit.params)
-    stage.plm = PowerLossModel.from_params(plm_fit.params)
+    calibrated = CurrentDisplacementStage(acm=ActuatorCurrentModel.from_params(acm_fit.params),
+                                          plm=PowerLossModel.from_params(plm_fit.params))
+    pipe.stages = [calibrated]
     outs = []
     for f in frames[:40]:                                   # the 0.3 Hz triangle, the ramp's first 13 s
         outs += pipe.on_bytes(encode(f))
         if len(outs) == 10:                                 # a restart from the checkpoint mid-way
-            pipe2 = ActuatorPipeline.from_dict(pipe.to_dict())
-            pipe2.stages[0].acm, pipe2.stages[0].plm = stage.acm, stage.plm
-            pipe = pipe2
+            state = json.loads(json.dumps(pipe.to_dict()))
+            pipe = ActuatorPipeline.from_dict(state)
+            pipe.stages = [CurrentDisplacementStage(acm=calibrated.acm.model, plm=calibrated.plm.model)]
+            pipe.stages[0].load(state["stages"]["current_model"])
     errs = []
     for o in outs:                                          # against the true stroke's (no sensor noise)
         errs.append(o.record["disp_pp_acm_m"] / truth[o.record["t0_ns"]] - 1)
@@ -172,3 +176,25 @@ def test_a_stack_calibrated_at_100_hz_is_read_at_60_hz(code):
     pp, hyst = pp_error_frac(test.disp_m, est, test.sample_rate_hz), hysteresis_frac(test.disp_m[:4000], est[:4000])
     print(code, "stack 60 Hz: pp %.4f hysteresis %.4f" % (pp, hyst), fit.report)
     assert pp < 0.02 and hyst < 0.02
+
+
+def test_the_estimators_for_the_displacement_stage_continue_across_windows(calibrated):
+    """``AcmEstimator(params, config).estimate(window, inputs)``: one window after another
+    gives the same samples as the whole run, also after a restart from its state."""
+    _, _, acm_fit, plm_fit, _, test = calibrated
+    fs, n = test.sample_rate_hz, 1000
+    for cls, fit in ((AcmEstimator, acm_fit), (PlmEstimator, plm_fit)):
+        est = cls(fit.params, {"valid_margin_frac": 0.1})
+        whole = est.model.displacement(test.v_v, test.i_a, fs)
+        parts = []
+        for k in range(0, 8 * n, n):
+            win = types.SimpleNamespace(channels={"voltage": test.v_v[k:k + n], "current": test.i_a[k:k + n]},
+                                        sample_rate_hz=fs, after_discontinuity=k == 0)
+            d, sigma, valid = est.estimate(win, None)
+            parts.append(d)
+            assert sigma is None and valid is True
+            if k == 3 * n:
+                est2 = cls(fit.params)
+                est2.load(json.loads(json.dumps(est.to_dict())))
+                est = est2
+        assert np.allclose(np.concatenate(parts), whole[:8 * n], rtol=0, atol=1e-12)
