@@ -39,7 +39,6 @@ import math
 
 import numpy as np
 from scipy.ndimage import maximum_filter1d, minimum_filter1d, uniform_filter1d
-from scipy.optimize import minimize_scalar
 
 from piezowatch.models import mlp
 from piezowatch.models.calibration_data import Fit, Segment
@@ -279,6 +278,8 @@ def fit_plm(segments: list[Segment], held_out_frac: float = 0.25) -> Fit:
         a = stroke_per_charge(fit_segs, lambda s: plm_charging_current(np.asarray(s.v_v, float),
                                                                        np.asarray(s.i_a, float), r, c1, i0))
         return PowerLossModel(a, r, c1, i0)
+
+    from scipy.optimize import minimize_scalar     # here: a monitor process never needs it
 
     res = minimize_scalar(lambda x: displacement_error(fit_segs, model_of(x)), bounds=(3.0, 10.0),
                           method="bounded", options={"xatol": 0.05})

@@ -37,7 +37,6 @@ import numpy as np
 
 from piezowatch.models import mlp
 from piezowatch.models.calibration_data import Fit, Segment
-from piezowatch.models.current_calibration import CalibrationError, _split
 from piezowatch.models.current_model import NET_SCHEMA
 
 UNITS = 10                     # the thesis' hidden layer
@@ -68,7 +67,8 @@ class ForceModel:
     def force(self, v: np.ndarray, i: np.ndarray, d: np.ndarray) -> np.ndarray:
         v, i, d = (np.asarray(x, float) for x in (v, i, d))
         if not (v.shape == i.shape == d.shape and v.ndim == 1):
-            raise ValueError(f"voltage, current and displacement must be 1-d of one length: {v.shape}, {i.shape}, {d.shape}")
+            raise ValueError("voltage, current and displacement must be 1-d of one length:"
+                             f" {v.shape}, {i.shape}, {d.shape}")
         return mlp.predict(self.net, np.column_stack([i, v, d]))
 
     def params(self) -> dict[str, Any]:
@@ -87,7 +87,15 @@ class ForceModel:
         return cls(net, float(fs))
 
 
+def _calibration():
+    """The calibration helpers, imported when a calibration runs (scipy's optimisers and
+    filters cost a monitor process seconds of start-up it does not need)."""
+    from piezowatch.models import current_calibration
+    return current_calibration
+
+
 def _force_segments(segments: list[Segment]) -> list[Segment]:
+    CalibrationError = _calibration().CalibrationError
     if not segments:
         raise CalibrationError("no segments to calibrate from")
     segs = [s for s in segments if s.force_n is not None and s.disp_m is not None and s.n_samples >= 2]
@@ -109,11 +117,12 @@ def _xy(segs: list[Segment]) -> tuple[np.ndarray, np.ndarray]:
 def fit_force_mlp(segments: list[Segment], held_out_frac: float = 0.25) -> Fit:
     """The force network (``Fit.model == "force_mlp"``), fitted on each segment's first part,
     its error on the held-out tails reported against the full scale."""
-    fit_segs, held = _split(_force_segments(segments), held_out_frac)
+    fit_segs, held = _calibration()._split(_force_segments(segments), held_out_frac)
     x, y = _xy(fit_segs)
     full_scale = float(np.ptp(y))
     if not full_scale > 0:
-        raise CalibrationError("the force channel is constant: record under several loads to calibrate force")
+        raise _calibration().CalibrationError("the force channel is constant:"
+                                              " record under several loads to calibrate force")
     step = max(y.size // MAX_TRAIN, 1)
     model = ForceModel(mlp.fit_mlp(x[::step], y[::step], hidden=UNITS, alpha=1e-4), full_scale)
     xh, yh = _xy(held)
@@ -175,6 +184,7 @@ def fit_d_eff(segments: list[Segment], held_out_frac: float = 0.25) -> Fit:
     if not 0.0 <= held_out_frac < 1.0:
         raise ValueError(f"held_out_frac must be in [0, 1), got {held_out_frac!r}")
     segs = [s for s in segments if s.force_n is not None]
+    CalibrationError = _calibration().CalibrationError
     if not segs:
         raise CalibrationError("the recording has no force channel: d_eff cannot be calibrated")
     fit_r, held_r = [], []

@@ -19,10 +19,12 @@ tests and calibration recordings, not for checkpointed runs.
 
 >>> from piezowatch.models.sim.physics import ActuatorParams, Drive
 >>> p = ActuatorParams.preset("piezo1", noiseless=True)
->>> sim = LoadedSimulator(p, Drive.constant("dc", 0.0, 0.0, offset_v=200.0), Load(stiffness_n_per_m=p.stiffness_n_per_m))
+>>> drive = Drive.constant("dc", 0.0, 0.0, offset_v=200.0)
+>>> sim = LoadedSimulator(p, drive, Load(stiffness_n_per_m=p.stiffness_n_per_m))
 >>> f = [sim.next_frame() for _ in range(3)][-1]
 >>> free = p.stroke_per_charge_m_per_c * p.capacitance_small_f * 200.0     # 200 V held, no amplitude
->>> round(float(f.channels["displacement"][-1] / free), 3), round(float(f.channels["force"][-1] / (p.stiffness_n_per_m * free)), 3)
+>>> blocked = p.stiffness_n_per_m * free
+>>> round(float(f.channels["displacement"][-1] / free), 3), round(float(f.channels["force"][-1] / blocked), 3)
 (0.5, 0.5)
 """
 
