@@ -36,7 +36,7 @@ Adding a model is one entry here (and its module): e.g. part of the thesis' ch. 
                                  "piezowatch.models.force:fit", schema={...}, stage="impacts"),
 
 >>> sorted(MODELS)
-['dynamics', 'dynamics_disp', 'self_sensing']
+['acm', 'd_eff', 'dynamics', 'dynamics_disp', 'force_mlp', 'plm', 'self_sensing']
 >>> check_params("demo", {"gain": "import os"}, {"gain": ()})
 Traceback (most recent call last):
 ...
@@ -59,6 +59,8 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from piezowatch.models.calibration_data import Fit, Segment
+from piezowatch.models.current_model import ACM_SCHEMA, PLM_SCHEMA
+from piezowatch.models.force_model import D_EFF_SCHEMA, FORCE_SCHEMA
 
 NAME = re.compile(r"[A-Za-z0-9_.:/+-]{1,128}\Z")   # what a string parameter may be: a name, no code
 CHANNELS = ("disp_m", "force_n")
@@ -108,6 +110,15 @@ MODELS: dict[str, CalibratedModel] = {
                                 _TF_SCHEMA, stage="dynamics"),
     "dynamics_disp": CalibratedModel("dynamics_disp", "dynamics", ("disp_m",),
                                      "piezowatch.models.dynamics:fit_vd", _TF_SCHEMA, stage="dynamics"),
+    # thesis ch. 4 and 5 (models/current_model.py, models/force_model.py)
+    "acm": CalibratedModel("acm", "displacement", ("disp_m",), "piezowatch.models.current_calibration:fit_acm",
+                           ACM_SCHEMA, estimator="piezowatch.models.current_displacement:AcmEstimator"),
+    "plm": CalibratedModel("plm", "displacement", ("disp_m",), "piezowatch.models.current_calibration:fit_plm",
+                           PLM_SCHEMA, estimator="piezowatch.models.current_displacement:PlmEstimator"),
+    "force_mlp": CalibratedModel("force_mlp", "force", ("disp_m", "force_n"),
+                                 "piezowatch.models.force_model:fit_force_mlp", FORCE_SCHEMA, stage="impacts"),
+    "d_eff": CalibratedModel("d_eff", "force", ("force_n",), "piezowatch.models.force_model:fit_d_eff",
+                             D_EFF_SCHEMA, stage="impacts"),
 }
 
 

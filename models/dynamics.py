@@ -44,8 +44,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.signal import TransferFunction
 
 from piezowatch.models.calibrated import FitError
 from piezowatch.models.calibration_data import Fit, Segment
@@ -132,6 +130,8 @@ def fit_admittance(w: np.ndarray, y: np.ndarray, weight: np.ndarray, kind: str =
     def resid(p):
         return _linear(w, y, weight, math.exp(p[0]), math.exp(p[1]), kind)[1]
 
+    from scipy.optimize import least_squares   # here: the stage's per-window work never needs scipy
+
     sol = least_squares(resid, [math.log(w0), math.log(zeta)], method="lm", x_scale=[0.1, 0.1])
     w0, zeta = math.exp(sol.x[0]), math.exp(sol.x[1])
     coef, r = _linear(w, y, weight, w0, zeta, kind)
@@ -157,9 +157,11 @@ def within_reach(fit: dict[str, Any] | None, w: np.ndarray) -> bool:
             and fit["f0_sigma_hz"] < 0.2 * fit["f0_hz"])
 
 
-def transfer_function(fit: dict[str, Any]) -> TransferFunction:
+def transfer_function(fit: dict[str, Any]) -> "TransferFunction":  # noqa: F821
     """The identified model as a ``scipy.signal`` transfer function: V -> charge for ``vi``
     (``C0 + Cm·H``, the conductances left out), V -> displacement for ``vd``."""
+    from scipy.signal import TransferFunction
+
     w0, zeta = 2 * math.pi * fit["f0_hz"], fit["zeta"]
     den = [1.0, 2.0 * zeta * w0, w0 * w0]
     if fit["kind"] == "vi":
