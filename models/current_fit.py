@@ -228,3 +228,17 @@ def _model(coef, cov, x, kept, resid, used, v_noise, starts, ends) -> CurrentMod
     mains = coef[3:] @ x[3:] if kept else np.zeros(x.shape[1])
     return CurrentModel(c_f, c_sigma, float(coef[1]), float(coef[2]), float(sum(amp)),
                         mad_sigma(thin(resid[used], 4096), 0.0), v_noise, resid, used, starts + 1, ends + 1, mains)
+
+
+@functools.lru_cache(maxsize=16)
+def _mains_design(n: int, fs: float, mains_hz: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """A sine and cosine per frequency below Nyquist and an offset over ``n`` samples, and
+    the inverse of their normal matrix."""
+    x = np.vstack([_mains_table(n, fs, float(hz)) for hz in mains_hz if 0 < hz < fs / 2] + [np.ones((1, n))])
+    return x, np.linalg.pinv(x @ x.T)
+
+
+def fit_mains(i: np.ndarray, fs: float, mains_hz) -> np.ndarray:
+    """The mains pickup in ``i`` by least squares (where no capacitor fit gave one)."""
+    x, inv = _mains_design(i.size, fs, tuple(mains_hz))
+    return (inv @ (x @ i))[:-1] @ x[:-1]

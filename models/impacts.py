@@ -63,7 +63,7 @@ from typing import Any
 
 import numpy as np
 
-from piezowatch.models.current_fit import _mains_table
+from piezowatch.models.current_fit import _mains_table, fit_mains
 from piezowatch.models.features import WindowFeatures
 from piezowatch.models.force_model import EventForce, calibrated_force
 from piezowatch.models.robust import dilate, thin
@@ -250,20 +250,6 @@ def _alternating(n: int, dtype) -> np.ndarray:
     alt[1::2] = np.inf
     alt.setflags(write=False)
     return alt
-
-
-@functools.lru_cache(maxsize=16)
-def _mains_design(n: int, fs: float, mains_hz: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """A sine and cosine per frequency below Nyquist and an offset over ``n`` samples, and
-    the inverse of their normal matrix."""
-    x = np.vstack([_mains_table(n, fs, float(hz)) for hz in mains_hz if 0 < hz < fs / 2] + [np.ones((1, n))])
-    return x, np.linalg.pinv(x @ x.T)
-
-
-def fit_mains(i: np.ndarray, fs: float, mains_hz) -> np.ndarray:
-    """The mains pickup in ``i`` by least squares (where no capacitor fit gave one)."""
-    x, inv = _mains_design(i.size, fs, tuple(mains_hz))
-    return (inv @ (x @ i))[:-1] @ x[:-1]
 
 
 def pickup_left(x: np.ndarray, period: float, start: int, n0: int, fs: float, mains_hz,
