@@ -43,24 +43,9 @@ BROKEN_START_S, BROKEN_FOR_S, BROKEN_PERIOD_S = 6.0, 4.0, 15.0
 
 def templates(n: int = TEMPLATES) -> list[tuple[list[bytes], list[bytes]]]:
     """Per template: (healthy frames, broken-wire frames), encoded, seq and t0 to be patched."""
-    from piezowatch.ingest.frame import encode, make_frame
-    from piezowatch.models.sim.physics import ActuatorParams, Simulator
+    from piezowatch.models.sim.fleet import healthy_and_broken_frames
 
-    out = []
-    for k in range(n):
-        params = ActuatorParams.randomised(np.random.default_rng(k), "piezo1")
-        sim = Simulator(params, None, [], seed=k, t0_ns=0, sample_rate_hz=FS_HZ, frame_samples=FRAME_N,
-                        displacement=False)
-        rng = np.random.default_rng(100 + k)
-        healthy, broken = [], []
-        for _ in range(LOOP_FRAMES):
-            f = sim.next_frame()
-            v, i = f.channels["voltage"], f.channels["current"]
-            healthy.append(encode(make_frame(0, 0, FS_HZ, voltage=v, current=i)))
-            quiet = rng.normal(0.0, 2e-5, i.size).astype(np.float32)   # ADC noise, no current
-            broken.append(encode(make_frame(0, 0, FS_HZ, voltage=v, current=quiet)))
-        out.append((healthy, broken))
-    return out
+    return [healthy_and_broken_frames(k, LOOP_FRAMES, FS_HZ, FRAME_N, 100 + k) for k in range(n)]
 
 
 def is_broken(k: int, t_s: float) -> bool:

@@ -15,11 +15,9 @@ import struct
 import threading
 import time
 
-import numpy as np
-
 from piezowatch.ingest import zenoh_io
-from piezowatch.ingest.frame import encode, make_frame
 from piezowatch.ingest.keys import alive_key, iv_key, meta_key
+from piezowatch.models.sim.fleet import healthy_and_broken_frames
 
 FS_HZ = 20_000.0
 FRAME_N = 2000
@@ -37,20 +35,7 @@ def free_port() -> int:
 def template(k: int) -> tuple[list[bytes], list[bytes]]:
     """(healthy frames, broken-wire frames) of simulated actuator k, cached."""
     if k not in _TEMPLATES:
-        from piezowatch.models.sim.physics import ActuatorParams, Simulator
-
-        params = ActuatorParams.randomised(np.random.default_rng(k), "piezo1")
-        sim = Simulator(params, None, [], seed=k, t0_ns=0, sample_rate_hz=FS_HZ, frame_samples=FRAME_N,
-                        displacement=False)
-        rng = np.random.default_rng(1000 + k)
-        healthy, broken = [], []
-        for _ in range(LOOP):
-            f = sim.next_frame()
-            v, i = f.channels["voltage"], f.channels["current"]
-            healthy.append(encode(make_frame(0, 0, FS_HZ, voltage=v, current=i)))
-            broken.append(encode(make_frame(0, 0, FS_HZ, voltage=v,
-                                            current=rng.normal(0.0, 2e-5, i.size).astype(np.float32))))
-        _TEMPLATES[k] = (healthy, broken)
+        _TEMPLATES[k] = healthy_and_broken_frames(k, LOOP, FS_HZ, FRAME_N, 1000 + k)
     return _TEMPLATES[k]
 
 

@@ -328,3 +328,25 @@ class LiveFleet:
         t = self.fleet.truth()
         t["commands"] = list(self.commands)
         return t
+
+
+def healthy_and_broken_frames(k: int, frames: int, fs_hz: float, frame_n: int, noise_seed: int
+                              ) -> tuple[list[bytes], list[bytes]]:
+    """Encoded frames of randomised piezo1 unit ``k``: ``frames`` healthy ones and the same
+    voltage with a broken wire (ADC noise only, seeded ``noise_seed``), seq and t0 left 0
+    for a publisher to patch; the live bench's and live tests' actuators loop over them."""
+    from piezowatch.ingest.frame import encode, make_frame
+    from piezowatch.models.sim.physics import ActuatorParams, Simulator
+
+    params = ActuatorParams.randomised(np.random.default_rng(k), "piezo1")
+    sim = Simulator(params, None, [], seed=k, t0_ns=0, sample_rate_hz=fs_hz, frame_samples=frame_n,
+                    displacement=False)
+    rng = np.random.default_rng(noise_seed)
+    healthy, broken = [], []
+    for _ in range(frames):
+        f = sim.next_frame()
+        v, i = f.channels["voltage"], f.channels["current"]
+        healthy.append(encode(make_frame(0, 0, fs_hz, voltage=v, current=i)))
+        quiet = rng.normal(0.0, 2e-5, i.size).astype(np.float32)
+        broken.append(encode(make_frame(0, 0, fs_hz, voltage=v, current=quiet)))
+    return healthy, broken
