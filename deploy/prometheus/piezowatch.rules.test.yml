@@ -10,7 +10,8 @@ tests:
       - series: 'piezowatch_bad_frames_total{job="piezowatch",instance="m:8321",site="p",actuator="a1",reason="length"}'
         values: '0+3x30'                    # 0.2 bad frames/s against 10 accepted: 2 %
       - series: 'piezowatch_actuator_temperature_celsius{job="piezowatch",instance="m:8321",site="p",actuator="a1"}'
-        values: '70+0.5x30'
+        values: '70+0.5x15 77.5x15'         # flat from 3.75 min: the alert's value is the same
+                                            # whichever rule group promtool evaluates first
       - series: 'piezowatch_actuator_max_temperature_celsius{job="piezowatch",instance="m:8321",site="p",actuator="a1"}'
         values: '80x30'
       - series: 'up{job="piezowatch",instance="m:8321"}'
@@ -35,7 +36,7 @@ tests:
         exp_alerts:
           - exp_labels: {severity: warning, site: p, actuator: a1, job: piezowatch, instance: "m:8321"}
             exp_annotations:
-              summary: "p/a1: 2.0 °C below its max_temp_c"
+              summary: "p/a1: 2.5 °C below its max_temp_c"
       - alertname: PiezowatchDown
         eval_time: 4m
         exp_alerts:
